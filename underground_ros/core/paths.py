@@ -1,0 +1,30 @@
+"""Where the repository's data lives and where caches go."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["REPO_ROOT", "CONFIG_DIR", "MAPS_DIR", "MODELS_DIR", "TASKS_DIR", "cache_dir"]
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = REPO_ROOT / "config"
+MAPS_DIR = REPO_ROOT / "maps"
+MODELS_DIR = REPO_ROOT / "models"
+TASKS_DIR = MAPS_DIR / "tasks"
+
+
+def cache_dir() -> Path:
+    """Directory for cached voxel maps and distance fields.
+
+    ``UNDERGROUND_ROS_CACHE`` wins; otherwise ``$XDG_CACHE_HOME/underground_ros``
+    (``~/.cache/underground_ros``). Created on first use.
+    """
+    explicit = os.environ.get("UNDERGROUND_ROS_CACHE")
+    if explicit:
+        path = Path(explicit)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        path = Path(base) / "underground_ros"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
