@@ -1,0 +1,120 @@
+"""``bench_speed.py [--only SECTION ...] --json``: time the hot paths side by side, as ratios.
+
+Sections (each a function below): ``esdf`` (chamber ESDF build against the raw ``edt``
+transform of the same grid, and the cached load), ``sdf_query`` (trilinear queries for one
+control step's K x H rollout points, numpy and torch). Medians of repeated runs in one process:
+the machines are noisy, so compare the ratios measured side by side, not absolute times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from underground_ros.cli.common import EXIT_OK, emit
+
+__all__ = ["main", "median_seconds", "SECTIONS"]
+
+CONTROL_PERIOD_S = 0.025
+
+
+def median_seconds(function: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
+    """Median wall time of ``function()`` over ``repeats`` calls after ``warmup`` calls [s]."""
+    for _ in range(warmup):
+        function()
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def bench_esdf(args: argparse.Namespace) -> dict[str, Any]:
+    """ESDF build for chamber against one raw edt transform of the same grid; cached load."""
+    import edt
+
+    from underground_ros.core.sdf import signed_distance_transform
+    from underground_ros.core.world import load_world
+    from underground_ros.core.worlds import generate_world
+
+    resolution = args.esdf_resolution
+    started = time.perf_counter()
+    grid = generate_world("chamber", resolution)
+    generate_s = time.perf_counter() - started
+    free = np.ascontiguousarray(~grid.occupied, dtype=np.uint8)
+    threads = os.cpu_count() or 1
+    spacing = (resolution,) * 3
+    raw_s = median_seconds(lambda: edt.edt(free, anisotropy=spacing, black_border=True, parallel=threads), args.repeats)
+    ours_s = median_seconds(lambda: signed_distance_transform(grid.occupied, resolution), args.repeats)
+    load_world("chamber", resolution=resolution)  # make sure the cache holds it
+    cached_s = median_seconds(lambda: load_world("chamber", resolution=resolution), args.repeats, warmup=0)
+    return {
+        "world": "chamber",
+        "resolution_m": resolution,
+        "voxels": int(np.prod(grid.shape)),
+        "generate_s": round(generate_s, 3),
+        "esdf_build_s": round(ours_s, 3),
+        "raw_edt_s": round(raw_s, 3),
+        "esdf_over_raw_edt": round(ours_s / raw_s, 2),
+        "cached_load_s": round(cached_s, 3),
+        "cached_load_over_esdf_build": round(cached_s / ours_s, 3),
+    }
+
+
+def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
+    """Signed-distance queries of K x H points (one MPPI step's rollout), numpy and torch."""
+    import torch
+
+    from underground_ros.core.sdf import TorchSdf
+    from underground_ros.core.world import load_world
+
+    world = load_world("chamber", resolution=0.2)
+    count = args.samples * args.horizon
+    rng = np.random.default_rng(0)
+    points = rng.uniform(world.sdf.lower, world.sdf.upper, size=(count, 3))
+    numpy_s = median_seconds(lambda: world.sdf.query(points), args.repeats)
+    field = TorchSdf(world.sdf, torch.float32)
+    tensor = torch.as_tensor(points, dtype=torch.float32)
+    with torch.no_grad():
+        torch_s = median_seconds(lambda: field.query(tensor), args.repeats * 5)
+        torch_grad_s = median_seconds(lambda: field.query_with_gradient(tensor), args.repeats * 5)
+    return {
+        "points": count,
+        "numpy_query_ms": round(numpy_s * 1e3, 3),
+        "torch_query_ms": round(torch_s * 1e3, 3),
+        "torch_query_with_gradient_ms": round(torch_grad_s * 1e3, 3),
+        "torch_query_over_control_period": round(torch_s / CONTROL_PERIOD_S, 3),
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {
+    "esdf": bench_esdf,
+    "sdf_query": bench_sdf_query,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the chosen sections and print their medians and ratios."""
+    parser = argparse.ArgumentParser(prog="bench_speed.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="run only these sections")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repetitions per measurement")
+    parser.add_argument("--esdf-resolution", type=float, default=0.1, help="chamber resolution for the ESDF section [m]")
+    parser.add_argument("--samples", type=int, default=1024, help="K, rollouts per control step")
+    parser.add_argument("--horizon", type=int, default=50, help="H, steps per rollout")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    chosen = args.only or list(SECTIONS)
+    result: dict[str, Any] = {"machine": {"cpus": os.cpu_count()}}
+    for name in chosen:
+        result[name] = SECTIONS[name](args)
+    emit(result, args.json)
+    return EXIT_OK

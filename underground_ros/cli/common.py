@@ -1,0 +1,76 @@
+"""What every command-line tool shares: logging to stderr, JSON on stdout, exit codes.
+
+Exit codes (DESIGN.md): 0 success, 1 the job ran but failed, 2 bad input (one-line error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from underground_ros.core.errors import InputError
+
+__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main"]
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def emit(result: dict[str, Any], as_json: bool) -> None:
+    """Print ``result`` as one JSON object (``--json``) or as aligned ``key: value`` lines."""
+    if as_json:
+        print(json.dumps(result, default=_jsonable))
+    else:
+        for key, value in result.items():
+            print(f"{key:>22}: {json.dumps(value, default=_jsonable)}")
+    sys.stdout.flush()
+
+
+def add_world_arguments(parser: argparse.ArgumentParser) -> None:
+    """--world, --resolution, --free-point, --up-axis, --no-cache."""
+    parser.add_argument("--world", required=True, help="block, pillars, tunnels, chamber, or a mesh/point-cloud file")
+    parser.add_argument("--resolution", type=float, default=0.2, help="voxel edge [m] (default 0.2)")
+    parser.add_argument("--free-point", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                        help="for scans: a point in free space, in the file's own coordinates")
+    parser.add_argument("--up-axis", choices=("z", "y"), default="z", help="for scans: the file's up axis (default z)")
+    parser.add_argument("--no-cache", action="store_true", help="build the map from scratch and do not cache it")
+
+
+def load_world_from_args(args: argparse.Namespace):
+    """The world named by :func:`add_world_arguments`'s options."""
+    from underground_ros.core.world import load_world
+
+    return load_world(args.world, resolution=args.resolution, free_point=args.free_point,
+                      up_axis=args.up_axis, use_cache=not args.no_cache)
+
+
+def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> None:
+    """Run ``main`` with logging set up; turn bad input into one line on stderr and exit 2."""
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        code = main(argv)
+    except InputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        code = EXIT_BAD_INPUT
+    except MemoryError:
+        print("error: out of memory: use a coarser --resolution", file=sys.stderr)
+        code = EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        code = 130
+    sys.exit(code)

@@ -1,0 +1,1 @@
+"""Controllers: AL-iLQR tracking, MPPI, FlowMPPI and the safety controller."""

@@ -1,0 +1,615 @@
+r"""Augmented-Lagrangian iLQR (AL-iLQR) for trajectory tracking with box control bounds.
+
+The safety controller's tracker (paper, section "Augmented Lagrangian Iterative Linear
+Quadratic Regulator (AL-iLQR)"; Jackson et al., ALTRO). The solver is dynamics-agnostic: it
+sees the model only through :class:`DiscreteDynamics` (a one-step map and its batched
+Jacobians), so it works for any state size ``n`` and control size ``m``.
+
+Problem (times ``t = 1..T``; code indices are 0-based, ``states[0]`` is ``s_1``)::
+
+    minimise over u_{1:T-1}   L_A = l_T + (lambda_T + 1/2 I_mu,T c_T)^T c_T
+                                    + sum_{t=1}^{T-1} [ l_t + (lambda_t + 1/2 I_mu,t c_t)^T c_t ]
+    subject to                s_1 = s0,   s_{t+1} = f(s_t, u_t)
+
+    l_t = (s_t - r_t)^T Q (s_t - r_t) + (u_t - v_t)^T R (u_t - v_t)       (no 1/2: as in the paper)
+    l_T = 1/2 (s_T - r_T)^T Q_T (s_T - r_T)                              (with 1/2: as in the paper)
+    c_t = [u_t - u_max; u_min - u_t] <= 0        (2m inequalities),      c_T = 0 (no terminal constraint)
+    I_mu,t = diag(mu * [c_t,i >= 0 or lambda_t,i > 0])                   (ALTRO active-set penalty)
+
+``r_t`` is the tracked reference ``s_ref`` and ``v_t`` an optional control reference
+``u_ref``; the paper's cost is ``v_t = 0`` (the default). At the solution of the outer loop
+the AL terms vanish (complementarity) and the result solves the constrained problem::
+
+    minimise  sum_t l_t + l_T   subject to the dynamics and u_min <= u_t <= u_max.
+
+Algorithm:
+
+* inner loop (iLQR, Gauss-Newton): linearise ``A_t, B_t`` about the nominal trajectory,
+  backward Riccati pass on the second-order expansion of ``L_A`` with control regularisation
+  ``Q_uu + rho I`` (``rho`` grows when ``Q_uu`` is not positive definite or the line search
+  fails, and shrinks back to 0 on success), then a closed-loop forward rollout
+  ``u_t = u_nom_t + K_t (s_t - s_nom_t) + alpha d_t`` with a backtracking line search on
+  ``L_A`` (accept when the actual decrease is at least a fraction of the predicted one);
+* outer loop (augmented Lagrangian): ``lambda <- max(0, lambda + mu c)``, ``mu <- phi mu``,
+  until ``max(c) < constraint_tolerance``.
+
+Control law (the paper's equation): ``u_t = u_nom_t + K_t (s_t - s_nom_t) + d_t``.
+:class:`IlqrResult` holds the nominal states and controls, the gains ``K_t`` (m, n) and
+the feedforward ``d_t`` (m,) of a final backward pass about that very nominal (so ``d_t``
+is the remaining first-order correction: near 0 once converged), and
+:meth:`IlqrResult.policy` applies the law and clips to the bounds.
+
+Bounds are never exceeded in what is returned: after the loops the nominal controls are
+clipped to ``[u_min, u_max]`` (and the nominal states re-rolled if anything changed). For a
+converged solve this removes only the residual violation, which is below
+``constraint_tolerance``; a solve stopped early (e.g. one warm-started receding-horizon
+iteration) can be clipped by more, and says so with ``converged=False`` and ``max_violation``
+(measured before clipping).
+
+Receding horizon: shift the previous controls and multipliers with :func:`shift_sequence`
+and pass them back with the previous penalty; ``max_iterations=1, max_outer_iterations=1``
+makes one iLQR iteration per call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import TrackerParams
+
+__all__ = [
+    "StepFunction",
+    "JacobiansFunction",
+    "DiscreteDynamics",
+    "IlqrSettings",
+    "IlqrResult",
+    "AlIlqr",
+    "tracking_weights",
+    "shift_sequence",
+]
+
+Array = NDArray[np.float64]
+
+
+class StepFunction(Protocol):
+    """``s_{t+1} = f(s_t, u_t)``: state (n,), control (m,) -> next state (n,)."""
+
+    def __call__(self, state: Array, control: Array, /) -> Array: ...
+
+
+class JacobiansFunction(Protocol):
+    """Batched Jacobians of ``f``: states (N, n), controls (N, m) -> A (N, n, n), B (N, n, m)."""
+
+    def __call__(self, states: Array, controls: Array, /) -> tuple[Array, Array]: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscreteDynamics:
+    """A discrete-time model as the solver sees it."""
+
+    step: StepFunction
+    """One step: state (n,), control (m,) -> next state (n,)."""
+    jacobians_batch: JacobiansFunction
+    """Vectorised Jacobians: states (N, n), controls (N, m) -> (df/ds (N, n, n), df/du (N, n, m))."""
+
+    def rollout(self, initial_state: ArrayLike, controls: ArrayLike) -> Array:
+        """Open-loop rollout: s0 (n,), controls (T-1, m) -> states (T, n), ``states[0] = s0``."""
+        state = np.asarray(initial_state, dtype=np.float64)
+        controls = np.asarray(controls, dtype=np.float64)
+        states = np.empty((controls.shape[0] + 1, state.shape[0]))
+        states[0] = state
+        step = self.step
+        for index in range(controls.shape[0]):
+            states[index + 1] = step(states[index], controls[index])
+        return states
+
+    @classmethod
+    def linear(cls, state_matrix: ArrayLike, input_matrix: ArrayLike, offset: ArrayLike | None = None) -> DiscreteDynamics:
+        """The affine model ``s_{t+1} = A s_t + B u_t + offset`` (a test bed and a stand-in)."""
+        a_matrix = np.array(state_matrix, dtype=np.float64)
+        b_matrix = np.array(input_matrix, dtype=np.float64)
+        n_state, n_control = b_matrix.shape
+        if a_matrix.shape != (n_state, n_state):
+            raise InputError(f"A must be ({n_state}, {n_state}), got {a_matrix.shape}")
+        drift = np.zeros(n_state) if offset is None else np.array(offset, dtype=np.float64).reshape(n_state)
+
+        def step(state: Array, control: Array) -> Array:
+            return a_matrix @ state + b_matrix @ control + drift
+
+        def jacobians_batch(states: Array, controls: Array) -> tuple[Array, Array]:
+            count = states.shape[0]
+            return (
+                np.broadcast_to(a_matrix, (count, n_state, n_state)),
+                np.broadcast_to(b_matrix, (count, n_state, n_control)),
+            )
+
+        return cls(step=step, jacobians_batch=jacobians_batch)
+
+
+@dataclasses.dataclass(frozen=True)
+class IlqrSettings:
+    """Iteration settings (the Table II weights live in the cost matrices, not here)."""
+
+    max_iterations: int = 10
+    """iLQR iterations (backward + forward pass) per outer AL iteration."""
+    max_outer_iterations: int = 5
+    """Augmented-Lagrangian outer iterations."""
+    penalty_initial: float = 1.0
+    """Initial penalty mu."""
+    penalty_scaling: float = 10.0
+    """phi: mu <- phi mu after each outer iteration that is still infeasible."""
+    penalty_max: float = 1e8
+    """Cap on mu (keeps Q_uu well conditioned across many receding-horizon solves)."""
+    constraint_tolerance: float = 1e-4
+    """Stop the outer loop once max(c) is below this [control units]."""
+    cost_tolerance: float = 1e-9
+    """Inner loop converged when L_A decreases by less than this, relative to max(1, |L_A|)."""
+    step_tolerance: float = 1e-7
+    """Inner loop converged when max|d_t| / (1 + max|u_t|) is below this."""
+    regularization_min: float = 1e-6
+    """Smallest non-zero rho (rho starts at 0 and falls back to 0)."""
+    regularization_max: float = 1e10
+    """Give up the inner loop when rho would exceed this."""
+    regularization_factor: float = 10.0
+    """rho <- factor rho on failure, rho / factor on success."""
+    line_search_steps: int = 10
+    """Backtracking trials alpha = 1, 1/2, 1/4, ..."""
+    line_search_acceptance: float = 1e-4
+    """Accept alpha when (actual decrease) / (predicted decrease) exceeds this."""
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1 or self.max_outer_iterations < 1:
+            raise InputError("max_iterations and max_outer_iterations must be at least 1")
+        if self.penalty_initial <= 0 or self.penalty_scaling < 1:
+            raise InputError("penalty_initial must be positive and penalty_scaling at least 1")
+        if self.constraint_tolerance <= 0:
+            raise InputError("constraint_tolerance must be positive")
+
+    @classmethod
+    def from_params(cls, params: TrackerParams) -> IlqrSettings:
+        """The iteration settings of a :class:`TrackerParams`."""
+        return cls(
+            max_iterations=params.max_iterations,
+            max_outer_iterations=params.max_outer_iterations,
+            penalty_initial=params.penalty_initial,
+            penalty_scaling=params.penalty_scaling,
+            constraint_tolerance=params.constraint_tolerance,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class IlqrResult:
+    """A solved (or stopped) AL-iLQR problem and its control law."""
+
+    states: Array
+    """Nominal states s_nom (T, n); ``states[0]`` is s0 and ``states`` is the rollout of ``controls``."""
+    controls: Array
+    """Nominal controls u_nom (T-1, m), inside [u_min, u_max]."""
+    feedback_gains: Array
+    """K_t (T-1, m, n) of the final backward pass about the nominal."""
+    feedforward: Array
+    """d_t (T-1, m) of the final backward pass (the remaining correction; ~0 when converged)."""
+    multipliers: Array
+    """lambda_t (T-1, 2m), ordered as c_t = [u - u_max; u_min - u]: warm start for the next solve."""
+    penalty: float
+    """mu for the next solve (already scaled when the last outer iteration was infeasible)."""
+    cost: float
+    """Tracking objective sum_t l_t + l_T of the returned trajectory (no AL terms)."""
+    augmented_cost: float
+    """L_A of the returned trajectory under the multipliers and penalty of the last inner loop."""
+    max_violation: float
+    """max(0, max_t c_t) before the final clipping [control units]."""
+    iterations: int
+    """iLQR iterations done (backward + forward passes, all outer iterations together)."""
+    outer_iterations: int
+    """Augmented-Lagrangian outer iterations done."""
+    converged: bool
+    """The last inner loop converged and max_violation <= constraint_tolerance."""
+    cost_history: tuple[tuple[float, ...], ...]
+    """L_A per inner iteration, one tuple per outer iteration, each starting at its initial value."""
+
+    u_min: Array
+    """Lower control bounds (m,) that :meth:`policy` clips to."""
+    u_max: Array
+    """Upper control bounds (m,) that :meth:`policy` clips to."""
+
+    def policy(self, time_index: int, state: ArrayLike) -> Array:
+        """``u_t = clip(u_nom_t + K_t (s_t - s_nom_t) + d_t)`` for ``t = time_index`` in [0, T-2]."""
+        control = (
+            self.controls[time_index]
+            + self.feedback_gains[time_index] @ (np.asarray(state, dtype=np.float64) - self.states[time_index])
+            + self.feedforward[time_index]
+        )
+        return np.clip(control, self.u_min, self.u_max)
+
+
+def tracking_weights(params: TrackerParams, n_state: int = 12, n_control: int = 4) -> tuple[Array, Array, Array]:
+    """Table II's cost matrices ``(Q, Q_T, R)``.
+
+    ``Q = diag(5, 5, 5, 1, ..., 1)``, ``Q_T = diag(100, 100, 100, 10, ..., 10)`` (the first three
+    states are the position) and ``R = I_4`` (scaled by ``params.control_weight``).
+    """
+    if n_state < 3:
+        raise InputError(f"n_state must be at least 3 (position first), got {n_state}")
+    stage = np.full(n_state, params.other_state_weight)
+    stage[:3] = params.position_weight
+    final = np.full(n_state, params.final_other_state_weight)
+    final[:3] = params.final_position_weight
+    return np.diag(stage), np.diag(final), params.control_weight * np.eye(n_control)
+
+
+def shift_sequence(sequence: ArrayLike, steps: int = 1) -> Array:
+    """Drop the first ``steps`` rows and repeat the last row: the receding-horizon warm start."""
+    values = np.asarray(sequence, dtype=np.float64)
+    if steps <= 0:
+        return values.copy()
+    steps = min(steps, values.shape[0])
+    tail = np.repeat(values[-1:], steps, axis=0)
+    return np.concatenate([values[steps:], tail], axis=0)
+
+
+class AlIlqr:
+    """AL-iLQR tracking solver for ``s_{t+1} = f(s_t, u_t)`` with ``u_min <= u_t <= u_max``.
+
+    Args:
+        dynamics: the model (any n, m).
+        state_weight: Q (n, n), symmetric positive semidefinite.
+        final_state_weight: Q_T (n, n), symmetric positive semidefinite.
+        control_weight: R (m, m), symmetric positive definite.
+        u_min: lower bounds (m,) or a scalar.
+        u_max: upper bounds (m,) or a scalar.
+        settings: iteration settings.
+    """
+
+    def __init__(
+        self,
+        dynamics: DiscreteDynamics,
+        state_weight: ArrayLike,
+        final_state_weight: ArrayLike,
+        control_weight: ArrayLike,
+        u_min: ArrayLike,
+        u_max: ArrayLike,
+        settings: IlqrSettings | None = None,
+    ) -> None:
+        self.dynamics = dynamics
+        q_matrix = np.array(state_weight, dtype=np.float64)
+        q_final = np.array(final_state_weight, dtype=np.float64)
+        r_matrix = np.array(control_weight, dtype=np.float64)
+        n_state, n_control = q_matrix.shape[0], r_matrix.shape[0]
+        if q_matrix.shape != (n_state, n_state) or q_final.shape != (n_state, n_state):
+            raise InputError(f"Q and Q_T must both be ({n_state}, {n_state})")
+        if r_matrix.shape != (n_control, n_control):
+            raise InputError(f"R must be square, got {r_matrix.shape}")
+        self.state_weight = 0.5 * (q_matrix + q_matrix.T)
+        self.final_state_weight = 0.5 * (q_final + q_final.T)
+        self.control_weight = 0.5 * (r_matrix + r_matrix.T)
+        if np.linalg.eigvalsh(self.control_weight).min() <= 0:
+            raise InputError("R must be positive definite")
+        self.u_min = np.broadcast_to(np.asarray(u_min, dtype=np.float64), (n_control,)).copy()
+        self.u_max = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n_control,)).copy()
+        if not np.all(self.u_min < self.u_max):
+            raise InputError("u_min must be below u_max in every component")
+        self.settings = settings if settings is not None else IlqrSettings()
+        self.n_state = n_state
+        self.n_control = n_control
+
+    @classmethod
+    def from_params(
+        cls,
+        dynamics: DiscreteDynamics,
+        params: TrackerParams,
+        u_min: ArrayLike,
+        u_max: ArrayLike,
+        n_state: int = 12,
+        n_control: int = 4,
+    ) -> AlIlqr:
+        """The paper's tracker: Table II weights and the iteration settings of ``params``."""
+        q_matrix, q_final, r_matrix = tracking_weights(params, n_state=n_state, n_control=n_control)
+        return cls(dynamics, q_matrix, q_final, r_matrix, u_min, u_max, IlqrSettings.from_params(params))
+
+    # ------------------------------------------------------------------ cost and constraints
+
+    def constraints(self, controls: Array) -> Array:
+        """c_t = [u_t - u_max; u_min - u_t] (T-1, 2m); feasible where <= 0."""
+        return np.concatenate([controls - self.u_max, self.u_min - controls], axis=1)
+
+    def tracking_cost(self, states: Array, controls: Array, s_ref: Array, u_ref: Array) -> float:
+        """sum_{t<T} [(s-r)^T Q (s-r) + (u-v)^T R (u-v)] + 1/2 (s_T-r_T)^T Q_T (s_T-r_T)."""
+        error = states - s_ref
+        stage = error[:-1]
+        control_error = controls - u_ref
+        # The paper's convention: no 1/2 on l_t, a 1/2 on l_T.
+        return float(
+            np.sum((stage @ self.state_weight) * stage)
+            + np.sum((control_error @ self.control_weight) * control_error)
+            + 0.5 * error[-1] @ self.final_state_weight @ error[-1]
+        )
+
+    def augmented_cost(
+        self, states: Array, controls: Array, s_ref: Array, u_ref: Array, multipliers: Array, penalty: float
+    ) -> float:
+        """L_A: the tracking cost plus sum_t (lambda_t + 1/2 I_mu,t c_t)^T c_t."""
+        values = self.constraints(controls)
+        active = (values >= 0.0) | (multipliers > 0.0)
+        return self.tracking_cost(states, controls, s_ref, u_ref) + float(
+            np.sum(multipliers * values) + 0.5 * penalty * np.sum(values * values * active)
+        )
+
+    # ------------------------------------------------------------------ solve
+
+    def solve(
+        self,
+        initial_state: ArrayLike,
+        s_ref: ArrayLike,
+        u_init: ArrayLike,
+        *,
+        u_ref: ArrayLike | None = None,
+        multipliers: ArrayLike | None = None,
+        penalty: float | None = None,
+        max_iterations: int | None = None,
+        max_outer_iterations: int | None = None,
+    ) -> IlqrResult:
+        """Track ``s_ref`` from ``initial_state``.
+
+        Args:
+            initial_state: s0 = s_1 (n,).
+            s_ref: reference states r_1..r_T (T, n); ``r_1`` only adds a constant.
+            u_init: initial controls (T-1, m), e.g. the previous solution shifted; clipped to the
+                bounds before use.
+            u_ref: control reference v_t (T-1, m) or (m,); default 0, the paper's cost.
+            multipliers: initial lambda (T-1, 2m) (e.g. the previous result's, shifted); default 0.
+            penalty: initial mu; default ``settings.penalty_initial``.
+            max_iterations: override of ``settings.max_iterations`` (iLQR iterations per outer one).
+            max_outer_iterations: override of ``settings.max_outer_iterations``.
+
+        Returns:
+            the nominal trajectory, the control law and the solver statistics.
+        """
+        settings = self.settings
+        n_state, n_control = self.n_state, self.n_control
+        state0 = np.asarray(initial_state, dtype=np.float64).reshape(-1)
+        reference = np.asarray(s_ref, dtype=np.float64)
+        controls = np.array(u_init, dtype=np.float64)
+        if state0.shape != (n_state,):
+            raise InputError(f"initial state must have {n_state} entries, got {state0.shape}")
+        if reference.ndim != 2 or reference.shape[1] != n_state or reference.shape[0] < 2:
+            raise InputError(f"s_ref must be (T, {n_state}) with T >= 2, got {reference.shape}")
+        horizon = reference.shape[0]
+        if controls.shape != (horizon - 1, n_control):
+            raise InputError(f"u_init must be ({horizon - 1}, {n_control}), got {controls.shape}")
+        control_ref = (
+            np.zeros((horizon - 1, n_control))
+            if u_ref is None
+            else np.broadcast_to(np.asarray(u_ref, dtype=np.float64), (horizon - 1, n_control))
+        )
+        lam = (
+            np.zeros((horizon - 1, 2 * n_control))
+            if multipliers is None
+            else np.maximum(np.array(multipliers, dtype=np.float64).reshape(horizon - 1, 2 * n_control), 0.0)
+        )
+        mu = float(settings.penalty_initial if penalty is None else penalty)
+        inner_limit = settings.max_iterations if max_iterations is None else int(max_iterations)
+        outer_limit = settings.max_outer_iterations if max_outer_iterations is None else int(max_outer_iterations)
+        if inner_limit < 1 or outer_limit < 1:
+            raise InputError("max_iterations and max_outer_iterations must be at least 1")
+
+        np.clip(controls, self.u_min, self.u_max, out=controls)
+        states = self.dynamics.rollout(state0, controls)
+        if not np.all(np.isfinite(states)):
+            raise InputError("the rollout of u_init is not finite")
+
+        iterations = 0
+        outer_done = 0
+        history: list[tuple[float, ...]] = []
+        inner_converged = False
+        violation = np.inf
+        # The last backward pass, while it still describes the nominal and multipliers (reused as
+        # the final one when it was unregularised).
+        latest: tuple[Array, Array] | None = None
+        for _ in range(outer_limit):
+            outer_done += 1
+            cost = self.augmented_cost(states, controls, reference, control_ref, lam, mu)
+            costs = [cost]
+            inner_converged = False
+            rho = 0.0
+            for _ in range(inner_limit):
+                gains, feedforward, expected, rho = self._backward(
+                    states, controls, reference, control_ref, lam, mu, rho
+                )
+                if gains is None:
+                    break  # regularisation exhausted
+                latest = (gains, feedforward) if rho == 0.0 else None
+                iterations += 1
+                step_size = np.max(np.abs(feedforward)) / (1.0 + np.max(np.abs(controls)))
+                if step_size < settings.step_tolerance or -expected[0] <= settings.cost_tolerance * max(1.0, abs(cost)):
+                    inner_converged = True
+                    break
+                accepted = self._line_search(
+                    state0, states, controls, gains, feedforward, expected, cost, reference, control_ref, lam, mu
+                )
+                if accepted is None:
+                    rho = max(settings.regularization_min, rho * settings.regularization_factor)
+                    if rho > settings.regularization_max:
+                        break
+                    continue
+                new_states, new_controls, new_cost = accepted
+                decrease = cost - new_cost
+                states, controls, cost = new_states, new_controls, new_cost
+                latest = None
+                costs.append(cost)
+                rho = rho / settings.regularization_factor
+                if rho < settings.regularization_min:
+                    rho = 0.0
+                if decrease <= settings.cost_tolerance * max(1.0, abs(cost)):
+                    inner_converged = True
+                    break
+            history.append(tuple(costs))
+            values = self.constraints(controls)
+            violation = max(0.0, float(values.max()))
+            if violation <= settings.constraint_tolerance:
+                break
+            # ALTRO's dual ascent and penalty growth (also after the last outer iteration, so
+            # that the returned multipliers and penalty warm-start the next solve).
+            lam = np.maximum(0.0, lam + mu * values)
+            mu = min(mu * settings.penalty_scaling, settings.penalty_max)
+            latest = None
+
+        converged = bool(inner_converged and violation <= settings.constraint_tolerance)
+        # Never return controls outside the bounds; for a converged solve this removes only the
+        # residual violation, which is below constraint_tolerance.
+        clipped = np.clip(controls, self.u_min, self.u_max)
+        if not np.array_equal(clipped, controls):
+            controls = clipped
+            states = self.dynamics.rollout(state0, controls)
+            latest = None
+        if latest is not None:
+            gains, feedforward = latest
+        else:
+            gains, feedforward, _, _ = self._backward(states, controls, reference, control_ref, lam, mu, 0.0)
+        if gains is None:  # pragma: no cover - only for indefinite user weights
+            gains = np.zeros((horizon - 1, n_control, n_state))
+            feedforward = np.zeros((horizon - 1, n_control))
+        return IlqrResult(
+            states=states,
+            controls=controls,
+            feedback_gains=gains,
+            feedforward=feedforward,
+            multipliers=lam,
+            penalty=mu,
+            cost=self.tracking_cost(states, controls, reference, control_ref),
+            augmented_cost=self.augmented_cost(states, controls, reference, control_ref, lam, mu),
+            max_violation=violation,
+            iterations=iterations,
+            outer_iterations=outer_done,
+            converged=converged,
+            cost_history=tuple(history),
+            u_min=self.u_min.copy(),
+            u_max=self.u_max.copy(),
+        )
+
+    # ------------------------------------------------------------------ passes
+
+    def _backward(
+        self,
+        states: Array,
+        controls: Array,
+        reference: Array,
+        control_ref: Array,
+        lam: Array,
+        mu: float,
+        rho: float,
+    ) -> tuple[Array | None, Array, tuple[float, float], float]:
+        """Riccati pass on the expansion of L_A; returns K, d, (dV1, dV2) and the rho used.
+
+        ``dV1 = sum d^T Q_u`` and ``dV2 = 1/2 sum d^T Q_uu d``: the predicted change of L_A for a
+        step alpha is ``alpha dV1 + alpha^2 dV2``. Increases rho until every Q_uu + rho I is
+        positive definite; K is None when rho exceeds ``regularization_max``.
+        """
+        settings = self.settings
+        n_state, n_control = self.n_state, self.n_control
+        steps = controls.shape[0]
+        a_batch, b_batch = self.dynamics.jacobians_batch(states[:-1], controls)
+        jac = np.concatenate([a_batch, b_batch], axis=2)  # (T-1, n, n+m)
+        jac_t = np.ascontiguousarray(jac.transpose(0, 2, 1))  # (T-1, n+m, n)
+
+        # Cost derivatives, vectorised over time (l_t has no 1/2, hence the factors 2).
+        error = states - reference
+        cost_x = 2.0 * error[:-1] @ self.state_weight
+        values = self.constraints(controls)
+        active = ((values >= 0.0) | (lam > 0.0)).astype(np.float64) * mu
+        dual = lam + active * values  # dL_A/dc
+        cost_u = 2.0 * (controls - control_ref) @ self.control_weight + dual[:, :n_control] - dual[:, n_control:]
+        cost_uu = np.broadcast_to(2.0 * self.control_weight, (steps, n_control, n_control)).copy()
+        diagonal = active[:, :n_control] + active[:, n_control:]  # c_u = [I; -I]
+        cost_uu[:, np.arange(n_control), np.arange(n_control)] += diagonal
+        cost_xx = 2.0 * self.state_weight
+        value_x_final = self.final_state_weight @ error[-1]  # l_T = 1/2 e^T Q_T e
+        value_xx_final = self.final_state_weight
+
+        gains = np.empty((steps, n_control, n_state))
+        feedforward = np.empty((steps, n_control))
+        rhs = np.empty((n_control, n_state + 1))
+        eye = np.eye(n_control)
+        solve = np.linalg.solve
+        cholesky = np.linalg.cholesky
+        while True:
+            value_x = value_x_final
+            value_xx = value_xx_final
+            dv1 = 0.0
+            dv2 = 0.0
+            failed = False
+            for t in range(steps - 1, -1, -1):
+                jt = jac_t[t]
+                hessian = jt @ value_xx @ jac[t]  # [[A'VA, A'VB], [B'VA, B'VB]]
+                gradient = jt @ value_x
+                q_x = cost_x[t] + gradient[:n_state]
+                q_u = cost_u[t] + gradient[n_state:]
+                q_xx = cost_xx + hessian[:n_state, :n_state]
+                q_ux = hessian[n_state:, :n_state]
+                q_uu = cost_uu[t] + hessian[n_state:, n_state:]
+                q_uu_reg = q_uu + rho * eye if rho > 0.0 else q_uu
+                try:
+                    cholesky(q_uu_reg)
+                except np.linalg.LinAlgError:
+                    failed = True
+                    break
+                rhs[:, :n_state] = q_ux
+                rhs[:, n_state] = q_u
+                solution = solve(q_uu_reg, rhs)
+                gain = -solution[:, :n_state]
+                ff = -solution[:, n_state]
+                gains[t] = gain
+                feedforward[t] = ff
+                quu_gain = q_uu @ gain + q_ux
+                value_x = q_x + gain.T @ (q_uu @ ff + q_u) + q_ux.T @ ff
+                value_xx = q_xx + gain.T @ quu_gain + q_ux.T @ gain
+                value_xx = 0.5 * (value_xx + value_xx.T)
+                dv1 += ff @ q_u
+                dv2 += 0.5 * ff @ q_uu @ ff
+            if not failed:
+                return gains, feedforward, (dv1, dv2), rho
+            rho = max(settings.regularization_min, rho * settings.regularization_factor)
+            if rho > settings.regularization_max:
+                return None, feedforward, (0.0, 0.0), rho
+
+    def _line_search(
+        self,
+        state0: Array,
+        states: Array,
+        controls: Array,
+        gains: Array,
+        feedforward: Array,
+        expected: tuple[float, float],
+        cost: float,
+        reference: Array,
+        control_ref: Array,
+        lam: Array,
+        mu: float,
+    ) -> tuple[Array, Array, float] | None:
+        """Closed-loop rollouts with alpha = 1, 1/2, ...; the first that decreases L_A enough."""
+        step = self.dynamics.step
+        steps = controls.shape[0]
+        new_states = np.empty_like(states)
+        new_controls = np.empty_like(controls)
+        alpha = 1.0
+        for _ in range(self.settings.line_search_steps):
+            new_states[0] = state0
+            state = state0
+            for t in range(steps):
+                control = controls[t] + gains[t] @ (state - states[t]) + alpha * feedforward[t]
+                new_controls[t] = control
+                state = step(state, control)
+                new_states[t + 1] = state
+            if np.all(np.isfinite(new_states)):
+                new_cost = self.augmented_cost(new_states, new_controls, reference, control_ref, lam, mu)
+                predicted = -(alpha * expected[0] + alpha * alpha * expected[1])
+                if new_cost < cost and (cost - new_cost) >= self.settings.line_search_acceptance * predicted:
+                    return new_states, new_controls, new_cost
+            alpha *= 0.5
+        return None

@@ -1,0 +1,454 @@
+"""The quadrotor model of the paper's Appendix ("Dynamics"), in numpy and batched torch.
+
+The model is the paper's equation exactly, integrated with explicit Euler::
+
+    s_{t+1} = s_t + dt * f(s_t, u_t)
+
+State ``s`` (12,) in the core frame (world NED, z down; body FRD; Euler angles Z-Y-X)::
+
+    [x, y, z, r_z, r_y, r_x, vx, vy, vz, w_x, w_y, w_z]
+     position [m]  Euler [rad]  velocity [m/s]  body rates [rad/s]
+
+Control ``u`` (4,): the dimensionless rotor commands u_1..u_4 of the paper, nominally in
+[u_min, u_max] = [0, 4]. With S = sum_i u_i, k thrust coefficient, m mass, r arm length,
+b yaw drag and (I_x, I_y, I_z) the inertias, ``f`` is::
+
+    x'   = vx,  y' = vy,  z' = vz
+    r_z' = (w_y sin r_x + w_z cos r_x) / cos r_y
+    r_y' =  w_y cos r_x - w_z sin r_x
+    r_x' =  w_x + (w_y sin r_x + w_z cos r_x) tan r_y
+    vx'  = -(sin r_x sin r_z + cos r_z cos r_x sin r_y) k S / m
+    vy'  = -(cos r_x sin r_z sin r_y - cos r_z sin r_x) k S / m
+    vz'  =  g - cos r_x cos r_y k S / m
+    w_x' = ((I_y - I_z) w_y w_z + k r (u_3^2 - u_1^2)) / I_x
+    w_y' = ((I_z - I_x) w_x w_z + k r (u_4^2 - u_2^2)) / I_y
+    w_z' = ((I_x - I_y) w_x w_y + b ((u_2^2 + u_4^2) - (u_1^2 + u_3^2))) / I_z
+
+As written in the paper, thrust is linear in ``u`` and the torques are quadratic in ``u``.
+
+Controls are NOT clamped here: the model evaluates whatever it is given, so that Jacobians
+and gradients are those of the smooth equation. Callers (controllers, the simulator) clamp
+commands to [params.u_min, params.u_max] before applying them.
+
+The Euler-rate rows are singular at r_y = +-pi/2 (gimbal lock); the model does not guard
+against it.
+
+numpy functions take float64 (anything array-like is converted) and accept extra leading
+batch dimensions; torch functions keep the dtype and device of their inputs and are
+differentiable with autograd.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from underground_ros.core.params import QuadrotorParams
+
+__all__ = [
+    "STATE_DIM",
+    "CONTROL_DIM",
+    "STATE_NAMES",
+    "POSITION",
+    "EULER",
+    "VELOCITY",
+    "BODY_RATES",
+    "state_derivative",
+    "step",
+    "rollout",
+    "step_jacobians",
+    "step_jacobians_batch",
+    "hover_control",
+    "hover_state",
+    "QuadrotorTorch",
+    "step_torch",
+    "rollout_torch",
+]
+
+STATE_DIM = 12
+"""Length of the state vector."""
+CONTROL_DIM = 4
+"""Number of rotor commands."""
+STATE_NAMES = ("x", "y", "z", "r_z", "r_y", "r_x", "vx", "vy", "vz", "w_x", "w_y", "w_z")
+"""Names of the state entries, in order."""
+POSITION = slice(0, 3)
+"""Position [m; world NED]."""
+EULER = slice(3, 6)
+"""Euler angles (r_z, r_y, r_x) [rad], Z-Y-X (yaw, pitch, roll)."""
+VELOCITY = slice(6, 9)
+"""Velocity [m/s; world NED]."""
+BODY_RATES = slice(9, 12)
+"""Body angular rates (w_x, w_y, w_z) [rad/s; body FRD]."""
+
+
+def _check_shapes(states: tuple[int, ...], controls: tuple[int, ...]) -> None:
+    if len(states) < 1 or states[-1] != STATE_DIM:
+        raise ValueError(f"state must have shape (..., {STATE_DIM}), got {tuple(states)}")
+    if len(controls) < 1 or controls[-1] != CONTROL_DIM:
+        raise ValueError(f"control must have shape (..., {CONTROL_DIM}), got {tuple(controls)}")
+
+
+def _as_arrays(state: ArrayLike, control: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    state_array = np.asarray(state, dtype=np.float64)
+    control_array = np.asarray(control, dtype=np.float64)
+    _check_shapes(state_array.shape, control_array.shape)
+    return state_array, control_array
+
+
+# ----------------------------------------------------------------------------------------------
+# numpy
+# ----------------------------------------------------------------------------------------------
+
+
+def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
+    """Continuous-time state derivative f(s, u) of the Appendix equation.
+
+    Args:
+        state: (12,) state [core frame; see module docstring]; extra leading dimensions
+            (..., 12) are allowed and broadcast against ``control``.
+        control: (4,) rotor commands [-], or (..., 4). Not clamped.
+        params: model constants.
+
+    Returns:
+        (..., 12) float64 time derivative of the state (units of the state per second).
+    """
+    s, u = _as_arrays(state, control)
+    _, _, _, rz, ry, rx, vx, vy, vz, wx, wy, wz = np.moveaxis(s, -1, 0)
+    m, k, g = params.mass, params.thrust_coefficient, params.gravity
+    ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
+    kr, b = k * params.radius, params.yaw_drag
+    sz, cz, sy, cy, sx, cx = np.sin(rz), np.cos(rz), np.sin(ry), np.cos(ry), np.sin(rx), np.cos(rx)
+    u1, u2, u3, u4 = np.moveaxis(u, -1, 0)
+    thrust = k * (u1 + u2 + u3 + u4) / m
+    coupled = wy * sx + wz * cx
+    columns = (
+        vx,
+        vy,
+        vz,
+        coupled / cy,
+        wy * cx - wz * sx,
+        wx + coupled * sy / cy,
+        -(sx * sz + cz * cx * sy) * thrust,
+        -(cx * sz * sy - cz * sx) * thrust,
+        g - cx * cy * thrust,
+        ((iy - iz) * wy * wz + kr * (u3**2 - u1**2)) / ix,
+        ((iz - ix) * wx * wz + kr * (u4**2 - u2**2)) / iy,
+        ((ix - iy) * wx * wy + b * ((u2**2 + u4**2) - (u1**2 + u3**2))) / iz,
+    )
+    return np.stack(np.broadcast_arrays(*columns), axis=-1)
+
+
+def step(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
+    """One explicit-Euler step s + dt f(s, u) of length ``params.dt``.
+
+    Args:
+        state: (12,) state [core frame], or (..., 12).
+        control: (4,) rotor commands [-], or (..., 4), held for the step. Not clamped.
+        params: model constants.
+
+    Returns:
+        (..., 12) float64 next state.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    return s + params.dt * state_derivative(s, control, params)
+
+
+def rollout(state: ArrayLike, controls: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
+    """Apply a control sequence from ``state``.
+
+    Args:
+        state: (12,) initial state [core frame], or (..., 12).
+        controls: (N, 4) rotor commands [-], ``controls[t]`` applied from step t to t + 1,
+            or (..., N, 4). Not clamped.
+        params: model constants.
+
+    Returns:
+        (N + 1, 12) float64 states (or (..., N + 1, 12)); ``states[0]`` is ``state``.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    u = np.asarray(controls, dtype=np.float64)
+    if u.ndim < 2:
+        raise ValueError(f"controls must have shape (..., N, {CONTROL_DIM}), got {u.shape}")
+    _check_shapes(s.shape, u.shape)
+    batch = np.broadcast_shapes(s.shape[:-1], u.shape[:-2])
+    current = np.broadcast_to(s, batch + (STATE_DIM,)).copy()
+    states = [current]
+    for t in range(u.shape[-2]):
+        current = step(current, u[..., t, :], params)
+        states.append(current)
+    return np.stack(states, axis=-2)
+
+
+def _derivative_jacobians(
+    s: NDArray[np.float64], u: NDArray[np.float64], params: QuadrotorParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """df/ds (..., 12, 12) and df/du (..., 12, 4), vectorised over leading dimensions."""
+    batch = np.broadcast_shapes(s.shape[:-1], u.shape[:-1])
+    s = np.broadcast_to(s, batch + (STATE_DIM,))
+    u = np.broadcast_to(u, batch + (CONTROL_DIM,))
+    _, _, _, rz, ry, rx, _, _, _, wx, wy, wz = np.moveaxis(s, -1, 0)
+    m, k = params.mass, params.thrust_coefficient
+    ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
+    kr, b = k * params.radius, params.yaw_drag
+    sz, cz, sy, cy, sx, cx = np.sin(rz), np.cos(rz), np.sin(ry), np.cos(ry), np.sin(rx), np.cos(rx)
+    ty = sy / cy
+    thrust = k * u.sum(axis=-1) / m
+    coupled = wy * sx + wz * cx  # d/dr_x of it is wy cx - wz sx
+    coupled_rx = wy * cx - wz * sx
+
+    fs = np.zeros(batch + (STATE_DIM, STATE_DIM))
+    fs[..., 0, 6] = fs[..., 1, 7] = fs[..., 2, 8] = 1.0
+    # r_z' = coupled / cy
+    fs[..., 3, 4] = coupled * ty / cy
+    fs[..., 3, 5] = coupled_rx / cy
+    fs[..., 3, 10] = sx / cy
+    fs[..., 3, 11] = cx / cy
+    # r_y' = wy cx - wz sx
+    fs[..., 4, 5] = -wy * sx - wz * cx
+    fs[..., 4, 10] = cx
+    fs[..., 4, 11] = -sx
+    # r_x' = wx + coupled ty
+    fs[..., 5, 4] = coupled / cy**2
+    fs[..., 5, 5] = coupled_rx * ty
+    fs[..., 5, 9] = 1.0
+    fs[..., 5, 10] = sx * ty
+    fs[..., 5, 11] = cx * ty
+    # vx' = -(sx sz + cz cx sy) T
+    fs[..., 6, 3] = -(sx * cz - sz * cx * sy) * thrust
+    fs[..., 6, 4] = -(cz * cx * cy) * thrust
+    fs[..., 6, 5] = -(cx * sz - cz * sx * sy) * thrust
+    # vy' = -(cx sz sy - cz sx) T
+    fs[..., 7, 3] = -(cx * cz * sy + sz * sx) * thrust
+    fs[..., 7, 4] = -(cx * sz * cy) * thrust
+    fs[..., 7, 5] = (sx * sz * sy + cz * cx) * thrust
+    # vz' = g - cx cy T
+    fs[..., 8, 4] = cx * sy * thrust
+    fs[..., 8, 5] = sx * cy * thrust
+    # body rates
+    fs[..., 9, 10] = (iy - iz) * wz / ix
+    fs[..., 9, 11] = (iy - iz) * wy / ix
+    fs[..., 10, 9] = (iz - ix) * wz / iy
+    fs[..., 10, 11] = (iz - ix) * wx / iy
+    fs[..., 11, 9] = (ix - iy) * wy / iz
+    fs[..., 11, 10] = (ix - iy) * wx / iz
+
+    fu = np.zeros(batch + (STATE_DIM, CONTROL_DIM))
+    fu[..., 6, :] = (-(sx * sz + cz * cx * sy) * (k / m))[..., None]
+    fu[..., 7, :] = (-(cx * sz * sy - cz * sx) * (k / m))[..., None]
+    fu[..., 8, :] = (-(cx * cy) * (k / m))[..., None]
+    u1, u2, u3, u4 = np.moveaxis(u, -1, 0)
+    fu[..., 9, 0] = -2.0 * kr * u1 / ix
+    fu[..., 9, 2] = 2.0 * kr * u3 / ix
+    fu[..., 10, 1] = -2.0 * kr * u2 / iy
+    fu[..., 10, 3] = 2.0 * kr * u4 / iy
+    fu[..., 11, :] = 2.0 * b * u * np.array([-1.0, 1.0, -1.0, 1.0]) / iz
+    return fs, fu
+
+
+def step_jacobians(
+    state: ArrayLike, control: ArrayLike, params: QuadrotorParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Analytic Jacobians of the discrete step at (s, u).
+
+    ``A = d step / d s = I + dt df/ds`` and ``B = d step / d u = dt df/du``, so that
+    ``step(s + ds, u + du) ~= step(s, u) + A ds + B du``.
+
+    Args:
+        state: (12,) state [core frame].
+        control: (4,) rotor commands [-] (not clamped).
+        params: model constants.
+
+    Returns:
+        ``(A, B)``: float64 arrays of shape (12, 12) and (12, 4). Leading batch dimensions
+        of the inputs, if any, are kept (see :func:`step_jacobians_batch`).
+    """
+    s, u = _as_arrays(state, control)
+    fs, fu = _derivative_jacobians(s, u, params)
+    return np.eye(STATE_DIM) + params.dt * fs, params.dt * fu
+
+
+def step_jacobians_batch(
+    states: ArrayLike, controls: ArrayLike, params: QuadrotorParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Analytic discrete-step Jacobians along a trajectory, vectorised (no loop over T).
+
+    Args:
+        states: (T, 12) states [core frame] (any leading dimensions (..., 12) work).
+        controls: (T, 4) rotor commands [-], ``controls[t]`` paired with ``states[t]``.
+        params: model constants.
+
+    Returns:
+        ``(A, B)`` of shapes (T, 12, 12) and (T, 12, 4): ``A[t] = I + dt df/ds(s_t, u_t)``,
+        ``B[t] = dt df/du(s_t, u_t)``.
+    """
+    s, u = _as_arrays(states, controls)
+    fs, fu = _derivative_jacobians(s, u, params)
+    return np.eye(STATE_DIM) + params.dt * fs, params.dt * fu
+
+
+def hover_control(params: QuadrotorParams) -> NDArray[np.float64]:
+    """(4,) rotor commands [-] that hold a level vehicle at rest: m g / (4 k) on each rotor."""
+    return np.full(CONTROL_DIM, params.hover_command)
+
+
+def hover_state(position: ArrayLike = (0.0, 0.0, 0.0), yaw: float = 0.0) -> NDArray[np.float64]:
+    """(12,) level state at rest at ``position`` [m; world NED] with yaw ``r_z`` [rad]."""
+    state = np.zeros(STATE_DIM)
+    state[POSITION] = np.asarray(position, dtype=np.float64).reshape(3)
+    state[3] = yaw
+    return state
+
+
+# ----------------------------------------------------------------------------------------------
+# torch
+# ----------------------------------------------------------------------------------------------
+
+
+class QuadrotorTorch:
+    """Batched, differentiable torch version of :func:`step` (the MPPI hot path).
+
+    Scalar constants are kept as Python floats (so they follow any dtype); the only tensor
+    constant, the (4, 3) map from squared rotor commands to angular accelerations, is cached
+    per (dtype, device). ``dtype`` and ``device`` given to the constructor only pre-build that
+    cache; outputs always follow the inputs' dtype and device.
+
+    Example:
+        >>> model = QuadrotorTorch(params, torch.float32)
+        >>> next_states = model.step(states, controls)          # (K, 12), (K, 4) -> (K, 12)
+        >>> trajectories = model.rollout(state, sequences)      # (12,), (K, H, 4) -> (K, H+1, 12)
+    """
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.params = params
+        self._dt = float(params.dt)
+        self._gravity = float(params.gravity)
+        self._thrust_per_command = float(params.thrust_coefficient / params.mass)
+        ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
+        self._gyro = ((iy - iz) / ix, (iz - ix) / iy, (ix - iy) / iz)
+        kr = params.thrust_coefficient * params.radius
+        b = params.yaw_drag
+        # Rows: u1^2..u4^2; columns: w_x', w_y', w_z' contributions.
+        self._torque_map_numpy = np.array(
+            [
+                [-kr / ix, 0.0, -b / iz],
+                [0.0, -kr / iy, b / iz],
+                [kr / ix, 0.0, -b / iz],
+                [0.0, kr / iy, b / iz],
+            ]
+        )
+        self._torque_maps: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+        self._torque_map(dtype, torch.device(device))
+
+    def _torque_map(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        key = (dtype, device)
+        cached = self._torque_maps.get(key)
+        if cached is None:
+            cached = torch.as_tensor(self._torque_map_numpy, dtype=dtype, device=device)
+            self._torque_maps[key] = cached
+        return cached
+
+    def derivative(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """f(s, u) for states (..., 12) and controls (..., 4) (broadcast); returns (..., 12).
+
+        Inputs must share dtype and device; the result has them too.
+        """
+        if states.shape[-1] != STATE_DIM or controls.shape[-1] != CONTROL_DIM:
+            raise ValueError(
+                f"expected states (..., {STATE_DIM}) and controls (..., {CONTROL_DIM}), "
+                f"got {tuple(states.shape)} and {tuple(controls.shape)}"
+            )
+        if states.dtype != controls.dtype:
+            raise ValueError(f"states and controls dtypes differ: {states.dtype} vs {controls.dtype}")
+        if states.shape[:-1] != controls.shape[:-1]:
+            batch = torch.broadcast_shapes(states.shape[:-1], controls.shape[:-1])
+            states = states.expand(*batch, STATE_DIM)
+            controls = controls.expand(*batch, CONTROL_DIM)
+        # sin/cos are several times slower on strided views than on contiguous memory.
+        angles = states[..., 3:6].contiguous()
+        sines = torch.sin(angles)
+        cosines = torch.cos(angles)
+        sz, sy, sx = sines.unbind(-1)
+        cz, cy, cx = cosines.unbind(-1)
+        rates = states[..., 9:12]
+        wx, wy, wz = rates.unbind(-1)
+
+        thrust = controls.sum(-1) * self._thrust_per_command
+        coupled = wy * sx + wz * cx
+        inv_cy = 1.0 / cy
+        cx_sy = cx * sy
+        gyro_x, gyro_y, gyro_z = self._gyro
+        euler_rates_and_acceleration = torch.stack(
+            (
+                coupled * inv_cy,
+                wy * cx - wz * sx,
+                wx + coupled * sy * inv_cy,
+                -(sx * sz + cz * cx_sy) * thrust,
+                (cz * sx - cx_sy * sz) * thrust,
+                self._gravity - cx * cy * thrust,
+            ),
+            dim=-1,
+        )
+        gyroscopic = torch.stack((gyro_x * wy * wz, gyro_y * wx * wz, gyro_z * wx * wy), dim=-1)
+        torque = torch.matmul(controls.square(), self._torque_map(controls.dtype, controls.device))
+        angular_acceleration = gyroscopic + torque
+        velocity = states[..., 6:9]
+        return torch.cat((velocity, euler_rates_and_acceleration, angular_acceleration), dim=-1)
+
+    def step(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """One explicit-Euler step: states (..., 12), controls (..., 4) -> (..., 12).
+
+        Leading dimensions broadcast; dtype and device follow the inputs. Not clamped.
+        """
+        return torch.add(states, self.derivative(states, controls), alpha=self._dt)
+
+    def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """Apply control sequences: state (..., 12), controls (..., N, 4) -> (..., N + 1, 12).
+
+        The leading dimensions of ``state`` and ``controls.shape[:-2]`` broadcast, so one
+        start state (12,) with K sequences (K, N, 4) gives (K, N + 1, 12). Element 0 along
+        the time axis is the start state.
+        """
+        if controls.dim() < 2:
+            raise ValueError(f"controls must have shape (..., N, {CONTROL_DIM}), got {tuple(controls.shape)}")
+        batch = torch.broadcast_shapes(state.shape[:-1], controls.shape[:-2])
+        current = state.expand(*batch, state.shape[-1])
+        states = [current]
+        for control in controls.unbind(-2):
+            current = self.step(current, control)
+            states.append(current)
+        return torch.stack(states, dim=-2)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_model(params: QuadrotorParams) -> QuadrotorTorch:
+    return QuadrotorTorch(params)
+
+
+def step_torch(states: torch.Tensor, controls: torch.Tensor, params: QuadrotorParams) -> torch.Tensor:
+    """Batched, differentiable explicit-Euler step (see :class:`QuadrotorTorch`).
+
+    Args:
+        states: (..., 12) states [core frame], float32 or float64, any device.
+        controls: (..., 4) rotor commands [-], same dtype and device; not clamped.
+        params: model constants (the torch model built from them is cached).
+
+    Returns:
+        (..., 12) next states, dtype and device of the inputs.
+    """
+    return _cached_model(params).step(states, controls)
+
+
+def rollout_torch(state: torch.Tensor, controls: torch.Tensor, params: QuadrotorParams) -> torch.Tensor:
+    """Batched rollout: state (..., 12), controls (..., N, 4) -> states (..., N + 1, 12).
+
+    See :meth:`QuadrotorTorch.rollout`.
+    """
+    return _cached_model(params).rollout(state, controls)

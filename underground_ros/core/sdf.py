@@ -1,0 +1,237 @@
+"""Euclidean signed distance field over a voxel grid, with trilinear queries in numpy and torch.
+
+Sign convention: positive in free space, negative inside rock, zero on the surface, which is
+taken to lie half a voxel from the centre of each boundary voxel. Distances are metres in the
+core (NED) frame. Points outside the grid are treated as rock: the field there is the value at
+the nearest grid point minus the distance to the grid, so it keeps falling away from the map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import edt
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from underground_ros.core.voxels import VoxelGrid
+
+__all__ = ["SignedDistanceField", "TorchSdf", "signed_distance_transform", "patch_offsets"]
+
+
+def signed_distance_transform(occupied: NDArray[np.bool_], resolution: float) -> NDArray[np.float32]:
+    """Signed distance [m] of every voxel centre to the rock surface.
+
+    Args:
+        occupied: (nx, ny, nz) bool, True where rock. Outside the array counts as rock.
+        resolution: voxel edge [m].
+
+    Returns:
+        (nx, ny, nz) float32: distance to the nearest rock voxel centre minus half a voxel in
+        free space (positive), minus the distance to the nearest free voxel centre plus half a
+        voxel inside rock (negative).
+    """
+    threads = max(os.cpu_count() or 1, 1)
+    spacing = (resolution, resolution, resolution)
+    free = np.ascontiguousarray(~occupied, dtype=np.uint8)
+    # black_border=True: the outside of the array is rock, so free space next to the border
+    # measures its distance to the border too.
+    outside = edt.edt(free, anisotropy=spacing, black_border=True, parallel=threads)
+    inside = edt.edt(np.ascontiguousarray(occupied, dtype=np.uint8), anisotropy=spacing, black_border=False, parallel=threads)
+    half = np.float32(0.5 * resolution)
+    return np.where(occupied, half - inside, outside - half).astype(np.float32, copy=False)
+
+
+def patch_offsets(size_m: float, points_per_axis: int) -> NDArray[np.float64]:
+    """Offsets (n, n, n, 3) [m] of a cubic patch's sample points about its centre.
+
+    The n points per axis are the centres of n equal cells spanning ``size_m``.
+    """
+    cell = size_m / points_per_axis
+    axis = (np.arange(points_per_axis) + 0.5) * cell - 0.5 * size_m
+    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1)
+    return grid
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SignedDistanceField:
+    """Signed distances sampled at voxel centres [m; core NED].
+
+    Attributes:
+        values: (nx, ny, nz) float32 signed distance [m].
+        origin: (3,) centre of voxel (0, 0, 0) [m; core NED].
+        resolution: voxel edge [m].
+    """
+
+    values: NDArray[np.float32]
+    origin: NDArray[np.float64]
+    resolution: float
+
+    @classmethod
+    def from_grid(cls, grid: VoxelGrid) -> "SignedDistanceField":
+        """Build the field of an occupancy grid (same origin and resolution)."""
+        values = signed_distance_transform(grid.occupied, grid.resolution)
+        return cls(values=values, origin=grid.origin.copy(), resolution=grid.resolution)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Voxel counts (nx, ny, nz)."""
+        return tuple(int(n) for n in self.values.shape)  # type: ignore[return-value]
+
+    @property
+    def lower(self) -> NDArray[np.float64]:
+        """Centre of the first voxel [m; core NED]: queries are clamped to [lower, upper]."""
+        return self.origin
+
+    @property
+    def upper(self) -> NDArray[np.float64]:
+        """Centre of the last voxel [m; core NED]."""
+        return self.origin + (np.array(self.shape) - 1) * self.resolution
+
+    def query(self, points: ArrayLike) -> NDArray[np.float64]:
+        """Trilinearly interpolated signed distance [m] at positions (..., 3) [m; core NED]."""
+        return self.query_with_gradient(points)[0]
+
+    def query_with_gradient(self, points: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Distance (...) [m] and its gradient (..., 3) [-] at positions (..., 3) [m; core NED].
+
+        The gradient is the exact derivative of the trilinear interpolant (piecewise smooth).
+        """
+        points = np.asarray(points, dtype=np.float64)
+        flat = points.reshape(-1, 3)
+        clamped = np.clip(flat, self.lower, self.upper)
+        coords = (clamped - self.origin) / self.resolution
+        shape = np.array(self.shape)
+        base = np.clip(np.floor(coords).astype(np.int64), 0, np.maximum(shape - 2, 0))
+        frac = coords - base
+        upper_index = np.minimum(base + 1, shape - 1)
+        ix = (base[:, 0], upper_index[:, 0])
+        iy = (base[:, 1], upper_index[:, 1])
+        iz = (base[:, 2], upper_index[:, 2])
+        corner = np.empty((2, 2, 2, len(flat)), dtype=np.float64)
+        for a in range(2):
+            for b in range(2):
+                for c in range(2):
+                    corner[a, b, c] = self.values[ix[a], iy[b], iz[c]]
+        fx, fy, fz = frac[:, 0], frac[:, 1], frac[:, 2]
+        along_z = corner[:, :, 0] * (1 - fz) + corner[:, :, 1] * fz  # (2, 2, N)
+        along_yz = along_z[:, 0] * (1 - fy) + along_z[:, 1] * fy  # (2, N)
+        distance = along_yz[0] * (1 - fx) + along_yz[1] * fx
+        grad_x = along_yz[1] - along_yz[0]
+        grad_y_at_x = along_z[:, 1] - along_z[:, 0]  # (2, N)
+        grad_y = grad_y_at_x[0] * (1 - fx) + grad_y_at_x[1] * fx
+        d_dz = corner[:, :, 1] - corner[:, :, 0]  # (2, 2, N)
+        grad_z_at_x = d_dz[:, 0] * (1 - fy) + d_dz[:, 1] * fy
+        grad_z = grad_z_at_x[0] * (1 - fx) + grad_z_at_x[1] * fx
+        gradient = np.stack([grad_x, grad_y, grad_z], axis=-1) / self.resolution
+        # Outside the sampled box: subtract the distance to the box, so the field keeps falling.
+        excess = flat - clamped
+        outside = np.linalg.norm(excess, axis=-1)
+        is_outside = outside > 0
+        if np.any(is_outside):
+            distance = distance - outside
+            clamped_axes = excess != 0
+            gradient = np.where(clamped_axes, 0.0, gradient)
+            direction = np.divide(excess, outside[:, None], out=np.zeros_like(excess), where=is_outside[:, None])
+            gradient = gradient - direction
+        return distance.reshape(points.shape[:-1]), gradient.reshape(points.shape)
+
+    def local_patch(self, center: ArrayLike, size_m: float, points_per_axis: int) -> NDArray[np.float32]:
+        """Signed distances (n, n, n) [m] on a cubic patch of edge ``size_m`` centred at ``center``.
+
+        Axes follow the core frame (x, y, z NED); see :func:`patch_offsets` for the sample points.
+        """
+        offsets = patch_offsets(size_m, points_per_axis)
+        return self.query(np.asarray(center, dtype=np.float64) + offsets).astype(np.float32)
+
+    def dilated_occupancy(self, radius: float) -> NDArray[np.bool_]:
+        """Voxels whose centre is within ``radius`` [m] of rock: where a vehicle centre may not go."""
+        return self.values <= radius
+
+
+class TorchSdf:
+    """The same field as a torch tensor, for batched queries on the controllers' hot path.
+
+    Args:
+        field: the numpy field.
+        dtype: floating dtype of the queries and results.
+        device: where the tensor lives.
+    """
+
+    def __init__(self, field: SignedDistanceField, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu"):
+        self.field = field
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self._values = torch.as_tensor(field.values, dtype=dtype, device=self.device).contiguous()
+        self._flat = self._values.reshape(-1)
+        shape = field.shape
+        self._shape = torch.tensor(shape, device=self.device)
+        self._strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=self.device)
+        self._max_base = torch.clamp(self._shape - 2, min=0)
+        self._origin = torch.as_tensor(field.origin, dtype=dtype, device=self.device)
+        self._upper = torch.as_tensor(field.upper, dtype=dtype, device=self.device)
+        self._inverse_resolution = 1.0 / field.resolution
+        corner_offsets = torch.tensor([[a, b, c] for a in range(2) for b in range(2) for c in range(2)], device=self.device)
+        self._corner_linear = (corner_offsets * self._strides).sum(-1)[None, :]
+
+    def _corners(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Clamped points, the 8 corner values (N, 2, 2, 2) and cell fractions (N, 3) of (N, 3) points."""
+        clamped = torch.maximum(torch.minimum(points, self._upper), self._origin)
+        coords = (clamped - self._origin) * self._inverse_resolution
+        base = torch.minimum(coords.detach().floor().long().clamp_(min=0), self._max_base)
+        frac = coords - base.to(self.dtype)
+        linear = (base * self._strides).sum(-1)
+        corner = self._flat[linear[:, None] + self._corner_linear].reshape(-1, 2, 2, 2)
+        return clamped, corner, frac, coords
+
+    def query(self, points: torch.Tensor) -> torch.Tensor:
+        """Signed distance (...) [m] at positions (..., 3) [m; core NED]; differentiable in points.
+
+        This is the controllers' hot path: values only, one gather of the 8 cell corners.
+        """
+        leading = points.shape[:-1]
+        flat = points.reshape(-1, 3).to(self.dtype)
+        clamped, corner, frac, _ = self._corners(flat)
+        fx, fy, fz = frac.unbind(-1)
+        # corner[n, a, b, c]: a, b, c index the x, y, z neighbours.
+        along_z = torch.lerp(corner[..., 0], corner[..., 1], fz[:, None, None])
+        along_yz = torch.lerp(along_z[..., 0], along_z[..., 1], fy[:, None])
+        distance = torch.lerp(along_yz[:, 0], along_yz[:, 1], fx)
+        distance = distance - torch.linalg.vector_norm(flat - clamped, dim=-1)
+        return distance.reshape(leading)
+
+    def query_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Distance (...) [m] and gradient (..., 3) of the trilinear interpolant.
+
+        The distance is built from differentiable tensor operations, so autograd through it
+        agrees with the returned analytic gradient.
+        """
+        leading = points.shape[:-1]
+        flat = points.reshape(-1, 3).to(self.dtype)
+        clamped, corner, frac, _ = self._corners(flat)
+        fx, fy, fz = frac.unbind(-1)
+        along_z = torch.lerp(corner[..., 0], corner[..., 1], fz[:, None, None])  # (N, 2, 2)
+        along_yz = torch.lerp(along_z[..., 0], along_z[..., 1], fy[:, None])  # (N, 2)
+        distance = torch.lerp(along_yz[:, 0], along_yz[:, 1], fx)
+        grad_x = along_yz[:, 1] - along_yz[:, 0]
+        grad_y_at_x = along_z[..., 1] - along_z[..., 0]  # (N, 2)
+        grad_y = torch.lerp(grad_y_at_x[:, 0], grad_y_at_x[:, 1], fx)
+        d_dz = corner[..., 1] - corner[..., 0]  # (N, 2, 2)
+        grad_z_at_x = torch.lerp(d_dz[..., 0], d_dz[..., 1], fy[:, None])  # (N, 2)
+        grad_z = torch.lerp(grad_z_at_x[:, 0], grad_z_at_x[:, 1], fx)
+        gradient = torch.stack([grad_x, grad_y, grad_z], dim=-1) * self._inverse_resolution
+        excess = flat - clamped
+        outside = torch.linalg.vector_norm(excess, dim=-1)
+        distance = distance - outside
+        is_clamped = excess != 0
+        direction = excess / torch.clamp(outside, min=torch.finfo(self.dtype).tiny)[:, None]
+        gradient = torch.where(is_clamped, torch.zeros_like(gradient), gradient) - direction
+        return distance.reshape(leading), gradient.reshape(*leading, 3)
+
+    def patches(self, centers: torch.Tensor, size_m: float, points_per_axis: int) -> torch.Tensor:
+        """Signed-distance patches (B, n, n, n) [m] centred at positions (B, 3) [m; core NED]."""
+        offsets = torch.as_tensor(patch_offsets(size_m, points_per_axis), dtype=self.dtype, device=self.device)
+        points = centers.to(self.dtype)[:, None, None, None, :] + offsets
+        return self.query(points)
