@@ -310,10 +310,15 @@ def hover_state(position: ArrayLike = (0.0, 0.0, 0.0), yaw: float = 0.0) -> NDAr
 class QuadrotorTorch:
     """Batched, differentiable torch version of :func:`step` (the MPPI hot path).
 
-    Scalar constants are kept as Python floats (so they follow any dtype); the only tensor
-    constant, the (4, 3) map from squared rotor commands to angular accelerations, is cached
-    per (dtype, device). ``dtype`` and ``device`` given to the constructor only pre-build that
-    cache; outputs always follow the inputs' dtype and device.
+    Scalar constants are Python floats (so they follow any dtype); the few tensor constants
+    (thrust and torque maps, gravity) are cached per (dtype, device). ``dtype`` and ``device``
+    given to the constructor only pre-build that cache; outputs always follow the inputs'
+    dtype and device.
+
+    The evaluation is written for small batches on a CPU, where per-operation overhead
+    dominates: sin/cos run once on a contiguous copy of the three angles, products use fused
+    ``addcmul``, the rotor terms are two small matrix products and the derivative is built by
+    one ``torch.stack``.
 
     Example:
         >>> model = QuadrotorTorch(params, torch.float32)
@@ -329,13 +334,13 @@ class QuadrotorTorch:
     ) -> None:
         self.params = params
         self._dt = float(params.dt)
-        self._gravity = float(params.gravity)
-        self._thrust_per_command = float(params.thrust_coefficient / params.mass)
         ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
         self._gyro = ((iy - iz) / ix, (iz - ix) / iy, (ix - iy) / iz)
         kr = params.thrust_coefficient * params.radius
         b = params.yaw_drag
-        # Rows: u1^2..u4^2; columns: w_x', w_y', w_z' contributions.
+        # -k/m per rotor: sum(u) -> minus the specific thrust [m/s^2].
+        self._negative_thrust_numpy = np.full(CONTROL_DIM, -params.thrust_coefficient / params.mass)
+        # Rows u1^2..u4^2; columns their contributions to w_x', w_y', w_z' [rad/s^2].
         self._torque_map_numpy = np.array(
             [
                 [-kr / ix, 0.0, -b / iz],
@@ -344,21 +349,26 @@ class QuadrotorTorch:
                 [0.0, kr / iy, b / iz],
             ]
         )
-        self._torque_maps: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
-        self._torque_map(dtype, torch.device(device))
+        self._constants: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
+        self._constants_for(dtype, torch.device(device))
 
-    def _torque_map(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    def _constants_for(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
         key = (dtype, device)
-        cached = self._torque_maps.get(key)
+        cached = self._constants.get(key)
         if cached is None:
-            cached = torch.as_tensor(self._torque_map_numpy, dtype=dtype, device=device)
-            self._torque_maps[key] = cached
+            cached = (
+                torch.as_tensor(self._negative_thrust_numpy, dtype=dtype, device=device),
+                torch.as_tensor(self._torque_map_numpy, dtype=dtype, device=device),
+                torch.tensor(self.params.gravity, dtype=dtype, device=device),
+            )
+            self._constants[key] = cached
         return cached
 
     def derivative(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """f(s, u) for states (..., 12) and controls (..., 4) (broadcast); returns (..., 12).
 
-        Inputs must share dtype and device; the result has them too.
+        Inputs must share dtype and device; the result has them too. The result may be a
+        non-contiguous view (call ``.contiguous()`` if that matters).
         """
         if states.shape[-1] != STATE_DIM or controls.shape[-1] != CONTROL_DIM:
             raise ValueError(
@@ -371,36 +381,39 @@ class QuadrotorTorch:
             batch = torch.broadcast_shapes(states.shape[:-1], controls.shape[:-1])
             states = states.expand(*batch, STATE_DIM)
             controls = controls.expand(*batch, CONTROL_DIM)
+        negative_thrust_map, torque_map, gravity = self._constants_for(controls.dtype, controls.device)
+        gyro_x, gyro_y, gyro_z = self._gyro
+
         # sin/cos are several times slower on strided views than on contiguous memory.
         angles = states[..., 3:6].contiguous()
-        sines = torch.sin(angles)
-        cosines = torch.cos(angles)
-        sz, sy, sx = sines.unbind(-1)
-        cz, cy, cx = cosines.unbind(-1)
-        rates = states[..., 9:12]
-        wx, wy, wz = rates.unbind(-1)
+        sz, sy, sx = torch.sin(angles).unbind(-1)
+        cz, cy, cx = torch.cos(angles).unbind(-1)
+        vx, vy, vz = states[..., 6:9].unbind(-1)
+        wx, wy, wz = states[..., 9:12].unbind(-1)
 
-        thrust = controls.sum(-1) * self._thrust_per_command
-        coupled = wy * sx + wz * cx
-        inv_cy = 1.0 / cy
+        negative_thrust = torch.matmul(controls, negative_thrust_map)  # -k sum(u) / m
+        torque_x, torque_y, torque_z = torch.matmul(controls.square(), torque_map).unbind(-1)
+
+        inv_cy = torch.reciprocal(cy)
+        coupled = torch.addcmul(wy * sx, wz, cx)  # w_y sin r_x + w_z cos r_x
         cx_sy = cx * sy
-        gyro_x, gyro_y, gyro_z = self._gyro
-        euler_rates_and_acceleration = torch.stack(
-            (
-                coupled * inv_cy,
-                wy * cx - wz * sx,
-                wx + coupled * sy * inv_cy,
-                -(sx * sz + cz * cx_sy) * thrust,
-                (cz * sx - cx_sy * sz) * thrust,
-                self._gravity - cx * cy * thrust,
-            ),
-            dim=-1,
+        rows = (
+            vx,
+            vy,
+            vz,
+            coupled * inv_cy,
+            torch.addcmul(wy * cx, wz, sx, value=-1.0),
+            torch.addcmul(wx, coupled, sy * inv_cy),
+            torch.addcmul(sx * sz, cz, cx_sy) * negative_thrust,
+            torch.addcmul(cx_sy * sz, cz, sx, value=-1.0) * negative_thrust,
+            torch.addcmul(gravity, cx * cy, negative_thrust),
+            torch.addcmul(torque_x, wy, wz, value=gyro_x),
+            torch.addcmul(torque_y, wx, wz, value=gyro_y),
+            torch.addcmul(torque_z, wx, wy, value=gyro_z),
         )
-        gyroscopic = torch.stack((gyro_x * wy * wz, gyro_y * wx * wz, gyro_z * wx * wy), dim=-1)
-        torque = torch.matmul(controls.square(), self._torque_map(controls.dtype, controls.device))
-        angular_acceleration = gyroscopic + torque
-        velocity = states[..., 6:9]
-        return torch.cat((velocity, euler_rates_and_acceleration, angular_acceleration), dim=-1)
+        # Stacking along a new leading axis is a few contiguous copies; the transposed view is
+        # read once by the caller (stacking along the last axis is several times slower).
+        return torch.stack(rows, dim=0).movedim(0, -1)
 
     def step(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """One explicit-Euler step: states (..., 12), controls (..., 4) -> (..., 12).

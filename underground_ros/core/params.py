@@ -138,6 +138,12 @@ class ScpParams:
     """Safety cap on SCP iterations (not in the paper)."""
     cruise_speed: float = 2.0
     """Speed used to choose the horizon T from the A* path length [m/s] (not in the paper)."""
+    knot_substeps: int = 4
+    """Model steps (dt each) between SCP knots, controls held between knots (not in the paper)."""
+    min_knots: int = 40
+    """Smallest horizon T (not in the paper)."""
+    max_knots: int = 600
+    """Largest horizon T (not in the paper)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,9 @@ Algorithm:
   ``u_t = u_nom_t + K_t (s_t - s_nom_t) + alpha d_t`` with a backtracking line search on
   ``L_A`` (accept when the actual decrease is at least a fraction of the predicted one);
 * outer loop (augmented Lagrangian): ``lambda <- max(0, lambda + mu c)``, ``mu <- phi mu``,
-  until ``max(c) < constraint_tolerance``.
+  until ``max(c) <= constraint_tolerance`` (and the complementarity residual
+  ``max min(max(0, lambda + mu c), -c)`` is below the same tolerance, which only matters for
+  warm-started multipliers on bounds the solution has left).
 
 Control law (the paper's equation): ``u_t = u_nom_t + K_t (s_t - s_nom_t) + d_t``.
 :class:`IlqrResult` holds the nominal states and controls, the gains ``K_t`` (m, n) and
@@ -205,12 +207,14 @@ class IlqrResult:
     """L_A of the returned trajectory under the multipliers and penalty of the last inner loop."""
     max_violation: float
     """max(0, max_t c_t) before the final clipping [control units]."""
+    complementarity: float
+    """max_i min(lambda+_i, -c_i) with lambda+ = max(0, lambda + mu c): 0 at a KKT point."""
     iterations: int
     """iLQR iterations done (backward + forward passes, all outer iterations together)."""
     outer_iterations: int
     """Augmented-Lagrangian outer iterations done."""
     converged: bool
-    """The last inner loop converged and max_violation <= constraint_tolerance."""
+    """The last inner loop converged, and max_violation and complementarity <= constraint_tolerance."""
     cost_history: tuple[tuple[float, ...], ...]
     """L_A per inner iteration, one tuple per outer iteration, each starting at its initial value."""
 
@@ -408,7 +412,7 @@ class AlIlqr:
         outer_done = 0
         history: list[tuple[float, ...]] = []
         inner_converged = False
-        violation = np.inf
+        violation = complementarity = np.inf
         # The last backward pass, while it still describes the nominal and multipliers (reused as
         # the final one when it was unregularised).
         latest: tuple[Array, Array] | None = None
@@ -452,15 +456,24 @@ class AlIlqr:
             history.append(tuple(costs))
             values = self.constraints(controls)
             violation = max(0.0, float(values.max()))
-            if violation <= settings.constraint_tolerance:
+            # The multipliers the inner solution implies, and their complementarity residual
+            # min(lambda+, -c): a multiplier on a bound the solution has left (e.g. a shifted warm
+            # start) must first decay, or the "feasible" answer is not the constrained optimum.
+            updated = np.maximum(0.0, lam + mu * values)
+            complementarity = max(0.0, float(np.max(np.minimum(updated, -values))))
+            if violation <= settings.constraint_tolerance and complementarity <= settings.constraint_tolerance:
                 break
             # ALTRO's dual ascent and penalty growth (also after the last outer iteration, so
             # that the returned multipliers and penalty warm-start the next solve).
-            lam = np.maximum(0.0, lam + mu * values)
+            lam = updated
             mu = min(mu * settings.penalty_scaling, settings.penalty_max)
             latest = None
 
-        converged = bool(inner_converged and violation <= settings.constraint_tolerance)
+        converged = bool(
+            inner_converged
+            and violation <= settings.constraint_tolerance
+            and complementarity <= settings.constraint_tolerance
+        )
         # Never return controls outside the bounds; for a converged solve this removes only the
         # residual violation, which is below constraint_tolerance.
         clipped = np.clip(controls, self.u_min, self.u_max)
@@ -485,6 +498,7 @@ class AlIlqr:
             cost=self.tracking_cost(states, controls, reference, control_ref),
             augmented_cost=self.augmented_cost(states, controls, reference, control_ref, lam, mu),
             max_violation=violation,
+            complementarity=complementarity,
             iterations=iterations,
             outer_iterations=outer_done,
             converged=converged,

@@ -1,0 +1,22 @@
+# Safety planner: A* on the radius-dilated map, sphere corridor, SCP (Table II of the paper).
+/**:
+  ros__parameters:
+    scp:
+      state_trust_radius: 1.0        # r_s
+      state_trust_decay: 0.95        # gamma_s
+      control_trust_radius: 1.0      # r_c
+      control_trust_decay: 0.95      # gamma_c
+      max_dynamics_slack: 1.0        # xi_dyn_max
+      max_dynamics_slack_decay: 0.5  # gamma_dyn
+      navigation_sigma: 50.0         # sigma
+      min_improvement: 0.01          # stop when J improves by less
+      weight_distance: 0.1           # w_dist
+      weight_control: 0.1            # w_ctrl
+      weight_navigation: 0.01        # w_nav
+      weight_dynamics: 100.0         # w_dyn
+      # Not in the paper:
+      max_iterations: 30             # cap on SCP iterations
+      cruise_speed: 2.0              # [m/s] sets the horizon T from the A* path length
+      knot_substeps: 4               # model steps between SCP knots (knots 0.1 s apart)
+      min_knots: 40
+      max_knots: 600
