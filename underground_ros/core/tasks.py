@@ -2,7 +2,8 @@
 
 A task (DESIGN.md) is a start and a goal in free space, more than 25 m apart, each with clearance
 of at least 2r, both in the part of free space a vehicle of radius r can actually reach from
-the other; the vehicle starts at rest and level. One hundred tasks per world are drawn from a
+the other; the vehicle starts at rest and level
+(:func:`underground_ros.core.dynamics.hover_state`). One hundred tasks per world are drawn from a
 fixed seed and stored in ``maps/tasks/<world>.json`` (positions in the map frame, z up, so the
 file reads like the scene in a viewer); :func:`load_tasks` returns them in the core frame.
 """
@@ -24,7 +25,7 @@ from underground_ros.core.params import QuadrotorParams, TaskSetParams
 from underground_ros.core.paths import TASKS_DIR
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["Task", "initial_state", "reachable_mask", "generate_tasks", "save_tasks", "load_tasks", "task_file"]
+__all__ = ["Task", "reachable_mask", "generate_tasks", "save_tasks", "load_tasks", "task_file"]
 
 _POSITION_DECIMALS = 3
 
@@ -47,13 +48,6 @@ class Task:
     def distance_m(self) -> float:
         """Straight-line start-goal distance [m]."""
         return float(np.linalg.norm(self.goal - self.start))
-
-
-def initial_state(position: NDArray[np.float64]) -> NDArray[np.float64]:
-    """State (12,) at rest and level at ``position`` (3,) [m; core NED]."""
-    state = np.zeros(12)
-    state[:3] = position
-    return state
 
 
 def reachable_mask(sdf: SignedDistanceField, radius: float) -> NDArray[np.bool_]:

@@ -31,9 +31,10 @@ Algorithm:
   ``u_t = u_nom_t + K_t (s_t - s_nom_t) + alpha d_t`` with a backtracking line search on
   ``L_A`` (accept when the actual decrease is at least a fraction of the predicted one);
 * outer loop (augmented Lagrangian): ``lambda <- max(0, lambda + mu c)``, ``mu <- phi mu``,
-  until ``max(c) <= constraint_tolerance`` (and the complementarity residual
-  ``max min(max(0, lambda + mu c), -c)`` is below the same tolerance, which only matters for
-  warm-started multipliers on bounds the solution has left).
+  until ``max(c) <= constraint_tolerance`` and the implied multipliers
+  ``nu = lambda + I_mu c`` satisfy ``nu >= 0``, ``min(nu, -c) = 0`` to the same tolerance (the
+  second test matters when a multiplier sits on a bound the optimum has left, e.g. after a
+  shifted warm start).
 
 Control law (the paper's equation): ``u_t = u_nom_t + K_t (s_t - s_nom_t) + d_t``.
 :class:`IlqrResult` holds the nominal states and controls, the gains ``K_t`` (m, n) and
@@ -208,7 +209,7 @@ class IlqrResult:
     max_violation: float
     """max(0, max_t c_t) before the final clipping [control units]."""
     complementarity: float
-    """max_i min(lambda+_i, -c_i) with lambda+ = max(0, lambda + mu c): 0 at a KKT point."""
+    """KKT residual of the implied multipliers nu = lambda + I_mu c: max(-nu, min(nu+, -c)); 0 at a KKT point."""
     iterations: int
     """iLQR iterations done (backward + forward passes, all outer iterations together)."""
     outer_iterations: int
@@ -456,11 +457,8 @@ class AlIlqr:
             history.append(tuple(costs))
             values = self.constraints(controls)
             violation = max(0.0, float(values.max()))
-            # The multipliers the inner solution implies, and their complementarity residual
-            # min(lambda+, -c): a multiplier on a bound the solution has left (e.g. a shifted warm
-            # start) must first decay, or the "feasible" answer is not the constrained optimum.
+            complementarity = self._multiplier_residual(values, lam, mu)
             updated = np.maximum(0.0, lam + mu * values)
-            complementarity = max(0.0, float(np.max(np.minimum(updated, -values))))
             if violation <= settings.constraint_tolerance and complementarity <= settings.constraint_tolerance:
                 break
             # ALTRO's dual ascent and penalty growth (also after the last outer iteration, so
@@ -506,6 +504,23 @@ class AlIlqr:
             u_min=self.u_min.copy(),
             u_max=self.u_max.copy(),
         )
+
+    @staticmethod
+    def _multiplier_residual(values: Array, lam: Array, mu: float) -> float:
+        """Dual feasibility and complementarity of the inner solution's implied multipliers.
+
+        The inner solution is stationary for L_A, whose gradient in c is the implied multiplier
+        ``nu = lambda + I_mu c``. At a KKT point of the constrained problem ``nu >= 0`` and
+        ``min(nu, -c) = 0``. ALTRO's active set keeps the penalty on wherever ``lambda > 0``, so
+        a multiplier left on a bound the optimum has left (a shifted warm start, or an early
+        overshoot) pins the control at ``c = -lambda/mu``, feasible but not optimal: there
+        ``nu < 0``, and this residual says so.
+        """
+        active = (values >= 0.0) | (lam > 0.0)
+        implied = lam + mu * active * values
+        dual_infeasibility = float(np.max(-implied))
+        complementarity = float(np.max(np.minimum(np.maximum(implied, 0.0), -values)))
+        return max(0.0, dual_infeasibility, complementarity)
 
     # ------------------------------------------------------------------ passes
 

@@ -1,4 +1,4 @@
-"""Seeded, continuous value noise in metres, and helpers that sample fields on voxel grids.
+"""Seeded, continuous value noise in metres, and the grid-sampling helpers the generators share.
 
 The noise is a sum of octaves of *value noise*: each octave draws i.i.d. uniform values in
 [-1, 1] on a coarse regular lattice (spacing ``cell_m / lacunarity**octave``) anchored at the
@@ -6,9 +6,11 @@ recipe's bounding box, and blends them with uniform cubic B-spline weights. The 
 C2-continuous function of position [m] that depends only on the seed and the box in metres,
 never on the voxel resolution, so a world sampled at 0.2 m and at 0.1 m has the same geometry.
 Because B-spline weights are non-negative and sum to one, and the octave amplitudes are
-normalised to sum to one, every value lies in [-1, 1]; the typical standard deviation is about
-0.3 in 1-D, 0.2 in 2-D and 0.13 in 3-D (smoothing averages the lattice values), so an amplitude
-``A`` in a recipe is a hard bound on the displacement and ``A / 6`` to ``A / 4`` its typical size.
+normalised to sum to one, every value lies in [-1, 1]. Smoothing averages the lattice values, so
+the spatial standard deviation is smaller (about 0.26 in 1-D, 0.18 in 2-D, 0.125 in 3-D for three
+octaves); :attr:`NoiseField.std` gives it exactly, and :meth:`NoiseField.standard_grid` returns
+the noise divided by it and clipped to +-3, so a recipe's amplitude is the *typical* (one-sigma)
+displacement and three times it a hard bound.
 
 Two ways of sampling give identical values:
 
@@ -29,10 +31,24 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-__all__ = ["NoiseField", "sample_in_slabs", "stamp_box", "smooth_min", "smoothstep"]
+__all__ = [
+    "NoiseField",
+    "sample_in_slabs",
+    "stamp_box",
+    "enclose",
+    "keep_largest_free_component",
+    "smooth_min",
+    "smoothstep",
+]
 
 _TAPS = 4
 """A cubic B-spline touches four lattice values per axis."""
+
+_BSPLINE_SQUARED_WEIGHTS = 151.0 / 315.0
+"""Mean over the fractional offset of the sum of squared cubic B-spline weights (= beta_7(0))."""
+
+STANDARD_CLIP = 3.0
+"""|standardised noise| is clipped here, so a recipe's amplitude times this bounds a displacement."""
 
 
 def _bspline_weights(t: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -95,6 +111,18 @@ class NoiseField:
             counts = np.ceil((self.upper - self.lower) / cell).astype(int) + _TAPS
             self.lattice_origins.append(self.lower - cell)
             self.lattices.append(rng.uniform(-1.0, 1.0, size=tuple(counts)).astype(np.float32))
+
+    @property
+    def std(self) -> float:
+        """Spatial standard deviation of the noise (lattice values are uniform, variance 1/3)."""
+        per_octave = (1.0 / 3.0) * _BSPLINE_SQUARED_WEIGHTS**self.dims
+        return float(np.sqrt(per_octave * np.sum(self.amplitudes**2)))
+
+    def standard_grid(self, *axes: ArrayLike) -> NDArray[np.float32]:
+        """:meth:`sample_grid` divided by :attr:`std` and clipped to +-``STANDARD_CLIP``."""
+        values = self.sample_grid(*axes)
+        values *= np.float32(1.0 / self.std)
+        return np.clip(values, -STANDARD_CLIP, STANDARD_CLIP, out=values)
 
     def _lattice_coordinates(self, octave: int, axis: int, values: NDArray[np.float64]) -> NDArray[np.float64]:
         """Continuous lattice coordinate of positions along ``axis``, clamped inside the lattice."""
@@ -233,3 +261,37 @@ def stamp_box(
     z = np.asarray(axes[2])[slices[2]].astype(np.float32).reshape(1, 1, -1)
     region = occupied[slices[0], slices[1], slices[2]]
     region |= np.broadcast_to(solid_fn(x, y, z), region.shape)
+
+
+def enclose(
+    occupied: NDArray[np.bool_], axes: Sequence[NDArray[np.float64]], lower_m: ArrayLike, upper_m: ArrayLike
+) -> None:
+    """Mark every voxel whose centre lies outside the box [lower, upper] [m] as rock (in place)."""
+    lower = np.asarray(lower_m, dtype=np.float64)
+    upper = np.asarray(upper_m, dtype=np.float64)
+    for axis in range(3):
+        coordinates = np.asarray(axes[axis])
+        outside = (coordinates < lower[axis]) | (coordinates > upper[axis])
+        index: list[slice | NDArray[np.bool_]] = [slice(None)] * 3
+        index[axis] = outside
+        occupied[tuple(index)] = True
+
+
+def keep_largest_free_component(occupied: NDArray[np.bool_]) -> int:
+    """Fill every free pocket not face-connected to the largest free region (in place).
+
+    Noise can leave a few isolated bubbles of free space behind a wall; a vehicle could never
+    reach them, and tasks must not be drawn inside them.
+
+    Returns:
+        The number of free voxels that were filled.
+    """
+    labels, count = ndimage.label(~occupied)
+    if count <= 1:
+        return 0
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    keep = int(np.argmax(sizes))
+    filled = int(sizes.sum() - sizes[keep])
+    occupied |= labels != keep
+    return filled

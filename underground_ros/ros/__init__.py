@@ -1,0 +1,1 @@
+"""ROS 2 adapters over the core: nodes, message conversions, QoS profiles."""
