@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ from underground_ros.core.control.ilqr import (
     AlIlqr,
     DiscreteDynamics,
     IlqrSettings,
+    _Subproblem,
     shift_sequence,
     tracking_weights,
 )
@@ -20,7 +23,9 @@ from underground_ros.core.params import TrackerParams
 HORIZON = 25  # states s_1..s_T
 
 
-def random_system(rng: np.random.Generator, n_state: int = 5, n_control: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def random_system(
+    rng: np.random.Generator, n_state: int = 5, n_control: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
     """A random (A, B) with spectral radius 0.95."""
     a_matrix = rng.normal(size=(n_state, n_state))
     a_matrix *= 0.95 / np.max(np.abs(np.linalg.eigvals(a_matrix)))
@@ -85,7 +90,9 @@ def qp_reference(a_matrix, b_matrix, q_matrix, q_final, r_matrix, state0, refere
     if u_min is not None:
         constraints += [controls >= u_min, controls <= u_max]
     problem = cp.Problem(cp.Minimize(objective), constraints)
-    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*CPP backend.*")
+        problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     assert problem.status == cp.OPTIMAL
     return controls.value, problem.value
 
@@ -133,7 +140,9 @@ def test_unconstrained_lti_matches_lqr_and_qp(lti_problem):
     solver = AlIlqr(DiscreteDynamics.linear(a_matrix, b_matrix), q_matrix, q_final, r_matrix, -1e6, 1e6)
     result = solver.solve(state0, reference, np.zeros((HORIZON - 1, 2)))
 
-    lqr_controls, lqr_gains = lqr_reference(a_matrix, b_matrix, q_matrix, q_final, r_matrix, state0, reference)
+    lqr_controls, lqr_gains = lqr_reference(
+        a_matrix, b_matrix, q_matrix, q_final, r_matrix, state0, reference
+    )
     qp_controls, qp_cost = qp_reference(a_matrix, b_matrix, q_matrix, q_final, r_matrix, state0, reference)
     assert relative_error(lqr_controls, qp_controls) < 1e-6  # the two references agree
     assert relative_error(result.controls, lqr_controls) < 1e-8
@@ -155,16 +164,17 @@ def test_paper_cost_convention(lti_problem):
     controls = rng.uniform(-1.0, 1.0, size=(HORIZON - 1, 2))
     states = solver.dynamics.rollout(state0, controls)
     expected = sum(
-        (states[t] - reference[t]) @ q_matrix @ (states[t] - reference[t]) + controls[t] @ r_matrix @ controls[t]
+        (states[t] - reference[t]) @ q_matrix @ (states[t] - reference[t])
+        + controls[t] @ r_matrix @ controls[t]
         for t in range(HORIZON - 1)
     ) + 0.5 * (states[-1] - reference[-1]) @ q_final @ (states[-1] - reference[-1])
     zeros = np.zeros((HORIZON - 1, 2))
     assert solver.tracking_cost(states, controls, reference, zeros) == pytest.approx(expected, rel=1e-12)
     # Inside the box with zero multipliers the AL terms vanish; outside they are
     # lambda'c + mu/2 |c|^2 on the violated components.
-    assert solver.augmented_cost(states, controls, reference, zeros, np.zeros((HORIZON - 1, 4)), 3.0) == pytest.approx(
-        expected, rel=1e-12
-    )
+    assert solver.augmented_cost(
+        states, controls, reference, zeros, np.zeros((HORIZON - 1, 4)), 3.0
+    ) == pytest.approx(expected, rel=1e-12)
     pushed = controls.copy()
     pushed[0, 0] = 1.5
     states = solver.dynamics.rollout(state0, pushed)
@@ -179,7 +189,9 @@ def test_paper_cost_convention(lti_problem):
 def test_active_bounds_match_constrained_qp(constrained_problem):
     a_matrix, b_matrix, q_matrix, q_final, r_matrix, state0, reference, (u_min, u_max) = constrained_problem
     settings = IlqrSettings(max_iterations=20, max_outer_iterations=8)
-    solver = AlIlqr(DiscreteDynamics.linear(a_matrix, b_matrix), q_matrix, q_final, r_matrix, u_min, u_max, settings)
+    solver = AlIlqr(
+        DiscreteDynamics.linear(a_matrix, b_matrix), q_matrix, q_final, r_matrix, u_min, u_max, settings
+    )
     result = solver.solve(state0, reference, np.zeros((HORIZON - 1, 2)))
 
     qp_controls, qp_cost = qp_reference(
@@ -227,9 +239,9 @@ def test_nonlinear_pendulum_monotone_and_matches_scipy():
     dynamics = pendulum()
     horizon = 40
     reference = np.zeros((horizon, 2))
-    reference[:, 0] = 2.0  # hold the pendulum 2 rad up: needs more torque than allowed at first
+    reference[:, 0] = 1.0  # swing to 1 rad and hold (10 sin 1 = 8.4): the start saturates
     q_matrix, q_final, r_matrix = np.diag([10.0, 0.1]), np.diag([100.0, 1.0]), np.array([[0.01]])
-    u_min, u_max = -6.0, 6.0
+    u_min, u_max = -9.0, 9.0
     settings = IlqrSettings(max_iterations=30, max_outer_iterations=8)
     solver = AlIlqr(dynamics, q_matrix, q_final, r_matrix, u_min, u_max, settings)
     result = solver.solve(np.zeros(2), reference, np.zeros((horizon - 1, 1)))
@@ -239,7 +251,8 @@ def test_nonlinear_pendulum_monotone_and_matches_scipy():
     assert result.cost_history[0][-1] < 0.5 * result.cost_history[0][0]
     assert result.converged
     assert np.all(result.controls >= u_min) and np.all(result.controls <= u_max)
-    assert np.any(np.isclose(result.controls, u_max, atol=1e-3))  # the bound is active
+    saturated = np.isclose(result.controls, u_max, atol=1e-3)
+    assert 3 <= saturated.sum() < horizon - 10  # the bound is active, but not everywhere
     np.testing.assert_allclose(result.states, dynamics.rollout(np.zeros(2), result.controls), atol=1e-12)
 
     # Reference: the same bounded problem by single shooting with L-BFGS-B.
@@ -254,10 +267,10 @@ def test_nonlinear_pendulum_monotone_and_matches_scipy():
         np.zeros(horizon - 1),
         method="L-BFGS-B",
         bounds=[(u_min, u_max)] * (horizon - 1),
-        options={"maxiter": 5000, "ftol": 1e-14, "gtol": 1e-10},
+        options={"maxiter": 5000, "maxfun": 100_000, "ftol": 1e-15, "gtol": 1e-11},
     )
-    assert result.cost <= reference_solution.fun * (1.0 + 1e-5)
-    assert relative_error(result.controls.ravel(), reference_solution.x) < 1e-2
+    assert result.cost <= reference_solution.fun * (1.0 + 1e-7)
+    assert relative_error(result.controls.ravel(), reference_solution.x) < 1e-4
 
 
 def test_warm_start_needs_fewer_iterations(constrained_problem):
@@ -266,9 +279,7 @@ def test_warm_start_needs_fewer_iterations(constrained_problem):
     settings = IlqrSettings(max_iterations=20, max_outer_iterations=8)
     solver = AlIlqr(dynamics, q_matrix, q_final, r_matrix, u_min, u_max, settings)
     cold = solver.solve(state0, reference, np.zeros((HORIZON - 1, 2)))
-    again = solver.solve(
-        state0, reference, cold.controls, multipliers=cold.multipliers, penalty=cold.penalty
-    )
+    again = solver.solve(state0, reference, cold.controls, multipliers=cold.multipliers, penalty=cold.penalty)
     assert again.converged and again.iterations < cold.iterations and again.outer_iterations == 1
     np.testing.assert_allclose(again.controls, cold.controls, atol=1e-6)
 
@@ -310,7 +321,11 @@ def test_tracking_weights_are_table_ii():
     assert np.count_nonzero(q_matrix - np.diag(np.diag(q_matrix))) == 0
     settings = IlqrSettings.from_params(TrackerParams())
     assert (settings.max_iterations, settings.max_outer_iterations) == (10, 5)
-    assert (settings.penalty_initial, settings.penalty_scaling, settings.constraint_tolerance) == (1.0, 10.0, 1e-4)
+    assert (settings.penalty_initial, settings.penalty_scaling, settings.constraint_tolerance) == (
+        1.0,
+        10.0,
+        1e-4,
+    )
 
 
 def test_shift_sequence_and_input_checks(lti_problem):
@@ -323,3 +338,22 @@ def test_shift_sequence_and_input_checks(lti_problem):
         solver.solve(state0, reference, np.zeros((HORIZON, 2)))
     with pytest.raises(InputError):
         AlIlqr(solver.dynamics, q_matrix, q_final, r_matrix, 1.0, -1.0)
+
+
+def test_regularised_backward_pass_reduces_to_riccati(lti_problem):
+    """The full (Tassa) update used when rho > 0 equals the exact Riccati update as rho -> 0."""
+    a_matrix, b_matrix, q_matrix, q_final, r_matrix, state0, reference = lti_problem
+    solver = AlIlqr(DiscreteDynamics.linear(a_matrix, b_matrix), q_matrix, q_final, r_matrix, -0.5, 0.5)
+    controls = np.random.default_rng(3).uniform(-1.0, 1.0, size=(HORIZON - 1, 2))  # some violate
+    states = solver.dynamics.rollout(state0, controls)
+    lam = np.zeros((HORIZON - 1, 4))
+    lam[::3, 1] = 0.7
+    problem = _Subproblem(state0, reference, np.zeros((HORIZON - 1, 2)), lam, 5.0)
+    exact_gains, exact_ff, exact_expected, rho = solver._backward(states, controls, problem, 0.0)
+    assert rho == 0.0
+    tiny_gains, tiny_ff, tiny_expected, _ = solver._backward(states, controls, problem, 1e-12)
+    np.testing.assert_allclose(tiny_gains, exact_gains, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(tiny_ff, exact_ff, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(tiny_expected, exact_expected, rtol=1e-8)
+    # Predicted decrease of a Newton step on a quadratic model: dV2 = -dV1 / 2 < 0 < -dV1.
+    assert exact_expected[0] < 0.0 and exact_expected[1] == pytest.approx(-0.5 * exact_expected[0])

@@ -57,11 +57,12 @@ makes one iLQR iteration per call.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import TrackerParams
@@ -113,7 +114,9 @@ class DiscreteDynamics:
         return states
 
     @classmethod
-    def linear(cls, state_matrix: ArrayLike, input_matrix: ArrayLike, offset: ArrayLike | None = None) -> DiscreteDynamics:
+    def linear(
+        cls, state_matrix: ArrayLike, input_matrix: ArrayLike, offset: ArrayLike | None = None
+    ) -> DiscreteDynamics:
         """The affine model ``s_{t+1} = A s_t + B u_t + offset`` (a test bed and a stand-in)."""
         a_matrix = np.array(state_matrix, dtype=np.float64)
         b_matrix = np.array(input_matrix, dtype=np.float64)
@@ -151,7 +154,7 @@ class IlqrSettings:
     """Cap on mu (keeps Q_uu well conditioned across many receding-horizon solves)."""
     constraint_tolerance: float = 1e-4
     """Stop the outer loop once max(c) is below this [control units]."""
-    cost_tolerance: float = 1e-9
+    cost_tolerance: float = 1e-8
     """Inner loop converged when L_A decreases by less than this, relative to max(1, |L_A|)."""
     step_tolerance: float = 1e-7
     """Inner loop converged when max|d_t| / (1 + max|u_t|) is below this."""
@@ -186,7 +189,7 @@ class IlqrSettings:
         )
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class IlqrResult:
     """A solved (or stopped) AL-iLQR problem and its control law."""
 
@@ -205,7 +208,7 @@ class IlqrResult:
     cost: float
     """Tracking objective sum_t l_t + l_T of the returned trajectory (no AL terms)."""
     augmented_cost: float
-    """L_A of the returned trajectory under the multipliers and penalty of the last inner loop."""
+    """L_A of the returned trajectory under the returned multipliers and penalty."""
     max_violation: float
     """max(0, max_t c_t) before the final clipping [control units]."""
     complementarity: float
@@ -228,13 +231,16 @@ class IlqrResult:
         """``u_t = clip(u_nom_t + K_t (s_t - s_nom_t) + d_t)`` for ``t = time_index`` in [0, T-2]."""
         control = (
             self.controls[time_index]
-            + self.feedback_gains[time_index] @ (np.asarray(state, dtype=np.float64) - self.states[time_index])
+            + self.feedback_gains[time_index]
+            @ (np.asarray(state, dtype=np.float64) - self.states[time_index])
             + self.feedforward[time_index]
         )
         return np.clip(control, self.u_min, self.u_max)
 
 
-def tracking_weights(params: TrackerParams, n_state: int = 12, n_control: int = 4) -> tuple[Array, Array, Array]:
+def tracking_weights(
+    params: TrackerParams, n_state: int = 12, n_control: int = 4
+) -> tuple[Array, Array, Array]:
     """Table II's cost matrices ``(Q, Q_T, R)``.
 
     ``Q = diag(5, 5, 5, 1, ..., 1)``, ``Q_T = diag(100, 100, 100, 10, ..., 10)`` (the first three
@@ -257,6 +263,17 @@ def shift_sequence(sequence: ArrayLike, steps: int = 1) -> Array:
     steps = min(steps, values.shape[0])
     tail = np.repeat(values[-1:], steps, axis=0)
     return np.concatenate([values[steps:], tail], axis=0)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Subproblem:
+    """One inner (iLQR) problem: the solve's data and the current multipliers and penalty."""
+
+    initial_state: Array
+    reference: Array
+    control_ref: Array
+    multipliers: Array
+    penalty: float
 
 
 class AlIlqr:
@@ -393,14 +410,17 @@ class AlIlqr:
             if u_ref is None
             else np.broadcast_to(np.asarray(u_ref, dtype=np.float64), (horizon - 1, n_control))
         )
-        lam = (
-            np.zeros((horizon - 1, 2 * n_control))
-            if multipliers is None
-            else np.maximum(np.array(multipliers, dtype=np.float64).reshape(horizon - 1, 2 * n_control), 0.0)
-        )
+        if multipliers is None:
+            lam = np.zeros((horizon - 1, 2 * n_control))
+        else:
+            lam = np.maximum(np.asarray(multipliers, dtype=np.float64), 0.0)
+            if lam.shape != (horizon - 1, 2 * n_control):
+                raise InputError(f"multipliers must be ({horizon - 1}, {2 * n_control}), got {lam.shape}")
         mu = float(settings.penalty_initial if penalty is None else penalty)
         inner_limit = settings.max_iterations if max_iterations is None else int(max_iterations)
-        outer_limit = settings.max_outer_iterations if max_outer_iterations is None else int(max_outer_iterations)
+        outer_limit = (
+            settings.max_outer_iterations if max_outer_iterations is None else int(max_outer_iterations)
+        )
         if inner_limit < 1 or outer_limit < 1:
             raise InputError("max_iterations and max_outer_iterations must be at least 1")
 
@@ -409,6 +429,7 @@ class AlIlqr:
         if not np.all(np.isfinite(states)):
             raise InputError("the rollout of u_init is not finite")
 
+        problem = _Subproblem(state0, reference, control_ref, lam, mu)
         iterations = 0
         outer_done = 0
         history: list[tuple[float, ...]] = []
@@ -419,25 +440,24 @@ class AlIlqr:
         latest: tuple[Array, Array] | None = None
         for _ in range(outer_limit):
             outer_done += 1
-            cost = self.augmented_cost(states, controls, reference, control_ref, lam, mu)
+            cost = self._subproblem_cost(states, controls, problem)
             costs = [cost]
             inner_converged = False
             rho = 0.0
             for _ in range(inner_limit):
-                gains, feedforward, expected, rho = self._backward(
-                    states, controls, reference, control_ref, lam, mu, rho
-                )
+                gains, feedforward, expected, rho = self._backward(states, controls, problem, rho)
                 if gains is None:
                     break  # regularisation exhausted
                 latest = (gains, feedforward) if rho == 0.0 else None
                 iterations += 1
                 step_size = np.max(np.abs(feedforward)) / (1.0 + np.max(np.abs(controls)))
-                if step_size < settings.step_tolerance or -expected[0] <= settings.cost_tolerance * max(1.0, abs(cost)):
+                predicted = -expected[0]
+                if step_size < settings.step_tolerance or predicted <= settings.cost_tolerance * max(
+                    1.0, abs(cost)
+                ):
                     inner_converged = True
                     break
-                accepted = self._line_search(
-                    state0, states, controls, gains, feedforward, expected, cost, reference, control_ref, lam, mu
-                )
+                accepted = self._line_search(states, controls, gains, feedforward, expected, cost, problem)
                 if accepted is None:
                     rho = max(settings.regularization_min, rho * settings.regularization_factor)
                     if rho > settings.regularization_max:
@@ -459,12 +479,16 @@ class AlIlqr:
             violation = max(0.0, float(values.max()))
             complementarity = self._multiplier_residual(values, lam, mu)
             updated = np.maximum(0.0, lam + mu * values)
-            if violation <= settings.constraint_tolerance and complementarity <= settings.constraint_tolerance:
+            if (
+                violation <= settings.constraint_tolerance
+                and complementarity <= settings.constraint_tolerance
+            ):
                 break
             # ALTRO's dual ascent and penalty growth (also after the last outer iteration, so
             # that the returned multipliers and penalty warm-start the next solve).
             lam = updated
             mu = min(mu * settings.penalty_scaling, settings.penalty_max)
+            problem = dataclasses.replace(problem, multipliers=lam, penalty=mu)
             latest = None
 
         converged = bool(
@@ -482,7 +506,7 @@ class AlIlqr:
         if latest is not None:
             gains, feedforward = latest
         else:
-            gains, feedforward, _, _ = self._backward(states, controls, reference, control_ref, lam, mu, 0.0)
+            gains, feedforward, _, _ = self._backward(states, controls, problem, 0.0)
         if gains is None:  # pragma: no cover - only for indefinite user weights
             gains = np.zeros((horizon - 1, n_control, n_state))
             feedforward = np.zeros((horizon - 1, n_control))
@@ -524,14 +548,16 @@ class AlIlqr:
 
     # ------------------------------------------------------------------ passes
 
+    def _subproblem_cost(self, states: Array, controls: Array, problem: _Subproblem) -> float:
+        return self.augmented_cost(
+            states, controls, problem.reference, problem.control_ref, problem.multipliers, problem.penalty
+        )
+
     def _backward(
         self,
         states: Array,
         controls: Array,
-        reference: Array,
-        control_ref: Array,
-        lam: Array,
-        mu: float,
+        problem: _Subproblem,
         rho: float,
     ) -> tuple[Array | None, Array, tuple[float, float], float]:
         """Riccati pass on the expansion of L_A; returns K, d, (dV1, dV2) and the rho used.
@@ -542,87 +568,104 @@ class AlIlqr:
         """
         settings = self.settings
         n_state, n_control = self.n_state, self.n_control
+        n_ext = n_state + 1
         steps = controls.shape[0]
         a_batch, b_batch = self.dynamics.jacobians_batch(states[:-1], controls)
-        jac = np.concatenate([a_batch, b_batch], axis=2)  # (T-1, n, n+m)
-        jac_t = np.ascontiguousarray(jac.transpose(0, 2, 1))  # (T-1, n+m, n)
+        # The value function is kept as one (n, n+1) block V = [V_xx | V_x]. With the extended
+        # Jacobian E_t = [[A, 0, B], [0, 1, 0]] ((n+1, n+1+m)) and J_t = [A B]^T ((n+m, n)),
+        # J_t (V E_t) = [[A'V_xx A, A'V_x, A'V_xx B], [B'V_xx A, B'V_x, B'V_xx B]]: two matmuls
+        # give every second-order term of the Q-function.
+        extended = np.zeros((steps, n_ext, n_ext + n_control))
+        extended[:, :n_state, :n_state] = a_batch
+        extended[:, :n_state, n_ext:] = b_batch
+        extended[:, n_state, n_state] = 1.0
+        stacked_t = np.concatenate([a_batch, b_batch], axis=2).transpose(0, 2, 1).copy()  # (T-1, n+m, n)
 
         # Cost derivatives, vectorised over time (l_t has no 1/2, hence the factors 2).
-        error = states - reference
-        cost_x = 2.0 * error[:-1] @ self.state_weight
+        lam, mu, control_ref = problem.multipliers, problem.penalty, problem.control_ref
+        error = states - problem.reference
         values = self.constraints(controls)
         active = ((values >= 0.0) | (lam > 0.0)).astype(np.float64) * mu
-        dual = lam + active * values  # dL_A/dc
-        cost_u = 2.0 * (controls - control_ref) @ self.control_weight + dual[:, :n_control] - dual[:, n_control:]
+        dual = lam + active * values  # dL_A/dc; c_u = [I; -I]
+        # First-order and mixed cost terms per step, stacked like the rows of J_t (V E_t):
+        # rows :n = [l_xx | l_x], rows n: = [l_ux = 0 | l_u].
+        cost_terms = np.zeros((steps, n_state + n_control, n_ext))
+        cost_terms[:, :n_state, :n_state] = 2.0 * self.state_weight
+        cost_terms[:, :n_state, n_state] = 2.0 * error[:-1] @ self.state_weight
+        cost_terms[:, n_state:, n_state] = (
+            2.0 * (controls - control_ref) @ self.control_weight + dual[:, :n_control] - dual[:, n_control:]
+        )
         cost_uu = np.broadcast_to(2.0 * self.control_weight, (steps, n_control, n_control)).copy()
-        diagonal = active[:, :n_control] + active[:, n_control:]  # c_u = [I; -I]
-        cost_uu[:, np.arange(n_control), np.arange(n_control)] += diagonal
-        cost_xx = 2.0 * self.state_weight
-        value_x_final = self.final_state_weight @ error[-1]  # l_T = 1/2 e^T Q_T e
-        value_xx_final = self.final_state_weight
+        diagonal = np.arange(n_control)
+        cost_uu[:, diagonal, diagonal] += active[:, :n_control] + active[:, n_control:]
+        value_final = np.empty((n_state, n_ext))  # l_T = 1/2 e' Q_T e: V_xx = Q_T, V_x = Q_T e
+        value_final[:, :n_state] = self.final_state_weight
+        value_final[:, n_state] = self.final_state_weight @ error[-1]
 
-        gains = np.empty((steps, n_control, n_state))
-        feedforward = np.empty((steps, n_control))
-        rhs = np.empty((n_control, n_state + 1))
+        # Python lists of per-step views: cheaper to index in the loop than the 3-d arrays.
+        extended_list, stacked_list = list(extended), list(stacked_t)
+        terms_list, cost_uu_list = list(cost_terms), list(cost_uu)
         eye = np.eye(n_control)
-        solve = np.linalg.solve
-        cholesky = np.linalg.cholesky
+        matmul = np.matmul
         while True:
-            value_x = value_x_final
-            value_xx = value_xx_final
+            value = value_final
             dv1 = 0.0
             dv2 = 0.0
             failed = False
+            solutions: list[Array] = []  # -[K_t | d_t], from t = T-2 down to 0
             for t in range(steps - 1, -1, -1):
-                jt = jac_t[t]
-                hessian = jt @ value_xx @ jac[t]  # [[A'VA, A'VB], [B'VA, B'VB]]
-                gradient = jt @ value_x
-                q_x = cost_x[t] + gradient[:n_state]
-                q_u = cost_u[t] + gradient[n_state:]
-                q_xx = cost_xx + hessian[:n_state, :n_state]
-                q_ux = hessian[n_state:, :n_state]
-                q_uu = cost_uu[t] + hessian[n_state:, n_state:]
-                q_uu_reg = q_uu + rho * eye if rho > 0.0 else q_uu
-                try:
-                    cholesky(q_uu_reg)
-                except np.linalg.LinAlgError:
+                blocks = matmul(stacked_list[t], matmul(value, extended_list[t]))
+                q_first = blocks[:, :n_ext] + terms_list[t]  # [[Q_xx | Q_x], [Q_ux | Q_u]]
+                q_uu = blocks[n_state:, n_ext:] + cost_uu_list[t]
+                factor, info = _potrf(q_uu + rho * eye if rho > 0.0 else q_uu, lower=1, clean=0)
+                if info != 0:
                     failed = True
                     break
-                rhs[:, :n_state] = q_ux
-                rhs[:, n_state] = q_u
-                solution = solve(q_uu_reg, rhs)
-                gain = -solution[:, :n_state]
-                ff = -solution[:, n_state]
-                gains[t] = gain
-                feedforward[t] = ff
-                quu_gain = q_uu @ gain + q_ux
-                value_x = q_x + gain.T @ (q_uu @ ff + q_u) + q_ux.T @ ff
-                value_xx = q_xx + gain.T @ quu_gain + q_ux.T @ gain
-                value_xx = 0.5 * (value_xx + value_xx.T)
-                dv1 += ff @ q_u
-                dv2 += 0.5 * ff @ q_uu @ ff
+                q_control = q_first[n_state:]
+                solution, info = _potrs(factor, q_control, lower=1)
+                solutions.append(solution)
+                q_u = q_control[:, n_state]
+                step_ff = solution[:, n_state]  # -d_t
+                q_ux = q_control[:, :n_state]
+                if rho == 0.0:
+                    # Q_uu K = -Q_ux and Q_uu d = -Q_u: V = [Q_xx | Q_x] - Q_ux' Q_uu^-1 [Q_ux | Q_u].
+                    value = q_first[:n_state] - q_ux.T @ solution
+                    reduction = step_ff @ q_u
+                    dv1 -= reduction
+                    dv2 += 0.5 * reduction
+                else:
+                    # Regularised gains: the full update with the unregularised Q_uu (Tassa et al.).
+                    gain_ff = -solution  # [K | d]
+                    gain = gain_ff[:, :n_state]
+                    value = q_first[:n_state] + gain.T @ (q_uu @ gain_ff + q_control) + q_ux.T @ gain_ff
+                    dv1 -= step_ff @ q_u
+                    dv2 += 0.5 * step_ff @ q_uu @ step_ff
+                if t % 8 == 0:
+                    # V_xx is symmetric up to rounding; re-symmetrise now and then so that it
+                    # cannot drift on long horizons (Q_uu's Cholesky reads one triangle only).
+                    square = value[:, :n_state]
+                    square += square.T.copy()
+                    square *= 0.5
             if not failed:
-                return gains, feedforward, (dv1, dv2), rho
+                stacked = np.stack(solutions[::-1])
+                return -stacked[:, :, :n_state], -stacked[:, :, n_state], (dv1, dv2), rho
             rho = max(settings.regularization_min, rho * settings.regularization_factor)
             if rho > settings.regularization_max:
-                return None, feedforward, (0.0, 0.0), rho
+                return None, np.zeros((steps, n_control)), (0.0, 0.0), rho
 
     def _line_search(
         self,
-        state0: Array,
         states: Array,
         controls: Array,
         gains: Array,
         feedforward: Array,
         expected: tuple[float, float],
         cost: float,
-        reference: Array,
-        control_ref: Array,
-        lam: Array,
-        mu: float,
+        problem: _Subproblem,
     ) -> tuple[Array, Array, float] | None:
         """Closed-loop rollouts with alpha = 1, 1/2, ...; the first that decreases L_A enough."""
         step = self.dynamics.step
+        state0 = problem.initial_state
         steps = controls.shape[0]
         new_states = np.empty_like(states)
         new_controls = np.empty_like(controls)
@@ -630,13 +673,14 @@ class AlIlqr:
         for _ in range(self.settings.line_search_steps):
             new_states[0] = state0
             state = state0
+            shifted = controls + alpha * feedforward
             for t in range(steps):
-                control = controls[t] + gains[t] @ (state - states[t]) + alpha * feedforward[t]
+                control = shifted[t] + gains[t] @ (state - states[t])
                 new_controls[t] = control
                 state = step(state, control)
                 new_states[t + 1] = state
             if np.all(np.isfinite(new_states)):
-                new_cost = self.augmented_cost(new_states, new_controls, reference, control_ref, lam, mu)
+                new_cost = self._subproblem_cost(new_states, new_controls, problem)
                 predicted = -(alpha * expected[0] + alpha * alpha * expected[1])
                 if new_cost < cost and (cost - new_cost) >= self.settings.line_search_acceptance * predicted:
                     return new_states, new_controls, new_cost
