@@ -1,0 +1,640 @@
+"""Real scans (triangle meshes and point clouds) as enclosed voxel worlds.
+
+A scan is a surface: the rock as seen from inside the cave. It is rarely watertight (holes
+where the scanner saw nothing, the open ends of a tile's passage), so the free space is found
+by voxelising the surface, sealing its openings and gaps, and flood-filling from a point known
+to lie in the cave. Everything the fill does not reach becomes rock, so the world is enclosed.
+
+Frames: coordinates are read in the file's own frame. With ``up_axis="z"`` (the default) that
+frame is the map frame (z up). With ``up_axis="y"`` (the Blender/OBJ export convention, used by
+the DARPA SubT cave tiles) the file is rotated by +90 deg about x, the proper rotation
+
+    (x, y, z)_file -> (x, -z, y)_map,
+
+which takes file +y (up) to map +z and file +z to map -y. It is the inverse of Blender's
+Z-up to Y-up export, so a tile exported from Blender comes back as it was modelled. The free
+point is given in the file's frame and goes through the same rotation. The returned grid is in
+the core (NED) frame, built with :meth:`VoxelGrid.from_map_frame`.
+
+The algorithm, for closing radii ``r`` [voxels] tried in turn from :func:`closing_radii`
+(0.5 m up to 2 m, so the result does not depend on the resolution):
+
+1. Surface voxels: every voxel a triangle passes through, found by sampling each triangle on a
+   barycentric lattice with spacing at most a quarter voxel (point clouds: the points' voxels),
+   in a grid that pads the scan's bounding box by ``max(r) + 2`` voxels on each side.
+2. Closing: the surface is dilated by a ball of radius ``r`` (a threshold on its Euclidean
+   distance transform), which seals holes and slits narrower than about ``2 r`` voxels.
+3. Opening caps: openings too large to close (the ends of a tile's passage) are capped where
+   they face a side of the scan's bounding box. For each of the six sides, layers are swept
+   from the side inwards while the projection of the dilated surface onto that side is
+   accumulated; a pixel that becomes enclosed by the projection (a hole not connected to the
+   image border) has no surface between the current layer and the side, i.e. free space there
+   looks out of the scan through an opening. It is capped (marked occupied) where it first
+   becomes enclosed, moved ``r`` layers inwards so the cap sits at the opening's rim rather
+   than at the rim's dilation. A cap only ever lands on a column with a surface-free line of
+   sight to a side of the bounding box, so it never cuts into a part of the cave that is
+   closed towards that side.
+4. Flood fill: free voxels (neither dilated surface nor cap) are labelled with face
+   (6-)connectivity, so the fill cannot slip diagonally between surface voxels. The free
+   point's component is taken (the nearest one if the point lies in the dilation); if it
+   touches the padded grid's outer border the fill leaked, and the next radius is tried. If
+   every radius leaks, :class:`InputError` is raised.
+5. Growing back: the dilation shrank the free space by ``r`` voxels along every wall. A
+   breadth-first search over the band (voxels neither original surface, nor cap, nor free after
+   the closing) grows the cave's component and all other free components at once, one face
+   step per round, each band voxel going to whichever reaches it first. So the cave regains its
+   true width up to the original surface voxels (a closed box comes back exactly), while at a
+   sealed hole the cave and the outside meet half way and the cave cannot leak out.
+6. Everything outside the grown component, or outside the scan's bounding box, is occupied;
+   the grid is cropped to the scan's bounding box plus :data:`MARGIN_VOXELS` on each side.
+
+Without a free point, the enclosed free components (those that do not touch the border) are
+compared over the closing radii and the largest is used (the first that fills
+:data:`AUTO_ACCEPT_FRACTION` of the bounding box ends the search early); the free point is its
+voxel farthest from the dilated surface.
+
+Cost: about 20 bytes of memory per voxel of the padded grid; the SubT tiles take about 0.3 s
+at 0.5 m and 5 s at 0.2 m on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import edt
+import numpy as np
+import open3d as o3d
+from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.voxels import VoxelGrid, map_frame_axes
+
+__all__ = [
+    "MESH_SUFFIXES",
+    "CLOUD_SUFFIXES",
+    "SCAN_SUFFIXES",
+    "MARGIN_VOXELS",
+    "MIN_CLOSING_M",
+    "MAX_CLOSING_M",
+    "AUTO_ACCEPT_FRACTION",
+    "Scan",
+    "ScanWorld",
+    "closing_radii",
+    "file_to_map_frame",
+    "map_to_file_frame",
+    "read_scan",
+    "load_scan",
+    "load_scan_world",
+]
+
+LOG = logging.getLogger(__name__)
+
+MESH_SUFFIXES = (".obj", ".stl", ".ply")
+"""File suffixes read as triangle meshes (a .ply without faces is read as a point cloud)."""
+CLOUD_SUFFIXES = (".pcd",)
+"""File suffixes read as point clouds."""
+SCAN_SUFFIXES = (".obj", ".stl", ".ply", ".pcd")
+"""Every suffix :func:`read_scan` accepts."""
+MARGIN_VOXELS = 2
+"""Rock voxels kept around the scan's bounding box in the returned grid, per side."""
+MIN_CLOSING_M = 0.5
+"""Smallest closing radius [m] (at least one voxel): holes narrower than about twice this are
+sealed at every resolution, so a scan gives the same cave at 0.5 m and at 0.2 m."""
+MAX_CLOSING_M = 2.0
+"""Largest closing radius [m] tried (at least two voxels more than the smallest)."""
+AUTO_ACCEPT_FRACTION = 0.05
+"""Without a free point, the first enclosed component holding this fraction of the scan's
+bounding box is taken; when none does, the largest over all closing radii."""
+_SAMPLE_SPACING = 0.25
+"""Largest lattice spacing of the triangle samples [voxels]."""
+_SAMPLE_CHUNK = 2_000_000
+"""Most triangle sample points held at once."""
+_UP_AXES = ("z", "y")
+_Y_UP_TO_MAP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+"""Rotation by +90 deg about x: (x, y, z)_file -> (x, -z, y)_map."""
+_FACE_6 = ndimage.generate_binary_structure(3, 1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scan:
+    """A scan's geometry in the map frame.
+
+    Attributes:
+        points: (n, 3) vertices or cloud points [m; map frame, z up].
+        triangles: (m, 3) int vertex indices; (0, 3) for a point cloud.
+    """
+
+    points: NDArray[np.float64]
+    triangles: NDArray[np.int64]
+
+    @property
+    def is_mesh(self) -> bool:
+        """Whether the scan has triangles (else it is a point cloud)."""
+        return len(self.triangles) > 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ScanWorld:
+    """A loaded scan world and how it was made.
+
+    Attributes:
+        grid: enclosed occupancy [core NED frame].
+        free_point_map: the free point used [m; map frame], the given one or the automatic one.
+        free_point_file: the same point [m; the file's own frame].
+        closing_radius_voxels: closing radius that sealed the scan [voxels].
+        capped_voxels: voxels marked occupied to cap openings facing the bounding box.
+        is_mesh: whether the file was a triangle mesh (else a point cloud).
+        build_s: wall time [s].
+    """
+
+    grid: VoxelGrid
+    free_point_map: NDArray[np.float64]
+    free_point_file: NDArray[np.float64]
+    closing_radius_voxels: int
+    capped_voxels: int
+    is_mesh: bool
+    build_s: float
+
+    @property
+    def closing_radius_m(self) -> float:
+        """Closing radius that sealed the scan [m]."""
+        return self.closing_radius_voxels * self.grid.resolution
+
+
+def _up_axis(up_axis: str) -> str:
+    axis = str(up_axis).strip().lower().lstrip("+")
+    if axis not in _UP_AXES:
+        raise InputError(f"unsupported up axis {up_axis!r}: expected 'z' or 'y'")
+    return axis
+
+
+def file_to_map_frame(points: ArrayLike, up_axis: str = "z") -> NDArray[np.float64]:
+    """Positions (..., 3) [m; the file's frame] to positions [m; map frame, z up], same shape.
+
+    ``up_axis="z"``: identity. ``up_axis="y"``: (x, y, z) -> (x, -z, y), a rotation by +90 deg
+    about x.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if _up_axis(up_axis) == "z":
+        return points.copy()
+    return points @ _Y_UP_TO_MAP.T
+
+
+def map_to_file_frame(points: ArrayLike, up_axis: str = "z") -> NDArray[np.float64]:
+    """The inverse of :func:`file_to_map_frame`: positions [m; map frame] to the file's frame."""
+    points = np.asarray(points, dtype=np.float64)
+    if _up_axis(up_axis) == "z":
+        return points.copy()
+    return points @ _Y_UP_TO_MAP
+
+
+def closing_radii(resolution: float) -> tuple[int, ...]:
+    """Closing radii [voxels] tried in turn, from :data:`MIN_CLOSING_M` to :data:`MAX_CLOSING_M`.
+
+    The first is ``max(1, ceil(MIN_CLOSING_M / resolution))`` voxels, each next one about 1.5
+    times the last, the largest ``max(first + 2, round(MAX_CLOSING_M / resolution))``; e.g.
+    (1, 2, 3, 4) at 0.5 m and (3, 5, 8, 10) at 0.2 m.
+    """
+    first = max(1, math.ceil(MIN_CLOSING_M / resolution - 1e-9))
+    largest = max(first + 2, int(round(MAX_CLOSING_M / resolution)))
+    radii = [first]
+    while radii[-1] < largest:
+        radii.append(min(largest, max(radii[-1] + 1, math.ceil(1.5 * radii[-1]))))
+    return tuple(radii)
+
+
+def read_scan(path: str | Path, up_axis: str = "z") -> Scan:
+    """Read a triangle mesh (.obj, .stl, .ply with faces) or a point cloud (.ply, .pcd).
+
+    Args:
+        path: the file.
+        up_axis: the file's up axis, "z" (map frame) or "y" (see :func:`file_to_map_frame`).
+
+    Returns:
+        The geometry [m; map frame].
+
+    Raises:
+        InputError: missing file, unsupported suffix, or a file open3d reads as empty, corrupt
+            or with non-finite coordinates.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in SCAN_SUFFIXES:
+        raise InputError(f"unsupported scan format {suffix or path.name!r}: expected one of {', '.join(SCAN_SUFFIXES)}")
+    if not path.is_file():
+        raise InputError(f"scan file not found: {path}")
+    axis = _up_axis(up_axis)
+    triangles = np.zeros((0, 3), dtype=np.int64)
+    # open3d reports read failures as warnings on stdout, which would corrupt --json output;
+    # an empty result is turned into an InputError below instead.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        if suffix in MESH_SUFFIXES:
+            mesh = o3d.io.read_triangle_mesh(str(path))
+            points = np.asarray(mesh.vertices, dtype=np.float64)
+            triangles = np.asarray(mesh.triangles, dtype=np.int64).reshape(-1, 3)
+            if len(triangles) == 0 and suffix == ".ply":
+                points = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
+        else:
+            points = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
+    points = points.reshape(-1, 3)
+    if len(points) == 0:
+        raise InputError(f"open3d read no points from {path}: the file is empty or corrupt")
+    if len(triangles) and (triangles.min() < 0 or triangles.max() >= len(points)):
+        raise InputError(f"corrupt mesh {path}: a triangle refers to a vertex that does not exist")
+    if not np.all(np.isfinite(points)):
+        raise InputError(f"corrupt scan {path}: some coordinates are not finite")
+    return Scan(points=file_to_map_frame(points, axis), triangles=triangles)
+
+
+def _surface_voxels(scan: Scan, lower: NDArray[np.float64], resolution: float, shape: tuple[int, ...]) -> NDArray[np.bool_]:
+    """Voxels holding the scan's surface: triangle samples (spacing <= a quarter voxel) or points.
+
+    Args:
+        scan: the geometry [m; map frame], inside the grid.
+        lower: (3,) the grid's lower corner [m; map frame].
+        resolution: voxel edge [m].
+        shape: the grid's voxel counts.
+    """
+    surface = np.zeros(shape, dtype=np.bool_)
+    flat_surface = surface.reshape(-1)
+    dims = np.array(shape)
+    # Vertex positions in voxel units: a sample's voxel index is its coordinates truncated.
+    voxel_units = (scan.points - lower) / resolution
+    points = np.clip(np.floor(voxel_units).astype(np.int64), 0, dims - 1)
+    flat_surface[np.ravel_multi_index(points.T, shape)] = True
+    if not scan.is_mesh:
+        return surface
+    first, second, third = (voxel_units[scan.triangles[:, i]] for i in range(3))
+    edge_u, edge_w = second - first, third - first
+    longest = np.max([np.linalg.norm(edge_u, axis=1), np.linalg.norm(edge_w, axis=1), np.linalg.norm(third - second, axis=1)], axis=0)
+    # k segments per edge put the lattice points at most longest / k apart along every edge.
+    segments = np.maximum(np.ceil(longest / _SAMPLE_SPACING).astype(np.int64), 1)
+    strides = (shape[1] * shape[2], shape[2], 1)
+    for count in np.unique(segments):
+        u, w = np.meshgrid(np.arange(count + 1), np.arange(count + 1), indexing="ij")
+        keep = (u + w) <= count
+        u = u[keep].astype(np.float64) / count
+        w = w[keep].astype(np.float64) / count
+        chosen = np.flatnonzero(segments == count)
+        per_chunk = max(1, _SAMPLE_CHUNK // len(u))
+        for start in range(0, len(chosen), per_chunk):
+            rows = chosen[start : start + per_chunk]
+            flat = np.zeros((len(rows), len(u)), dtype=np.int64)
+            for axis in range(3):
+                coordinate = first[rows, axis, None] + edge_u[rows, axis, None] * u + edge_w[rows, axis, None] * w
+                flat += coordinate.astype(np.int64) * strides[axis]  # truncation is floor: all >= 0
+            flat_surface[flat.ravel()] = True
+    return surface
+
+
+def _holes_2d(image: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Background pixels of a 2-D image that are enclosed (not 4-connected to its border)."""
+    labels, count = ndimage.label(~image)
+    if count == 0:
+        return np.zeros_like(image)
+    open_to_border = np.zeros(count + 1, dtype=np.bool_)
+    for edge in (labels[0], labels[-1], labels[:, 0], labels[:, -1]):
+        open_to_border[edge] = True
+    open_to_border[0] = True
+    return ~open_to_border[labels]
+
+
+def _opening_caps(blocked: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
+    """Caps over openings that face a side of the grid (step 3 of the module docstring).
+
+    Args:
+        blocked: (nx, ny, nz) bool, the surface dilated by ``radius``.
+        radius: the dilation [voxels]. A cap is placed this many layers inside the layer where
+            the dilated rim closes, i.e. at the original rim rather than at its dilation; the
+            original surface is absent from that deeper part of the column too, since any
+            surface voxel there would have put dilated surface into the column.
+
+    Returns:
+        (nx, ny, nz) bool, the cap voxels (some may lie in ``blocked`` already).
+    """
+    caps = np.zeros_like(blocked)
+    for axis in range(3):
+        layers = np.moveaxis(blocked, axis, 0)
+        cap_layers = np.moveaxis(caps, axis, 0)
+        footprint = layers.any(axis=0)
+        if not footprint.any():
+            continue
+        # Work on the footprint's bounding box plus a free border, to keep each 2-D step cheap.
+        rows = np.flatnonzero(footprint.any(axis=1))
+        cols = np.flatnonzero(footprint.any(axis=0))
+        window = (slice(max(rows[0] - 1, 0), rows[-1] + 2), slice(max(cols[0] - 1, 0), cols[-1] + 2))
+        occupied_layers = np.flatnonzero(layers.any(axis=(1, 2)))
+        first, last = int(occupied_layers[0]), int(occupied_layers[-1])
+        middle = (first + last) // 2
+        for order, inward in ((range(first, middle + 1), radius), (range(last, middle, -1), -radius)):
+            projection = np.zeros(footprint[window].shape, dtype=np.bool_)
+            capped = np.zeros_like(projection)
+            for index in order:
+                layer = layers[index][window]
+                if not np.any(layer & ~projection):
+                    continue
+                projection |= layer
+                holes = _holes_2d(projection)
+                new = holes & ~capped
+                if new.any():
+                    # Two pixels over the rim, so a slightly tilted rim is still met by the cap.
+                    target = min(max(index + inward, first), last)
+                    cap_layers[target][window] |= ndimage.binary_dilation(new, iterations=2) & (holes | projection)
+                    capped |= holes
+    return caps
+
+
+def _touches_border(labels: NDArray[np.int32]) -> NDArray[np.int64]:
+    """Labels (>0) of the components that reach the grid's outer layer."""
+    faces = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
+    found = np.unique(np.concatenate([face.ravel() for face in faces]))
+    return found[found > 0]
+
+
+def _edt(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
+    """Distance [voxels] of every True voxel to the nearest False voxel (0 on False voxels)."""
+    return edt.edt(np.ascontiguousarray(mask), black_border=False, parallel=max(os.cpu_count() or 1, 1))
+
+
+def _seed_component(labels: NDArray[np.int32], seed: NDArray[np.int64], radius: int) -> int:
+    """Label of the free component at ``seed``, or of the nearest one within ``radius + 1`` voxels.
+
+    The seed may lie in the dilated surface (a free point close to a wall); 0 if none is near.
+    """
+    label = int(labels[tuple(seed)])
+    if label:
+        return label
+    reach = radius + 1
+    low = np.maximum(seed - reach, 0)
+    high = np.minimum(seed + reach + 1, np.array(labels.shape))
+    window = labels[low[0] : high[0], low[1] : high[1], low[2] : high[2]]
+    candidates = np.argwhere(window > 0)
+    if len(candidates) == 0:
+        return 0
+    offsets = candidates + low - seed
+    nearest = candidates[np.argmin(np.einsum("ij,ij->i", offsets, offsets))]
+    return int(window[tuple(nearest)])
+
+
+def _deepest_voxel(component: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Index (3,) of the component's voxel farthest from everything outside it."""
+    spans = [np.flatnonzero(component.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+    low = np.array([span[0] for span in spans])
+    box = tuple(slice(span[0], span[-1] + 1) for span in spans)
+    depth = _edt(np.pad(component[box], 1))
+    return np.array(np.unravel_index(int(np.argmax(depth)), depth.shape), dtype=np.int64) - 1 + low
+
+
+def _grow_back(labels: NDArray[np.int32], component: int, walls: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Step 5 of the module docstring: undo the closing's erosion of the free component.
+
+    A breadth-first search over the band (voxels neither free after the closing nor walls)
+    grows the component and all other free components at once, one face step per round;
+    each band voxel goes to whichever reaches it first (the other components on a tie), so a
+    sealed hole is split half way between the cave and the outside.
+
+    Args:
+        labels: (nx, ny, nz) int32 free components after the closing (0: blocked).
+        component: the cave's label.
+        walls: (nx, ny, nz) bool, the original surface and the caps.
+
+    Returns:
+        (nx, ny, nz) bool, the grown component.
+    """
+    owner = np.where(labels == component, np.int8(1), np.where(labels > 0, np.int8(2), np.int8(0)))
+    band = (labels == 0) & ~walls
+    for face in (band[0], band[-1], band[:, 0], band[:, -1], band[:, :, 0], band[:, :, -1]):
+        face[...] = False  # so that a face step from a band voxel never leaves the grid
+    flat_owner = owner.reshape(-1)
+    unclaimed = band.reshape(-1)
+    strides = np.array(owner.strides, dtype=np.int64) // owner.itemsize
+    steps = np.concatenate([strides, -strides])
+    frontier = np.flatnonzero(unclaimed)
+    neighbours = flat_owner[frontier[:, None] + steps[None, :]]
+    by_others = (neighbours == 2).any(axis=1)
+    by_cave = (neighbours == 1).any(axis=1) & ~by_others
+    cave_front, other_front = frontier[by_cave], frontier[by_others]
+    while cave_front.size or other_front.size:
+        flat_owner[other_front] = 2
+        flat_owner[cave_front] = 1
+        unclaimed[other_front] = False
+        unclaimed[cave_front] = False
+        next_others = (other_front[:, None] + steps[None, :]).ravel()
+        next_others = np.unique(next_others[unclaimed[next_others]])
+        next_cave = (cave_front[:, None] + steps[None, :]).ravel()
+        next_cave = np.unique(next_cave[unclaimed[next_cave]])
+        cave_front = np.setdiff1d(next_cave, next_others, assume_unique=True)
+        other_front = next_others
+    return owner == 1
+
+
+def load_scan(
+    path: str | Path,
+    resolution: float,
+    free_point: Sequence[float] | None = None,
+    up_axis: str = "z",
+    max_voxels: int = 400_000_000,
+) -> ScanWorld:
+    """Load a mesh or point cloud as an enclosed voxel world (the algorithm: module docstring).
+
+    Args:
+        path: .obj, .stl, .ply (mesh or cloud) or .pcd file.
+        resolution: voxel edge [m], > 0.
+        free_point: (3,) a point in the cave's free space [m; the file's own frame]; None to pick
+            the deepest point of the largest enclosed free component.
+        up_axis: the file's up axis, "z" (the map frame) or "y" (Blender/OBJ exports).
+        max_voxels: the most voxels the padded working grid may have.
+
+    Returns:
+        The world and how it was made.
+
+    Raises:
+        InputError: bad file, resolution or up axis; a grid above ``max_voxels``; a free point
+            outside the scan, in its surface, or whose free space cannot be sealed; no enclosed
+            free space when no free point is given.
+    """
+    started = time.perf_counter()
+    try:
+        resolution = float(resolution)
+    except (TypeError, ValueError):
+        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
+    if not math.isfinite(resolution) or resolution <= 0.0:
+        raise InputError(f"resolution must be positive and finite, got {resolution} m")
+    axis = _up_axis(up_axis)
+    seed_map = None
+    if free_point is not None:
+        try:
+            seed_file = np.asarray(free_point, dtype=np.float64).reshape(3)
+        except (TypeError, ValueError):
+            raise InputError(f"free point must be three numbers X Y Z, got {free_point!r}") from None
+        if not np.all(np.isfinite(seed_file)):
+            raise InputError(f"free point must be finite, got {seed_file.tolist()}")
+        seed_map = file_to_map_frame(seed_file, axis)
+
+    radii = closing_radii(resolution)
+    pad = radii[-1] + 2
+    path = Path(path)
+    scan = read_scan(path, axis)
+    scan_lower = scan.points.min(axis=0)
+    scan_upper = scan.points.max(axis=0)
+    lower = (np.floor(scan_lower / resolution) - pad) * resolution
+    upper = (np.floor(scan_upper / resolution) + 1 + pad) * resolution
+    axes = map_frame_axes(lower, upper, resolution)
+    shape = tuple(len(a) for a in axes)
+    total = math.prod(shape)
+    if total > max_voxels:
+        raise InputError(
+            f"scan {path.name} at {resolution:g} m needs a {shape[0]} x {shape[1]} x {shape[2]} grid "
+            f"({total:,} voxels, more than max_voxels={max_voxels:,}): use a coarser resolution"
+        )
+    box_low = np.floor((scan_lower - lower) / resolution).astype(np.int64)
+    box_high = np.floor((scan_upper - lower) / resolution).astype(np.int64)
+
+    seed = None
+    if seed_map is not None:
+        seed = np.floor((seed_map - lower) / resolution).astype(np.int64)
+        if np.any(seed < box_low) or np.any(seed > box_high):
+            corners = map_to_file_frame(np.stack([scan_lower, scan_upper]), axis)
+            raise InputError(
+                f"free point {seed_file.tolist()} lies outside the scan {path.name}, whose bounding box is "
+                f"{corners.min(axis=0).round(2).tolist()} .. {corners.max(axis=0).round(2).tolist()} (file frame)"
+            )
+
+    surface = _surface_voxels(scan, lower, resolution, shape)
+    if seed is not None and surface[tuple(seed)]:
+        raise InputError(f"free point {seed_file.tolist()} lies in an obstacle: its voxel holds the scan's surface")
+    distance: list[NDArray[np.float32]] = []  # the surface's distance transform, made on first need
+
+    def dilated(radius: int) -> NDArray[np.bool_]:
+        if radius == 1:  # the radius-1 ball is the face neighbourhood: cheaper than a transform
+            return ndimage.binary_dilation(surface, structure=_FACE_6)
+        if not distance:
+            distance.append(_edt(~surface))
+        return distance[0] <= radius
+
+    def close(radius: int) -> tuple[NDArray[np.int32], NDArray[np.bool_], NDArray[np.int64]]:
+        blocked = dilated(radius)
+        caps = _opening_caps(blocked, radius) & ~blocked
+        blocked |= caps
+        labels, _ = ndimage.label(~blocked, structure=_FACE_6)
+        return labels, caps, _touches_border(labels)
+
+    chosen = None  # (radius, labels, caps, component label)
+    if seed is not None:
+        for radius in radii:
+            labels, caps, leaked = close(radius)
+            component = _seed_component(labels, seed, radius)
+            if component == 0:
+                LOG.debug("closing radius %d voxels: no free space left near the free point", radius)
+            elif component in leaked:
+                LOG.debug("closing radius %d voxels: the free space leaks out of the scan", radius)
+            else:
+                chosen = (radius, labels, caps, component)
+                sizes = np.bincount(labels.ravel())
+                sizes[0] = 0
+                sizes[leaked] = 0
+                if sizes[component] < 0.1 * sizes.max():
+                    LOG.warning(
+                        "the free point's space in %s holds %.0f m^3, the largest enclosed space %.0f m^3: "
+                        "is the point inside a rock?", path.name, sizes[component] * resolution**3,
+                        sizes.max() * resolution**3,
+                    )
+                break
+        if chosen is None:
+            raise InputError(
+                f"the free space around free point {seed_file.tolist()} in {path.name} is not enclosed even after "
+                f"closing gaps up to {radii[-1] * resolution:g} m: give a point inside the cave, or the scan has a "
+                "wide opening that does not face a side of its bounding box"
+            )
+    else:
+        best_size = 0
+        enough = AUTO_ACCEPT_FRACTION * math.prod((box_high - box_low + 1).tolist())
+        for radius in radii:
+            labels, caps, leaked = close(radius)
+            sizes = np.bincount(labels.ravel())
+            sizes[0] = 0
+            sizes[leaked] = 0
+            biggest = int(np.argmax(sizes))
+            LOG.debug("closing radius %d voxels: largest enclosed component %d voxels", radius, sizes[biggest])
+            if sizes[biggest] > best_size:
+                best_size = int(sizes[biggest])
+                chosen = (radius, labels, caps, biggest)
+            if best_size >= enough:
+                break
+            del labels
+        if chosen is None:
+            raise InputError(
+                f"found no enclosed free space in {path.name} at {resolution:g} m: give a point inside the cave "
+                "with --free-point X Y Z (file frame)"
+            )
+    radius, labels, caps, component = chosen
+    del chosen
+    distance.clear()  # the transform is not needed any more
+    if seed is None:
+        seed = _deepest_voxel(labels == component)
+        seed_map = lower + (seed + 0.5) * resolution
+    free = _grow_back(labels, component, surface | caps)
+    del labels
+    # Nothing outside the scan's bounding box is cave (caps may leave a sliver beyond a rim).
+    inside_box = np.zeros(shape, dtype=np.bool_)
+    inside_box[box_low[0] : box_high[0] + 1, box_low[1] : box_high[1] + 1, box_low[2] : box_high[2] + 1] = True
+    free &= inside_box
+    del inside_box
+    if any(face.any() for face in (free[0], free[-1], free[:, 0], free[:, -1], free[:, :, 0], free[:, :, -1])):
+        raise InputError(f"the free space of {path.name} reaches the edge of the grid: the scan cannot be enclosed")
+
+    low = box_low - MARGIN_VOXELS
+    high = box_high + MARGIN_VOXELS + 1
+    free_map = free[low[0] : high[0], low[1] : high[1], low[2] : high[2]]
+    origin_map = lower + (low + 0.5) * resolution
+    grid = VoxelGrid.from_map_frame(~free_map, origin_map, resolution)
+    elapsed = time.perf_counter() - started
+    world = ScanWorld(
+        grid=grid,
+        free_point_map=np.asarray(seed_map, dtype=np.float64),
+        free_point_file=map_to_file_frame(seed_map, axis),
+        closing_radius_voxels=radius,
+        capped_voxels=int(caps.sum()),
+        is_mesh=scan.is_mesh,
+        build_s=elapsed,
+    )
+    LOG.info(
+        "scan %s: %d x %d x %d voxels at %g m, free %.0f m^3, closing radius %d voxels, %d cap voxels, free point %s (file frame), %.2f s",
+        path.name, *grid.shape, resolution, grid.free_volume_m3, radius, world.capped_voxels,
+        np.round(world.free_point_file, 2).tolist(), elapsed,
+    )
+    return world
+
+
+def load_scan_world(
+    path: str | Path,
+    resolution: float,
+    free_point: Sequence[float] | None = None,
+    up_axis: str = "z",
+    max_voxels: int = 400_000_000,
+) -> VoxelGrid:
+    """Load a mesh or point cloud as an enclosed occupancy grid [core NED frame].
+
+    Args:
+        path: .obj, .stl, .ply (mesh or cloud) or .pcd file.
+        resolution: voxel edge [m], > 0.
+        free_point: (3,) a point in the cave's free space [m; the file's own frame]; None to pick
+            one automatically (the deepest point of the largest enclosed free component).
+        up_axis: the file's up axis: "z" (the file is in the map frame) or "y" (Blender/OBJ
+            exports such as the SubT cave tiles; (x, y, z)_file -> (x, -z, y)_map).
+        max_voxels: the most voxels the padded working grid may have.
+
+    Returns:
+        The grid: free exactly where the flood fill reached, rock elsewhere.
+
+    Raises:
+        InputError: see :func:`load_scan`.
+    """
+    return load_scan(path, resolution, free_point=free_point, up_axis=up_axis, max_voxels=max_voxels).grid
