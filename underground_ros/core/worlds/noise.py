@@ -20,7 +20,7 @@ Two ways of sampling give identical values:
   float32 matrix product per axis), which the world generators use.
 
 :func:`sample_in_slabs` evaluates a boolean field over a large grid slab by slab along z so
-that the float temporaries stay small (chamber at 0.1 m has ~36 M voxels).
+that the float temporaries stay small (chamber at 0.1 m has about 43 M voxels).
 """
 
 from __future__ import annotations
@@ -124,7 +124,9 @@ class NoiseField:
         values *= np.float32(1.0 / self.std)
         return np.clip(values, -STANDARD_CLIP, STANDARD_CLIP, out=values)
 
-    def _lattice_coordinates(self, octave: int, axis: int, values: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _lattice_coordinates(
+        self, octave: int, axis: int, values: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """Continuous lattice coordinate of positions along ``axis``, clamped inside the lattice."""
         cell = self.cells[octave]
         count = self.lattices[octave].shape[axis]
