@@ -20,3 +20,5 @@
       knot_substeps: 4               # model steps between SCP knots (knots 0.1 s apart)
       min_knots: 40
       max_knots: 600
+      horizon_quantum: 25            # T rounded up to a multiple, so compiled problems are re-used
+      astar_margin: 0.25             # [m] extra A* clearance beyond r where the map allows (else none)

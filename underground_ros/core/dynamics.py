@@ -41,6 +41,9 @@ differentiable with autograd.
 from __future__ import annotations
 
 import functools
+import math
+
+import numba
 
 import numpy as np
 import torch
@@ -103,6 +106,42 @@ def _as_arrays(state: ArrayLike, control: ArrayLike) -> tuple[NDArray[np.float64
 # ----------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True)
+def _derivative_kernel(states: NDArray[np.float64], controls: NDArray[np.float64], constants: NDArray[np.float64],
+                       out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """f(s, u) for (N, 12) states and (N, 4) controls into ``out`` (N, 12); see the module docstring.
+
+    Compiled so that a single state costs microseconds: the trackers and planners call it
+    thousands of times per second on one state at a time.
+    """
+    m, k, g, ix, iy, iz, kr, b = constants[0], constants[1], constants[2], constants[3], constants[4], constants[5], constants[6], constants[7]
+    for n in range(states.shape[0]):
+        rz, ry, rx = states[n, 3], states[n, 4], states[n, 5]
+        wx, wy, wz = states[n, 9], states[n, 10], states[n, 11]
+        u1, u2, u3, u4 = controls[n, 0], controls[n, 1], controls[n, 2], controls[n, 3]
+        sz, cz, sy, cy, sx, cx = math.sin(rz), math.cos(rz), math.sin(ry), math.cos(ry), math.sin(rx), math.cos(rx)
+        thrust = k * (u1 + u2 + u3 + u4) / m
+        coupled = wy * sx + wz * cx
+        out[n, 0] = states[n, 6]
+        out[n, 1] = states[n, 7]
+        out[n, 2] = states[n, 8]
+        out[n, 3] = coupled / cy
+        out[n, 4] = wy * cx - wz * sx
+        out[n, 5] = wx + coupled * sy / cy
+        out[n, 6] = -(sx * sz + cz * cx * sy) * thrust
+        out[n, 7] = -(cx * sz * sy - cz * sx) * thrust
+        out[n, 8] = g - cx * cy * thrust
+        out[n, 9] = ((iy - iz) * wy * wz + kr * (u3 * u3 - u1 * u1)) / ix
+        out[n, 10] = ((iz - ix) * wx * wz + kr * (u4 * u4 - u2 * u2)) / iy
+        out[n, 11] = ((ix - iy) * wx * wy + b * ((u2 * u2 + u4 * u4) - (u1 * u1 + u3 * u3))) / iz
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_constants(params: QuadrotorParams) -> NDArray[np.float64]:
+    return np.array([params.mass, params.thrust_coefficient, params.gravity, params.inertia_x, params.inertia_y,
+                     params.inertia_z, params.thrust_coefficient * params.radius, params.yaw_drag])
+
+
 def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
     """Continuous-time state derivative f(s, u) of the Appendix equation.
 
@@ -116,29 +155,16 @@ def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorPara
         (..., 12) float64 time derivative of the state (units of the state per second).
     """
     s, u = _as_arrays(state, control)
-    _, _, _, rz, ry, rx, vx, vy, vz, wx, wy, wz = np.moveaxis(s, -1, 0)
-    m, k, g = params.mass, params.thrust_coefficient, params.gravity
-    ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
-    kr, b = k * params.radius, params.yaw_drag
-    sz, cz, sy, cy, sx, cx = np.sin(rz), np.cos(rz), np.sin(ry), np.cos(ry), np.sin(rx), np.cos(rx)
-    u1, u2, u3, u4 = np.moveaxis(u, -1, 0)
-    thrust = k * (u1 + u2 + u3 + u4) / m
-    coupled = wy * sx + wz * cx
-    columns = (
-        vx,
-        vy,
-        vz,
-        coupled / cy,
-        wy * cx - wz * sx,
-        wx + coupled * sy / cy,
-        -(sx * sz + cz * cx * sy) * thrust,
-        -(cx * sz * sy - cz * sx) * thrust,
-        g - cx * cy * thrust,
-        ((iy - iz) * wy * wz + kr * (u3**2 - u1**2)) / ix,
-        ((iz - ix) * wx * wz + kr * (u4**2 - u2**2)) / iy,
-        ((ix - iy) * wx * wy + b * ((u2**2 + u4**2) - (u1**2 + u3**2))) / iz,
-    )
-    return np.stack(np.broadcast_arrays(*columns), axis=-1)
+    batch = np.broadcast_shapes(s.shape[:-1], u.shape[:-1])
+    if s.shape[:-1] != batch:
+        s = np.broadcast_to(s, batch + (STATE_DIM,))
+    if u.shape[:-1] != batch:
+        u = np.broadcast_to(u, batch + (CONTROL_DIM,))
+    flat_s = np.ascontiguousarray(s.reshape(-1, STATE_DIM))
+    flat_u = np.ascontiguousarray(u.reshape(-1, CONTROL_DIM))
+    out = np.empty_like(flat_s)
+    _derivative_kernel(flat_s, flat_u, _kernel_constants(params), out)
+    return out.reshape(batch + (STATE_DIM,))
 
 
 def step(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:

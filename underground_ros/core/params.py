@@ -144,6 +144,10 @@ class ScpParams:
     """Smallest horizon T (not in the paper)."""
     max_knots: int = 600
     """Largest horizon T (not in the paper)."""
+    horizon_quantum: int = 25
+    """T is rounded up to a multiple of this so compiled subproblems are re-used (not in the paper)."""
+    astar_margin: float = 0.25
+    """Extra clearance beyond the vehicle radius that A* keeps where the map allows [m] (not in the paper)."""
 
 
 @dataclasses.dataclass(frozen=True)

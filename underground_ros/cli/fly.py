@@ -1,0 +1,69 @@
+"""``fly.py --world W --task I --controller safety [--out run.npz] --json``: fly one stored task."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.core.errors import InputError
+
+__all__ = ["main", "CONTROLLERS"]
+
+CONTROLLERS = ("safety",)
+
+
+def build_controller(name: str, world, quadrotor):
+    """The controller called ``name`` for ``world`` with default parameters from config/."""
+    from underground_ros.core.control.safety import SafetyController
+    from underground_ros.core.params import ScpParams, TrackerParams, load_params
+    from underground_ros.core.paths import CONFIG_DIR
+
+    if name == "safety":
+        scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
+        tracker = load_params(TrackerParams, "tracker")
+        return SafetyController(world.sdf, quadrotor, scp, tracker)
+    raise InputError(f"unknown controller '{name}': use one of {', '.join(CONTROLLERS)}")
+
+
+def task_by_index(world_name: str, index: int):
+    """Task ``index`` of the world's stored set."""
+    from underground_ros.core.tasks import load_tasks
+
+    tasks = load_tasks(world_name)
+    if not 0 <= index < len(tasks):
+        raise InputError(f"task {index} does not exist: {world_name} has tasks 0..{len(tasks) - 1}")
+    return tasks[index]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Fly a task with the true model in the loop; exit 1 when it fails (collision or timeout)."""
+    from underground_ros.core.episode import EpisodeRules, fly_episode
+    from underground_ros.core.params import QuadrotorParams, load_params
+
+    parser = argparse.ArgumentParser(prog="fly.py", description=__doc__)
+    add_world_arguments(parser)
+    parser.add_argument("--task", type=int, required=True, help="index into maps/tasks/<world>.json")
+    parser.add_argument("--controller", choices=CONTROLLERS, default="safety")
+    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit [s]")
+    parser.add_argument("--out", type=Path, help="write times, states, controls, goal, params_json to this .npz")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    world = load_world_from_args(args)
+    task = task_by_index(world.name, args.task)
+    quadrotor = load_params(QuadrotorParams, "quadrotor")
+    controller = build_controller(args.controller, world, quadrotor)
+    result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, EpisodeRules(time_limit_s=args.time_limit))
+    metrics = {"world": world.name, "task": task.index, "controller": args.controller, **result.metrics()}
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(args.out, times=result.times, states=result.states, controls=result.controls, goal=result.goal,
+                 params_json=np.array(json.dumps(dataclasses.asdict(quadrotor))))
+        metrics["out"] = str(args.out)
+    emit(metrics, args.json)
+    return EXIT_OK if result.success else EXIT_FAILED

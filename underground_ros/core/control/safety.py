@@ -1,0 +1,182 @@
+"""The safety controller: plan with A* + corridor + SCP, track with receding-horizon AL-iLQR.
+
+It plans on ``reset`` and re-plans from wherever the vehicle is when asked
+(:meth:`SafetyController.request_replan`, e.g. when it takes over from the learned controller),
+when the goal changes, and when the position tracking error grows past a bound. A plan whose
+SCP did not converge, or that comes too close to rock, is never flown: the controller then
+holds a hover at the current position and says so in :attr:`SafetyController.status`.
+
+Tracking (paper, III-D): every control step, AL-iLQR minimises the augmented Lagrangian of the
+tracking cost over a receding window of the reference, warm-started from the previous
+solution shifted by one step, and applies ``u = u_nom + K (s - s_nom) + d`` clipped to the
+bounds. Engineering choice: the control term penalises the deviation from the plan's controls,
+``(u - u_plan)^T R (u - u_plan)``, rather than ``u^T R u``: with ``u^T R u`` the optimum sits
+below hover thrust and the vehicle sags (measured: a steady 0.14 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+from numpy.typing import NDArray
+
+from underground_ros.core import dynamics
+from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams
+from underground_ros.core.planning.planner import SafetyPlan, SafetyPlanner
+from underground_ros.core.sdf import SignedDistanceField
+
+__all__ = ["SafetyController", "SafetySettings"]
+
+LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetySettings:
+    """When to re-plan (not in the paper)."""
+
+    replan_error_m: float = 1.0
+    """Re-plan when the position is this far from the reference [m]."""
+    min_replan_interval_s: float = 1.0
+    """At most one tracking-error re-plan per this interval [s]."""
+
+
+class SafetyController:
+    """Plans and tracks; implements the episode runner's controller interface.
+
+    Args:
+        sdf: the map.
+        model: vehicle parameters.
+        scp: SCP hyperparameters.
+        tracker: AL-iLQR hyperparameters.
+        settings: re-planning rules.
+    """
+
+    mode = "safety"
+
+    def __init__(
+        self,
+        sdf: SignedDistanceField,
+        model: QuadrotorParams,
+        scp: ScpParams,
+        tracker: TrackerParams,
+        settings: SafetySettings = SafetySettings(),
+    ):
+        self.sdf = sdf
+        self.model = model
+        self.tracker_params = tracker
+        self.settings = settings
+        self.planner = SafetyPlanner(sdf, model, scp)
+        model_dynamics = DiscreteDynamics(
+            step=lambda s, u: dynamics.step(s, u, model),
+            jacobians_batch=lambda s, u: dynamics.step_jacobians_batch(s, u, model),
+        )
+        self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, model.u_min), np.full(4, model.u_max))
+        self._hover = dynamics.hover_control(model)
+        self.goal = np.zeros(3)
+        self.plan: SafetyPlan | None = None
+        self.plans: list[SafetyPlan] = []
+        self.status = "idle"
+        self._reference_states = np.zeros((1, 12))
+        self._reference_controls = np.zeros((0, 4))
+        self._plan_step = 0
+        self._step = 0
+        self._last_replan_step = -10**9
+        self._replan_requested = False
+        self._previous: IlqrResult | None = None
+
+    # -- planning ---------------------------------------------------------------------------
+
+    def reset(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
+        """Plan a new flight from ``state`` (12,) to ``goal`` (3,) [m; core NED].
+
+        Raises:
+            InputError: start or goal invalid, or no path (nothing is flown).
+        """
+        self.goal = np.asarray(goal, dtype=np.float64).copy()
+        self.plans = []
+        self._step = 0
+        self._replan(np.asarray(state, dtype=np.float64), raise_errors=True)
+
+    def request_replan(self) -> None:
+        """Re-plan from the current state at the next control step (e.g. on takeover)."""
+        self._replan_requested = True
+
+    def set_goal(self, goal: NDArray[np.float64], state: NDArray[np.float64]) -> None:
+        """Change the goal mid-flight and re-plan from ``state``."""
+        self.goal = np.asarray(goal, dtype=np.float64).copy()
+        self._replan(np.asarray(state, dtype=np.float64), raise_errors=False)
+
+    def _hold_here(self, state: NDArray[np.float64], reason: str) -> None:
+        hold = dynamics.hover_state(state[:3], yaw=float(state[3]))
+        self._reference_states = hold[None, :]
+        self._reference_controls = np.zeros((0, 4))
+        self._plan_step = self._step
+        self._previous = None
+        self.status = f"hover: {reason}"
+        LOG.warning("safety controller hovers: %s", reason)
+
+    def _replan(self, state: NDArray[np.float64], raise_errors: bool) -> None:
+        self._replan_requested = False
+        self._last_replan_step = self._step
+        try:
+            plan = self.planner.plan(state, self.goal)
+        except InputError as error:
+            if raise_errors:
+                raise
+            self._hold_here(state, str(error))
+            return
+        self.plan = plan
+        self.plans.append(plan)
+        if not plan.converged:
+            self._hold_here(state, f"SCP did not converge ({plan.scp.status})")
+            return
+        if plan.min_clearance_m < self.model.radius:
+            self._hold_here(state, f"plan clearance {plan.min_clearance_m:.3f} m is below the vehicle radius")
+            return
+        self._reference_states = plan.states
+        self._reference_controls = plan.controls
+        self._plan_step = self._step
+        self._previous = None
+        self.status = "tracking"
+
+    # -- tracking ---------------------------------------------------------------------------
+
+    def _window(self, offset: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Reference states (H+1, 12) and controls (H, 4) from plan step ``offset`` on."""
+        horizon = self.tracker_params.horizon_steps
+        last = len(self._reference_states) - 1
+        state_index = np.minimum(np.arange(offset, offset + horizon + 1), last)
+        states = self._reference_states[state_index]
+        control_index = np.arange(offset, offset + horizon)
+        controls = np.tile(self._hover, (horizon, 1))
+        inside = control_index < len(self._reference_controls)
+        controls[inside] = self._reference_controls[control_index[inside]]
+        return states, controls
+
+    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``."""
+        state = np.asarray(state, dtype=np.float64)
+        offset = self._step - self._plan_step
+        reference_index = min(offset, len(self._reference_states) - 1)
+        error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))
+        interval_steps = int(self.settings.min_replan_interval_s / self.model.dt)
+        if self._replan_requested or (
+            self.status == "tracking"
+            and error > self.settings.replan_error_m
+            and self._step - self._last_replan_step >= interval_steps
+        ):
+            self._replan(state, raise_errors=False)
+            offset = 0
+        s_ref, u_ref = self._window(offset)
+        if self._previous is not None:
+            u_init = shift_sequence(self._previous.controls, 1)
+        else:
+            u_init = u_ref
+        result = self._ilqr.solve(state, s_ref, u_init, u_ref=u_ref, max_iterations=3, max_outer_iterations=2)
+        self._previous = result
+        self._step += 1
+        return np.clip(result.policy(0, state), self.model.u_min, self.model.u_max)

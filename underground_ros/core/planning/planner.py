@@ -1,0 +1,161 @@
+"""The safety planner: A* on the dilated map, the sphere corridor, then SCP (paper, III-C).
+
+One object per map: the dilated maps and the compiled SCP subproblems are built once and
+re-used by every plan. A plan reports honestly how good it is: convergence, iterations, the
+dynamics residual of its controls rolled through the true model, and its minimum clearance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from underground_ros.core.params import QuadrotorParams, ScpParams
+from underground_ros.core.planning.astar import AstarPlanner, AstarResult, NoPathError
+from underground_ros.core.planning.corridor import Corridor, sphere_corridor
+from underground_ros.core import dynamics
+from underground_ros.core.planning.scp import ScpPlanner, ScpResult
+from underground_ros.core.sdf import SignedDistanceField
+
+__all__ = ["SafetyPlan", "SafetyPlanner", "knot_reference"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SafetyPlan:
+    """A planned trajectory with the pieces that made it.
+
+    Attributes:
+        astar: the voxel path.
+        corridor: the sphere corridor around it.
+        scp: the SCP result at its knots.
+        states: (N, 12) the plan at the model rate, rolled through the true model [core frame].
+        controls: (N-1, 4) rotor commands at the model rate.
+        dt: model step [s].
+        astar_s, corridor_s, scp_s: wall time of each stage [s].
+        astar_margin_m: the extra clearance A* kept beyond the vehicle radius [m].
+    """
+
+    astar: AstarResult
+    corridor: Corridor
+    scp: ScpResult
+    states: NDArray[np.float64]
+    controls: NDArray[np.float64]
+    dt: float
+    astar_s: float
+    corridor_s: float
+    scp_s: float
+    astar_margin_m: float
+    min_clearance_m: float
+
+    @property
+    def converged(self) -> bool:
+        """SCP met its stopping test."""
+        return self.scp.converged
+
+    @property
+    def plan_s(self) -> float:
+        """Total planning wall time [s]."""
+        return self.astar_s + self.corridor_s + self.scp_s
+
+    def figures(self) -> dict[str, object]:
+        """The numbers plan.py prints (DESIGN.md contract)."""
+        solve = self.scp.solve_s
+        return {
+            "converged": self.converged,
+            "scp_status": self.scp.status,
+            "scp_iterations": self.scp.iterations,
+            "plan_s": round(self.plan_s, 3),
+            "astar_s": round(self.astar_s, 4),
+            "corridor_s": round(self.corridor_s, 4),
+            "scp_s": round(self.scp_s, 3),
+            "scp_compile_s": round(self.scp.compile_s, 3),
+            "scp_solve_s_per_iteration": round(float(np.median(solve)), 4) if solve else None,
+            "astar_length_m": round(self.astar.length_m, 3),
+            "astar_margin_m": self.astar_margin_m,
+            "n_spheres": len(self.corridor),
+            "horizon_knots": self.scp.horizon,
+            "duration_s": round((len(self.states) - 1) * self.dt, 3),
+            "min_clearance_m": round(self.min_clearance_m, 4),
+            "max_dynamics_residual": float(f"{self.scp.max_knot_defect:.3g}"),
+            "open_loop_position_residual_m": float(f"{self.scp.max_position_residual:.3g}"),
+            "corridor_violation_m": float(f"{self.scp.corridor_violation_m:.3g}"),
+        }
+
+
+def knot_reference(result: ScpResult, model: QuadrotorParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The plan at the model rate: each knot interval rolled through the true model from its knot.
+
+    The quadrotor is open-loop unstable, so rolling all controls from the start state amplifies
+    the tiny knot defects without bound (that figure is ``open_loop_position_residual_m``).
+    Rolling each interval from its own knot keeps the reference within one knot defect
+    (``max_dynamics_residual``) of the true model everywhere: it is what the tracker follows.
+
+    Returns:
+        states (N, 12) and controls (N-1, 4) with N - 1 = (T - 1) K.
+    """
+    substeps = result.knot_substeps
+    knots, knot_controls = result.states, result.controls
+    current = knots[:-1].copy()
+    per_knot = [current]
+    for _ in range(substeps - 1):
+        current = dynamics.step(current, knot_controls, model)
+        per_knot.append(current)
+    interval_states = np.stack(per_knot, axis=1).reshape(-1, 12)  # (T-1) K rows
+    states = np.concatenate([interval_states, knots[-1:]], axis=0)
+    return states, np.repeat(knot_controls, substeps, axis=0)
+
+
+class SafetyPlanner:
+    """Plans collision-free, dynamically feasible trajectories on one map.
+
+    Args:
+        sdf: the map's signed distance field.
+        model: vehicle parameters (radius, dynamics, bounds).
+        scp: SCP hyperparameters.
+    """
+
+    def __init__(self, sdf: SignedDistanceField, model: QuadrotorParams, scp: ScpParams):
+        self.sdf = sdf
+        self.model = model
+        self.scp_params = scp
+        self._astar = AstarPlanner(sdf, model.radius)
+        self._astar_with_margin = AstarPlanner(sdf, model.radius + scp.astar_margin) if scp.astar_margin > 0 else None
+        self._scp = ScpPlanner(scp, model)
+
+    def _search(self, start: NDArray[np.float64], goal: NDArray[np.float64]) -> tuple[AstarResult, float]:
+        """A* with the extra margin where the map allows it, else on the plain dilated map."""
+        if self._astar_with_margin is not None:
+            try:
+                return self._astar_with_margin.plan(start, goal), self.scp_params.astar_margin
+            except (NoPathError, ValueError):
+                pass  # a narrow spot, or start/goal inside the margin: fall back to the paper's map
+        return self._astar.plan(start, goal), 0.0
+
+    def plan(self, state: ArrayLike, goal: ArrayLike) -> SafetyPlan:
+        """Plan from ``state`` (12,) to hover at ``goal`` (3,) [m; core NED].
+
+        Raises:
+            InputError: start or goal outside the map, in rock, or within r of rock.
+            NoPathError: no collision-free path.
+        """
+        state = np.asarray(state, dtype=np.float64)
+        goal = np.asarray(goal, dtype=np.float64)
+        started = time.perf_counter()
+        path, margin = self._search(state[:3], goal)
+        astar_s = time.perf_counter() - started
+        started = time.perf_counter()
+        corridor = sphere_corridor(self.sdf, path.positions, self.model.radius)
+        corridor_s = time.perf_counter() - started
+        started = time.perf_counter()
+        knots = self._scp.horizon(path.length_m)
+        quantum = max(self.scp_params.horizon_quantum, 1)
+        knots = min(int(math.ceil(knots / quantum) * quantum), max(self.scp_params.max_knots, knots))
+        result = self._scp.plan(state, goal, path.positions, corridor.centers, corridor.radii, sdf=self.sdf, horizon=knots)
+        states, controls = knot_reference(result, self.model)
+        scp_s = time.perf_counter() - started
+        clearance = float(self.sdf.query(states[:, :3]).min())
+        return SafetyPlan(path, corridor, result, states, controls, self.model.dt, astar_s, corridor_s, scp_s, margin, clearance)
