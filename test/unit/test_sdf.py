@@ -125,3 +125,24 @@ def test_dilated_occupancy_grows_rock_by_the_radius(pillar_field):
     dilated = pillar_field.dilated_occupancy(0.25)
     assert dilated.sum() > (pillar_field.values <= 0).sum()
     assert np.all(dilated[pillar_field.values <= 0])
+
+
+@pytest.mark.parametrize("open_border", [False, True])
+def test_transform_matches_scipy_reference(open_border):
+    from scipy import ndimage
+
+    from underground_ros.core.sdf import signed_distance_transform
+
+    occupied = np.random.default_rng(7).random((30, 40, 20)) < 0.3
+    for axis in range(3):
+        index = [slice(None)] * 3
+        for end in (0, -1):
+            index[axis] = end
+            occupied[tuple(index)] = True
+    if open_border:  # a free voxel on the border: the outside still counts as rock
+        occupied[0, 10, 10] = False
+    padded = np.pad(occupied, 1, constant_values=True)
+    outside = ndimage.distance_transform_edt(~padded, sampling=0.2)[1:-1, 1:-1, 1:-1] - 0.1
+    inside = 0.1 - ndimage.distance_transform_edt(occupied, sampling=0.2)
+    reference = np.where(occupied, inside, outside)
+    np.testing.assert_allclose(signed_distance_transform(occupied, 0.2), reference, atol=1e-5)

@@ -2,7 +2,9 @@
 
 Sections (each a function below): ``esdf`` (chamber ESDF build against the raw ``edt``
 transform of the same grid, and the cached load), ``sdf_query`` (trilinear queries for one
-control step's K x H rollout points, numpy and torch). Medians of repeated runs in one process:
+control step's K x H rollout points, numpy and torch), ``safety`` (A*, corridor, SCP compile
+and solve per iteration, and the AL-iLQR tracker step against the 25 ms control period, on
+stored tasks). Medians of repeated runs in one process:
 the machines are noisy, so compare the ratios measured side by side, not absolute times.
 """
 
@@ -95,9 +97,59 @@ def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def bench_safety(args: argparse.Namespace) -> dict[str, Any]:
+    """Safety stack on stored tasks: A*, corridor, SCP (compile and per-iteration solve), tracker step."""
+    from underground_ros.core import dynamics
+    from underground_ros.core.control.safety import SafetyController
+    from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
+    from underground_ros.core.paths import CONFIG_DIR
+    from underground_ros.core.tasks import load_tasks
+    from underground_ros.core.world import load_world
+
+    quadrotor = load_params(QuadrotorParams, "quadrotor")
+    scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
+    tracker = load_params(TrackerParams, "tracker")
+    report: dict[str, Any] = {}
+    for name in args.safety_worlds:
+        world = load_world(name, resolution=0.2)
+        tasks = load_tasks(name)[: args.safety_tasks]
+        controller = SafetyController(world.sdf, quadrotor, scp, tracker)
+        figures = []
+        step_times: list[float] = []
+        for task in tasks:
+            state = dynamics.hover_state(task.start)
+            controller.reset(state, task.goal)
+            figures.append(controller.plans[-1].figures())
+            for step_index in range(args.tracker_steps):
+                started = time.perf_counter()
+                command = controller.command(step_index * quadrotor.dt, state)
+                step_times.append(time.perf_counter() - started)
+                state = dynamics.step(state, command, quadrotor)
+
+        def median_of(key: str) -> float:
+            values = [f[key] for f in figures if f[key] is not None]
+            return round(statistics.median(values), 4) if values else float("nan")
+
+        tracker_ms = statistics.median(step_times) * 1e3
+        report[name] = {
+            "tasks": len(tasks),
+            "astar_s": median_of("astar_s"),
+            "corridor_s": median_of("corridor_s"),
+            "astar_plus_corridor_s": round(statistics.median([f["astar_s"] + f["corridor_s"] for f in figures]), 4),
+            "scp_compile_s": median_of("scp_compile_s"),
+            "scp_solve_s_per_iteration": median_of("scp_solve_s_per_iteration"),
+            "scp_iterations": median_of("scp_iterations"),
+            "plan_s": median_of("plan_s"),
+            "tracker_step_ms": round(tracker_ms, 3),
+            "tracker_step_over_control_period": round(tracker_ms / (CONTROL_PERIOD_S * 1e3), 3),
+        }
+    return report
+
+
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {
     "esdf": bench_esdf,
     "sdf_query": bench_sdf_query,
+    "safety": bench_safety,
 }
 
 
@@ -110,6 +162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--esdf-resolution", type=float, default=0.1, help="chamber resolution for the ESDF section [m]")
     parser.add_argument("--samples", type=int, default=1024, help="K, rollouts per control step")
     parser.add_argument("--horizon", type=int, default=50, help="H, steps per rollout")
+    parser.add_argument("--safety-worlds", nargs="+", default=["block", "tunnels", "chamber"],
+                        help="worlds for the safety section")
+    parser.add_argument("--safety-tasks", type=int, default=3, help="stored tasks per world for the safety section")
+    parser.add_argument("--tracker-steps", type=int, default=80, help="timed tracker steps per task")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     chosen = args.only or list(SECTIONS)

@@ -31,6 +31,29 @@ def build_controller(name: str, world, quadrotor):
     raise InputError(f"unknown controller '{name}': use one of {', '.join(CONTROLLERS)}")
 
 
+def add_task_arguments(parser: argparse.ArgumentParser) -> None:
+    """--task I, or --start X Y Z --goal X Y Z in the map frame (z up)."""
+    parser.add_argument("--task", type=int, help="index into maps/tasks/<world>.json")
+    parser.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), help="start [m; map frame, z up]")
+    parser.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal [m; map frame, z up]")
+
+
+def task_from_args(args: argparse.Namespace, world_name: str):
+    """The task the options name: a stored one, or --start/--goal (converted to the core frame)."""
+    import math
+
+    from underground_ros.core.frames import map_to_core_points
+    from underground_ros.core.tasks import Task
+
+    if args.task is not None:
+        return task_by_index(world_name, args.task)
+    if args.start is None or args.goal is None:
+        raise InputError("give --task I, or both --start X Y Z and --goal X Y Z")
+    if not all(math.isfinite(v) for v in (*args.start, *args.goal)):
+        raise InputError("start and goal must be finite numbers")
+    return Task(-1, map_to_core_points(args.start), map_to_core_points(args.goal))
+
+
 def task_by_index(world_name: str, index: int):
     """Task ``index`` of the world's stored set."""
     from underground_ros.core.tasks import load_tasks
@@ -48,14 +71,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="fly.py", description=__doc__)
     add_world_arguments(parser)
-    parser.add_argument("--task", type=int, required=True, help="index into maps/tasks/<world>.json")
+    add_task_arguments(parser)
     parser.add_argument("--controller", choices=CONTROLLERS, default="safety")
     parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit [s]")
     parser.add_argument("--out", type=Path, help="write times, states, controls, goal, params_json to this .npz")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     world = load_world_from_args(args)
-    task = task_by_index(world.name, args.task)
+    task = task_from_args(args, world.name)
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     controller = build_controller(args.controller, world, quadrotor)
     result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, EpisodeRules(time_limit_s=args.time_limit))

@@ -15,7 +15,7 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Plan and print the plan's figures; exit 1 when SCP did not converge."""
-    from underground_ros.cli.fly import task_by_index
+    from underground_ros.cli.fly import add_task_arguments, task_from_args
     from underground_ros.core import dynamics
     from underground_ros.core.params import QuadrotorParams, ScpParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
@@ -23,12 +23,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="plan.py", description=__doc__)
     add_world_arguments(parser)
-    parser.add_argument("--task", type=int, required=True, help="index into maps/tasks/<world>.json")
+    add_task_arguments(parser)
     parser.add_argument("--out", type=Path, help="write states (T,12), controls (T-1,4), dt to this .npz")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     world = load_world_from_args(args)
-    task = task_by_index(world.name, args.task)
+    task = task_from_args(args, world.name)
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
     plan = SafetyPlanner(world.sdf, quadrotor, scp).plan(dynamics.hover_state(task.start), task.goal)

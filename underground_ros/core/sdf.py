@@ -35,13 +35,30 @@ def signed_distance_transform(occupied: NDArray[np.bool_], resolution: float) ->
     """
     threads = max(os.cpu_count() or 1, 1)
     spacing = (resolution, resolution, resolution)
-    free = np.ascontiguousarray(~occupied, dtype=np.uint8)
-    # black_border=True: the outside of the array is rock, so free space next to the border
-    # measures its distance to the border too.
-    outside = edt.edt(free, anisotropy=spacing, black_border=True, parallel=threads)
-    inside = edt.edt(np.ascontiguousarray(occupied, dtype=np.uint8), anisotropy=spacing, black_border=False, parallel=threads)
     half = np.float32(0.5 * resolution)
-    return np.where(occupied, half - inside, outside - half).astype(np.float32, copy=False)
+    border_is_rock = all(
+        face.all()
+        for face in (occupied[0], occupied[-1], occupied[:, 0], occupied[:, -1], occupied[:, :, 0], occupied[:, :, -1])
+    )
+    if border_is_rock:
+        # One multi-label pass (labels 1 = free, 2 = rock) gives every voxel its distance to the
+        # other label: the free side's distance to rock and the rock side's distance to free
+        # space at once. Exact here because the array's border is rock (every world is enclosed).
+        labels = np.ascontiguousarray(occupied, dtype=np.uint8)
+        labels += 1
+        distance = edt.edt(labels, anisotropy=spacing, black_border=False, parallel=threads)
+    else:
+        # black_border=True: the outside of the array is rock, so free space next to the border
+        # measures its distance to the border too.
+        free = np.ascontiguousarray(~occupied, dtype=np.uint8)
+        distance = edt.edt(free, anisotropy=spacing, black_border=True, parallel=threads)
+        inside = edt.edt(np.ascontiguousarray(occupied, dtype=np.uint8), anisotropy=spacing, black_border=False,
+                         parallel=threads)
+        distance[occupied] = inside[occupied]
+    distance = distance.astype(np.float32, copy=False)
+    distance -= half
+    np.negative(distance, out=distance, where=occupied)
+    return distance
 
 
 def patch_offsets(size_m: float, points_per_axis: int) -> NDArray[np.float64]:
@@ -70,7 +87,7 @@ class SignedDistanceField:
     resolution: float
 
     @classmethod
-    def from_grid(cls, grid: VoxelGrid) -> "SignedDistanceField":
+    def from_grid(cls, grid: VoxelGrid) -> SignedDistanceField:
         """Build the field of an occupancy grid (same origin and resolution)."""
         values = signed_distance_transform(grid.occupied, grid.resolution)
         return cls(values=values, origin=grid.origin.copy(), resolution=grid.resolution)

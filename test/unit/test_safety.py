@@ -1,0 +1,120 @@
+"""The safety stack end to end on the block world: plan figures, flight, bad input, hover fallback."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from underground_ros.core import dynamics
+from underground_ros.core.control.safety import SafetyController
+from underground_ros.core.episode import EpisodeRules, fly_episode
+from underground_ros.core.errors import InputError
+from underground_ros.core.frames import map_to_core_points
+from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
+from underground_ros.core.paths import CONFIG_DIR
+from underground_ros.core.planning.astar import NoPathError
+from underground_ros.core.planning.planner import SafetyPlanner, knot_reference
+from underground_ros.core.world import load_world
+
+ROOT = Path(__file__).resolve().parents[2]
+QUAD = QuadrotorParams()
+SCP = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
+TRACKER = load_params(TrackerParams, "tracker")
+# A 9 m hop past the block's corner (map frame: the block spans -7..7 m about the centre).
+START_MAP = np.array([-10.0, -10.0, -9.0])
+GOAL_MAP = np.array([-10.0, -1.0, -9.5])
+
+
+@pytest.fixture(scope="module")
+def block():
+    return load_world("block", resolution=0.25)
+
+
+@pytest.fixture(scope="module")
+def short_plan(block):
+    planner = SafetyPlanner(block.sdf, QUAD, SCP)
+    world_center_map = (block.grid.lower + block.grid.upper) / 2 * np.array([1, -1, -1])
+    start = map_to_core_points(world_center_map + START_MAP)
+    goal = map_to_core_points(world_center_map + GOAL_MAP)
+    return planner, planner.plan(dynamics.hover_state(start), goal), start, goal
+
+
+def test_plan_converges_clear_of_rock_and_obeys_the_model(short_plan):
+    _, plan, start, goal = short_plan
+    figures = plan.figures()
+    assert plan.converged and figures["scp_iterations"] >= 1
+    assert plan.min_clearance_m >= QUAD.radius
+    np.testing.assert_allclose(plan.states[0, :3], start, atol=1e-6)
+    assert np.linalg.norm(plan.states[-1, :3] - goal) < 0.05
+    assert np.all((plan.controls >= QUAD.u_min - 1e-9) & (plan.controls <= QUAD.u_max + 1e-9))
+    # Each model step of the reference follows the true model (the knot defects aside).
+    stepped = dynamics.step(plan.states[:-1], plan.controls, QUAD)
+    substeps = plan.scp.knot_substeps
+    inside_knots = np.arange(len(stepped)) % substeps != substeps - 1
+    np.testing.assert_allclose(stepped[inside_knots], plan.states[1:][inside_knots], atol=1e-9)
+    assert figures["max_dynamics_residual"] < 0.5
+
+
+def test_knot_reference_rolls_each_interval_from_its_knot(short_plan):
+    _, plan, _, _ = short_plan
+    states, controls = knot_reference(plan.scp, QUAD)
+    substeps = plan.scp.knot_substeps
+    np.testing.assert_allclose(states[::substeps], plan.scp.states)
+    assert len(controls) == (plan.scp.horizon - 1) * substeps
+
+
+def test_bad_start_goal_are_input_errors(short_plan, block):
+    planner, _, start, _ = short_plan
+    centre = (block.grid.lower + block.grid.upper) / 2
+    with pytest.raises(InputError, match="rock"):
+        planner.plan(dynamics.hover_state(start), centre)  # goal inside the block
+    with pytest.raises(InputError, match="outside"):
+        planner.plan(dynamics.hover_state(start), centre + 100.0)
+    assert issubclass(NoPathError, InputError)
+
+
+def test_safety_controller_flies_a_short_task(short_plan, block):
+    _, _, start, goal = short_plan
+    controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+    result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=30.0))
+    assert result.success, result.outcome
+    assert np.all(block.sdf.query(result.states[:, :3]) > QUAD.radius)
+    assert controller.status == "tracking"
+
+
+def test_unconverged_plan_is_never_flown_the_controller_hovers(short_plan, block):
+    _, _, start, goal = short_plan
+    controller = SafetyController(block.sdf, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0), TRACKER)
+    result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=3.0))
+    assert controller.status.startswith("hover")
+    assert np.max(np.linalg.norm(result.states[:, :3] - start, axis=1)) < 0.1
+
+
+def _script(name: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / name), *args], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+
+
+def test_plan_script_contract():
+    result = _script("plan.py", "--world", "block", "--task", "0", "--json")
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for key in ("converged", "scp_iterations", "plan_s", "astar_s", "scp_s", "astar_length_m", "n_spheres",
+                "min_clearance_m", "max_dynamics_residual"):
+        assert key in figures
+    assert figures["min_clearance_m"] >= QUAD.radius
+
+
+@pytest.mark.parametrize("args", [["--task", "100"], ["--start", "0", "0", "0", "--goal", "1", "1", "1"],
+                                  ["--start", "15", "15", "15", "--goal", "1", "1", "nan"]])
+def test_fly_script_bad_input_exits_2(args):
+    result = _script("fly.py", "--world", "block", *args, "--json")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().startswith("error:") or "error:" in result.stderr
+    assert "Traceback" not in result.stderr
