@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from underground_ros.core import dynamics
-from underground_ros.core.episode import EpisodeRules, Outcome, fly_episode, flight_metrics
+from underground_ros.core.episode import EpisodeRules, Outcome, flight_metrics, fly_episode
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.voxels import VoxelGrid

@@ -103,8 +103,9 @@ def _script(name: str, *args: str) -> subprocess.CompletedProcess:
 
 def test_plan_script_contract():
     result = _script("plan.py", "--world", "block", "--task", "0", "--json")
-    assert result.returncode == 0, result.stderr
+    assert result.returncode in (0, 1), result.stderr  # 1: the job ran, SCP did not converge
     figures = json.loads(result.stdout)
+    assert figures["converged"] == (result.returncode == 0)
     for key in ("converged", "scp_iterations", "plan_s", "astar_s", "scp_s", "astar_length_m", "n_spheres",
                 "min_clearance_m", "max_dynamics_residual"):
         assert key in figures

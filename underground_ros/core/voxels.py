@@ -56,7 +56,7 @@ class VoxelGrid:
     @classmethod
     def from_map_frame(
         cls, occupied_map: NDArray[np.bool_], origin_map: ArrayLike, resolution: float
-    ) -> "VoxelGrid":
+    ) -> VoxelGrid:
         """Convert occupancy indexed along map-frame axes (z up) into the core frame.
 
         Args:
