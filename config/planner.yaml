@@ -9,7 +9,7 @@
       max_dynamics_slack: 1.0        # xi_dyn_max
       max_dynamics_slack_decay: 0.5  # gamma_dyn
       navigation_sigma: 50.0         # sigma
-      min_improvement: 0.01          # stop when J improves by less
+      min_improvement: 0.01          # stop when J improves by less than this fraction of J
       weight_distance: 0.1           # w_dist
       weight_control: 0.1            # w_ctrl
       weight_navigation: 0.01        # w_nav
@@ -21,4 +21,9 @@
       min_knots: 40
       max_knots: 600
       horizon_quantum: 25            # T rounded up to a multiple, so compiled problems are re-used
-      astar_margin: 0.25             # [m] extra A* clearance beyond r where the map allows (else none)
+      astar_margin: 0.2              # [m] extra A* clearance beyond r where the map allows (else none)
+      corridor_buffer: 0.05          # [m] spheres stop short of the dilated rock (smooth-max tolerance)
+      dynamics_tolerance: 0.05       # largest true knot defect of a converged plan (state units)
+      max_speed: 3.0                 # [m/s] bound on each velocity component of the plan
+      max_tilt_rad: 0.5              # [rad] bound on roll and pitch of the plan
+      limit_relax_knots: 20          # a faster start relaxes the bounds over this many knots (2 s)

@@ -19,7 +19,7 @@ from underground_ros.core.frames import map_to_core_points
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.planning.astar import NoPathError
-from underground_ros.core.planning.planner import SafetyPlanner, knot_reference
+from underground_ros.core.planning.planner import SafetyPlanner
 from underground_ros.core.world import load_world
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -61,12 +61,20 @@ def test_plan_converges_clear_of_rock_and_obeys_the_model(short_plan):
     assert figures["max_dynamics_residual"] < 0.5
 
 
-def test_knot_reference_rolls_each_interval_from_its_knot(short_plan):
+def test_plan_respects_the_speed_and_tilt_limits(short_plan):
     _, plan, _, _ = short_plan
-    states, controls = knot_reference(plan.scp, QUAD)
-    substeps = plan.scp.knot_substeps
-    np.testing.assert_allclose(states[::substeps], plan.scp.states)
-    assert len(controls) == (plan.scp.horizon - 1) * substeps
+    knots = plan.scp.states
+    assert np.abs(knots[:, 6:9]).max() <= SCP.max_speed + 1e-6
+    assert np.abs(knots[:, 4:6]).max() <= SCP.max_tilt_rad + 1e-6
+
+
+def test_replanning_from_a_fast_state_stays_feasible(short_plan):
+    planner, _, start, goal = short_plan
+    fast = dynamics.hover_state(start)
+    fast[6:9] = [0.0, 5.0, 0.0]  # beyond max_speed: the limits relax from it
+    plan = planner.plan(fast, goal)
+    assert plan.scp.status in ("converged", "max_iterations") and plan.min_clearance_m >= QUAD.radius
+    assert np.abs(plan.scp.states[SCP.limit_relax_knots:, 6:9]).max() <= SCP.max_speed + 1e-6
 
 
 def test_bad_start_goal_are_input_errors(short_plan, block):

@@ -258,7 +258,10 @@ def shooting_reference(start: np.ndarray, goal: np.ndarray, horizon: int) -> flo
 
 def test_obstacle_free_plan_is_feasible_and_matches_the_nonlinear_optimum():
     start, goal, horizon = np.zeros(3), np.array([2.0, 1.0, -0.5]), 15
-    result = ScpPlanner(SCP, MODEL).plan(
+    # Run to a tight optimum, without the (extra) speed and tilt limits, so that the comparison
+    # with the paper's unconstrained nonlinear reference is meaningful.
+    params = dataclasses.replace(SCP, min_improvement=1e-6, max_speed=100.0, max_tilt_rad=3.0)
+    result = ScpPlanner(params, MODEL).plan(
         hover_state(start), goal, np.stack([start, goal]), *HUGE_SPHERE, horizon=horizon
     )
     assert result.converged and result.status == "converged"

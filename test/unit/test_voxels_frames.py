@@ -35,5 +35,5 @@ def test_outside_is_occupied_and_free_extents():
     occupied[2:5, 3:9, 4:6] = False
     grid = VoxelGrid(occupied, np.zeros(3), 0.1)
     np.testing.assert_allclose(grid.free_extents_m(), [0.3, 0.6, 0.2])
-    assert grid.free_volume_m3 == np.float64(3 * 6 * 2 * 0.001).item() or abs(grid.free_volume_m3 - 0.036) < 1e-12
+    assert abs(grid.free_volume_m3 - 3 * 6 * 2 * 0.1**3) < 1e-12
     assert grid.is_occupied([-5.0, 0.0, 0.0]) and not grid.is_occupied([0.3, 0.5, 0.45])

@@ -125,7 +125,8 @@ class ScpParams:
     navigation_sigma: float = 50.0
     """Softmax temperature sigma of the navigation constraint."""
     min_improvement: float = 0.01
-    """Stop when J improves by less than this."""
+    """Stop when J improves by less than this fraction of J (the paper's 0.01, read as relative:
+    J sums squared state errors over hundreds of knots and is in the thousands)."""
     weight_distance: float = 0.1
     """w_dist: goal-directedness weight."""
     weight_control: float = 0.1
@@ -146,8 +147,19 @@ class ScpParams:
     """Largest horizon T (not in the paper)."""
     horizon_quantum: int = 25
     """T is rounded up to a multiple of this so compiled subproblems are re-used (not in the paper)."""
-    astar_margin: float = 0.25
+    astar_margin: float = 0.2
     """Extra clearance beyond the vehicle radius that A* keeps where the map allows [m] (not in the paper)."""
+    corridor_buffer: float = 0.05
+    """Corridor spheres stop this far short of the radius-dilated rock [m], covering the smooth-max
+    tolerance log(V_local)/sigma of the navigation constraint (not in the paper)."""
+    max_speed: float = 3.0
+    """Bound on each velocity component of the plan [m/s] (not in the paper)."""
+    max_tilt_rad: float = 0.5
+    """Bound on roll and pitch of the plan [rad] (about 29 degrees; not in the paper)."""
+    limit_relax_knots: int = 20
+    """A start beyond those bounds relaxes them to the bounds over this many knots (not in the paper)."""
+    dynamics_tolerance: float = 0.05
+    """Largest true knot defect max|F(s_t, u_t) - s_{t+1}| of a converged plan (not in the paper)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -76,6 +76,7 @@ class SafetyController:
         )
         self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, model.u_min), np.full(4, model.u_max))
         self._hover = dynamics.hover_control(model)
+        self._replan_interval_steps = int(round(settings.min_replan_interval_s / model.dt))
         self.goal = np.zeros(3)
         self.plan: SafetyPlan | None = None
         self.plans: list[SafetyPlan] = []
@@ -163,11 +164,10 @@ class SafetyController:
         offset = self._step - self._plan_step
         reference_index = min(offset, len(self._reference_states) - 1)
         error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))
-        interval_steps = int(self.settings.min_replan_interval_s / self.model.dt)
         if self._replan_requested or (
             self.status == "tracking"
             and error > self.settings.replan_error_m
-            and self._step - self._last_replan_step >= interval_steps
+            and self._step - self._last_replan_step >= self._replan_interval_steps
         ):
             self._replan(state, raise_errors=False)
             offset = 0

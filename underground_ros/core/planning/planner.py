@@ -17,11 +17,10 @@ from numpy.typing import ArrayLike, NDArray
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.astar import AstarPlanner, AstarResult, NoPathError
 from underground_ros.core.planning.corridor import Corridor, sphere_corridor
-from underground_ros.core import dynamics
-from underground_ros.core.planning.scp import ScpPlanner, ScpResult
+from underground_ros.core.planning.scp import ScpPlanner, ScpResult, to_control_rate
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["SafetyPlan", "SafetyPlanner", "knot_reference"]
+__all__ = ["SafetyPlan", "SafetyPlanner"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -86,29 +85,6 @@ class SafetyPlan:
         }
 
 
-def knot_reference(result: ScpResult, model: QuadrotorParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The plan at the model rate: each knot interval rolled through the true model from its knot.
-
-    The quadrotor is open-loop unstable, so rolling all controls from the start state amplifies
-    the tiny knot defects without bound (that figure is ``open_loop_position_residual_m``).
-    Rolling each interval from its own knot keeps the reference within one knot defect
-    (``max_dynamics_residual``) of the true model everywhere: it is what the tracker follows.
-
-    Returns:
-        states (N, 12) and controls (N-1, 4) with N - 1 = (T - 1) K.
-    """
-    substeps = result.knot_substeps
-    knots, knot_controls = result.states, result.controls
-    current = knots[:-1].copy()
-    per_knot = [current]
-    for _ in range(substeps - 1):
-        current = dynamics.step(current, knot_controls, model)
-        per_knot.append(current)
-    interval_states = np.stack(per_knot, axis=1).reshape(-1, 12)  # (T-1) K rows
-    states = np.concatenate([interval_states, knots[-1:]], axis=0)
-    return states, np.repeat(knot_controls, substeps, axis=0)
-
-
 class SafetyPlanner:
     """Plans collision-free, dynamically feasible trajectories on one map.
 
@@ -124,7 +100,7 @@ class SafetyPlanner:
         self.scp_params = scp
         self._astar = AstarPlanner(sdf, model.radius)
         self._astar_with_margin = AstarPlanner(sdf, model.radius + scp.astar_margin) if scp.astar_margin > 0 else None
-        self._scp = ScpPlanner(scp, model)
+        self._scp = ScpPlanner(scp, model, dynamics_tolerance=scp.dynamics_tolerance)
 
     def _search(self, start: NDArray[np.float64], goal: NDArray[np.float64]) -> tuple[AstarResult, float]:
         """A* with the extra margin where the map allows it, else on the plain dilated map."""
@@ -148,14 +124,14 @@ class SafetyPlanner:
         path, margin = self._search(state[:3], goal)
         astar_s = time.perf_counter() - started
         started = time.perf_counter()
-        corridor = sphere_corridor(self.sdf, path.positions, self.model.radius)
+        corridor = sphere_corridor(self.sdf, path.positions, self.model.radius + self.scp_params.corridor_buffer)
         corridor_s = time.perf_counter() - started
         started = time.perf_counter()
         knots = self._scp.horizon(path.length_m)
         quantum = max(self.scp_params.horizon_quantum, 1)
         knots = min(int(math.ceil(knots / quantum) * quantum), max(self.scp_params.max_knots, knots))
         result = self._scp.plan(state, goal, path.positions, corridor.centers, corridor.radii, sdf=self.sdf, horizon=knots)
-        states, controls = knot_reference(result, self.model)
+        states, controls = to_control_rate(result, self.model)  # each interval from its own knot
         scp_s = time.perf_counter() - started
         clearance = float(self.sdf.query(states[:, :3]).min())
         return SafetyPlan(path, corridor, result, states, controls, self.model.dt, astar_s, corridor_s, scp_s, margin, clearance)

@@ -55,7 +55,7 @@ constraint implies ``smax(xi^nav_t) >= 0``, hence ``max_j D_{t,j}(s) >= max_j xi
 its spheres, to that tolerance.
 
 Stopping: iteration ``k >= 1`` (the second solve onwards) ends the loop with ``converged=True``
-when ``|J_{k-1} - J_k| < min_improvement`` (``J`` is the paper's objective above, without the
+when ``|J_{k-1} - J_k| < min_improvement * max(|J_{k-1}|, 1)`` (relative; ``J`` is the paper's objective above, without the
 proximal term), the slack bound held, and the model's true knot defect ``max |F(s_t, u_t) -
 s_{t+1}|`` is at most ``dynamics_tolerance``; otherwise SCP stops at ``max_iterations`` (or at a
 solver failure) with ``converged=False`` and returns its best iterate: the one with the lowest
@@ -615,6 +615,10 @@ class ConvexSubproblem:
         self.weights = cp.Parameter((knots, slots), nonneg=True, name="weights")
         self.nav_offsets = cp.Parameter(knots, name="nav_offsets")
         self.nav_floor = cp.Parameter((knots, slots), name="nav_floor")
+        self.state_limit = cp.Parameter((knots, 5), nonneg=True, name="state_limit")
+        """Bounds on |r_y|, |r_x| [rad] and |vx|, |vy|, |vz| [m/s] per knot (see :meth:`set_parameters`)."""
+        self._base_limit = np.array([scp.max_tilt_rad] * 2 + [scp.max_speed] * 3)
+        self._limit_relax_knots = max(int(scp.limit_relax_knots), 1)
 
         constraints = [
             self.states[0] == self.initial_state,
@@ -628,6 +632,10 @@ class ConvexSubproblem:
             self.slack_max <= self.slack_bound + self.slack_excess,
             cp.sum(cp.multiply(self.weights, self.nav_slack), axis=1) >= self.nav_offsets,
             self.nav_slack >= self.nav_floor,
+            # Tilt and speed limits (not in the paper): without them the distance term keeps
+            # rewarding an ever faster, steeper arrival and SCP creeps along its trust region.
+            self.states[:, 4:9] <= self.state_limit,
+            -self.states[:, 4:9] <= self.state_limit,
         ]
         # s_{t+1} = C_t + sum_j M_t[:, j] z_t[j] + xi_t with M_t = [A_t B_t], z_t = [s_t u_t]:
         # for each column j, the parameter block of its pattern rows times the broadcast
@@ -753,6 +761,10 @@ class ConvexSubproblem:
         self.control_upper.value = control_upper
         self.initial_state.value = initial_state
         self.goal_state.value = goal_state
+        # A start beyond the limits (a re-plan from a fast state) relaxes them linearly to the
+        # base limits over limit_relax_knots knots, so the problem stays feasible.
+        fade = np.clip(1.0 - np.arange(self.horizon) / self._limit_relax_knots, 0.0, 1.0)[:, None]
+        self.state_limit.value = np.maximum(self._base_limit[None, :], np.abs(initial_state[4:9])[None, :] * fade + 1e-6)
         state_linear = self.weight_distance * goal_state[None, :] + self.proximal_weight * previous_states
         control_linear = self.proximal_weight * previous_controls
         for (start, stop), parameter in zip(self.state_blocks, self.state_linear, strict=True):
@@ -1110,7 +1122,7 @@ class ScpPlanner:
             defect_history.append(defect)
             if (
                 len(history) >= 2
-                and abs(history[-2] - history[-1]) < scp.min_improvement
+                and abs(history[-2] - history[-1]) < scp.min_improvement * max(abs(history[-2]), 1.0)
                 and excess <= _EXCESS_TOLERANCE
                 and defect <= self.dynamics_tolerance
             ):
