@@ -8,7 +8,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.planning.astar import AstarPlanner, NoPathError, plan_astar, shortcut_path
+from underground_ros.core.planning.astar import AstarPlanner, NoPathError, plan_astar
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.voxels import VoxelGrid
 
@@ -168,20 +168,3 @@ def test_free_point_in_a_blocked_voxel_snaps_to_a_free_neighbour():
     result = planner.plan(start, [0.2, 1.0, 0.35])
     np.testing.assert_array_equal(result.indices[0], [8, 10, 3])
     _check_valid(result, planner, start, np.array([0.2, 1.0, 0.35]))
-
-
-def test_shortcut_path_keeps_ends_and_clearance_and_is_shorter():
-    sdf = _field(_pillar_room())
-    start, goal = np.array([0.4, 1.2, 0.45]), np.array([2.6, 1.2, 0.45])
-    raw = plan_astar(sdf, start, goal, RADIUS)
-    short = shortcut_path(raw.positions, sdf, RADIUS)
-    np.testing.assert_array_equal(short[0], start)
-    np.testing.assert_array_equal(short[-1], goal)
-    assert 2 <= len(short) < len(raw.positions)
-    # a subsequence of the raw path
-    assert all(np.any(np.all(raw.positions == point, axis=1)) for point in short)
-    assert np.linalg.norm(np.diff(short, axis=0), axis=1).sum() <= raw.length_m + 1e-12
-    fractions = np.linspace(0, 1, 50)[:, None, None]
-    samples = short[:-1] + fractions * (short[1:] - short[:-1])
-    long_segments = np.linalg.norm(np.diff(short, axis=0), axis=1) > np.sqrt(3) * RES + 1e-9
-    assert np.all(sdf.query(samples[:, long_segments]) > RADIUS - 1e-6)

@@ -145,3 +145,10 @@ def test_bad_minimum_radius_raises_input_error():
     sdf = _field(np.zeros((10, 10, 10), dtype=bool))
     with pytest.raises(InputError, match="min_radius"):
         sphere_corridor(sdf, np.full((2, 3), 0.5), RADIUS, min_radius=0.0)
+
+
+@pytest.mark.parametrize("radius", [float("nan"), -0.1])
+def test_bad_vehicle_radius_raises_input_error(radius):
+    sdf = _field(np.zeros((10, 10, 10), dtype=bool))
+    with pytest.raises(InputError, match="vehicle radius"):
+        sphere_corridor(sdf, np.full((2, 3), 0.5), radius)

@@ -194,15 +194,15 @@ def test_jacobians_at_hover_have_the_expected_structure(params: QuadrotorParams)
     np.testing.assert_allclose(b[8], -dt * params.thrust_coefficient / params.mass)
 
 
-def test_batched_jacobians_equal_single_ones(params: QuadrotorParams) -> None:
+def test_batched_jacobians_match_finite_differences(params: QuadrotorParams) -> None:
     rng = np.random.default_rng(3)
-    states, controls = random_states(rng, 50), random_controls(rng, 50)
+    states, controls = random_states(rng, 20), random_controls(rng, 20)
     a_batch, b_batch = step_jacobians_batch(states, controls, params)
-    assert a_batch.shape == (50, 12, 12) and b_batch.shape == (50, 12, 4)
-    for t in range(50):
-        a, b = step_jacobians(states[t], controls[t], params)
-        np.testing.assert_array_equal(a_batch[t], a)
-        np.testing.assert_array_equal(b_batch[t], b)
+    assert a_batch.shape == (20, 12, 12) and b_batch.shape == (20, 12, 4)
+    for t in range(20):
+        a_fd, b_fd = central_differences(params, states[t], controls[t])
+        np.testing.assert_allclose(a_batch[t], a_fd, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(b_batch[t], b_fd, rtol=1e-6, atol=1e-8)
 
 
 @pytest.mark.parametrize(("dtype", "tolerance"), [(torch.float64, 1e-6), (torch.float32, 1e-5)])

@@ -338,6 +338,13 @@ def test_shift_sequence_and_input_checks(lti_problem):
         solver.solve(state0, reference, np.zeros((HORIZON, 2)))
     with pytest.raises(InputError):
         AlIlqr(solver.dynamics, q_matrix, q_final, r_matrix, 1.0, -1.0)
+    controls = np.zeros((len(reference) - 1, 2))
+    bad_reference = reference.copy()
+    bad_reference[3, 0] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        solver.solve(state0, bad_reference, controls)
+    with pytest.raises(InputError, match="u_ref"):
+        solver.solve(state0, reference, controls, u_ref=np.zeros(3))
 
 
 def test_regularised_backward_pass_reduces_to_riccati(lti_problem):

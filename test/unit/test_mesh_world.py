@@ -317,7 +317,7 @@ def test_no_enclosed_space_asks_for_a_free_point(tmp_path):
 def test_closing_radii_run_from_half_a_metre_to_two_metres():
     assert closing_radii(0.5) == (1, 2, 3, 4)
     assert closing_radii(0.2) == (3, 5, 8, 10)
-    for resolution in (1.0, 0.5, 0.25, 0.2, 0.1):
+    for resolution in (1.0, 0.5, 0.45, 0.25, 0.2, 0.1):
         radii = closing_radii(resolution)
         assert list(radii) == sorted(set(radii)) and radii[0] * resolution >= 0.5 - 1e-9
-        assert radii[-1] * resolution >= 2.0 - 1e-9 or len(radii) >= 3
+        assert radii[-1] * resolution >= 2.0 - 1e-9 and len(radii) >= 3

@@ -12,6 +12,7 @@ import scipy.optimize
 from underground_ros.core.dynamics import hover_control, hover_state, rollout, step, step_jacobians
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, ScpParams
+from underground_ros.core.planning.corridor import sphere_signed_distance
 from underground_ros.core.planning.scp import (
     ConvexSubproblem,
     ScpPlanner,
@@ -21,7 +22,6 @@ from underground_ros.core.planning.scp import (
     knot_jacobians,
     knot_step,
     resample_path,
-    sphere_signed_distance,
     to_control_rate,
 )
 

@@ -307,3 +307,24 @@ def test_render_world_writes_a_png(tmp_path: Path) -> None:
     assert len(data) > 5000 and data[:8] == b"\x89PNG\r\n\x1a\n"
     render_world(grid, tmp_path / "plain.png", "block without tasks")
     assert (tmp_path / "plain.png").stat().st_size > 5000
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [("chamber", {"cavern_dome_rise_m": 0.0}), ("chamber", {"ramp_end_m": [29.5, 23.0]}),
+     ("tunnels", {"rubble_piles": -1}), ("tunnels", {"barrels": -2})],
+)
+def test_impossible_recipes_are_input_errors(name, overrides):
+    from underground_ros.core.errors import InputError
+    from underground_ros.core.worlds import generate_world
+
+    with pytest.raises(InputError):
+        generate_world(name, 1.0, overrides)
+
+
+def test_resolution_that_is_not_a_number_is_an_input_error():
+    from underground_ros.core.errors import InputError
+    from underground_ros.core.worlds import generate_world
+
+    with pytest.raises(InputError, match="number"):
+        generate_world("block", "fine")

@@ -310,9 +310,7 @@ def step_jacobians_batch(
         ``(A, B)`` of shapes (T, 12, 12) and (T, 12, 4): ``A[t] = I + dt df/ds(s_t, u_t)``,
         ``B[t] = dt df/du(s_t, u_t)``.
     """
-    s, u = _as_arrays(states, controls)
-    fs, fu = _derivative_jacobians(s, u, params)
-    return np.eye(STATE_DIM) + params.dt * fs, params.dt * fu
+    return step_jacobians(states, controls, params)  # step_jacobians is vectorised already
 
 
 def hover_control(params: QuadrotorParams) -> NDArray[np.float64]:

@@ -405,11 +405,16 @@ class AlIlqr:
         horizon = reference.shape[0]
         if controls.shape != (horizon - 1, n_control):
             raise InputError(f"u_init must be ({horizon - 1}, {n_control}), got {controls.shape}")
-        control_ref = (
-            np.zeros((horizon - 1, n_control))
-            if u_ref is None
-            else np.broadcast_to(np.asarray(u_ref, dtype=np.float64), (horizon - 1, n_control))
-        )
+        if not (np.all(np.isfinite(state0)) and np.all(np.isfinite(reference)) and np.all(np.isfinite(controls))):
+            raise InputError("initial state, s_ref and u_init must be finite")
+        if u_ref is None:
+            control_ref = np.zeros((horizon - 1, n_control))
+        else:
+            u_ref_array = np.asarray(u_ref, dtype=np.float64)
+            try:
+                control_ref = np.broadcast_to(u_ref_array, (horizon - 1, n_control))
+            except ValueError:
+                raise InputError(f"u_ref must broadcast to ({horizon - 1}, {n_control}), got {u_ref_array.shape}") from None
         if multipliers is None:
             lam = np.zeros((horizon - 1, 2 * n_control))
         else:

@@ -31,10 +31,10 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.errors import InputError
+from underground_ros.core.errors import InputError, format_point
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["AstarPlanner", "AstarResult", "NoPathError", "plan_astar", "shortcut_path"]
+__all__ = ["AstarPlanner", "AstarResult", "NoPathError", "plan_astar"]
 
 _SQRT2 = math.sqrt(2.0)
 _SQRT3 = math.sqrt(3.0)
@@ -240,10 +240,6 @@ def _astar_search(blocked, nx, ny, nz, start, goal):
 # --- Python interface ---------------------------------------------------------------------------
 
 
-def _format_point(point: NDArray[np.float64]) -> str:
-    return "(" + ", ".join(f"{value:.3f}" for value in point) + ")"
-
-
 class AstarPlanner:
     """A* on one map and vehicle radius; the dilated map is computed once for many plans.
 
@@ -274,10 +270,10 @@ class AstarPlanner:
         shape = np.array(sdf.shape)
         lower = sdf.origin - 0.5 * sdf.resolution
         upper = sdf.origin + (shape - 0.5) * sdf.resolution
-        where = _format_point(position)
+        where = format_point(position)
         if np.any(position < lower) or np.any(position >= upper):
             raise InputError(
-                f"{name} {where} m lies outside the map (box {_format_point(lower)} to {_format_point(upper)} m)"
+                f"{name} {where} m lies outside the map (box {format_point(lower)} to {format_point(upper)} m)"
             )
         clearance = float(sdf.query(position))
         if clearance <= 0.0:
@@ -319,8 +315,8 @@ class AstarPlanner:
         path, _, expanded = _astar_search(self._blocked_flat, nx, ny, nz, flat_start, flat_goal)
         if len(path) == 0:
             raise NoPathError(
-                f"no collision-free path from start {_format_point(start_position)} m to goal "
-                f"{_format_point(goal_position)} m (map dilated by {self.vehicle_radius:.3f} m)"
+                f"no collision-free path from start {format_point(start_position)} m to goal "
+                f"{format_point(goal_position)} m (map dilated by {self.vehicle_radius:.3f} m)"
             )
         indices = np.stack(np.unravel_index(path, (nx, ny, nz)), axis=-1).astype(np.int64)
         centres = self.sdf.origin + indices * self.sdf.resolution
@@ -342,44 +338,3 @@ class AstarPlanner:
 def plan_astar(sdf: SignedDistanceField, start: ArrayLike, goal: ArrayLike, vehicle_radius: float) -> AstarResult:
     """One A* plan; see :meth:`AstarPlanner.plan` (build an :class:`AstarPlanner` to plan many)."""
     return AstarPlanner(sdf, vehicle_radius).plan(start, goal)
-
-
-def shortcut_path(
-    positions: ArrayLike, sdf: SignedDistanceField, vehicle_radius: float, step_m: float | None = None
-) -> NDArray[np.float64]:
-    """Greedy line-of-sight shortcutting of a path (the raw A* path is left untouched).
-
-    From each kept vertex, the next kept vertex is the farthest one reachable by a run of
-    vertices that are all visible from it, where a segment is visible when the field sampled
-    every ``step_m`` along it (default a quarter voxel) stays above ``vehicle_radius``. A step
-    to the very next vertex is always allowed, so the result keeps the path's ends and is never
-    less safe than the input.
-
-    Args:
-        positions: (N, 3) path [m; core NED].
-        sdf: the map's signed distance field.
-        vehicle_radius: required clearance [m].
-        step_m: sampling step along segments [m].
-
-    Returns:
-        (K, 3) a subsequence of ``positions`` with the same first and last point.
-    """
-    points = np.asarray(positions, dtype=np.float64)
-    if len(points) <= 2:
-        return points.copy()
-    step = sdf.resolution / 4 if step_m is None else float(step_m)
-
-    def visible(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
-        samples = max(int(np.ceil(np.linalg.norm(b - a) / step)), 1) + 1
-        fractions = np.linspace(0.0, 1.0, samples)[:, None]
-        return bool(np.all(sdf.query(a + fractions * (b - a)) > vehicle_radius))
-
-    kept = [0]
-    anchor = 0
-    while anchor < len(points) - 1:
-        reach = anchor + 1
-        while reach + 1 < len(points) and visible(points[anchor], points[reach + 1]):
-            reach += 1
-        kept.append(reach)
-        anchor = reach
-    return points[kept]

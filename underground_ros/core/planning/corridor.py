@@ -34,10 +34,10 @@ import dataclasses
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.errors import InputError
+from underground_ros.core.errors import InputError, format_point
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["Corridor", "CorridorError", "sphere_corridor"]
+__all__ = ["Corridor", "CorridorError", "sphere_corridor", "sphere_signed_distance"]
 
 
 class CorridorError(RuntimeError):
@@ -69,8 +69,7 @@ class Corridor:
 
     def signed_distance(self, points: ArrayLike) -> NDArray[np.float64]:
         """``D`` (..., V) [m]: ``radii[v] - |p - centers[v]|`` for positions (..., 3) [m; core NED]."""
-        points = np.asarray(points, dtype=np.float64)
-        return self.radii - np.linalg.norm(points[..., None, :] - self.centers, axis=-1)
+        return sphere_signed_distance(points, self.centers, self.radii)
 
     def max_inside(self, points: ArrayLike) -> NDArray[np.float64]:
         """(...) [m]: the largest ``D`` over the spheres (positive inside the corridor)."""
@@ -79,6 +78,14 @@ class Corridor:
     def contains(self, points: ArrayLike) -> NDArray[np.bool_]:
         """(...) bool: whether positions (..., 3) lie in some sphere (boundary included)."""
         return self.max_inside(points) >= 0.0
+
+
+def sphere_signed_distance(points: ArrayLike, centers: ArrayLike, radii: ArrayLike) -> NDArray[np.float64]:
+    """The paper's ``D``: ``radii[v] - |p - centers[v]|`` (..., V) [m] for points (..., 3) [m]."""
+    points = np.asarray(points, dtype=np.float64)
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    radii = np.asarray(radii, dtype=np.float64).reshape(-1)
+    return radii - np.linalg.norm(points[..., None, :] - centers, axis=-1)
 
 
 def _leave_point(
@@ -131,6 +138,8 @@ def sphere_corridor(
     points = np.asarray(path, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0 or not np.all(np.isfinite(points)):
         raise InputError(f"path must be a non-empty (N, 3) array of finite positions, got shape {points.shape}")
+    if not (np.isfinite(vehicle_radius) and vehicle_radius >= 0):
+        raise InputError(f"vehicle radius must be a finite number >= 0 m, got {vehicle_radius}")
     minimum = 0.5 * sdf.resolution if min_radius is None else float(min_radius)
     if not minimum > 0:
         raise InputError(f"min_radius must be > 0 m, got {minimum}")
@@ -143,7 +152,7 @@ def sphere_corridor(
         if len(radii) >= max_spheres:
             raise CorridorError(
                 f"sphere corridor needs more than {max_spheres} spheres "
-                f"(reached {_describe(center)} m, {np.linalg.norm(goal - center):.2f} m short of the goal)"
+                f"(reached {format_point(center)} m, {np.linalg.norm(goal - center):.2f} m short of the goal)"
             )
         radius = max(float(sdf.query(center)) - vehicle_radius, minimum)
         centers.append(center)
@@ -154,6 +163,3 @@ def sphere_corridor(
         center, segment = leave
     return Corridor(centers=np.array(centers), radii=np.array(radii))
 
-
-def _describe(point: NDArray[np.float64]) -> str:
-    return "(" + ", ".join(f"{value:.3f}" for value in point) + ")"

@@ -147,6 +147,7 @@ from underground_ros.core.dynamics import (
 )
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, ScpParams
+from underground_ros.core.planning.corridor import sphere_signed_distance
 
 __all__ = [
     "DistanceField",
@@ -159,7 +160,6 @@ __all__ = [
     "jacobian_sparsity",
     "knot_count",
     "resample_path",
-    "sphere_signed_distance",
     "initial_guess",
     "to_control_rate",
 ]
@@ -282,14 +282,6 @@ def resample_path(positions: ArrayLike, count: int) -> Array:
         return np.repeat(points[:1], count, axis=0)
     targets = np.linspace(0.0, arc[-1], count)
     return np.stack([np.interp(targets, arc, points[:, axis]) for axis in range(3)], axis=-1)
-
-
-def sphere_signed_distance(points: ArrayLike, centers: ArrayLike, radii: ArrayLike) -> Array:
-    """The paper's ``D``: ``radii[v] - |p - centers[v]|`` (..., V) [m] for points (..., 3) [m]."""
-    points = np.asarray(points, dtype=np.float64)
-    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
-    radii = np.asarray(radii, dtype=np.float64).reshape(-1)
-    return radii - np.linalg.norm(points[..., None, :] - centers, axis=-1)
 
 
 def initial_guess(

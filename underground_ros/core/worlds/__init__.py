@@ -12,6 +12,8 @@ Example:
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -62,7 +64,10 @@ def world_recipe(
     """
     world_module(name)
     worlds = load_section(config_path or WORLDS_CONFIG, "worlds")
-    values = dict(worlds.get(name) or {})
+    section = worlds.get(name) or {}
+    if not isinstance(section, dict):
+        raise InputError(f"the {name} recipe in the worlds file must be a mapping")
+    values = dict(section)
     values.update(recipe_overrides or {})
     try:
         return from_mapping(_RECIPES[name], values)
@@ -84,6 +89,10 @@ def generate_world(name: str, resolution: float, recipe_overrides: dict[str, Any
         InputError: unknown world, non-positive resolution, or a bad recipe.
     """
     module = world_module(name)
-    if not resolution > 0:
+    try:
+        resolution = float(resolution)
+    except (TypeError, ValueError):
+        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
+    if not (math.isfinite(resolution) and resolution > 0):
         raise InputError(f"resolution must be positive, got {resolution}")
-    return module.build(world_recipe(name, recipe_overrides), float(resolution))
+    return module.build(world_recipe(name, recipe_overrides), resolution)

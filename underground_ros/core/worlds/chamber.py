@@ -142,6 +142,12 @@ class ChamberRecipe:
             raise InputError("chamber: cavern and gallery radii must be positive")
         if self.margin_m < 0.5:
             raise InputError("chamber: margin_m must be at least 0.5 m")
+        if min(self.cavern_dome_rise_m, self.gallery_dome_rise_m) <= 0:
+            raise InputError("chamber: cavern_dome_rise_m and gallery_dome_rise_m must be positive")
+        if self.ramp_start_m == self.ramp_end_m:
+            raise InputError("chamber: ramp_start_m and ramp_end_m must differ")
+        if self.rubble_piles < 0:
+            raise InputError("chamber: rubble_piles must be >= 0")
 
     @property
     def shafts(self) -> tuple[tuple[tuple[float, float], ...], ...]:

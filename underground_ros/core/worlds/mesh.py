@@ -100,7 +100,7 @@ MESH_SUFFIXES = (".obj", ".stl", ".ply")
 """File suffixes read as triangle meshes (a .ply without faces is read as a point cloud)."""
 CLOUD_SUFFIXES = (".pcd",)
 """File suffixes read as point clouds."""
-SCAN_SUFFIXES = (".obj", ".stl", ".ply", ".pcd")
+SCAN_SUFFIXES = MESH_SUFFIXES + CLOUD_SUFFIXES
 """Every suffix :func:`read_scan` accepts."""
 MARGIN_VOXELS = 2
 """Rock voxels kept around the scan's bounding box in the returned grid, per side."""
@@ -199,11 +199,11 @@ def closing_radii(resolution: float) -> tuple[int, ...]:
     """Closing radii [voxels] tried in turn, from :data:`MIN_CLOSING_M` to :data:`MAX_CLOSING_M`.
 
     The first is ``max(1, ceil(MIN_CLOSING_M / resolution))`` voxels, each next one about 1.5
-    times the last, the largest ``max(first + 2, round(MAX_CLOSING_M / resolution))``; e.g.
+    times the last, the largest ``max(first + 2, ceil(MAX_CLOSING_M / resolution))``; e.g.
     (1, 2, 3, 4) at 0.5 m and (3, 5, 8, 10) at 0.2 m.
     """
     first = max(1, math.ceil(MIN_CLOSING_M / resolution - 1e-9))
-    largest = max(first + 2, int(round(MAX_CLOSING_M / resolution)))
+    largest = max(first + 2, math.ceil(MAX_CLOSING_M / resolution - 1e-9))
     radii = [first]
     while radii[-1] < largest:
         radii.append(min(largest, max(radii[-1] + 1, math.ceil(1.5 * radii[-1]))))
@@ -587,8 +587,6 @@ def load_scan(
     inside_box[box_low[0] : box_high[0] + 1, box_low[1] : box_high[1] + 1, box_low[2] : box_high[2] + 1] = True
     free &= inside_box
     del inside_box
-    if any(face.any() for face in (free[0], free[-1], free[:, 0], free[:, -1], free[:, :, 0], free[:, :, -1])):
-        raise InputError(f"the free space of {path.name} reaches the edge of the grid: the scan cannot be enclosed")
 
     low = box_low - MARGIN_VOXELS
     high = box_high + MARGIN_VOXELS + 1

@@ -152,6 +152,8 @@ class TunnelsRecipe:
             raise InputError("tunnels: jagged_fraction must lie in [0, 1]")
         if self.margin_m < 0.5:
             raise InputError("tunnels: margin_m must be at least 0.5 m")
+        if min(self.rubble_piles, self.barrels) < 0:
+            raise InputError("tunnels: rubble_piles and barrels must be >= 0")
 
     @property
     def drifts(self) -> tuple[Polyline, ...]:
