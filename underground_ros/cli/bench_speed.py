@@ -126,7 +126,7 @@ def bench_safety(args: argparse.Namespace) -> dict[str, Any]:
                 step_times.append(time.perf_counter() - started)
                 state = dynamics.step(state, command, quadrotor)
 
-        def median_of(key: str) -> float:
+        def median_of(key: str, figures: list[dict[str, Any]] = figures) -> float:
             values = [f[key] for f in figures if f[key] is not None]
             return round(statistics.median(values), 4) if values else float("nan")
 

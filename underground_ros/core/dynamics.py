@@ -44,7 +44,6 @@ import functools
 import math
 
 import numba
-
 import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray

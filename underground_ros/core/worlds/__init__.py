@@ -13,7 +13,6 @@ Example:
 from __future__ import annotations
 
 import math
-
 from pathlib import Path
 from types import ModuleType
 from typing import Any
