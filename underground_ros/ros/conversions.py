@@ -1,0 +1,423 @@
+"""Message <-> numpy conversions; the one module that knows both the core and the ROS frames.
+
+Frames (DESIGN.md, "Frames and units"):
+
+* The core works in NED: world ``x`` north, ``y`` east, ``z`` down; the body frame is FRD
+  (forward, right, down). The core state is ``[x, y, z, r_z, r_y, r_x, vx, vy, vz, w_x, w_y, w_z]``:
+  position and velocity [m, m/s; world NED], Z-Y-X Euler angles (yaw ``r_z``, pitch ``r_y``,
+  roll ``r_x``) [rad] of body FRD with respect to NED, i.e.
+  ``R_ned_frd = Rz(r_z) @ Ry(r_y) @ Rx(r_x)``, and body rates [rad/s; body FRD].
+* ROS follows REP-103/REP-105: frame ``map`` has z up and the odometry child frame
+  ``base_link`` is FLU. The map frame is the core frame rotated by pi about x, and the same
+  rotation ``F = diag(1, -1, -1)`` takes FRD to FLU, so ``p_map = F p_ned`` and
+  ``R_map_flu = F R_ned_frd F``.
+* ``nav_msgs/Odometry`` carries the pose in ``header.frame_id`` (``map``) and the twist in
+  ``child_frame_id`` (``base_link``, FLU), as REP-105 and the message definition say: the linear
+  velocity is ``v_flu = R_map_flu^T v_map = F R_ned_frd^T v_ned`` and the angular velocity is
+  ``w_flu = F w_frd``.
+
+Nothing here starts rclpy: messages are plain Python objects, and every function is tested
+without a ROS context.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from numpy.typing import ArrayLike, NDArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+from underground_ros.core.frames import FLIP, core_to_map_points, map_to_core_points
+from underground_ros.core.sdf import SignedDistanceField
+
+__all__ = [
+    "MAP_FRAME",
+    "BODY_FRAME",
+    "ROTOR_NAMES",
+    "SDF_DATA_OFFSET",
+    "euler_zyx_to_matrix",
+    "matrix_to_euler_zyx",
+    "matrix_to_quaternion",
+    "quaternion_to_matrix",
+    "state_to_odometry",
+    "odometry_to_state",
+    "controls_to_joint_state",
+    "joint_state_to_controls",
+    "pose_to_goal",
+    "goal_to_pose",
+    "sdf_to_message",
+    "message_to_sdf",
+    "stamp_to_seconds",
+    "seconds_to_stamp",
+]
+
+MAP_FRAME = "map"
+"""World frame of every ROS message (z up)."""
+BODY_FRAME = "base_link"
+"""Odometry child frame (FLU)."""
+ROTOR_NAMES = ("rotor_1", "rotor_2", "rotor_3", "rotor_4")
+"""Joint names of ``sensor_msgs/JointState`` commands, in the core's control order."""
+SDF_DATA_OFFSET = 4
+"""``/map/sdf``: data[0:4] = origin x, y, z [m; core NED], resolution [m]; the grid follows."""
+_SDF_LABELS = ("x", "y", "z")
+_F = np.diag(FLIP)
+_NANOSECONDS = 1_000_000_000
+_GIMBAL_EPS = 1e-12
+
+
+# ---------------------------------------------------------------------------------------------
+# rotations
+
+
+def euler_zyx_to_matrix(yaw: float, pitch: float, roll: float) -> NDArray[np.float64]:
+    """Rotation matrix ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``, shape (3, 3).
+
+    For core angles this is ``R_ned_frd``: it maps vectors in body FRD to world NED.
+    """
+    cz, sz = math.cos(yaw), math.sin(yaw)
+    cy, sy = math.cos(pitch), math.sin(pitch)
+    cx, sx = math.cos(roll), math.sin(roll)
+    return np.array(
+        [
+            [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+            [-sy, cy * sx, cy * cx],
+        ]
+    )
+
+
+def matrix_to_euler_zyx(rotation: ArrayLike) -> tuple[float, float, float]:
+    """Z-Y-X Euler angles ``(yaw, pitch, roll)`` [rad] of a (3, 3) rotation matrix.
+
+    Inverse of :func:`euler_zyx_to_matrix` with yaw, roll in (-pi, pi] and pitch in
+    [-pi/2, pi/2]. At gimbal lock (|pitch| = pi/2, where only yaw - roll or yaw + roll is
+    defined) roll is set to 0 and the whole heading goes into yaw.
+    """
+    r = np.asarray(rotation, dtype=np.float64)
+    horizontal = math.hypot(r[0, 0], r[1, 0])
+    pitch = math.atan2(-r[2, 0], horizontal)
+    if horizontal > _GIMBAL_EPS:
+        yaw = math.atan2(r[1, 0], r[0, 0])
+        roll = math.atan2(r[2, 1], r[2, 2])
+    else:
+        yaw = math.atan2(-r[0, 1], r[1, 1])
+        roll = 0.0
+    return yaw, pitch, roll
+
+
+def matrix_to_quaternion(rotation: ArrayLike) -> NDArray[np.float64]:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a (3, 3) rotation matrix (Shepperd)."""
+    r = np.asarray(rotation, dtype=np.float64)
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace > 0.0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = np.array([(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s])
+    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
+        q = np.array([0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s])
+    elif r[1, 1] >= r[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 - r[0, 0] + r[1, 1] - r[2, 2], 0.0))
+        q = np.array([(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s])
+    else:
+        s = 2.0 * math.sqrt(max(1.0 - r[0, 0] - r[1, 1] + r[2, 2], 0.0))
+        q = np.array([(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s])
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0.0 else q
+
+
+def quaternion_to_matrix(quaternion: ArrayLike) -> NDArray[np.float64]:
+    """Rotation matrix (3, 3) of a quaternion ``(x, y, z, w)``; it is normalised first.
+
+    Raises:
+        ValueError: the quaternion is not finite or has (near) zero norm.
+    """
+    q = np.asarray(quaternion, dtype=np.float64)
+    norm = float(np.linalg.norm(q))
+    if not np.all(np.isfinite(q)) or norm < 1e-9:
+        raise ValueError(f"orientation quaternion must be finite and non-zero, got {q.tolist()}")
+    x, y, z, w = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# time
+
+
+def stamp_to_seconds(stamp: Time) -> float:
+    """``builtin_interfaces/Time`` to seconds [s] (float)."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_to_stamp(seconds: float) -> Time:
+    """Seconds [s] to ``builtin_interfaces/Time``, rounded to the nearest nanosecond.
+
+    Negative times are represented as in ROS (negative ``sec``, ``nanosec`` in [0, 1e9)).
+
+    Raises:
+        ValueError: ``seconds`` is not finite.
+    """
+    if not math.isfinite(seconds):
+        raise ValueError(f"time must be finite, got {seconds}")
+    sec, nanosec = divmod(int(round(seconds * _NANOSECONDS)), _NANOSECONDS)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def _finite_vector(values: ArrayLike, size: int, what: str) -> NDArray[np.float64]:
+    vector = np.asarray(values, dtype=np.float64)
+    if vector.shape != (size,):
+        raise ValueError(f"{what} must have shape ({size},), got {vector.shape}")
+    if not np.all(np.isfinite(vector)):
+        raise ValueError(f"{what} must be finite, got {vector.tolist()}")
+    return vector
+
+
+# ---------------------------------------------------------------------------------------------
+# odometry
+
+
+def state_to_odometry(
+    state: ArrayLike, stamp: Time, frame_id: str = MAP_FRAME, child_frame_id: str = BODY_FRAME
+) -> Odometry:
+    """Core state (12,) [core NED / FRD] to ``nav_msgs/Odometry`` [map / base_link FLU].
+
+    * ``pose.pose.position = F p_ned`` [m; map, z up];
+    * ``pose.pose.orientation`` = quaternion of ``R_map_flu = F R_ned_frd F``;
+    * ``twist.twist.linear = F R_ned_frd^T v_ned`` [m/s; base_link FLU];
+    * ``twist.twist.angular = F w_frd`` [rad/s; base_link FLU].
+
+    Covariances are left at zero (the simulator's state is exact).
+
+    Raises:
+        ValueError: ``state`` is not 12 finite numbers.
+    """
+    s = _finite_vector(state, 12, "state")
+    rotation_ned_frd = euler_zyx_to_matrix(s[3], s[4], s[5])
+    position = core_to_map_points(s[0:3])
+    quaternion = matrix_to_quaternion(_F @ rotation_ned_frd @ _F)
+    linear = FLIP * (rotation_ned_frd.T @ s[6:9])
+    angular = FLIP * s[9:12]
+
+    msg = Odometry()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child_frame_id
+    pose = msg.pose.pose
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
+        float(v) for v in quaternion
+    )
+    twist = msg.twist.twist
+    twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in linear)
+    twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in angular)
+    return msg
+
+
+def odometry_to_state(msg: Odometry) -> NDArray[np.float64]:
+    """``nav_msgs/Odometry`` [map / base_link FLU] to the core state (12,) [core NED / FRD].
+
+    Exact inverse of :func:`state_to_odometry` (up to the Euler angles' own ambiguity at
+    gimbal lock, see :func:`matrix_to_euler_zyx`). The quaternion is normalised. Frame ids are
+    not checked here.
+
+    Raises:
+        ValueError: a field is not finite or the quaternion is zero.
+    """
+    pose, twist = msg.pose.pose, msg.twist.twist
+    orientation = pose.orientation
+    rotation_map_flu = quaternion_to_matrix((orientation.x, orientation.y, orientation.z, orientation.w))
+    rotation_ned_frd = _F @ rotation_map_flu @ _F
+    position = map_to_core_points(
+        _finite_vector((pose.position.x, pose.position.y, pose.position.z), 3, "position")
+    )
+    linear_flu = _finite_vector((twist.linear.x, twist.linear.y, twist.linear.z), 3, "linear velocity")
+    angular_flu = _finite_vector((twist.angular.x, twist.angular.y, twist.angular.z), 3, "angular velocity")
+    yaw, pitch, roll = matrix_to_euler_zyx(rotation_ned_frd)
+
+    state = np.empty(12)
+    state[0:3] = position
+    state[3:6] = (yaw, pitch, roll)
+    state[6:9] = rotation_ned_frd @ (FLIP * linear_flu)
+    state[9:12] = FLIP * angular_flu
+    return state
+
+
+# ---------------------------------------------------------------------------------------------
+# rotor commands
+
+
+def controls_to_joint_state(controls: ArrayLike, stamp: Time) -> JointState:
+    """Rotor commands u (4,) [-] to ``sensor_msgs/JointState``: names rotor_1..4, velocity = u.
+
+    ``position`` and ``effort`` stay empty. ``stamp`` should be that of the odometry the
+    command answers (lock-step mode).
+
+    Raises:
+        ValueError: ``controls`` is not 4 finite numbers.
+    """
+    u = _finite_vector(controls, 4, "rotor commands")
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(ROTOR_NAMES)
+    msg.velocity = [float(v) for v in u]
+    return msg
+
+
+def joint_state_to_controls(msg: JointState) -> NDArray[np.float64]:
+    """``sensor_msgs/JointState`` to rotor commands u (4,) [-] in rotor_1..4 order.
+
+    The joints may come in any order; they are sorted by name. Range limits are not applied
+    here (the model clips to [u_min, u_max]).
+
+    Raises:
+        ValueError: the names are not exactly rotor_1..rotor_4, the velocity count differs,
+            or a value is not finite.
+    """
+    names = list(msg.name)
+    if sorted(names) != list(ROTOR_NAMES):
+        raise ValueError(f"rotor command joint names must be {', '.join(ROTOR_NAMES)}, got {names}")
+    velocity = np.asarray(msg.velocity, dtype=np.float64)
+    if velocity.shape != (len(names),):
+        raise ValueError(f"rotor command needs {len(names)} velocities (one per name), got {velocity.size}")
+    if not np.all(np.isfinite(velocity)):
+        raise ValueError(f"rotor commands must be finite, got {velocity.tolist()}")
+    order = [names.index(name) for name in ROTOR_NAMES]
+    return velocity[order]
+
+
+# ---------------------------------------------------------------------------------------------
+# goals
+
+
+def pose_to_goal(msg: PoseStamped) -> NDArray[np.float64]:
+    """``geometry_msgs/PoseStamped`` in frame ``map`` to a goal position (3,) [m; core NED].
+
+    The orientation is ignored (goals are positions).
+
+    Raises:
+        ValueError: ``header.frame_id`` is not ``map`` or the position is not finite.
+    """
+    frame = msg.header.frame_id
+    if frame != MAP_FRAME:
+        raise ValueError(f"goal pose must be in frame '{MAP_FRAME}', got '{frame}'")
+    position = msg.pose.position
+    return map_to_core_points(_finite_vector((position.x, position.y, position.z), 3, "goal position"))
+
+
+def goal_to_pose(goal: ArrayLike, stamp: Time) -> PoseStamped:
+    """Goal position (3,) [m; core NED] to ``geometry_msgs/PoseStamped`` [map], identity orientation.
+
+    Raises:
+        ValueError: ``goal`` is not 3 finite numbers.
+    """
+    position = core_to_map_points(_finite_vector(goal, 3, "goal position"))
+    msg = PoseStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = MAP_FRAME
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in position)
+    msg.pose.orientation.w = 1.0
+    return msg
+
+
+# ---------------------------------------------------------------------------------------------
+# signed distance field
+
+
+def _float32_decimal(value: float) -> float:
+    """The shortest decimal that a float32 prints as, read back as float64 (0.2f -> 0.2)."""
+    return float(np.format_float_positional(np.float32(value), unique=True, trim="0"))
+
+
+def sdf_to_message(field: SignedDistanceField) -> Float32MultiArray:
+    """Signed distance field to the ``/map/sdf`` message (``std_msgs/Float32MultiArray``).
+
+    Layout: three dimensions labelled ``x``, ``y``, ``z`` with sizes ``(nx, ny, nz)`` and
+    row-major strides (``dim[0].stride = nx*ny*nz``, ``dim[1].stride = ny*nz``,
+    ``dim[2].stride = nz``); ``data_offset = 4``; ``data[0:4]`` = origin x, y, z [m; core NED]
+    and resolution [m]; ``data[4:]`` = ``values.ravel(order="C")`` [m].
+
+    The grid stays in the CORE frame and index order: index (i, j, k) is the voxel centre
+    ``origin + (i, j, k) * resolution`` in NED (z down), not a map-frame (z up) grid. Viewers
+    use ``/map/cloud``; this message is for the nodes, which work in the core frame.
+
+    Origin and resolution travel as float32; :func:`message_to_sdf` reads them back as the
+    shortest decimal of that float32, which recovers decimal inputs such as 0.2 or -63.6
+    exactly (other values are off by at most float32 rounding, |origin| * 6e-8).
+
+    The data is handed to the message as an ``array.array('f')``, which the generated setter
+    stores without per-element checks: for the chamber at 0.2 m (5.5 M floats) this takes about
+    12 ms, against 0.3-0.4 s for assigning a numpy array or a list.
+    """
+    values = np.asarray(field.values)
+    if values.ndim != 3:
+        raise ValueError(f"SDF values must be 3-D, got shape {values.shape}")
+    nx, ny, nz = (int(n) for n in values.shape)
+    flat = np.empty(SDF_DATA_OFFSET + values.size, dtype=np.float32)
+    flat[0:3] = np.asarray(field.origin, dtype=np.float64)
+    flat[3] = field.resolution
+    flat[SDF_DATA_OFFSET:] = values.reshape(-1)
+    data = array.array("f")
+    data.frombytes(memoryview(flat).cast("B"))
+
+    msg = Float32MultiArray()
+    msg.layout.dim = [
+        MultiArrayDimension(label=label, size=size, stride=stride)
+        for label, size, stride in zip(_SDF_LABELS, (nx, ny, nz), (nx * ny * nz, ny * nz, nz), strict=True)
+    ]
+    msg.layout.data_offset = SDF_DATA_OFFSET
+    msg.data = data
+    return msg
+
+
+def message_to_sdf(msg: Float32MultiArray) -> SignedDistanceField:
+    """The ``/map/sdf`` message back to a :class:`SignedDistanceField` [core NED].
+
+    Inverse of :func:`sdf_to_message`; the values are copied out of the message.
+
+    Raises:
+        ValueError: the layout is not x, y, z with row-major strides, ``data_offset`` is not 4,
+            the data length is not ``4 + nx*ny*nz``, or origin/resolution are invalid.
+    """
+    dims: Sequence[MultiArrayDimension] = msg.layout.dim
+    labels = tuple(dim.label for dim in dims)
+    if labels != _SDF_LABELS:
+        raise ValueError(f"SDF message dimensions must be labelled x, y, z, got {labels}")
+    shape = tuple(int(dim.size) for dim in dims)
+    if min(shape) < 1:
+        raise ValueError(f"SDF message has an empty dimension: {shape}")
+    nx, ny, nz = shape
+    expected_strides = (nx * ny * nz, ny * nz, nz)
+    strides = tuple(int(dim.stride) for dim in dims)
+    if strides != expected_strides:
+        raise ValueError(f"SDF message strides must be {expected_strides} (row-major), got {strides}")
+    if msg.layout.data_offset != SDF_DATA_OFFSET:
+        raise ValueError(f"SDF message data_offset must be {SDF_DATA_OFFSET}, got {msg.layout.data_offset}")
+    data = (
+        np.frombuffer(msg.data, dtype=np.float32)
+        if isinstance(msg.data, array.array)
+        else np.asarray(msg.data, dtype=np.float32)
+    )
+    if data.size != SDF_DATA_OFFSET + nx * ny * nz:
+        raise ValueError(
+            f"SDF message holds {data.size} floats, expected {SDF_DATA_OFFSET + nx * ny * nz} "
+            f"for shape {shape}"
+        )
+    header = [_float32_decimal(v) for v in data[:SDF_DATA_OFFSET]]
+    origin = np.array(header[0:3])
+    resolution = header[3]
+    if not np.all(np.isfinite(origin)) or not (math.isfinite(resolution) and resolution > 0.0):
+        raise ValueError(f"SDF message origin {origin.tolist()} / resolution {resolution} are invalid")
+    values = data[SDF_DATA_OFFSET:].reshape(shape).copy()
+    return SignedDistanceField(values=values, origin=origin, resolution=resolution)

@@ -1,0 +1,64 @@
+"""QoS profiles of the topic table in DESIGN.md ("Topics"), one named constant per kind.
+
+Publishers and subscribers of a topic must use the same profile; :data:`TOPIC_QOS` says which
+profile each topic of the graph uses, so a node writes ``TOPIC_QOS["/quadrotor/odom"]`` instead
+of repeating the numbers.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+__all__ = ["STREAM_QOS", "GOAL_QOS", "LATCHED_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
+
+STREAM_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+)
+"""Reliable, volatile, depth 1: the lock-step streams (/clock, odometry, rotor commands, OOD score)."""
+
+GOAL_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+)
+"""Reliable, volatile, depth 10: /goal_pose (goals sent in a burst are all kept)."""
+
+LATCHED_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+)
+"""Reliable, transient local, depth 1: the last message reaches late subscribers (map, plan, mode, status)."""
+
+DEFAULT_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+)
+"""The ROS 2 default (reliable, volatile, depth 10): /diagnostics."""
+
+TOPIC_QOS: dict[str, QoSProfile] = {
+    "/clock": STREAM_QOS,
+    "/quadrotor/odom": STREAM_QOS,
+    "/quadrotor/cmd": STREAM_QOS,
+    "/controller/safety/cmd": STREAM_QOS,
+    "/controller/learned/cmd": STREAM_QOS,
+    "/controller/mppi/cmd": STREAM_QOS,
+    "/goal_pose": GOAL_QOS,
+    "/map/sdf": LATCHED_QOS,
+    "/map/cloud": LATCHED_QOS,
+    "/planner/trajectory": LATCHED_QOS,
+    "/planner/path": LATCHED_QOS,
+    "/planner/corridor": LATCHED_QOS,
+    "/ood/score": STREAM_QOS,
+    "/supervisor/mode": LATCHED_QOS,
+    "/task/status": LATCHED_QOS,
+    "/diagnostics": DEFAULT_QOS,
+}
+"""Profile of every topic in DESIGN.md's table."""
