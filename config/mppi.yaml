@@ -1,0 +1,27 @@
+# Gaussian MPPI baseline (paper III-A, Algorithm 1, Table II) and the trajectory cost shared by
+# MPPI, FlowMPPI and training. ROS 2 params-file layout; the core reads `mppi` and `cost`.
+/**:
+  ros__parameters:
+    mppi:
+      samples: 1024            # K (Table II)
+      horizon: 50              # H (Table II): 1.25 s at dt = 0.025 s
+      temperature: 20.0        # lambda (Table II), used as softmax(-(C - min C) / lambda) (see mppi.py)
+      variance_fraction: 0.25  # proposal variance = (u_max - u_min) / 4 (III-A)
+      seed: 0                  # not in the paper: the controller's own generator when none is given
+    # Not in the paper (it gives no cost weights). Scale chosen for lambda = 20: being 1 m closer
+    # to the goal for the whole horizon is worth 500, a step in rock 3000. Weaker goal weights
+    # (1-3 per m) left the averaged sequence too flat to beat the downward bias of clamping
+    # samples at u_max (hover 2.45 is off-centre in [0, 4]): the vehicle sagged 2 m below the goal.
+    cost:
+      goal_weight: 10.0          # w_goal [1/m] per step
+      goal_smoothing: 0.05      # eps [m]
+      stop_radius: 1.0          # R_stop [m]
+      velocity_weight: 0.5      # w_vel [s^2/m^2] per step, near the goal
+      attitude_weight: 1.0     # w_att [1/rad^2] per step, near the goal
+      angular_rate_weight: 0.15 # w_rate [s^2/rad^2] per step, near the goal
+      max_speed: 2.0            # v_max [m/s]
+      speed_weight: 3.0         # w_spd [s^2/m^2] per step, on (|v| - v_max)^2
+      collision_cost: 3000.0  # W_col per step with sdf <= r
+      barrier_margin: 0.3       # delta [m] of clearance beyond r
+      barrier_weight: 60.0     # w_bar per step at contact
+      control_weight: 0.03     # w_u per rotor and step, on (u - u_hover)^2

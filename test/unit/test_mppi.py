@@ -1,0 +1,130 @@
+"""Gaussian MPPI (Algorithm 1) and the shared trajectory cost."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from underground_ros.core import dynamics
+from underground_ros.core.control.costs import CostParams, TrajectoryCost
+from underground_ros.core.control.mppi import MppiController, MppiParams
+from underground_ros.core.episode import EpisodeRules, fly_episode
+from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.paths import CONFIG_DIR
+from underground_ros.core.sdf import SignedDistanceField, TorchSdf
+from underground_ros.core.voxels import VoxelGrid
+
+QUAD = QuadrotorParams()
+CONFIG = CONFIG_DIR / "mppi.yaml"
+
+
+@pytest.fixture(scope="module")
+def room() -> SignedDistanceField:
+    """A 10 m cube of free space centred on the origin, 0.2 m voxels."""
+    occupied = np.ones((60, 60, 60), dtype=bool)
+    occupied[5:55, 5:55, 5:55] = False
+    return SignedDistanceField.from_grid(VoxelGrid(occupied, np.full(3, -5.9), 0.2))
+
+
+@pytest.fixture(scope="module")
+def cost(room) -> TrajectoryCost:
+    return TrajectoryCost(TorchSdf(room), QUAD, load_params(CostParams, "cost", CONFIG))
+
+
+def test_config_loads_table_ii_values():
+    params = load_params(MppiParams, "mppi", CONFIG)
+    assert (params.samples, params.horizon, params.temperature) == (1024, 50, 20.0)
+    assert params.variance_fraction == 0.25
+
+
+def test_cost_shapes_and_leading_dimensions(cost):
+    states = torch.zeros(7, 5, 12)
+    controls = torch.full((7, 5, 4), QUAD.hover_command)
+    goal = torch.tensor([1.0, 0.0, 0.0])
+    assert cost(states, controls, goal).shape == (7,)
+    assert cost.running(states, controls, goal).shape == (7, 5)
+    assert cost(states[None], controls[None], goal).shape == (1, 7)
+
+
+def test_goal_term_vanishes_at_rest_at_the_goal_and_grows_with_distance(cost):
+    hover = torch.full((1, 1, 4), QUAD.hover_command)
+    goal = torch.tensor([1.0, 2.0, -1.0])
+    at_goal = torch.zeros(1, 1, 12)
+    at_goal[..., :3] = goal
+    assert float(cost(at_goal, hover, goal)) == pytest.approx(0.0, abs=1e-5)
+    away = at_goal.clone()
+    away[..., 0] += 2.0
+    farther = at_goal.clone()
+    farther[..., 0] += 3.0
+    assert 0 < float(cost(away, hover, goal)) < float(cost(farther, hover, goal))
+    moving = at_goal.clone()
+    moving[..., 6] = 1.0
+    assert float(cost(moving, hover, goal)) > 0.0  # it must want to stop there
+
+
+def test_collision_penalty_inside_the_radius_and_barrier_near_it(cost):
+    params = cost.params
+    hover = torch.full((3, 1, 4), QUAD.hover_command)
+    goal = torch.zeros(3)
+    states = torch.zeros(3, 1, 12)
+    # The wall face is at x = 4.9 (free voxels 5..54 with centres -4.9 .. 4.9, edges +-0.1 beyond).
+    wall = float(cost.sdf.query(torch.tensor([0.0, 0.0, 0.0]))) + 0.0  # distance from the centre
+    states[0, 0, 0] = wall - QUAD.radius - 0.5 * params.barrier_margin  # inside the barrier band
+    states[1, 0, 0] = wall - 0.5 * QUAD.radius  # closer than r: collision
+    states[2, 0, 0] = 0.0
+    goal_terms = params.goal_weight * (torch.sqrt(states[:, 0, 0] ** 2 + params.goal_smoothing**2) - params.goal_smoothing)
+    extra = cost(states, hover, goal) - goal_terms
+    assert float(extra[2]) == pytest.approx(0.0, abs=1e-4)
+    assert 0.0 < float(extra[0]) < params.barrier_weight
+    assert float(extra[1]) >= params.collision_cost
+
+
+def test_cost_is_differentiable_through_the_barrier(cost):
+    states = torch.zeros(1, 1, 12)
+    states[0, 0, 0] = 4.5
+    states.requires_grad_(True)
+    cost(states, torch.full((1, 1, 4), QUAD.hover_command), torch.zeros(3)).sum().backward()
+    assert torch.isfinite(states.grad).all() and float(states.grad[0, 0, 0]) > 0  # pushed away from the wall
+
+
+def _controller(room, seed, samples=256):
+    params = MppiParams(samples=samples, horizon=20)
+    return MppiController(room, QUAD, params, load_params(CostParams, "cost", CONFIG), torch.Generator().manual_seed(seed))
+
+
+def test_same_seed_gives_the_same_commands_and_all_stay_in_bounds(room):
+    goal = np.array([2.0, 0.0, 0.0])
+    runs = []
+    for seed in (3, 3, 4):
+        controller = _controller(room, seed)
+        state = dynamics.hover_state(np.zeros(3))
+        controller.reset(state, goal)
+        commands = []
+        for step_index in range(15):
+            command = controller.command(step_index * QUAD.dt, state)
+            assert command.shape == (4,)
+            assert np.all(command >= QUAD.u_min) and np.all(command <= QUAD.u_max)
+            commands.append(command)
+            state = dynamics.step(state, command, QUAD)
+        runs.append(np.array(commands))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])
+
+
+def test_reset_restores_the_hover_warm_start(room):
+    controller = _controller(room, 0, samples=64)
+    state = dynamics.hover_state(np.zeros(3))
+    controller.reset(state, np.array([2.0, 0.0, 0.0]))
+    controller.command(0.0, state)
+    controller.reset(state, np.array([2.0, 0.0, 0.0]))
+    np.testing.assert_allclose(controller._mean.numpy(), QUAD.hover_command, rtol=1e-6)
+
+
+def test_mppi_flies_a_short_hop_in_an_open_room(room):
+    params = load_params(MppiParams, "mppi", CONFIG)
+    controller = MppiController(room, QUAD, params, load_params(CostParams, "cost", CONFIG), torch.Generator().manual_seed(0))
+    start, goal = np.array([-3.5, 0.0, 0.0]), np.array([3.5, 0.0, 1.0])
+    result = fly_episode(controller, start, goal, room, QUAD, EpisodeRules(time_limit_s=20.0))
+    assert not result.collision
+    assert result.success, result.metrics()

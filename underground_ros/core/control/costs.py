@@ -1,0 +1,141 @@
+"""The one trajectory cost shared by MPPI, FlowMPPI and their training.
+
+For a control sequence u_1..u_H and the states it produces s_1..s_H (the start state s_0 is
+not charged: no sample can change it), the cost of one trajectory is
+
+    C = sum_{h=1}^{H} c(s_h, u_h)
+
+    c(s, u) = c_goal + c_stop + c_speed + c_collision + c_barrier + c_control  [-]
+
+with p = s[0:3] the position [m; core NED], d = |p - g| the distance to the goal g [m],
+v = s[6:9] [m/s], (r_y, r_x) = s[4], s[5] pitch and roll [rad], w = s[9:12] [rad/s], phi(p)
+the signed distance field [m] and r the vehicle radius [m]:
+
+    c_goal      = w_goal (sqrt(d^2 + eps^2) - eps)                  w_goal [1/m], eps [m]
+                  (distance to the goal, smoothed so it is differentiable and exactly 0 there)
+    c_stop      = beta(d) (w_vel |v|^2 + w_att (r_x^2 + r_y^2) + w_rate |w|^2)
+                  w_vel [s^2/m^2], w_att [1/rad^2], w_rate [s^2/rad^2],
+                  beta(d) = clip(1 - d / R_stop, 0, 1) [-]
+                  (fades in within R_stop [m] of the goal so the vehicle can come to rest there,
+                  and leaves it free to fly fast and tilt on the way)
+    c_speed     = w_spd max(0, |v| - v_max)^2                       w_spd [s^2/m^2], v_max [m/s]
+                  (speeds the 1.25 s horizon cannot brake from before a wall are penalised)
+    c_collision = W_col [phi(p) <= r]                               W_col [-]
+                  (the task's collision rule; a step spent inside rock costs W_col)
+    c_barrier   = w_bar (max(0, 1 - (phi(p) - r) / delta))^2        w_bar [-], delta [m]
+                  (soft barrier from delta metres of clearance down to contact; it gives the
+                  differentiable training loss a gradient where the indicator has none)
+    c_control   = w_u |u - u_hover|^2                               w_u [-]
+                  (effort as deviation from the hover command u_hover = m g / (4 k))
+
+The cost is dimensionless; its scale matters only relative to the MPPI temperature lambda
+(``config/mppi.yaml`` explains the choice). All K*H positions go through one SDF query.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.sdf import TorchSdf
+
+__all__ = ["CostParams", "TrajectoryCost"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CostParams:
+    """Weights of :class:`TrajectoryCost` (``config/mppi.yaml``, section ``cost``; not in the paper)."""
+
+    goal_weight: float = 10.0
+    """w_goal: cost per metre of distance to the goal, per step [1/m]."""
+    goal_smoothing: float = 0.05
+    """eps: the goal term is sqrt(d^2 + eps^2) - eps [m]."""
+    stop_radius: float = 1.0
+    """R_stop: the stopping terms fade in linearly within this distance of the goal [m]."""
+    velocity_weight: float = 0.5
+    """w_vel: cost of squared speed near the goal, per step [s^2/m^2]."""
+    attitude_weight: float = 1.0
+    """w_att: cost of squared roll and pitch near the goal, per step [1/rad^2]."""
+    angular_rate_weight: float = 0.15
+    """w_rate: cost of squared body rates near the goal, per step [s^2/rad^2]."""
+    max_speed: float = 2.0
+    """v_max: speed above which c_speed applies [m/s]."""
+    speed_weight: float = 3.0
+    """w_spd: cost of the squared speed excess over v_max, per step [s^2/m^2]."""
+    collision_cost: float = 3000.0
+    """W_col: cost of one step with phi(p) <= r [-]."""
+    barrier_margin: float = 0.3
+    """delta: clearance beyond r over which the soft barrier rises from 0 [m]."""
+    barrier_weight: float = 60.0
+    """w_bar: soft-barrier cost at contact (phi(p) = r), per step [-]."""
+    control_weight: float = 0.03
+    """w_u: cost of the squared deviation from hover, per rotor and step [-]."""
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            if getattr(self, field.name) < 0:
+                raise ValueError(f"cost parameter {field.name} must be non-negative")
+        if self.stop_radius <= 0 or self.barrier_margin <= 0:
+            raise ValueError("stop_radius and barrier_margin must be positive")
+
+
+class TrajectoryCost:
+    """Batched cost of state and control sequences (see the module docstring for the math).
+
+    Args:
+        sdf: the map's torch field (its dtype is the cost's dtype).
+        quad_params: vehicle radius r and hover command.
+        params: the weights.
+
+    Example:
+        >>> cost = TrajectoryCost(TorchSdf(field), QuadrotorParams(), CostParams())
+        >>> total = cost(states, controls, goal)     # (K, H, 12), (K, H, 4), (3,) -> (K,)
+    """
+
+    def __init__(self, sdf: TorchSdf, quad_params: QuadrotorParams, params: CostParams):
+        self.sdf = sdf
+        self.quad_params = quad_params
+        self.params = params
+        self._radius = float(quad_params.radius)
+        self._hover = float(quad_params.hover_command)
+
+    def running(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Per-step cost c(s_h, u_h): states (..., 12), controls (..., 4), goal (3,) -> (...).
+
+        Leading dimensions of states and controls must match; differentiable in both.
+        """
+        if states.shape[-1] != 12 or controls.shape[-1] != 4 or states.shape[:-1] != controls.shape[:-1]:
+            raise ValueError(f"expected states (..., 12) and controls (..., 4), got {tuple(states.shape)}, {tuple(controls.shape)}")
+        p = self.params
+        position = states[..., 0:3]
+        goal = goal.to(dtype=states.dtype, device=states.device)
+        distance_sq = (position - goal).square().sum(-1)
+        eps = p.goal_smoothing
+        distance = torch.sqrt(distance_sq + eps * eps)
+        total = (distance - eps) * p.goal_weight
+
+        gate = torch.clamp(1.0 - distance / p.stop_radius, min=0.0)
+        speed_sq = states[..., 6:9].square().sum(-1)
+        excess = torch.clamp(torch.sqrt(speed_sq + 1e-12) - p.max_speed, min=0.0)
+        total = total + excess.square() * p.speed_weight
+        stop = speed_sq * p.velocity_weight
+        stop = stop + states[..., 4:6].square().sum(-1) * p.attitude_weight
+        stop = stop + states[..., 9:12].square().sum(-1) * p.angular_rate_weight
+        total = total + gate * stop
+
+        clearance = self.sdf.query(position).to(states.dtype) - self._radius
+        total = total + (clearance <= 0).to(states.dtype) * p.collision_cost
+        total = total + torch.clamp(1.0 - clearance / p.barrier_margin, min=0.0).square() * p.barrier_weight
+
+        total = total + (controls - self._hover).square().sum(-1) * p.control_weight
+        return total
+
+    def __call__(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Total cost sum_h c(s_h, u_h): states (..., H, 12), controls (..., H, 4), goal (3,) -> (...).
+
+        ``states`` are s_1..s_H, the states *after* each control (drop the start state of a
+        :meth:`QuadrotorTorch.rollout`).
+        """
+        return self.running(states, controls, goal).sum(-1)

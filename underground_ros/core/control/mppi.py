@@ -1,0 +1,150 @@
+"""Gaussian MPPI (paper III-A, Algorithm 1): the baseline controller.
+
+Every control step, from the current state s_1:
+
+1. Proposal. Sample K control sequences U^k = clip(M + E^k, u_min, u_max), U^k in R^{H x 4},
+   E^k_{h,i} ~ N(0, sigma^2) i.i.d. (diagonal covariance), where M is the previous step's
+   optimal sequence shifted one step (warm start; its last row is the hover command; at reset
+   M is all hover). The variance is a quarter of the command range (III-A and Table II text):
+   sigma^2 = (u_max - u_min) / 4 = 1 for u in [0, 4], so sigma = 1.
+   Sample 0 is M itself (no noise), so the previous plan always competes.
+2. Rollout. s^k_{h+1} = F(s^k_h, U^k_h) with the true model (:class:`QuadrotorTorch`, float32),
+   all K sequences at once.
+3. Cost. C^k = sum_h c(s^k_{h+1}, U^k_h) (:class:`TrajectoryCost`).
+4. Weights. w = softmax(-(C - min_k C^k) / lambda).
+5. Update. U* = sum_k w_k U^k; apply U*_1; M <- [U*_2, ..., U*_H, u_hover].
+
+Temperature convention. Algorithm 1 writes softmax(-lambda C) while Table II calls lambda = 20
+a "temperature". We follow Williams et al. (the paper's reference for MPPI), whose weights are
+exp(-C / lambda): lambda is a temperature, larger means a flatter average. With
+softmax(-20 C) the average would collapse onto the single best sample for any cost whose
+spread across samples is more than a fraction of a unit, i.e. MPPI would degrade to random
+shooting. Subtracting min C (which softmax is invariant to) keeps exp() in range. With
+lambda = 20 and the weights of ``config/mppi.yaml`` the effective sample size 1 / sum w^2 is
+measured at about 1-5 in flight (it is reported in
+:attr:`MppiController.last_effective_samples`): sharper than textbook MPPI, chosen because
+flatter averages (goal weights of 1-3 per metre, effective size in the hundreds) were pulled
+towards the centre 2.0 of [0, 4] by clamping, below hover (2.45), and the vehicle sagged about
+2 m below the goal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from underground_ros.core.control.costs import CostParams, TrajectoryCost
+from underground_ros.core.dynamics import QuadrotorTorch
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.sdf import SignedDistanceField, TorchSdf
+
+__all__ = ["MppiParams", "MppiController"]
+
+
+@dataclasses.dataclass(frozen=True)
+class MppiParams:
+    """MPPI hyperparameters (Table II, "MPPI hyperparameters"; ``config/mppi.yaml``, section ``mppi``)."""
+
+    samples: int = 1024
+    """K: sampled control sequences per step."""
+    horizon: int = 50
+    """H: steps per sequence (50 x 0.025 s = 1.25 s)."""
+    temperature: float = 20.0
+    """lambda: weights are softmax(-(C - min C) / lambda) [same units as the cost]."""
+    variance_fraction: float = 0.25
+    """Per-command proposal variance as a fraction of (u_max - u_min) (the paper's one quarter)."""
+    seed: int = 0
+    """Seed of the controller's own generator when none is given (not in the paper)."""
+
+    def __post_init__(self) -> None:
+        if self.samples < 1 or self.horizon < 1:
+            raise ValueError("samples and horizon must be at least 1")
+        if self.temperature <= 0 or self.variance_fraction <= 0:
+            raise ValueError("temperature and variance_fraction must be positive")
+
+
+class MppiController:
+    """Gaussian MPPI; implements the episode runner's controller interface (mode ``"mppi"``).
+
+    Args:
+        sdf: the map (numpy field or its :class:`TorchSdf`; float32 is used).
+        quad_params: the true model's parameters (rollouts use the same model).
+        mppi_params: K, H, lambda and the proposal variance.
+        cost_params: weights of :class:`TrajectoryCost`.
+        generator: source of the proposal noise; ``None`` makes one seeded with
+            ``mppi_params.seed``. Same generator state and inputs give the same commands.
+    """
+
+    mode = "mppi"
+
+    def __init__(
+        self,
+        sdf: SignedDistanceField | TorchSdf,
+        quad_params: QuadrotorParams,
+        mppi_params: MppiParams,
+        cost_params: CostParams,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        self.dtype = torch.float32
+        self.sdf = sdf if isinstance(sdf, TorchSdf) and sdf.dtype == self.dtype else TorchSdf(
+            sdf.field if isinstance(sdf, TorchSdf) else sdf, self.dtype)
+        self.quad_params = quad_params
+        self.params = mppi_params
+        self.model = QuadrotorTorch(quad_params, self.dtype)
+        self.cost = TrajectoryCost(self.sdf, quad_params, cost_params)
+        if generator is None:
+            generator = torch.Generator().manual_seed(mppi_params.seed)
+        self.generator = generator
+        self.sigma = float(np.sqrt(mppi_params.variance_fraction * (quad_params.u_max - quad_params.u_min)))
+        """Proposal standard deviation per command [-]."""
+        self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
+        self._mean = self._hover.expand(mppi_params.horizon, 4).clone()
+        self._goal = torch.zeros(3, dtype=self.dtype)
+        self.last_min_cost = float("nan")
+        """Lowest sample cost of the last step [-]."""
+        self.last_effective_samples = float("nan")
+        """Effective sample size 1 / sum w_k^2 of the last step."""
+        self.last_sequence: NDArray[np.float64] = self._mean.numpy().astype(np.float64)
+        """(H, 4) weighted control sequence of the last step."""
+
+    def reset(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
+        """New flight to ``goal`` (3,) [m; core NED]; the warm start returns to hover."""
+        del state
+        self._goal = torch.as_tensor(np.asarray(goal, dtype=np.float64).reshape(3), dtype=self.dtype)
+        self._mean = self._hover.expand(self.params.horizon, 4).clone()
+
+    def set_goal(self, goal: NDArray[np.float64]) -> None:
+        """Change the goal (3,) [m; core NED] keeping the warm start."""
+        self._goal = torch.as_tensor(np.asarray(goal, dtype=np.float64).reshape(3), dtype=self.dtype)
+
+    def optimize(self, state: torch.Tensor) -> torch.Tensor:
+        """One MPPI iteration from ``state`` (12,) float32; returns the weighted sequence (H, 4).
+
+        Updates the warm start (shifted result) and the diagnostics.
+        """
+        samples_count, horizon = self.params.samples, self.params.horizon
+        u_min, u_max = self.quad_params.u_min, self.quad_params.u_max
+        noise = torch.randn((samples_count, horizon, 4), generator=self.generator, dtype=self.dtype)
+        samples = torch.addcmul(self._mean, noise, torch.tensor(self.sigma, dtype=self.dtype)).clamp_(u_min, u_max)
+        samples[0] = self._mean
+        trajectories = self.model.rollout(state, samples)
+        costs = self.cost(trajectories[:, 1:], samples, self._goal)
+        costs = torch.nan_to_num(costs, nan=float("inf"))
+        minimum = costs.min()
+        weights = torch.softmax(-(costs - minimum) / self.params.temperature, dim=0)
+        sequence = (weights @ samples.reshape(samples_count, horizon * 4)).reshape(horizon, 4)
+        self._mean = torch.cat((sequence[1:], self._hover[None]), dim=0)
+        self.last_min_cost = float(minimum)
+        self.last_effective_samples = float(1.0 / weights.square().sum())
+        return sequence
+
+    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Rotor commands (4,) in [u_min, u_max] for the step starting at ``time_s`` in ``state`` (12,)."""
+        del time_s
+        with torch.inference_mode():
+            sequence = self.optimize(torch.as_tensor(np.asarray(state, dtype=np.float64), dtype=self.dtype))
+        self.last_sequence = sequence.numpy().astype(np.float64)
+        return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)
