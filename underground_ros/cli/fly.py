@@ -1,4 +1,4 @@
-"""``fly.py --world W --task I --controller safety [--out run.npz] --json``: fly one stored task."""
+"""``fly.py --world W --task I --controller safety|mppi|flowmppi|combined [--model DIR] [--out run.npz] --json``."""
 
 from __future__ import annotations
 
@@ -11,24 +11,16 @@ from pathlib import Path
 import numpy as np
 
 from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.core.control.factory import CONTROLLERS
 from underground_ros.core.errors import InputError
 
 __all__ = ["main", "CONTROLLERS"]
 
-CONTROLLERS = ("safety",)
+def build_controller(name: str, world, quadrotor, model_dir: Path | None = None, seed: int = 0):
+    """The controller called ``name`` for ``world`` (see :func:`core.control.factory.build_controller`)."""
+    from underground_ros.core.control.factory import build_controller as build
 
-
-def build_controller(name: str, world, quadrotor):
-    """The controller called ``name`` for ``world`` with default parameters from config/."""
-    from underground_ros.core.control.safety import SafetyController
-    from underground_ros.core.params import ScpParams, TrackerParams, load_params
-    from underground_ros.core.paths import CONFIG_DIR
-
-    if name == "safety":
-        scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
-        tracker = load_params(TrackerParams, "tracker")
-        return SafetyController(world.sdf, quadrotor, scp, tracker)
-    raise InputError(f"unknown controller '{name}': use one of {', '.join(CONTROLLERS)}")
+    return build(name, world.sdf, quadrotor, world_name=world.name, model_dir=model_dir, seed=seed)
 
 
 def add_task_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +65,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_world_arguments(parser)
     add_task_arguments(parser)
     parser.add_argument("--controller", choices=CONTROLLERS, default="safety")
+    parser.add_argument("--model", type=Path, help="trained model directory (default: the shipped model of the world's pair)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampling controllers' generator")
     parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit [s]")
     parser.add_argument("--out", type=Path, help="write times, states, controls, goal, params_json to this .npz")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -80,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     world = load_world_from_args(args)
     task = task_from_args(args, world.name)
     quadrotor = load_params(QuadrotorParams, "quadrotor")
-    controller = build_controller(args.controller, world, quadrotor)
+    controller = build_controller(args.controller, world, quadrotor, model_dir=args.model, seed=args.seed)
     result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, EpisodeRules(time_limit_s=args.time_limit))
     metrics = {"world": world.name, "task": task.index, "controller": args.controller, **result.metrics()}
     if args.out is not None:

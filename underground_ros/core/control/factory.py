@@ -1,0 +1,64 @@
+"""One way to build each controller by name, with its parameters from ``config/``.
+
+Used by ``fly.py``, the benchmark and the nodes' tests, so that every entry point flies the
+same controller for the same name and seed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
+from underground_ros.core.paths import CONFIG_DIR
+from underground_ros.core.sdf import SignedDistanceField
+
+__all__ = ["CONTROLLERS", "build_controller"]
+
+CONTROLLERS = ("safety", "mppi", "flowmppi", "combined")
+"""Controller names (``safety`` is the paper's AL-iLQR method)."""
+
+
+def build_controller(
+    name: str,
+    sdf: SignedDistanceField,
+    quadrotor: QuadrotorParams,
+    *,
+    world_name: str | None = None,
+    model_dir: Path | None = None,
+    seed: int = 0,
+):
+    """The controller called ``name`` for the map ``sdf`` with default parameters from config/.
+
+    Args:
+        name: one of :data:`CONTROLLERS`.
+        sdf: the world's distance field.
+        quadrotor: the vehicle's parameters.
+        world_name: the world's name; picks the default shipped model for the learned
+            controllers (block for block and pillars, tunnels for tunnels and chamber).
+        model_dir: a trained model directory; overrides the default.
+        seed: seed of the controller's sampling generator (MPPI, FlowMPPI, combined).
+
+    Raises:
+        InputError: unknown name, or the learned model is missing, corrupt or mismatched.
+    """
+    if name == "safety":
+        from underground_ros.core.control.safety import SafetyController
+
+        scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
+        tracker = load_params(TrackerParams, "tracker")
+        return SafetyController(sdf, quadrotor, scp, tracker)
+    if name == "mppi":
+        from underground_ros.core.control.costs import CostParams
+        from underground_ros.core.control.mppi import MppiController, MppiParams
+
+        mppi = load_params(MppiParams, "mppi", CONFIG_DIR / "mppi.yaml")
+        cost = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
+        return MppiController(sdf, quadrotor, mppi, cost, torch.Generator().manual_seed(seed))
+    if name in ("flowmppi", "combined"):
+        from underground_ros.core.control.learned import build_learned_controller
+
+        return build_learned_controller(name, sdf, quadrotor, world_name=world_name, model_dir=model_dir, seed=seed)
+    raise InputError(f"unknown controller '{name}': use one of {', '.join(CONTROLLERS)}")
