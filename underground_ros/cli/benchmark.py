@@ -1,0 +1,236 @@
+"""``benchmark.py --suite small|large|all [--methods ...] [--episodes N] [--workers W] [--ray ADDRESS] [--out DIR] [--json]``.
+
+Flies the stored tasks of each suite's worlds with each method, in-process with the core classes
+the nodes use, and writes the paper's Table I with 95% intervals beside the paper's figures.
+Every finished episode goes at once to ``DIR/episodes.jsonl``: a rerun with the same DIR and
+settings flies only what is missing. Exit 0 when every requested method ran (whatever its
+episodes' outcomes), 1 when a method was unavailable, an episode crashed or a flight through the
+graph did not match, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, emit
+from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUITES
+from underground_ros.core.evaluation.spec import EpisodeSpec
+
+__all__ = ["main", "bringup_script"]
+
+LOG = logging.getLogger("benchmark")
+
+
+def bringup_script() -> Path:
+    """Where ``--through-ros`` expects the graph's launcher."""
+    from underground_ros.core.paths import REPO_ROOT
+
+    return REPO_ROOT / "scripts" / "bringup.py"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="benchmark.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--suite", required=True, choices=(*SUITES, "all"),
+                        help="small: block and pillars (trained on block); large: tunnels and chamber (trained on tunnels)")
+    parser.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), metavar="METHOD",
+                        help=f"methods to fly, of {', '.join(METHODS)} (default: the paper's four)")
+    parser.add_argument("--episodes", type=int, default=100, help="tasks per world: the first N stored ones (default 100)")
+    parser.add_argument("--workers", type=int, default=1, help="local worker processes (default 1: this process)")
+    parser.add_argument("--ray", metavar="ADDRESS",
+                        help="run episodes as Ray tasks on the cluster at ADDRESS ('auto', host:port, ray://host:port; "
+                             "'local' starts a private local instance)")
+    parser.add_argument("--out", type=Path, default=Path("out/benchmark"), help="output directory (default out/benchmark)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed the episode seeds derive from (default 0)")
+    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit per episode [s] (default 300)")
+    parser.add_argument("--resolution", type=float, default=0.2, help="map voxel edge [m] (default 0.2, as the tasks)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per episode (default 1)")
+    parser.add_argument("--through-ros", type=int, default=0, metavar="K",
+                        help="also fly K of the episodes through scripts/bringup.py and compare their metrics")
+    parser.add_argument("--ros-domain-id", type=int, help="ROS domain for --through-ros (default: the environment's)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the pictures")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    from underground_ros.core.evaluation.methods import get_method
+
+    for name in args.methods:
+        get_method(name)
+    if args.episodes < 1:
+        raise InputError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
+    if args.ray is not None and args.workers != 1:
+        raise InputError("--ray and --workers exclude each other: Ray schedules the episodes itself")
+    if not math.isfinite(args.time_limit) or args.time_limit <= 0:
+        raise InputError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+    if args.through_ros < 0:
+        raise InputError(f"--through-ros must be at least 0, got {args.through_ros}")
+    if args.through_ros and not bringup_script().is_file():
+        raise InputError("--through-ros needs scripts/bringup.py, which is not available in this checkout yet")
+
+
+def _probe_methods(methods: Sequence[str], worlds: Sequence[str], resolution: float) -> dict[str, str]:
+    """Why each method that cannot be built is unavailable (built once per world, here)."""
+    from underground_ros.core.evaluation.methods import get_method
+    from underground_ros.core.evaluation.runner import check_controller
+
+    errors: dict[str, str] = {}
+    for name in methods:
+        for world in worlds:
+            reason = check_controller(get_method(name).controller, world, resolution)
+            if reason is not None:
+                errors[name] = f"{world}: {reason}"
+                LOG.error("method %s is not available: %s", name, errors[name])
+                break
+    return errors
+
+
+def _fly(specs: list[EpisodeSpec], store, total: int, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Fly ``specs``, storing each record as it arrives; the errors of episodes that could not fly."""
+    from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    from underground_ros.core.evaluation.runner import is_error, iter_records
+
+    use_ray = args.ray is not None
+    address = None if args.ray in (None, "local") else args.ray
+    errors: list[dict[str, Any]] = []
+    bar = tqdm(total=total, initial=total - len(specs), unit="episode", file=sys.stderr, dynamic_ncols=True,
+               desc="benchmark", smoothing=0.1)
+    try:
+        with logging_redirect_tqdm():
+            for record in iter_records(specs, workers=args.workers, ray_address=address, use_ray=use_ray):
+                spec = EpisodeSpec.from_dict(record["spec"])
+                if is_error(record):
+                    errors.append({"episode": spec.describe(), "error": record["error"], "kind": record["error_kind"]})
+                    LOG.error("%s could not be flown: %s", spec.describe(), record["error"])
+                    if "traceback" in record:
+                        LOG.debug("%s", record["traceback"])
+                else:
+                    store.append(record)
+                    bar.set_postfix_str(f"{spec.describe()} {record['metrics']['outcome']}", refresh=False)
+                bar.update(1)
+    finally:
+        bar.close()
+    return errors
+
+
+def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any]:
+    """Fly ``spec`` through bringup in lock-step; its one JSON line, or ``{"error": ...}``."""
+    command = [sys.executable, str(bringup_script()), "--world", spec.world, "--controller", spec.controller,
+               "--task", str(spec.task), "--seed", str(spec.seed), "--time-limit", str(spec.time_limit_s),
+               "--exit-on-done", "--json"]
+    if args.ros_domain_id is not None:
+        command += ["--domain-id", str(args.ros_domain_id)]
+    # The same torch thread count as in-process: the sampling controllers' sums depend on it.
+    environment = {**os.environ, "OMP_NUM_THREADS": str(spec.threads)}
+    try:
+        finished = subprocess.run(command, capture_output=True, text=True, env=environment,
+                                  timeout=300.0 + 20.0 * spec.time_limit_s)
+    except subprocess.TimeoutExpired:
+        return {"error": "bringup did not finish in time"}
+    lines = [line for line in finished.stdout.splitlines() if line.strip()]
+    if finished.returncode not in (0, 1) or not lines:
+        last = (finished.stderr.strip().splitlines() or [f"exit code {finished.returncode}"])[-1]
+        return {"error": f"bringup failed: {last}"}
+    try:
+        return json.loads(lines[-1])
+    except ValueError:
+        return {"error": "bringup printed no JSON object"}
+
+
+def _check_through_ros(specs: list[EpisodeSpec], store, args: argparse.Namespace) -> dict[str, Any]:
+    from underground_ros.core.evaluation.consistency import compare_metrics, spread_selection
+
+    flown = [spec for spec in specs if store.get(spec) is not None]
+    checks = []
+    for spec in spread_selection(flown, args.through_ros):
+        LOG.info("flying %s through the graph", spec.describe())
+        graph = _through_graph(spec, args)
+        entry: dict[str, Any] = {"method": spec.method, "world": spec.world, "task": spec.task}
+        if "error" in graph:
+            entry.update(match=False, error=graph["error"])
+        else:
+            differences = compare_metrics(store.get(spec)["metrics"], graph)
+            entry.update(match=not differences, differences={key: list(pair) for key, pair in differences.items()})
+        checks.append(entry)
+    return {"checked": len(checks), "matched": sum(entry["match"] for entry in checks), "episodes": checks}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the benchmark; see the module docstring for the exit codes."""
+    from underground_ros.core.evaluation.methods import get_suite
+    from underground_ros.core.evaluation.runner import check_task_counts
+    from underground_ros.core.evaluation.spec import RunSettings, plan_episodes
+    from underground_ros.core.evaluation.store import ResultStore
+    from underground_ros.core.evaluation.tables import build_cells, markdown_table, rows_json, write_tables
+
+    started = time.perf_counter()
+    args = _parser().parse_args(argv)
+    args.methods = list(dict.fromkeys(args.methods))
+    _check_arguments(args)
+    suites = get_suite(args.suite)
+    worlds = [world for suite in suites for world in suite.worlds]
+    settings = RunSettings(time_limit_s=args.time_limit, resolution=args.resolution, threads=args.threads,
+                           base_seed=args.seed)
+    check_task_counts(worlds, args.episodes)
+    specs = plan_episodes(suites, args.methods, args.episodes, settings)
+    store = ResultStore(args.out)
+
+    method_errors = _probe_methods(args.methods, worlds, args.resolution)
+    runnable = [spec for spec in specs if spec.method not in method_errors]
+    missing = store.missing(runnable)
+    LOG.info("%d episodes: %d stored in %s, %d to fly", len(runnable), len(runnable) - len(missing), store.path,
+             len(missing))
+    episode_errors = _fly(missing, store, len(runnable), args)
+
+    metrics_by_cell: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for spec in runnable:
+        record = store.get(spec)
+        if record is not None:
+            metrics_by_cell.setdefault(spec.cell, []).append(record["metrics"])
+    cells = build_cells(suites, args.methods, metrics_by_cell, method_errors, seed=args.seed)
+    run_settings = {"suite": args.suite, "methods": args.methods, "episodes": args.episodes,
+                    "time_limit_s": args.time_limit, "resolution_m": args.resolution, "threads": args.threads,
+                    "seed": args.seed}
+    files = write_tables(cells, args.out, extra={"settings": run_settings, "errors": method_errors})
+    if not args.no_plots:
+        from underground_ros.core.evaluation.plots import write_plots
+
+        files += write_plots(cells, args.out)
+
+    through_ros = _check_through_ros(runnable, store, args) if args.through_ros else None
+    result: dict[str, Any] = {
+        **run_settings,
+        "out": str(args.out),
+        "flown": len(missing) - len(episode_errors),
+        "resumed": len(runnable) - len(missing),
+        "rows": rows_json(cells),
+        "errors": method_errors,
+        "episode_errors": episode_errors,
+        "through_ros": through_ros,
+        "files": [str(path) for path in files],
+        "wall_s": round(time.perf_counter() - started, 2),
+    }
+    if args.json:
+        emit(result, True)
+    else:
+        print(markdown_table(cells))
+        emit({key: result[key] for key in ("out", "flown", "resumed", "errors", "episode_errors", "through_ros",
+                                           "wall_s")}, False)
+    failed = method_errors or episode_errors or (through_ros is not None and through_ros["matched"] < through_ros["checked"])
+    return EXIT_FAILED if failed else EXIT_OK

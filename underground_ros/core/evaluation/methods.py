@@ -1,0 +1,122 @@
+"""The benchmark's methods (paper names -> controller factory names) and its suites.
+
+A method is what a table row is called; its controller comes from
+:func:`underground_ros.core.control.factory.build_controller` by the factory name, so the
+benchmark, ``fly.py`` and the nodes fly the same controller for the same name and seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from underground_ros.core.errors import InputError
+
+__all__ = [
+    "Method",
+    "Suite",
+    "METHODS",
+    "PAPER_METHODS",
+    "SUITES",
+    "get_method",
+    "get_suite",
+    "suite_of_world",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One row of the table.
+
+    Attributes:
+        name: benchmark name (``al-ilqr``, ``mppi``, ...).
+        controller: the factory name passed to ``build_controller``.
+        label: how the table writes it.
+        in_paper: whether Table I has a row for it.
+    """
+
+    name: str
+    controller: str
+    label: str
+    in_paper: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    """A training world and the worlds its methods are tested on (in-distribution first).
+
+    Attributes:
+        name: ``small`` or ``large``.
+        trained_on: the world the learned parts were trained and tuned on.
+        worlds: test worlds, the in-distribution one first (the paper's column order).
+    """
+
+    name: str
+    trained_on: str
+    worlds: tuple[str, ...]
+
+    def in_distribution(self, world: str) -> bool:
+        """Whether ``world`` is the suite's training world."""
+        return world == self.trained_on
+
+
+_METHOD_LIST = (
+    Method("al-ilqr", "safety", "AL-iLQR", True),
+    Method("mppi", "mppi", "MPPI", True),
+    Method("flowmppi", "flowmppi", "FlowMPPI", True),
+    Method("combined", "combined", "Combined", True),
+    # Beyond the paper: the combined controller with its OOD threshold calibrated on held-out
+    # in-distribution data to a stated false-alarm rate, and with a predictive check of the
+    # learned command. Until the factory knows these names, building them is an InputError and
+    # the benchmark reports the method as unavailable.
+    Method("combined-calibrated", "combined-calibrated", "Combined, calibrated OOD threshold", False),
+    Method("combined-checked", "combined-checked", "Combined, predictive check", False),
+)
+
+METHODS: dict[str, Method] = {method.name: method for method in _METHOD_LIST}
+"""Every method, by benchmark name, in table order."""
+
+PAPER_METHODS: tuple[str, ...] = tuple(method.name for method in _METHOD_LIST if method.in_paper)
+"""The four methods of Table I (the default selection)."""
+
+SUITES: dict[str, Suite] = {
+    "small": Suite("small", "block", ("block", "pillars")),
+    "large": Suite("large", "tunnels", ("tunnels", "chamber")),
+}
+"""The paper's two pairs of worlds."""
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name``.
+
+    Raises:
+        InputError: unknown name.
+    """
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise InputError(f"unknown method '{name}': use one of {', '.join(METHODS)}") from None
+
+
+def get_suite(name: str) -> list[Suite]:
+    """The suites ``name`` selects (``small``, ``large`` or ``all``).
+
+    Raises:
+        InputError: unknown name.
+    """
+    if name == "all":
+        return list(SUITES.values())
+    if name not in SUITES:
+        raise InputError(f"unknown suite '{name}': use small, large or all")
+    return [SUITES[name]]
+
+
+def suite_of_world(world: str) -> Suite:
+    """The suite that tests on ``world``.
+
+    Raises:
+        InputError: the world is in no suite.
+    """
+    for suite in SUITES.values():
+        if world in suite.worlds:
+            return suite
+    raise InputError(f"world '{world}' is in no benchmark suite")

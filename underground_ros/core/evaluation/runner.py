@@ -1,0 +1,189 @@
+"""Flying benchmark episodes: one at a time in-process, in local worker processes, or on Ray.
+
+Every backend calls :func:`run_episode` on an :class:`EpisodeSpec` and gets back a plain
+record (JSON-ready dict), so what is stored does not depend on where an episode ran. Each
+worker process builds a world once and keeps it for the episodes that follow.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import multiprocessing
+import traceback
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.spec import EpisodeSpec
+
+__all__ = ["run_episode", "check_controller", "check_task_counts", "iter_records", "is_error", "METRIC_KEYS"]
+
+METRIC_KEYS = ("success", "collision", "outcome", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n",
+               "steps", "mode_fractions")
+"""The metrics of a record that depend on the spec alone (wall time is stored beside them)."""
+
+
+@functools.lru_cache(maxsize=4)
+def _world(name: str, resolution: float):
+    """The world, built (or read from the disk cache) once per process."""
+    from underground_ros.core.world import load_world
+
+    return load_world(name, resolution=resolution)
+
+
+@functools.lru_cache(maxsize=1)
+def _quadrotor():
+    from underground_ros.core.params import QuadrotorParams, load_params
+
+    return load_params(QuadrotorParams, "quadrotor")
+
+
+@functools.lru_cache(maxsize=8)
+def _tasks(world: str):
+    from underground_ros.core.tasks import load_tasks
+
+    return tuple(load_tasks(world))
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
+def _build(spec_controller: str, world, seed: int):
+    from underground_ros.core.control.factory import build_controller
+
+    return build_controller(spec_controller, world.sdf, _quadrotor(), world_name=world.name, seed=seed)
+
+
+def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
+    """Fly one episode and return its record.
+
+    Returns:
+        ``{"spec": ..., "metrics": ..., "wall_s": ...}``, or ``{"spec": ..., "error": ...,
+        "error_kind": "input" | "crash"}`` when the controller cannot be built (input) or the
+        episode raised (crash). Errors are returned, not raised, so every backend handles them
+        the same way.
+    """
+    from underground_ros.core.episode import EpisodeRules, fly_episode
+
+    record: dict[str, Any] = {"spec": spec.as_dict()}
+    try:
+        _set_threads(spec.threads)
+        world = _world(spec.world, spec.resolution)
+        tasks = _tasks(spec.world)
+        if not 0 <= spec.task < len(tasks):
+            raise InputError(f"task {spec.task} does not exist: {spec.world} has tasks 0..{len(tasks) - 1}")
+        task = tasks[spec.task]
+        controller = _build(spec.controller, world, spec.seed)
+        result = fly_episode(controller, task.start, task.goal, world.sdf, _quadrotor(),
+                             EpisodeRules(time_limit_s=spec.time_limit_s))
+    except InputError as error:
+        return {**record, "error": str(error), "error_kind": "input"}
+    except ImportError as error:  # a controller whose module has not landed yet
+        return {**record, "error": f"not available: {error}", "error_kind": "input"}
+    except Exception as error:  # a crashing controller must not take the other episodes with it
+        return {**record, "error": f"{type(error).__name__}: {error}", "error_kind": "crash",
+                "traceback": traceback.format_exc(limit=8)}
+    metrics = result.metrics()
+    return {**record, "metrics": {key: metrics[key] for key in METRIC_KEYS}, "wall_s": metrics["wall_s"]}
+
+
+def is_error(record: dict[str, Any]) -> bool:
+    """Whether ``record`` reports an episode that could not be flown."""
+    return "error" in record
+
+
+def check_controller(controller: str, world: str, resolution: float) -> str | None:
+    """Build ``controller`` for ``world`` once; the reason it cannot be built, or None.
+
+    Lets the benchmark report a method that is not available (a learned model missing, a
+    factory name not there yet) as one clean error instead of a hundred failed episodes.
+    """
+    loaded = _world(world, resolution)  # a world that cannot be built is bad input, not the method's fault
+    try:
+        _build(controller, loaded, seed=0)
+    except InputError as error:
+        return str(error)
+    except ImportError as error:  # the controller's module is not in this checkout (yet)
+        return f"not available: {error}"
+    return None
+
+
+def check_task_counts(worlds: Sequence[str], episodes: int) -> None:
+    """Make sure every world has at least ``episodes`` stored tasks.
+
+    Raises:
+        InputError: a world has fewer, or no task set.
+    """
+    for world in worlds:
+        count = len(_tasks(world))
+        if episodes > count:
+            raise InputError(f"{world} has {count} stored tasks, fewer than the {episodes} episodes asked for")
+
+
+def _pool_records(specs: Sequence[EpisodeSpec], workers: int) -> Iterator[dict[str, Any]]:
+    # spawn, not fork: torch and its thread pools must not be copied mid-flight into a child.
+    context = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    try:
+        futures = [pool.submit(run_episode, spec) for spec in specs]
+        for future in concurrent.futures.as_completed(futures):
+            yield future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ray_records(specs: Sequence[EpisodeSpec], address: str | None) -> Iterator[dict[str, Any]]:
+    import ray
+
+    connected_here = False
+    if not ray.is_initialized():
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        except ConnectionError as error:
+            raise InputError(f"cannot reach the Ray cluster at '{address}': {error}") from None
+        connected_here = True
+    remote = ray.remote(run_episode)
+    pending = [remote.options(num_cpus=spec.threads).remote(spec) for spec in specs]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for reference in done:
+                yield ray.get(reference)
+    finally:
+        for reference in pending:
+            ray.cancel(reference, force=True)
+        if connected_here:
+            ray.shutdown()
+
+
+def iter_records(
+    specs: Sequence[EpisodeSpec], *, workers: int = 1, ray_address: str | None = None, use_ray: bool = False
+) -> Iterator[dict[str, Any]]:
+    """Fly ``specs`` and yield each record as soon as its episode finishes (in finishing order).
+
+    Args:
+        specs: the episodes.
+        workers: local processes; 1 flies in this process.
+        ray_address: Ray cluster address (``auto``, ``host:port``, ``ray://host:port``); used when
+            ``use_ray``. With Ray already initialised in this process, that instance is used.
+        use_ray: run the episodes as Ray tasks.
+
+    Raises:
+        InputError: fewer than one worker, or the Ray cluster cannot be reached.
+    """
+    if workers < 1:
+        raise InputError(f"workers must be at least 1, got {workers}")
+    if not specs:
+        return
+    if use_ray:
+        yield from _ray_records(specs, ray_address)
+    elif workers == 1:
+        for spec in specs:
+            yield run_episode(spec)
+    else:
+        yield from _pool_records(specs, min(workers, len(specs)))

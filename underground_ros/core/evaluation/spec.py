@@ -1,0 +1,138 @@
+"""What one benchmark episode is, and how its seed is derived.
+
+An episode is fully described by its :class:`EpisodeSpec`: the method, the world, the index of
+the stored task, the controller's seed and the settings every episode of a run shares (time
+limit, map resolution, torch threads). The runner flies exactly that, so the result depends on
+the spec alone, never on the process or machine that flew it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Sequence
+from typing import Any
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.methods import Suite, get_method
+
+__all__ = ["EpisodeSpec", "RunSettings", "episode_seed", "plan_episodes"]
+
+_SEED_BITS = 31
+
+
+def episode_seed(world: str, task: int, method: str, base_seed: int) -> int:
+    """The controller seed of one episode, in [0, 2^31).
+
+    A hash (SHA-256, not Python's salted ``hash``) of the world, task index, method and base
+    seed, so it is the same in every process, on every machine and in every rerun.
+    """
+    text = f"{int(base_seed)}/{world}/{int(task)}/{method}".encode()
+    return int.from_bytes(hashlib.sha256(text).digest()[:8], "big") >> (64 - _SEED_BITS)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """Settings shared by every episode of a run.
+
+    Attributes:
+        time_limit_s: sim-time limit of an episode [s]; a timed-out episode is a failure.
+        resolution: map voxel edge [m] (the stored tasks were drawn at 0.2 m).
+        threads: torch intra-op threads while flying. Fixed because the sampling controllers'
+            reductions, and so their commands, change in the last bits with the thread count.
+        base_seed: the run's seed, from which every episode's seed is derived.
+    """
+
+    time_limit_s: float = 300.0
+    resolution: float = 0.2
+    threads: int = 1
+    base_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.time_limit_s > 0:
+            raise InputError(f"time limit must be a positive number of seconds, got {self.time_limit_s}")
+        if not self.resolution > 0:
+            raise InputError(f"resolution must be a positive number of metres, got {self.resolution}")
+        if self.threads < 1:
+            raise InputError(f"threads must be at least 1, got {self.threads}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode: task ``task`` of ``world`` flown by ``method`` with ``seed``.
+
+    Attributes:
+        method: benchmark method name.
+        controller: the factory name of the method's controller.
+        world: world name.
+        task: index into ``maps/tasks/<world>.json``.
+        seed: the controller's seed (:func:`episode_seed`).
+        time_limit_s, resolution, threads: see :class:`RunSettings`.
+    """
+
+    method: str
+    controller: str
+    world: str
+    task: int
+    seed: int
+    time_limit_s: float
+    resolution: float
+    threads: int
+
+    def as_dict(self) -> dict[str, Any]:
+        """The spec as JSON-ready values (the key a stored record is matched by)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> EpisodeSpec:
+        """Inverse of :meth:`as_dict`."""
+        return cls(
+            method=str(values["method"]),
+            controller=str(values["controller"]),
+            world=str(values["world"]),
+            task=int(values["task"]),
+            seed=int(values["seed"]),
+            time_limit_s=float(values["time_limit_s"]),
+            resolution=float(values["resolution"]),
+            threads=int(values["threads"]),
+        )
+
+    @property
+    def cell(self) -> tuple[str, str]:
+        """(method, world): the table cell it counts towards."""
+        return self.method, self.world
+
+    def describe(self) -> str:
+        """Short name for logs: ``mppi/block/3``."""
+        return f"{self.method}/{self.world}/{self.task}"
+
+
+def plan_episodes(
+    suites: Sequence[Suite], methods: Sequence[str], episodes: int, settings: RunSettings
+) -> list[EpisodeSpec]:
+    """Every episode of a run: tasks 0..episodes-1 of each suite world for each method.
+
+    Ordered task by task across all cells, so a partial run fills every cell evenly.
+
+    Raises:
+        InputError: unknown method, or fewer than one episode.
+    """
+    if episodes < 1:
+        raise InputError(f"episodes must be at least 1, got {episodes}")
+    resolved = [get_method(name) for name in dict.fromkeys(methods)]
+    worlds = [world for suite in suites for world in suite.worlds]
+    return [
+        EpisodeSpec(
+            method=method.name,
+            controller=method.controller,
+            world=world,
+            task=task,
+            seed=episode_seed(world, task, method.name, settings.base_seed),
+            time_limit_s=float(settings.time_limit_s),
+            resolution=float(settings.resolution),
+            threads=int(settings.threads),
+        )
+        for task in range(episodes)
+        for world in worlds
+        for method in resolved
+    ]
