@@ -56,7 +56,7 @@ def plot_sr_vs_t_done(cells: Sequence[Cell], path: Path) -> Path:
         if paper is not None:
             axes.plot([stats.t_done_s, paper.t_done_s], [stats.sr, paper.sr], color=colour, linewidth=0.6, alpha=0.5)
             axes.plot(paper.t_done_s, paper.sr, marker, markerfacecolor="none", color=colour, markersize=7)
-    for method in dict.fromkeys(cell.method for cell in cells):
+    for method in dict.fromkeys(cell.method for cell in cells if cell.stats is not None):
         axes.plot([], [], "s", color=colours[method], label=get_method(method).label)
     for index, world in enumerate(worlds):
         axes.plot([], [], _MARKERS[index % len(_MARKERS)], color="0.3", label=world.capitalize())

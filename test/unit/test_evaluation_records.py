@@ -1,0 +1,154 @@
+"""Method registry, Table I data, episode specs and seeds, the resumable store, tables and the graph check."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import numpy as np
+import pytest
+
+from underground_ros.core.control.factory import CONTROLLERS
+from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.consistency import compare_metrics, spread_selection
+from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUITES, get_method, get_suite
+from underground_ros.core.evaluation.paper import TABLE_I, paper_figures
+from underground_ros.core.evaluation.spec import EpisodeSpec, RunSettings, episode_seed, plan_episodes
+from underground_ros.core.evaluation.store import ResultStore
+from underground_ros.core.evaluation.tables import build_cells, csv_table, markdown_table, rows_json, write_tables
+
+
+def test_registry_maps_the_paper_methods_to_factory_names_and_keeps_the_variants():
+    assert PAPER_METHODS == ("al-ilqr", "mppi", "flowmppi", "combined")
+    assert [METHODS[name].controller for name in PAPER_METHODS] == ["safety", "mppi", "flowmppi", "combined"]
+    assert all(METHODS[name].controller in CONTROLLERS for name in PAPER_METHODS)
+    assert {"combined-calibrated", "combined-checked"} <= set(METHODS)
+    assert SUITES["small"].worlds == ("block", "pillars") and SUITES["small"].trained_on == "block"
+    assert SUITES["large"].worlds == ("tunnels", "chamber") and SUITES["large"].in_distribution("tunnels")
+    assert [suite.name for suite in get_suite("all")] == ["small", "large"]
+    with pytest.raises(InputError, match="unknown method"):
+        get_method("pid")
+    with pytest.raises(InputError, match="unknown suite"):
+        get_suite("medium")
+
+
+def test_table_i_is_complete_and_transcribed():
+    assert len(TABLE_I) == 16
+    assert paper_figures("al-ilqr", "block").t_done_s == 40.32
+    assert paper_figures("flowmppi", "pillars").sr == 71
+    assert paper_figures("combined", "chamber").mean_thrust_n == 4.22
+    assert paper_figures("mppi", "tunnels").path_length_m == 91.97
+    assert paper_figures("combined-checked", "block") is None
+
+
+def test_episode_seeds_are_fixed_hashes_of_world_task_method_and_base():
+    # Pinned: a change would silently make stored runs unresumable.
+    assert episode_seed("block", 0, "mppi", 0) == 1706136573
+    assert episode_seed("chamber", 99, "combined", 7) == 1380231361
+    seeds = {episode_seed(world, task, method, base)
+             for world in ("block", "pillars") for task in range(5) for method in ("mppi", "flowmppi") for base in (0, 1)}
+    assert len(seeds) == 40 and all(0 <= seed < 2**31 for seed in seeds)
+
+
+def test_plan_runs_task_by_task_across_cells():
+    specs = plan_episodes(get_suite("small"), ["mppi", "al-ilqr", "mppi"], 3, RunSettings(time_limit_s=20.0))
+    assert len(specs) == 3 * 2 * 2
+    assert [spec.task for spec in specs[:4]] == [0, 0, 0, 0]
+    assert {spec.cell for spec in specs[:4]} == {("mppi", "block"), ("al-ilqr", "block"), ("mppi", "pillars"),
+                                                 ("al-ilqr", "pillars")}
+    first = specs[0]
+    assert first.controller == "mppi" and first.seed == episode_seed("block", 0, "mppi", 0)
+    assert first.time_limit_s == 20.0 and EpisodeSpec.from_dict(first.as_dict()) == first
+    with pytest.raises(InputError):
+        plan_episodes(get_suite("small"), ["mppi"], 0, RunSettings())
+    with pytest.raises(InputError):
+        RunSettings(time_limit_s=0.0)
+
+
+def _record(spec: EpisodeSpec, success: bool = True, t: float = 30.0) -> dict:
+    return {"spec": spec.as_dict(), "wall_s": 1.0,
+            "metrics": {"success": success, "collision": not success, "outcome": "succeeded" if success else "collided",
+                        "t_done_s": t if success else None, "mean_speed": 2.0, "path_length_m": 40.0,
+                        "mean_thrust_n": 2.5, "steps": 100, "mode_fractions": {"mppi": 1.0}}}
+
+
+def test_store_resumes_and_survives_a_line_cut_short(tmp_path):
+    specs = plan_episodes(get_suite("small"), ["mppi"], 3, RunSettings())[:3]
+    store = ResultStore(tmp_path)
+    store.append(_record(specs[0]))
+    store.append(_record(specs[1], success=False))
+    with pytest.raises(ValueError):
+        store.append({"spec": specs[2].as_dict(), "error": "boom"})
+    # An interrupted write leaves half a line at the end.
+    with store.path.open("a") as handle:
+        handle.write(json.dumps({"format": 1, **_record(specs[2])})[:40])
+    reopened = ResultStore(tmp_path)
+    assert len(reopened) == 2 and reopened.missing(specs) == specs[2:]
+    assert reopened.get(specs[1])["metrics"]["success"] is False
+    reopened.append(_record(specs[2]))
+    assert ResultStore(tmp_path).missing(specs) == []
+    # Records flown with other settings are not reused.
+    other = plan_episodes(get_suite("small"), ["mppi"], 3, RunSettings(time_limit_s=20.0))[:3]
+    assert ResultStore(tmp_path).missing(other) == other
+
+
+def _cells(with_missing: bool = True):
+    suites = get_suite("small")
+    rng = np.random.default_rng(0)
+    metrics = {("mppi", world): [_record(spec, success=bool(rng.random() < 0.8), t=float(rng.uniform(20, 40)))["metrics"]
+                                 for spec in plan_episodes(suites, ["mppi"], 10, RunSettings()) if spec.world == world]
+               for world in ("block", "pillars")}
+    methods = ["mppi", "flowmppi"] if with_missing else ["mppi"]
+    return build_cells(suites, methods, metrics, {"flowmppi": "not available: no model"}, resamples=200)
+
+
+def test_tables_show_ours_with_intervals_beside_the_paper(tmp_path):
+    cells = _cells()
+    rows = rows_json(cells)
+    assert [(row["method"], row["world"]) for row in rows] == [("mppi", "block"), ("mppi", "pillars")]
+    row = rows[0]
+    for key in ("method", "world", "suite", "episodes", "sr", "sr_ci", "t_done_s", "mean_speed", "path_length_m",
+                "mean_thrust_n"):
+        assert key in row
+    assert row["episodes"] == 10 and row["in_distribution"] and row["paper"]["sr"] == 98
+    assert row["sr_ci"][0] <= row["sr"] <= row["sr_ci"][1]
+    assert rows_json(cells) == rows  # the bootstrap is seeded per cell
+
+    text = markdown_table(cells)
+    assert "| *MPPI (paper)* | *100* | *98* | *34.58* |" in text
+    assert "flowmppi: not run (not available: no model)" in text and "*FlowMPPI (paper)*" in text
+
+    table = list(csv.DictReader(io.StringIO(csv_table(cells, SUITES["small"]))))
+    assert [(line["method"], line["source"]) for line in table] == [("mppi", "ours"), ("mppi", "paper"),
+                                                                    ("flowmppi", "ours"), ("flowmppi", "paper")]
+    assert float(table[0]["block_sr"]) == pytest.approx(row["sr"]) and table[1]["pillars_t_done_s"] == "37.1"
+    assert table[2]["block_n"] == "0" and table[2]["block_sr"] == ""
+
+    files = write_tables(cells, tmp_path, extra={"errors": {"flowmppi": "x"}})
+    assert sorted(path.name for path in files) == ["table.json", "table.md", "table_small.csv"]
+    assert json.loads((tmp_path / "table.json").read_text())["rows"] == json.loads(json.dumps(rows))
+
+
+def test_plots_are_written(tmp_path):
+    from underground_ros.core.evaluation.plots import write_plots
+
+    paths = write_plots(_cells(), tmp_path)
+    assert [path.name for path in paths] == ["sr_vs_t_done.png", "completion_times.png"]
+    assert all(path.read_bytes()[:4] == b"\x89PNG" for path in paths)
+
+
+def test_graph_metrics_must_match_within_tolerance():
+    ours = {"success": True, "collision": False, "t_done_s": 30.0, "mean_speed": 2.0, "path_length_m": 40.0,
+            "mean_thrust_n": 2.5}
+    assert compare_metrics(ours, {**ours, "path_length_m": 40.01, "extra": 1}) == {}
+    assert compare_metrics(ours, {**ours, "path_length_m": 41.0}) == {"path_length_m": (40.0, 41.0)}
+    assert compare_metrics(ours, {**ours, "success": False, "t_done_s": None}).keys() == {"success", "t_done_s"}
+    assert "mean_speed" in compare_metrics(ours, {key: value for key, value in ours.items() if key != "mean_speed"})
+
+
+def test_graph_check_spreads_over_the_cells():
+    specs = plan_episodes(get_suite("small"), ["mppi", "al-ilqr"], 3, RunSettings())
+    chosen = spread_selection(specs, 5)
+    assert len({spec.cell for spec in chosen[:4]}) == 4 and [spec.task for spec in chosen] == [0, 0, 0, 0, 1]
+    assert len(spread_selection(specs, 100)) == len(specs)
