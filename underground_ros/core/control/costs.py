@@ -104,7 +104,9 @@ class TrajectoryCost:
     def running(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """Per-step cost c(s_h, u_h): states (..., 12), controls (..., 4), goal (3,) -> (...).
 
-        Leading dimensions of states and controls must match; differentiable in both.
+        Leading dimensions of states and controls must match; differentiable in both. The goal
+        may also carry leading dimensions that broadcast against the states' (one goal per
+        batch row, as in training).
         """
         if states.shape[-1] != 12 or controls.shape[-1] != 4 or states.shape[:-1] != controls.shape[:-1]:
             raise ValueError(f"expected states (..., 12) and controls (..., 4), got {tuple(states.shape)}, {tuple(controls.shape)}")

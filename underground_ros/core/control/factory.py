@@ -17,8 +17,9 @@ from underground_ros.core.sdf import SignedDistanceField
 
 __all__ = ["CONTROLLERS", "build_controller"]
 
-CONTROLLERS = ("safety", "mppi", "flowmppi", "combined")
-"""Controller names (``safety`` is the paper's AL-iLQR method)."""
+CONTROLLERS = ("safety", "mppi", "flowmppi", "combined", "combined-calibrated", "combined-checked")
+"""Controller names (``safety`` is the paper's AL-iLQR method; the last two go beyond the paper,
+see :mod:`underground_ros.core.control.learned`)."""
 
 
 def build_controller(
@@ -57,7 +58,7 @@ def build_controller(
         mppi = load_params(MppiParams, "mppi", CONFIG_DIR / "mppi.yaml")
         cost = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
         return MppiController(sdf, quadrotor, mppi, cost, torch.Generator().manual_seed(seed))
-    if name in ("flowmppi", "combined"):
+    if name in CONTROLLERS[2:]:
         from underground_ros.core.control.learned import build_learned_controller
 
         return build_learned_controller(name, sdf, quadrotor, world_name=world_name, model_dir=model_dir, seed=seed)

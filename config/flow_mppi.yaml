@@ -1,0 +1,10 @@
+# FlowMPPI (paper III-B, Table II). ROS 2 params-file layout; the core reads section `flow_mppi`.
+# The cost weights are MPPI's (config/mppi.yaml, section `cost`): one cost for both controllers
+# and for training. The network sizes live in each model's manifest (models/NAME/manifest.json).
+/**:
+  ros__parameters:
+    flow_mppi:
+      samples: 1024      # K (Table II)
+      temperature: 20.0  # lambda (Table II), as softmax(-(C - min C) / lambda)
+      latent_std: 1.0    # not in the paper: latent samples N(M, latent_std^2) about the warm start M
+      seed: 0            # not in the paper: the controller's own generator when none is given

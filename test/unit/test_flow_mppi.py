@@ -1,0 +1,132 @@
+"""FlowMPPI and the combined controller, with small untrained networks in a small room."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from underground_ros.core import dynamics
+from underground_ros.core.control.costs import CostParams
+from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
+from underground_ros.core.control.learned import CombinedController, CombinedSettings
+from underground_ros.core.episode import EpisodeRules, fly_episode
+from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
+from underground_ros.core.learning.models import (
+    LearnedModels,
+    OodNormalization,
+    architecture_of,
+    build_modules,
+)
+from underground_ros.core.learning.ood import OodMonitor
+from underground_ros.core.learning.vae import VaeParams
+from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.paths import CONFIG_DIR
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.supervisor import Supervisor, SupervisorParams
+from underground_ros.core.voxels import VoxelGrid
+
+QUAD = QuadrotorParams()
+COST = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
+
+
+@pytest.fixture(scope="module")
+def room() -> SignedDistanceField:
+    occupied = np.ones((60, 60, 60), dtype=bool)
+    occupied[5:55, 5:55, 5:55] = False
+    return SignedDistanceField.from_grid(VoxelGrid(occupied, np.full(3, -5.9), 0.2))
+
+
+@pytest.fixture(scope="module")
+def models() -> LearnedModels:
+    architecture = architecture_of(
+        VaeParams(hidden_sizes=(32,), latent_size=8),
+        ControlFlowParams(horizon=30, transforms=2, hidden_sizes=(32,), context_size=32, embedding_hidden=32, embedding_size=8),
+        LatentPriorParams(features=8, transforms=2, hidden_sizes=(16,)),
+    )
+    torch.manual_seed(0)
+    modules = build_modules(architecture, QUAD)
+    for module in modules.values():
+        module.eval().requires_grad_(False)
+    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization(0.0, 1.0), {})
+
+
+def _controller(room, models, seed=0, samples=256):
+    return FlowMppiController(room, QUAD, FlowMppiParams(samples=samples), COST, models, torch.Generator().manual_seed(seed))
+
+
+def test_commands_are_bounded_and_repeatable_for_a_seed(room, models):
+    state = dynamics.hover_state([0.0, 0.0, 0.0])
+    goal = np.array([2.0, 0.0, 0.0])
+    runs = []
+    for _ in range(2):
+        controller = _controller(room, models, seed=3)
+        controller.reset(state, goal)
+        runs.append(np.array([controller.command(0.025 * i, state) for i in range(3)]))
+    assert np.array_equal(runs[0], runs[1])
+    assert np.all(runs[0] >= QUAD.u_min) and np.all(runs[0] <= QUAD.u_max)
+    other = _controller(room, models, seed=4)
+    other.reset(state, goal)
+    assert not np.array_equal(other.command(0.0, state), runs[0][0])
+
+
+def test_even_an_untrained_flow_steers_towards_the_goal(room, models):
+    controller = _controller(room, models)
+    result = fly_episode(controller, np.zeros(3), np.array([2.0, 0.0, 0.0]), room, QUAD, EpisodeRules(time_limit_s=6.0))
+    assert not result.collision
+    assert np.linalg.norm(result.states[-1, :3] - [2.0, 0.0, 0.0]) < 1.0
+    assert set(result.modes) == {"flowmppi"}
+
+
+class _FakeSafety:
+    """Records what the combined controller asks of its safety controller."""
+
+    def __init__(self):
+        self.resets, self.replans, self.commands = 0, 0, 0
+
+    def reset(self, state, goal):
+        self.resets += 1
+
+    def request_replan(self):
+        self.replans += 1
+
+    def command(self, time_s, state):
+        self.commands += 1
+        return dynamics.hover_control(QUAD)
+
+
+def _combined(room, models, threshold, settings=None):
+    monitor = OodMonitor(models, room)
+    supervisor = Supervisor(dataclasses.replace(SupervisorParams(), threshold=threshold, min_safety_s=0.0, hysteresis=0.0))
+    return CombinedController(_controller(room, models, samples=64), _FakeSafety(), monitor, supervisor,
+                              settings or CombinedSettings())
+
+
+def test_combined_flies_learned_in_distribution_and_hands_over_out_of_it(room, models):
+    state = dynamics.hover_state([0.0, 0.0, 0.0])
+    goal = np.array([2.0, 0.0, 0.0])
+    score = OodMonitor(models, room).score(state[:3])
+    inside = _combined(room, models, threshold=score + 1.0)
+    inside.reset(state, goal)
+    for step in range(3):
+        inside.command(step * QUAD.dt, state)
+    assert inside.mode == "learned" and inside.safety.commands == 0 and inside.safety.resets == 0
+
+    outside = _combined(room, models, threshold=score - 1.0)
+    outside.reset(state, goal)
+    for step in range(3):
+        outside.command(step * QUAD.dt, state)
+    assert outside.mode == "safety" and outside.safety.commands == 3
+    assert outside.safety.resets == 1  # planned once, from where the vehicle was, at the takeover
+    assert outside.scores == pytest.approx([score] * 3)
+
+
+def test_predictive_check_rejects_a_learned_command_heading_into_rock(room, models):
+    state = dynamics.hover_state([0.0, 0.0, 4.4])  # 0.6 m above the floor (z is down)
+    state[8] = 3.0  # falling at 3 m/s: every 0.5 s rollout reaches the floor
+    controller = _combined(room, models, threshold=1e9, settings=CombinedSettings(predictive_check=True))
+    controller.reset(state, np.array([0.0, 0.0, 0.0]))
+    controller.command(0.0, state)
+    assert controller.mode == "safety" and controller.safety.commands == 1

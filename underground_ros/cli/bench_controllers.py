@@ -1,0 +1,122 @@
+"""``bench_speed.py --only controllers``: MPPI and FlowMPPI control steps against pytorch-mppi.
+
+All three run K x H rollouts of the same true model (:class:`QuadrotorTorch`, float32) with the
+same SDF cost (:class:`TrajectoryCost`) from hover in chamber, towards a goal 10 m away; each
+figure is the median of ``--repeats`` x 10 control steps after warm-up. FlowMPPI uses the
+shipped tunnels model (chamber's partner) when it is present, else untrained networks of the
+same size (same cost per step). The flow's sampling time is also measured against zuko's
+RealNVP of the same size (the library the coupling layers would otherwise come from).
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+__all__ = ["bench_controllers"]
+
+CONTROL_PERIOD_S = 0.025
+
+
+def _median_step_s(step, repeats: int) -> float:
+    from underground_ros.cli.bench_speed import median_seconds
+
+    return median_seconds(step, repeats * 10, warmup=3)
+
+
+def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
+    """Median control-step times [ms] and their ratios to the 25 ms period and to pytorch-mppi."""
+    import torch
+    import zuko
+    from pytorch_mppi import MPPI as PytorchMppi
+
+    from underground_ros.core import dynamics
+    from underground_ros.core.control.costs import CostParams, TrajectoryCost
+    from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
+    from underground_ros.core.control.mppi import MppiController, MppiParams
+    from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
+    from underground_ros.core.learning.models import (
+        LearnedModels,
+        ModelError,
+        OodNormalization,
+        architecture_of,
+        build_modules,
+        default_model_dir,
+        load_models,
+    )
+    from underground_ros.core.learning.vae import VaeParams
+    from underground_ros.core.params import QuadrotorParams, load_params
+    from underground_ros.core.paths import CONFIG_DIR
+    from underground_ros.core.sdf import TorchSdf
+    from underground_ros.core.tasks import load_tasks
+    from underground_ros.core.world import load_world
+
+    samples, horizon = args.samples, args.horizon
+    quadrotor = load_params(QuadrotorParams, "quadrotor")
+    cost_params = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
+    world = load_world("chamber", resolution=0.2)
+    field = TorchSdf(world.sdf, torch.float32)
+    task = load_tasks("chamber")[0]
+    state = dynamics.hover_state(task.start)
+    direction = (task.goal - task.start) / np.linalg.norm(task.goal - task.start)
+    goal = task.start + 10.0 * direction
+    report: dict[str, Any] = {"samples": samples, "horizon": horizon, "torch_threads": torch.get_num_threads()}
+
+    mppi = MppiController(field, quadrotor, MppiParams(samples=samples, horizon=horizon), cost_params,
+                          torch.Generator().manual_seed(0))
+    mppi.reset(state, goal)
+    ours_s = _median_step_s(lambda: mppi.command(0.0, state), args.repeats)
+
+    try:
+        models = load_models(default_model_dir("chamber"), quadrotor)
+        report["flowmppi_model"] = "models/tunnels"
+    except ModelError:
+        architecture = architecture_of(VaeParams(), ControlFlowParams(horizon=horizon), LatentPriorParams())
+        modules = build_modules(architecture, quadrotor)
+        models = LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization(0.0, 1.0), {})
+        report["flowmppi_model"] = "untrained (no shipped model)"
+    flow_mppi = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples), cost_params, models,
+                                   torch.Generator().manual_seed(0))
+    flow_mppi.reset(state, goal)
+    flow_s = _median_step_s(lambda: flow_mppi.command(0.0, state), args.repeats)
+
+    flow = models.control_flow
+    context = torch.zeros(flow.params.context_size)
+    noise = torch.randn(samples, flow.features, generator=torch.Generator().manual_seed(1))
+    reference = zuko.flows.RealNVP(flow.features, flow.params.embedding_size, transforms=flow.params.transforms,
+                                   hidden_features=tuple(flow.params.hidden_sizes))
+    embedding = torch.zeros(flow.params.embedding_size)
+    with torch.inference_mode():
+        sample_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
+        zuko_s = _median_step_s(lambda: reference(embedding).transform.inv(noise), args.repeats)
+
+    model = dynamics.QuadrotorTorch(quadrotor, torch.float32)
+    cost = TrajectoryCost(field, quadrotor, cost_params)
+    goal_tensor = torch.as_tensor(goal, dtype=torch.float32)
+    sigma = float(np.sqrt(0.25 * (quadrotor.u_max - quadrotor.u_min)))
+    reference_mppi = PytorchMppi(
+        lambda states, actions: model.step(states, actions),
+        lambda states, actions: cost.running(states, actions, goal_tensor),
+        nx=12, noise_sigma=torch.eye(4) * sigma**2, num_samples=samples, horizon=horizon, lambda_=20.0,
+        u_min=torch.full((4,), quadrotor.u_min), u_max=torch.full((4,), quadrotor.u_max),
+        u_init=torch.full((4,), quadrotor.hover_command), noise_mu=torch.zeros(4),
+    )
+    state_tensor = torch.as_tensor(state, dtype=torch.float32)
+    with torch.inference_mode():
+        pytorch_mppi_s = _median_step_s(lambda: reference_mppi.command(state_tensor), args.repeats)
+
+    report.update({
+        "mppi_step_ms": round(ours_s * 1e3, 2),
+        "flowmppi_step_ms": round(flow_s * 1e3, 2),
+        "flow_sampling_ms": round(sample_s * 1e3, 2),
+        "zuko_realnvp_sampling_ms": round(zuko_s * 1e3, 2),
+        "pytorch_mppi_step_ms": round(pytorch_mppi_s * 1e3, 2),
+        "mppi_over_control_period": round(ours_s / CONTROL_PERIOD_S, 3),
+        "flowmppi_over_control_period": round(flow_s / CONTROL_PERIOD_S, 3),
+        "pytorch_mppi_over_mppi": round(pytorch_mppi_s / ours_s, 2),
+        "pytorch_mppi_over_flowmppi": round(pytorch_mppi_s / flow_s, 2),
+        "zuko_over_ours_sampling": round(zuko_s / sample_s, 2),
+    })
+    return report

@@ -1,0 +1,135 @@
+"""``train.py --world block|tunnels --out models/NAME [--episodes 256] [--quick] [--seed S] --json``.
+
+Trains the VAE, the OOD prior and FlowMPPI's control flow on one in-distribution world
+(:mod:`underground_ros.core.learning.training`), then writes the model directory with its
+manifest, ``train.log``, ``history.json`` and loss curves (``loss_curves.png``). Seeded and
+repeatable: the same arguments on the same machine give the same weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from underground_ros.cli.common import EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.core.errors import InputError
+
+__all__ = ["main", "plot_history"]
+
+LOG = logging.getLogger("train")
+
+
+def plot_history(history: dict[str, list[float]], path: Path) -> None:
+    """Loss curves of the three phases, one panel each (the flow's cost on a second axis)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 3, figsize=(15, 4))
+    panels = [("vae_loss", "VAE: negative ELBO per patch"), ("prior_nll_per_dim", "OOD prior: NLL per dimension [nats]"),
+              ("flow_loss", "control flow: VI-MPC loss")]
+    for axis, (key, title) in zip(axes, panels, strict=True):
+        values = history.get(key, [])
+        axis.plot(values, lw=0.8)
+        axis.set_title(title)
+        axis.set_xlabel("step")
+        if key == "vae_loss" and values and min(values) > 0:
+            axis.set_yscale("log")
+    if history.get("flow_cost"):
+        twin = axes[2].twinx()
+        twin.plot(history["flow_cost"], lw=0.6, color="tab:orange", alpha=0.6)
+        twin.set_ylabel("mean trajectory cost J", color="tab:orange")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Train and write the model directory; exit 2 on bad input."""
+    import torch
+    from tqdm import tqdm
+
+    from underground_ros.core.control.costs import CostParams
+    from underground_ros.core.learning.models import load_models, save_models
+    from underground_ros.core.learning.training import QUICK_OVERRIDES, TrainingConfig, train_models
+    from underground_ros.core.params import QuadrotorParams, load_params
+    from underground_ros.core.paths import CONFIG_DIR
+
+    parser = argparse.ArgumentParser(prog="train.py", description=__doc__)
+    add_world_arguments(parser)
+    parser.add_argument("--out", type=Path, required=True, help="model directory to write (e.g. models/block)")
+    parser.add_argument("--episodes", type=int, help="training episodes (default 256, Table II)")
+    parser.add_argument("--quick", action="store_true", help="a tiny run of the whole pipeline (about a minute)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override TrainingConfig fields")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+
+    overrides: dict[str, object] = dict(QUICK_OVERRIDES) if args.quick else {}
+    fields = {field.name: field for field in dataclasses.fields(TrainingConfig)}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in fields or not value:
+            raise InputError(f"--set {item}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        overrides[key] = type(fields[key].default)(float(value)) if fields[key].type in ("int", "float") else value
+    if args.episodes is not None:
+        if args.episodes < 0:
+            raise InputError("--episodes must be non-negative")
+        overrides["episodes"] = args.episodes
+    config = TrainingConfig(seed=args.seed, threads=args.threads, **overrides)
+
+    world = load_world_from_args(args)
+    quadrotor = load_params(QuadrotorParams, "quadrotor")
+    cost = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
+    args.out.mkdir(parents=True, exist_ok=True)
+    log_handler = logging.FileHandler(args.out / "train.log", mode="w")
+    log_handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(log_handler)
+    LOG.info("training on %s with %s", world.name, json.dumps(dataclasses.asdict(config)))
+
+    def progress(total: int, description: str):
+        bar = tqdm(total=total, desc=description, file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+        original_close = bar.close
+
+        def close() -> None:
+            LOG.info("%s: %s", description, bar.postfix or "done")
+            original_close()
+
+        bar.close = close
+        return bar
+
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    started = time.perf_counter()
+    result = train_models(world.name, world.sdf, quadrotor, cost, config, progress)
+    extra = {
+        "world": world.name,
+        "world_key": world.key,
+        "training_config": dataclasses.asdict(config),
+        "cost": dataclasses.asdict(cost),
+        "data": {
+            "patches": f"{config.vae_patches} positions uniform over {world.name}'s free space (clearance >= r), "
+                       f"{config.holdout_fraction:.0%} held out",
+            "contexts": f"{config.synthetic_contexts} drawn over free space + every {config.context_stride}th state of "
+                        f"{config.episodes} training episodes (task seed {1000 + config.seed}, not the evaluation tasks)",
+        },
+        "seed": config.seed,
+        "metrics": result.metrics,
+        "torch_version": torch.__version__,
+    }
+    save_models(args.out, result.models.modules(), result.architecture, result.models.normalization, quadrotor, extra)
+    (args.out / "history.json").write_text(json.dumps(result.history) + "\n")
+    plot_history(result.history, args.out / "loss_curves.png")
+    load_models(args.out, quadrotor)  # what was written loads and verifies
+    LOG.info("wrote %s in %.1f s", args.out, time.perf_counter() - started)
+    logging.getLogger().removeHandler(log_handler)
+    log_handler.close()
+    emit({"world": world.name, "out": str(args.out), "seed": config.seed, "quick": args.quick, **result.metrics}, args.json)
+    return EXIT_OK

@@ -1,0 +1,311 @@
+"""Normalizing flows: FlowMPPI's conditional control flow and the OOD monitor's latent prior.
+
+Both are stacks of affine coupling layers (Table II: "AffineCouplingTransform", Dinh et al.'s
+RealNVP). Layer l splits its input x by a fixed mask into a conditioning half x_a and a
+transformed half x_b and maps
+
+    x_b' = x_b * exp(s(x_a, e)) + t(x_a, e),     x_a' = x_a,     log|det J| = sum(s),
+
+where (s, t) is an MLP of x_a and the context embedding e, and s is softly bounded to
+(-S, S) with S = 3 (s = S tanh(s_raw / S)) so no layer can blow up. Sampling pushes base noise
+z ~ N(0, I) through the layers in order; the density log q(y) = log N(z) - sum_l sum(s_l) is
+evaluated by running the exact inverse x_b = (x_b' - t) exp(-s) in reverse order.
+
+The layers are our own rather than zuko's general coupling transform because this is the
+control step's hot path: with the context's share of the first layer computed once per step
+(e is the same for all K samples) and index gathers instead of boolean masks, sampling
+K = 1024 sequences takes a fraction of zuko's time (``scripts/bench_speed.py --only flowmppi``
+prints both).
+
+Control flow (FlowMPPI, III-B). A flow over the whole control sequence y in R^{H x 4}
+(flattened, index 4 h + i for step h and rotor i), 8 coupling layers with hidden layers of 256
+(Table II), conditioned on the context vector C (VAE latent 128 + start state 12 + goal state
+12 = 152, :func:`context_vector`) embedded to 64 by an MLP. Rotor commands are
+u = u_min + (u_max - u_min) sigmoid(y + y_hover), with y_hover chosen so that y = 0 is the
+hover command: every sample is inside the command bounds, and the training loss stays
+differentiable where a clamp would not be. Masks alternate between even and odd steps, rotor
+pairs, the two halves of the horizon and a checkerboard.
+
+Latent prior (OOD monitor). An unconditional coupling flow over the VAE's 128-d encodings,
+trained by maximum likelihood on in-distribution patches; its negative log-likelihood drives
+the OOD score (:mod:`underground_ros.core.learning.ood`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from underground_ros.core.learning.vae import mlp
+
+__all__ = [
+    "AffineCoupling",
+    "CouplingFlow",
+    "ControlFlowParams",
+    "ControlFlow",
+    "LatentPriorParams",
+    "LatentPrior",
+    "CONTEXT_SIZE",
+    "context_vector",
+    "control_masks",
+    "standard_normal_log_prob",
+]
+
+CONTEXT_SIZE = 152
+"""VAE latent 128 + start state 12 + goal state 12 (Table II)."""
+SCALE_LIMIT = 3.0
+"""S: bound of each coupling's log-scale."""
+_GOAL_CLIP_M = 6.0
+"""The goal enters the context at most this far away [m] (beyond the 1.25 s horizon only its direction matters)."""
+_SPEED_SCALE = 3.0
+_RATE_SCALE = 3.0
+
+
+def standard_normal_log_prob(z: torch.Tensor) -> torch.Tensor:
+    """log N(z; 0, I), summed over the last dimension."""
+    return -0.5 * z.square().sum(-1) - 0.5 * z.shape[-1] * math.log(2.0 * math.pi)
+
+
+class AffineCoupling(nn.Module):
+    """One affine coupling layer (see the module docstring).
+
+    Args:
+        mask: (D,) bool, True for the conditioning half x_a (at least one of each).
+        context_size: size of the context embedding e (0: unconditional).
+        hidden_sizes: hidden layers of the (s, t) network.
+    """
+
+    def __init__(self, mask: NDArray[np.bool_], context_size: int, hidden_sizes: tuple[int, ...]):
+        super().__init__()
+        mask = np.asarray(mask, dtype=bool)
+        if mask.ndim != 1 or mask.all() or not mask.any():
+            raise ValueError("a coupling mask must be 1-D with both halves non-empty")
+        self.register_buffer("index_a", torch.as_tensor(np.flatnonzero(mask)))
+        self.register_buffer("index_b", torch.as_tensor(np.flatnonzero(~mask)))
+        features_a, features_b = int(mask.sum()), int((~mask).sum())
+        self.first = nn.Linear(features_a, hidden_sizes[0])
+        self.context = nn.Linear(context_size, hidden_sizes[0], bias=False) if context_size else None
+        self.rest = mlp((*hidden_sizes, 2 * features_b))
+        nn.init.zeros_(self.rest[-1].weight)  # every layer starts as the identity
+        nn.init.zeros_(self.rest[-1].bias)
+
+    def context_bias(self, embedding: torch.Tensor | None) -> torch.Tensor | None:
+        """The context's share W_e e of the first layer (..., hidden), computed once per context."""
+        if self.context is None or embedding is None:
+            return None
+        return self.context(embedding)
+
+    def _scale_shift(self, x_a: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        hidden = self.first(x_a)
+        if bias is not None:
+            hidden = hidden + bias
+        raw_scale, shift = self.rest(nn.functional.silu(hidden)).chunk(2, dim=-1)
+        return SCALE_LIMIT * torch.tanh(raw_scale / SCALE_LIMIT), shift
+
+    def forward(self, x: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sampling direction: (y, log|det dy/dx|) for x (..., D)."""
+        scale, shift = self._scale_shift(x.index_select(-1, self.index_a), bias)
+        x_b = x.index_select(-1, self.index_b) * torch.exp(scale) + shift
+        return x.index_copy(-1, self.index_b, x_b), scale.sum(-1)
+
+    def inverse(self, y: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Density direction: (x, log|det dx/dy|) for y (..., D)."""
+        scale, shift = self._scale_shift(y.index_select(-1, self.index_a), bias)
+        x_b = (y.index_select(-1, self.index_b) - shift) * torch.exp(-scale)
+        return y.index_copy(-1, self.index_b, x_b), -scale.sum(-1)
+
+
+class CouplingFlow(nn.Module):
+    """A stack of :class:`AffineCoupling` layers on a standard normal base.
+
+    Args:
+        masks: one conditioning mask (D,) per layer.
+        context_size: size of the context embedding fed to every layer (0: unconditional).
+        hidden_sizes: hidden layers of each coupling network.
+    """
+
+    def __init__(self, masks: list[NDArray[np.bool_]], context_size: int, hidden_sizes: tuple[int, ...]):
+        super().__init__()
+        self.features = len(masks[0])
+        self.layers = nn.ModuleList(AffineCoupling(mask, context_size, hidden_sizes) for mask in masks)
+
+    def _biases(self, embedding: torch.Tensor | None) -> list[torch.Tensor | None]:
+        return [layer.context_bias(embedding) for layer in self.layers]
+
+    def sample_with_log_prob(self, noise: torch.Tensor, embedding: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Samples y = f(z) (..., D) of base noise z (..., D) and log q(y) (...); differentiable.
+
+        ``embedding`` (..., E) broadcasts against the noise's leading dimensions.
+        """
+        log_prob = standard_normal_log_prob(noise)
+        x = noise
+        for layer, bias in zip(self.layers, self._biases(embedding), strict=True):
+            x, log_det = layer(x, bias)
+            log_prob = log_prob - log_det
+        return x, log_prob
+
+    def sample(self, noise: torch.Tensor, embedding: torch.Tensor | None = None) -> torch.Tensor:
+        """y = f(z) (..., D) of base noise z (..., D)."""
+        x = noise
+        for layer, bias in zip(self.layers, self._biases(embedding), strict=True):
+            x, _ = layer(x, bias)
+        return x
+
+    def inverse(self, y: torch.Tensor, embedding: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """z = f^{-1}(y) (..., D) and log|det dz/dy| (...)."""
+        x = y
+        total = torch.zeros(y.shape[:-1], dtype=y.dtype, device=y.device)
+        for layer, bias in zip(reversed(self.layers), reversed(self._biases(embedding)), strict=True):
+            x, log_det = layer.inverse(x, bias)
+            total = total + log_det
+        return x, total
+
+    def log_prob(self, y: torch.Tensor, embedding: torch.Tensor | None = None) -> torch.Tensor:
+        """log q(y) (...) [nats] of points y (..., D)."""
+        z, log_det = self.inverse(y, embedding)
+        return standard_normal_log_prob(z) + log_det
+
+
+def context_vector(latent: torch.Tensor, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """The context C (..., 152) of FlowMPPI, in a frame centred on the vehicle.
+
+    Args:
+        latent: VAE encoding (..., 128) of the patch around the vehicle.
+        state: vehicle state (..., 12) [core NED].
+        goal: goal position (..., 3) [m; core NED].
+
+    The start state is the vehicle's state with its position at the origin of the
+    vehicle-centred frame (so its position entries are 0): yaw, pitch, roll [rad], velocity /
+    3 m/s, body rates / 3 rad/s. The goal state is the goal at rest and level: its position
+    relative to the vehicle, shortened to at most 6 m and divided by 6 m, then nine zeros.
+    Centring on the vehicle, like the patch, makes the context independent of where the
+    world's origin is.
+    """
+    state = state.to(latent.dtype)
+    offset = goal.to(state.dtype) - state[..., 0:3]
+    distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)
+    offset = offset * torch.clamp(_GOAL_CLIP_M / torch.clamp(distance, min=1e-9), max=1.0) / _GOAL_CLIP_M
+    start = torch.cat(
+        (torch.zeros_like(offset), state[..., 3:6], state[..., 6:9] / _SPEED_SCALE, state[..., 9:12] / _RATE_SCALE), dim=-1
+    )
+    rest = torch.zeros((*offset.shape[:-1], 9), dtype=offset.dtype, device=offset.device)
+    latent = latent.expand(*state.shape[:-1], latent.shape[-1])
+    return torch.cat((latent, start, offset, rest), dim=-1)
+
+
+def control_masks(horizon: int, count: int) -> list[NDArray[np.bool_]]:
+    """``count`` masks over H x 4 features (True = conditioning half), cycling through 8 patterns."""
+    steps, rotors = np.meshgrid(np.arange(horizon), np.arange(4), indexing="ij")
+    patterns = [
+        steps % 2 == 0,
+        rotors < 2,
+        steps < horizon // 2,
+        (steps + rotors) % 2 == 0,
+    ]
+    patterns = [mask for pattern in patterns for mask in (pattern, ~pattern)]
+    return [patterns[index % len(patterns)].reshape(-1) for index in range(count)]
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlFlowParams:
+    """Control-flow architecture (Table II, "FlowMPPI hyperparameters")."""
+
+    horizon: int = 50
+    """H: steps per sequence."""
+    transforms: int = 8
+    """Coupling layers (Table II: 8)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layers of each coupling network (Table II: 256)."""
+    context_size: int = CONTEXT_SIZE
+    """Context vector input size (Table II: 152)."""
+    embedding_size: int = 64
+    """Context embedding size (Table II: 64)."""
+    embedding_hidden: int = 256
+    """Hidden layer of the context embedding MLP (not in the paper)."""
+
+
+class ControlFlow(nn.Module):
+    """q(y | C): the conditional flow over control sequences, and the squashing to commands.
+
+    Args:
+        params: architecture.
+        u_min, u_max: command bounds [-].
+        u_hover: the command that y = 0 maps to [-].
+    """
+
+    def __init__(
+        self, params: ControlFlowParams = ControlFlowParams(), u_min: float = 0.0, u_max: float = 4.0, u_hover: float = 2.4525
+    ):
+        super().__init__()
+        if not u_min < u_hover < u_max:
+            raise ValueError("the hover command must lie inside the command bounds")
+        self.params = params
+        self.features = 4 * params.horizon
+        self.u_min = float(u_min)
+        self.u_range = float(u_max - u_min)
+        fraction = (u_hover - u_min) / self.u_range
+        self.y_hover = math.log(fraction / (1.0 - fraction))
+        self.embedding = mlp((params.context_size, params.embedding_hidden, params.embedding_size))
+        self.flow = CouplingFlow(control_masks(params.horizon, params.transforms), params.embedding_size, tuple(params.hidden_sizes))
+
+    def sample(self, context: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Flow samples y (N, ..., H*4) of base noise (N, ..., H*4) for contexts (..., 152).
+
+        Taking the noise as an argument keeps sampling reproducible with an explicit generator.
+        """
+        return self.flow.sample(noise, self.embedding(context))
+
+    def sample_with_log_prob(self, context: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """y (N, ..., H*4) and log q(y | C) (N, ...), both differentiable (reparameterised)."""
+        return self.flow.sample_with_log_prob(noise, self.embedding(context))
+
+    def log_prob(self, y: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """log q(y | C) (...) for y (..., H*4) and contexts (..., 152)."""
+        return self.flow.log_prob(y, self.embedding(context))
+
+    def to_controls(self, y: torch.Tensor) -> torch.Tensor:
+        """Rotor commands (..., H, 4) in (u_min, u_max) of flow samples y (..., H*4)."""
+        controls = self.u_min + self.u_range * torch.sigmoid(y + self.y_hover)
+        return controls.reshape(*y.shape[:-1], self.params.horizon, 4)
+
+    def from_controls(self, controls: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`to_controls`: y (..., H*4) of commands (..., H, 4) (clipped just inside the bounds)."""
+        fraction = ((controls - self.u_min) / self.u_range).clamp(1e-4, 1.0 - 1e-4)
+        return (torch.logit(fraction) - self.y_hover).reshape(*controls.shape[:-2], self.features)
+
+
+@dataclasses.dataclass(frozen=True)
+class LatentPriorParams:
+    """OOD prior architecture (the paper says only "a normalizing flow-based prior")."""
+
+    features: int = 128
+    """VAE latent size."""
+    transforms: int = 6
+    """Coupling layers."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layers of each coupling network."""
+
+
+class LatentPrior(nn.Module):
+    """p(z): an unconditional affine-coupling flow over VAE encodings.
+
+    Args:
+        params: architecture.
+    """
+
+    def __init__(self, params: LatentPriorParams = LatentPriorParams()):
+        super().__init__()
+        self.params = params
+        index = np.arange(params.features)
+        patterns = [index % 2 == 0, index < params.features // 2, (index // 4) % 2 == 0]
+        masks = [mask for pattern in patterns for mask in (pattern, ~pattern)]
+        self.flow = CouplingFlow([masks[layer % len(masks)] for layer in range(params.transforms)], 0, tuple(params.hidden_sizes))
+
+    def log_prob(self, latents: torch.Tensor) -> torch.Tensor:
+        """log p(z) (B,) of latents (B, 128) [nats]."""
+        return self.flow.log_prob(latents)
