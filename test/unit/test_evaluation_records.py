@@ -16,7 +16,13 @@ from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUIT
 from underground_ros.core.evaluation.paper import TABLE_I, paper_figures
 from underground_ros.core.evaluation.spec import EpisodeSpec, RunSettings, episode_seed, plan_episodes
 from underground_ros.core.evaluation.store import ResultStore
-from underground_ros.core.evaluation.tables import build_cells, csv_table, markdown_table, rows_json, write_tables
+from underground_ros.core.evaluation.tables import (
+    build_cells,
+    csv_table,
+    markdown_table,
+    rows_json,
+    write_tables,
+)
 
 
 def test_registry_maps_the_paper_methods_to_factory_names_and_keeps_the_variants():
@@ -152,3 +158,20 @@ def test_graph_check_spreads_over_the_cells():
     chosen = spread_selection(specs, 5)
     assert len({spec.cell for spec in chosen[:4]}) == 4 and [spec.task for spec in chosen] == [0, 0, 0, 0, 1]
     assert len(spread_selection(specs, 100)) == len(specs)
+
+
+def test_learned_methods_carry_their_model_in_the_spec(tmp_path):
+    import hashlib
+
+    from underground_ros.core.evaluation.runner import model_identity
+
+    (tmp_path / "block").mkdir()
+    (tmp_path / "block" / "manifest.json").write_text('{"weights": "sha256 of each file"}')
+    digest = hashlib.sha256(b'{"weights": "sha256 of each file"}').hexdigest()[:16]
+    models = {world: model_identity(world, tmp_path, "block") for world in ("block", "pillars")}
+    assert models["pillars"] == (str(tmp_path / "block"), digest)
+    assert model_identity("tunnels", tmp_path, "tunnels") == (str(tmp_path / "tunnels"), None)
+    specs = plan_episodes(get_suite("small"), ["mppi", "flowmppi"], 1, RunSettings(), models)
+    by_method = {spec.method: spec for spec in specs if spec.world == "pillars"}
+    assert by_method["mppi"].model is None and by_method["mppi"].model_dir is None
+    assert by_method["flowmppi"].model == digest and EpisodeSpec.from_dict(by_method["flowmppi"].as_dict()) == by_method["flowmppi"]

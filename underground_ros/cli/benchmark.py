@@ -52,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="run episodes as Ray tasks on the cluster at ADDRESS ('auto', host:port, ray://host:port; "
                              "'local' starts a private local instance)")
     parser.add_argument("--out", type=Path, default=Path("out/benchmark"), help="output directory (default out/benchmark)")
+    parser.add_argument("--models", type=Path, metavar="ROOT",
+                        help="trained models for the learned methods: ROOT/block for the small suite, ROOT/tunnels "
+                             "for the large one (default: the shipped models in models/)")
     parser.add_argument("--seed", type=int, default=0, help="base seed the episode seeds derive from (default 0)")
     parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit per episode [s] (default 300)")
     parser.add_argument("--resolution", type=float, default=0.2, help="map voxel edge [m] (default 0.2, as the tasks)")
@@ -81,17 +84,23 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InputError(f"--through-ros must be at least 0, got {args.through_ros}")
     if args.through_ros and not bringup_script().is_file():
         raise InputError("--through-ros needs scripts/bringup.py, which is not available in this checkout yet")
+    if args.ray is not None:
+        from underground_ros.core.evaluation.runner import check_ray_address
+
+        check_ray_address(args.ray)
 
 
-def _probe_methods(methods: Sequence[str], worlds: Sequence[str], resolution: float) -> dict[str, str]:
-    """Why each method that cannot be built is unavailable (built once per world, here)."""
-    from underground_ros.core.evaluation.methods import get_method
+def _probe_methods(specs: Sequence[EpisodeSpec]) -> dict[str, str]:
+    """Why each method that cannot be built is unavailable (built once per world and model, here)."""
     from underground_ros.core.evaluation.runner import check_controller
 
     errors: dict[str, str] = {}
-    for name in methods:
-        for world in worlds:
-            reason = check_controller(get_method(name).controller, world, resolution)
+    cells = {(spec.method, spec.world): spec for spec in specs}
+    for name in dict.fromkeys(spec.method for spec in specs):
+        for (method, world), spec in cells.items():
+            if method != name:
+                continue
+            reason = check_controller(spec.controller, world, spec.resolution, spec.model_dir)
             if reason is not None:
                 errors[name] = f"{world}: {reason}"
                 LOG.error("method %s is not available: %s", name, errors[name])
@@ -107,7 +116,7 @@ def _fly(specs: list[EpisodeSpec], store, total: int, args: argparse.Namespace) 
     from underground_ros.core.evaluation.runner import is_error, iter_records
 
     use_ray = args.ray is not None
-    address = None if args.ray in (None, "local") else args.ray
+    address = args.ray  # Ray reads 'local' as a new private instance and 'auto' as the running cluster
     errors: list[dict[str, Any]] = []
     bar = tqdm(total=total, initial=total - len(specs), unit="episode", file=sys.stderr, dynamic_ncols=True,
                desc="benchmark", smoothing=0.1)
@@ -134,6 +143,8 @@ def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any
     command = [sys.executable, str(bringup_script()), "--world", spec.world, "--controller", spec.controller,
                "--task", str(spec.task), "--seed", str(spec.seed), "--time-limit", str(spec.time_limit_s),
                "--exit-on-done", "--json"]
+    if spec.model_dir is not None:
+        command += ["--model", spec.model_dir]
     if args.ros_domain_id is not None:
         command += ["--domain-id", str(args.ros_domain_id)]
     # The same torch thread count as in-process: the sampling controllers' sums depend on it.
@@ -173,8 +184,8 @@ def _check_through_ros(specs: list[EpisodeSpec], store, args: argparse.Namespace
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; see the module docstring for the exit codes."""
-    from underground_ros.core.evaluation.methods import get_suite
-    from underground_ros.core.evaluation.runner import check_task_counts
+    from underground_ros.core.evaluation.methods import get_method, get_suite
+    from underground_ros.core.evaluation.runner import check_task_counts, model_identity
     from underground_ros.core.evaluation.spec import RunSettings, plan_episodes
     from underground_ros.core.evaluation.store import ResultStore
     from underground_ros.core.evaluation.tables import build_cells, markdown_table, rows_json, write_tables
@@ -188,10 +199,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     settings = RunSettings(time_limit_s=args.time_limit, resolution=args.resolution, threads=args.threads,
                            base_seed=args.seed)
     check_task_counts(worlds, args.episodes)
-    specs = plan_episodes(suites, args.methods, args.episodes, settings)
+    if args.models is not None and not args.models.is_dir():
+        raise InputError(f"--models {args.models} is not a directory")
+    models = None
+    if any(get_method(name).learned for name in args.methods):
+        models = {world: model_identity(world, args.models, suite.trained_on) for suite in suites for world in suite.worlds}
+    specs = plan_episodes(suites, args.methods, args.episodes, settings, models)
     store = ResultStore(args.out)
 
-    method_errors = _probe_methods(args.methods, worlds, args.resolution)
+    method_errors = _probe_methods(specs)
     runnable = [spec for spec in specs if spec.method not in method_errors]
     missing = store.missing(runnable)
     LOG.info("%d episodes: %d stored in %s, %d to fly", len(runnable), len(runnable) - len(missing), store.path,
@@ -206,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cells = build_cells(suites, args.methods, metrics_by_cell, method_errors, seed=args.seed)
     run_settings = {"suite": args.suite, "methods": args.methods, "episodes": args.episodes,
                     "time_limit_s": args.time_limit, "resolution_m": args.resolution, "threads": args.threads,
-                    "seed": args.seed}
+                    "seed": args.seed, "models": None if args.models is None else str(args.models)}
     files = write_tables(cells, args.out, extra={"settings": run_settings, "errors": method_errors})
     if not args.no_plots:
         from underground_ros.core.evaluation.plots import write_plots

@@ -32,12 +32,14 @@ class Method:
         controller: the factory name passed to ``build_controller``.
         label: how the table writes it.
         in_paper: whether Table I has a row for it.
+        learned: whether its controller loads a trained model (the suite's training world's).
     """
 
     name: str
     controller: str
     label: str
     in_paper: bool
+    learned: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,14 +64,14 @@ class Suite:
 _METHOD_LIST = (
     Method("al-ilqr", "safety", "AL-iLQR", True),
     Method("mppi", "mppi", "MPPI", True),
-    Method("flowmppi", "flowmppi", "FlowMPPI", True),
-    Method("combined", "combined", "Combined", True),
+    Method("flowmppi", "flowmppi", "FlowMPPI", True, learned=True),
+    Method("combined", "combined", "Combined", True, learned=True),
     # Beyond the paper: the combined controller with its OOD threshold calibrated on held-out
     # in-distribution data to a stated false-alarm rate, and with a predictive check of the
-    # learned command. Until the factory knows these names, building them is an InputError and
+    # learned command. Where the factory cannot build one (no trained model, an unknown name),
     # the benchmark reports the method as unavailable.
-    Method("combined-calibrated", "combined-calibrated", "Combined, calibrated OOD threshold", False),
-    Method("combined-checked", "combined-checked", "Combined, predictive check", False),
+    Method("combined-calibrated", "combined-calibrated", "Combined, calibrated OOD threshold", False, learned=True),
+    Method("combined-checked", "combined-checked", "Combined, predictive check", False, learned=True),
 )
 
 METHODS: dict[str, Method] = {method.name: method for method in _METHOD_LIST}

@@ -9,15 +9,18 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
+import hashlib
 import multiprocessing
+import socket
 import traceback
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.spec import EpisodeSpec
 
-__all__ = ["run_episode", "check_controller", "check_task_counts", "iter_records", "is_error", "METRIC_KEYS"]
+__all__ = ["run_episode", "check_controller", "check_task_counts", "check_ray_address", "model_identity", "iter_records", "is_error", "METRIC_KEYS"]
 
 METRIC_KEYS = ("success", "collision", "outcome", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n",
                "steps", "mode_fractions")
@@ -53,10 +56,35 @@ def _set_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _build(spec_controller: str, world, seed: int):
+def _build(controller: str, world, seed: int, model_dir: str | None = None):
     from underground_ros.core.control.factory import build_controller
 
-    return build_controller(spec_controller, world.sdf, _quadrotor(), world_name=world.name, seed=seed)
+    return build_controller(controller, world.sdf, _quadrotor(), world_name=world.name,
+                            model_dir=None if model_dir is None else Path(model_dir), seed=seed)
+
+
+def model_identity(world: str, models_root: Path | None, trained_on: str) -> tuple[str | None, str | None]:
+    """Which model a learned controller loads on ``world``, and a digest of it.
+
+    Args:
+        world: the test world.
+        models_root: a directory holding one trained model per training world
+            (``<root>/<trained_on>``); None for the factory's shipped default.
+        trained_on: the suite's training world.
+
+    Returns:
+        (model directory as given, or None for the default; first 16 hex digits of the SHA-256
+        of its manifest, or None when there is no manifest: the build check then says why).
+    """
+    from underground_ros.core.learning.models import MANIFEST, default_model_dir
+
+    directory = None if models_root is None else Path(models_root) / trained_on
+    try:
+        manifest = (directory if directory is not None else default_model_dir(world)) / MANIFEST
+        digest = hashlib.sha256(manifest.read_bytes()).hexdigest()[:16]
+    except (OSError, InputError):
+        digest = None
+    return (None if directory is None else str(directory)), digest
 
 
 def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
@@ -78,7 +106,7 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
         if not 0 <= spec.task < len(tasks):
             raise InputError(f"task {spec.task} does not exist: {spec.world} has tasks 0..{len(tasks) - 1}")
         task = tasks[spec.task]
-        controller = _build(spec.controller, world, spec.seed)
+        controller = _build(spec.controller, world, spec.seed, spec.model_dir)
         result = fly_episode(controller, task.start, task.goal, world.sdf, _quadrotor(),
                              EpisodeRules(time_limit_s=spec.time_limit_s))
     except InputError as error:
@@ -97,7 +125,7 @@ def is_error(record: dict[str, Any]) -> bool:
     return "error" in record
 
 
-def check_controller(controller: str, world: str, resolution: float) -> str | None:
+def check_controller(controller: str, world: str, resolution: float, model_dir: str | None = None) -> str | None:
     """Build ``controller`` for ``world`` once; the reason it cannot be built, or None.
 
     Lets the benchmark report a method that is not available (a learned model missing, a
@@ -105,7 +133,7 @@ def check_controller(controller: str, world: str, resolution: float) -> str | No
     """
     loaded = _world(world, resolution)  # a world that cannot be built is bad input, not the method's fault
     try:
-        _build(controller, loaded, seed=0)
+        _build(controller, loaded, seed=0, model_dir=model_dir)
     except InputError as error:
         return str(error)
     except ImportError as error:  # the controller's module is not in this checkout (yet)
@@ -137,11 +165,27 @@ def _pool_records(specs: Sequence[EpisodeSpec], workers: int) -> Iterator[dict[s
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def check_ray_address(address: str | None, timeout_s: float = 5.0) -> None:
+    """Fail fast on a ``host:port`` nobody answers at: ``ray.init`` would retry it forever."""
+    if address is None or address in ("auto", "local"):
+        return
+    target = address.removeprefix("ray://")
+    host, _, port = target.rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s):
+            pass
+    except ValueError:
+        raise InputError(f"Ray address must be 'auto', 'local', host:port or ray://host:port, got '{address}'") from None
+    except OSError as error:
+        raise InputError(f"cannot reach the Ray cluster at '{address}': {error.strerror or error}") from None
+
+
 def _ray_records(specs: Sequence[EpisodeSpec], address: str | None) -> Iterator[dict[str, Any]]:
     import ray
 
     connected_here = False
     if not ray.is_initialized():
+        check_ray_address(address)
         try:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
         except ConnectionError as error:

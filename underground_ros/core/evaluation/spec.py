@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from underground_ros.core.errors import InputError
@@ -68,6 +68,10 @@ class EpisodeSpec:
         task: index into ``maps/tasks/<world>.json``.
         seed: the controller's seed (:func:`episode_seed`).
         time_limit_s, resolution, threads: see :class:`RunSettings`.
+        model_dir: the trained model a learned controller loads; None for the factory's default
+            (the shipped model of the world's training partner) and for unlearned methods.
+        model: SHA-256 prefix of that model's manifest (which hashes every weights file), so a
+            retrained model never resumes from the old one's records; None when not learned.
     """
 
     method: str
@@ -78,6 +82,8 @@ class EpisodeSpec:
     time_limit_s: float
     resolution: float
     threads: int
+    model_dir: str | None = None
+    model: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The spec as JSON-ready values (the key a stored record is matched by)."""
@@ -95,6 +101,8 @@ class EpisodeSpec:
             time_limit_s=float(values["time_limit_s"]),
             resolution=float(values["resolution"]),
             threads=int(values["threads"]),
+            model_dir=values.get("model_dir"),
+            model=values.get("model"),
         )
 
     @property
@@ -107,12 +115,31 @@ class EpisodeSpec:
         return f"{self.method}/{self.world}/{self.task}"
 
 
+def _model_fields(learned: bool, world: str, models) -> dict[str, str | None]:
+    if not learned or models is None or world not in models:
+        return {}
+    model_dir, digest = models[world]
+    return {"model_dir": model_dir, "model": digest}
+
+
 def plan_episodes(
-    suites: Sequence[Suite], methods: Sequence[str], episodes: int, settings: RunSettings
+    suites: Sequence[Suite],
+    methods: Sequence[str],
+    episodes: int,
+    settings: RunSettings,
+    models: Mapping[str, tuple[str | None, str | None]] | None = None,
 ) -> list[EpisodeSpec]:
     """Every episode of a run: tasks 0..episodes-1 of each suite world for each method.
 
     Ordered task by task across all cells, so a partial run fills every cell evenly.
+
+    Args:
+        suites: the suites to run.
+        methods: method names (duplicates ignored).
+        episodes: tasks per world.
+        settings: what every episode shares.
+        models: per world, (model directory, manifest digest) for the learned methods
+            (:func:`underground_ros.core.evaluation.runner.model_identity`); None: no model fields.
 
     Raises:
         InputError: unknown method, or fewer than one episode.
@@ -131,6 +158,7 @@ def plan_episodes(
             time_limit_s=float(settings.time_limit_s),
             resolution=float(settings.resolution),
             threads=int(settings.threads),
+            **_model_fields(method.learned, world, models),
         )
         for task in range(episodes)
         for world in worlds

@@ -1,0 +1,127 @@
+"""benchmark.py end to end on tiny inputs: rows, the JSON-lines record, resuming, errors, exit codes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from underground_ros.cli import benchmark
+from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.methods import METHODS, Method
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "benchmark.py"
+# MPPI is the cheapest controller to build; 10 steps (0.25 s of sim time) time out, a failure.
+TINY = ["--suite", "small", "--methods", "mppi", "--episodes", "1", "--time-limit", "0.25", "--json"]
+
+
+def _run(capsys, argv):
+    code = benchmark.main(argv)
+    return code, json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.slow
+def test_benchmark_writes_every_cell_then_resumes_without_flying(tmp_path, capsys):
+    code, first = _run(capsys, [*TINY, "--out", str(tmp_path)])
+    assert code == 0 and first["flown"] == 2 and first["resumed"] == 0 and first["errors"] == {}
+    assert [(row["method"], row["world"]) for row in first["rows"]] == [("mppi", "block"), ("mppi", "pillars")]
+    row = first["rows"][0]
+    assert row["episodes"] == 1 and row["sr"] == 0.0 and row["timeouts"] == 1 and row["t_done_s"] is None
+    assert row["paper"]["sr"] == 98 and len(row["sr_ci"]) == 2
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and {json.loads(line)["spec"]["world"] for line in lines} == {"block", "pillars"}
+    for name in ("table.md", "table_small.csv", "table.json", "sr_vs_t_done.png", "completion_times.png"):
+        assert (tmp_path / name).is_file()
+
+    code, again = _run(capsys, [*TINY, "--out", str(tmp_path), "--no-plots"])
+    assert code == 0 and again["flown"] == 0 and again["resumed"] == 2 and again["rows"] == first["rows"]
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2
+
+
+FAKE_BRINGUP = '''
+import json, os, sys
+args = sys.argv[1:]
+value = lambda flag: args[args.index(flag) + 1]
+assert "--exit-on-done" in args and "--json" in args and value("--controller") == "mppi"
+with open(os.environ["FAKE_BRINGUP_LOG"], "a") as log:
+    log.write(json.dumps(args) + "\\n")
+print("not json, a log line")
+print(json.dumps(json.load(open(os.environ["FAKE_BRINGUP_METRICS"]))[value("--world") + "/" + value("--task")]))
+sys.exit(1)  # the flight timed out: bringup's "ran but failed"
+'''
+
+
+@pytest.mark.slow
+def test_through_ros_flies_bringup_with_the_episode_seed_and_compares(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "run"
+    code, _ = _run(capsys, [*TINY, "--out", str(out), "--no-plots"])
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    graph = {f"{r['spec']['world']}/{r['spec']['task']}": dict(r["metrics"]) for r in records}
+    graph["pillars/0"]["path_length_m"] += 1.0  # one flight through the graph disagrees
+    (tmp_path / "metrics.json").write_text(json.dumps(graph))
+    script = tmp_path / "bringup.py"
+    script.write_text(FAKE_BRINGUP)
+    monkeypatch.setattr(benchmark, "bringup_script", lambda: script)
+    monkeypatch.setenv("FAKE_BRINGUP_METRICS", str(tmp_path / "metrics.json"))
+    monkeypatch.setenv("FAKE_BRINGUP_LOG", str(tmp_path / "calls.log"))
+
+    code, result = _run(capsys, [*TINY, "--out", str(out), "--no-plots", "--through-ros", "2"])
+    assert code == 1 and result["flown"] == 0
+    checks = {entry["world"]: entry for entry in result["through_ros"]["episodes"]}
+    assert result["through_ros"]["checked"] == 2 and result["through_ros"]["matched"] == 1
+    assert checks["block"]["match"] and not checks["pillars"]["match"]
+    assert list(checks["pillars"]["differences"]) == ["path_length_m"]
+    calls = [json.loads(line) for line in (tmp_path / "calls.log").read_text().splitlines()]
+    seeds = {r["spec"]["world"]: str(r["spec"]["seed"]) for r in records}
+    assert {call[call.index("--world") + 1]: call[call.index("--seed") + 1] for call in calls} == seeds
+
+
+@pytest.mark.slow
+def test_a_method_that_cannot_be_built_is_a_clean_error_for_that_method(tmp_path, capsys, monkeypatch):
+    # A method whose controller the factory does not know (as the learned ones were before they landed).
+    monkeypatch.setitem(METHODS, "future", Method("future", "not-in-the-factory", "Future", False))
+    code, result = _run(capsys, [*TINY, "--methods", "mppi", "future", "--out", str(tmp_path), "--no-plots"])
+    assert code == 1
+    assert set(result["errors"]) == {"future"} and "unknown controller 'not-in-the-factory'" in result["errors"]["future"]
+    assert {row["method"] for row in result["rows"]} == {"mppi"} and result["flown"] == 2
+    assert "future: not run" in (tmp_path / "table.md").read_text()
+
+
+def test_a_learned_method_without_its_model_is_reported_not_flown(tmp_path, capsys):
+    models = tmp_path / "models"
+    models.mkdir()
+    code, result = _run(capsys, [*TINY, "--methods", "flowmppi", "--models", str(models), "--out", str(tmp_path / "run"),
+                                 "--no-plots"])
+    assert code == 1 and result["rows"] == [] and result["flown"] == 0
+    assert "does not exist" in result["errors"]["flowmppi"]
+
+
+def test_through_ros_without_bringup_is_a_one_line_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(benchmark, "bringup_script", lambda: tmp_path / "no_bringup.py")
+    with pytest.raises(InputError, match="bringup.py, which is not available"):
+        benchmark.main([*TINY, "--out", str(tmp_path), "--through-ros", "1"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--episodes", "0"], "--episodes must be at least 1"),
+    (["--episodes", "101"], "fewer than the 101 episodes"),
+    (["--methods", "pid"], "unknown method 'pid'"),
+    (["--workers", "2", "--ray", "auto"], "exclude each other"),
+    (["--time-limit", "-1"], "--time-limit must be a positive"),
+    (["--ray", "127.0.0.1:1"], "cannot reach the Ray cluster"),
+    (["--ray", "nonsense"], "Ray address must be"),
+])
+def test_bad_input_is_rejected_before_anything_flies(tmp_path, args, message):
+    with pytest.raises(InputError, match=message):
+        benchmark.main([*TINY, "--out", str(tmp_path), *args])
+    assert not (tmp_path / "episodes.jsonl").exists()
+
+
+def test_script_exits_2_with_one_error_line(tmp_path):
+    finished = subprocess.run([sys.executable, str(SCRIPT), *TINY, "--episodes", "0", "--out", str(tmp_path)],
+                              capture_output=True, text=True, timeout=120)
+    assert finished.returncode == 2 and finished.stdout == ""
+    assert finished.stderr.strip().splitlines()[-1].startswith("error: --episodes must be at least 1")
