@@ -1,0 +1,5 @@
+# Settings every node of the graph shares (bringup passes this file to each node first).
+/**:
+  ros__parameters:
+    use_sim_time: true
+    diagnostics_period_s: 1.0   # /diagnostics report period [s, wall clock]

@@ -1,0 +1,9 @@
+# Recorder node (underground_ros/ros/nodes/recorder.py); bringup passes path, world, controller.
+/**:
+  ros__parameters:
+    use_sim_time: true      # log times in sim time, like `ros2 bag record --use-sim-time`
+    path: ""                # the bag folder to create
+    split_mb: 512.0         # start a new MCAP file past this size [MB]; 0 = never
+    compression: zstd       # zstd, lz4 or none
+    exclude: [""]           # topics not to record
+    discovery_period_s: 0.5

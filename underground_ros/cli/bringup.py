@@ -1,0 +1,392 @@
+"""``bringup.py --world W [--controller combined|flowmppi|mppi|safety] [--goal X Y Z | --task I]
+[--record DIR] [--realtime] [--exit-on-done] [--timeout S] [--domain-id N]``: the whole graph.
+
+Starts every node as its own process (``ros/launch.py``), waits until each reports ready on
+/diagnostics, then flies the goal: ``--task I`` flies task I of the world's stored set (its start
+and goal), ``--goal X Y Z`` (map frame, z up) flies from ``--start`` or the world's default start
+(its task 0's start). With ``--exit-on-done`` it prints one JSON object when that flight ends
+and exits 0 on success, 1 on failure (collision, timeout, no graph), 2 on bad input (a rejected
+goal among them). Without it, it keeps running and the simulator flies every goal that arrives
+on /goal_pose (``send_goal.py``, RViz), until Ctrl-C or SIGTERM, which stop every node (SIGINT,
+SIGTERM, SIGKILL; the recorder last). Discovery stays on this host
+(``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) unless the environment says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, add_world_arguments, emit
+from underground_ros.core.errors import InputError
+
+__all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "CONTROLLERS"]
+
+CONTROLLERS = ("combined", "flowmppi", "mppi", "safety")
+_POLL_S = 0.05
+
+
+def resolve_flight(args: argparse.Namespace) -> tuple[list[float], list[float] | None, int | None]:
+    """Start and goal [m; map frame] and the task index from ``--task`` / ``--start`` / ``--goal``.
+
+    Raises:
+        InputError: unknown task, non-finite coordinates, or no start for a world without tasks.
+    """
+    from underground_ros.core.frames import core_to_map_points
+    from underground_ros.core.tasks import load_tasks
+
+    for name in ("start", "goal"):
+        values = getattr(args, name)
+        if values is not None and not all(math.isfinite(v) for v in values):
+            raise InputError(f"--{name} must be three finite numbers")
+    if args.task is not None:
+        if args.goal is not None:
+            raise InputError("give --task I or --goal X Y Z, not both")
+        tasks = load_tasks(_world_key(args.world))
+        if not 0 <= args.task < len(tasks):
+            raise InputError(f"task {args.task} does not exist: {args.world} has tasks 0..{len(tasks) - 1}")
+        task = tasks[args.task]
+        return core_to_map_points(task.start).tolist(), core_to_map_points(task.goal).tolist(), args.task
+    if args.start is not None:
+        start = list(args.start)
+    else:
+        try:
+            start = core_to_map_points(load_tasks(_world_key(args.world))[0].start).tolist()
+        except InputError:
+            raise InputError(f"{args.world} has no stored tasks: give --start X Y Z") from None
+    return start, (list(args.goal) if args.goal is not None else None), None
+
+
+def _world_key(world: str) -> str:
+    return Path(world).stem if Path(world).suffix else world
+
+
+def _check_models(controller: str, world: str, model_dir: Path | None) -> None:
+    """Fail early, with one line, when a learned controller has no usable model."""
+    if controller not in ("flowmppi", "combined"):
+        return
+    from underground_ros.core.learning.models import default_model_dir, load_models
+
+    load_models(model_dir if model_dir is not None else default_model_dir(_world_key(world)))
+
+
+def graph_specs(args: argparse.Namespace, start: list[float]) -> list:
+    """The nodes of this run, in start order (the recorder first, so it misses nothing)."""
+    from underground_ros.ros.launch import NodeSpec, Respawn
+
+    world = str(args.world)
+    realtime = "true" if args.realtime else "false"
+    model = (("model_dir", str(args.model)),) if args.model is not None else ()
+    start_text = "[" + ",".join(repr(float(v)) for v in start) + "]"
+    world_params = [("world", world), ("resolution", repr(float(args.resolution))),
+                    ("up_axis", args.up_axis), ("use_cache", "false" if args.no_cache else "true")]
+    if args.free_point is not None:
+        world_params.append(("free_point", " ".join(repr(float(v)) for v in args.free_point)))
+    specs = []
+    if args.record is not None:
+        specs.append(NodeSpec("recorder", ("nodes.yaml", "recorder.yaml"),
+                              (("path", str(args.record)), ("world", world), ("controller", args.controller),
+                               ("task", "" if args.task is None else str(args.task))),
+                              Respawn(enabled=False), stop_grace_s=15.0))
+    specs += [
+        NodeSpec("map_server", ("nodes.yaml", "map_server.yaml"), tuple(world_params)),
+        NodeSpec("simulator", ("nodes.yaml", "quadrotor.yaml", "simulator.yaml"),
+                 (("start", start_text), ("world", _world_key(world)), ("realtime", realtime)),
+                 Respawn(enabled=False, required=True)),
+        NodeSpec("planner", ("nodes.yaml", "quadrotor.yaml", "planner.yaml")),
+        NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "planner.yaml", "tracker.yaml"), (("realtime", realtime),)),
+    ]
+    seed = ("seed", str(args.seed))
+    if args.controller == "mppi":
+        specs.append(NodeSpec("mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml"), (seed,)))
+    if args.controller in ("flowmppi", "combined"):
+        specs.append(NodeSpec("flow_mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml", "flow_mppi.yaml"),
+                              (seed, ("world", _world_key(world)), *model)))
+    specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "supervisor.yaml"),
+                          (("policy", args.controller), ("world", _world_key(world)), *model, ("realtime", realtime))))
+    return specs
+
+
+class GraphMonitor:
+    """Bringup's own node: readiness from /diagnostics, the flight from /task/status and /supervisor/mode.
+
+    Args:
+        names: the node names to wait for.
+        learned_name: what the supervisor's ``learned`` mode is called in the figures (mppi, flowmppi).
+    """
+
+    def __init__(self, names: Sequence[str], learned_name: str):
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+        from geometry_msgs.msg import PoseStamped
+        from rclpy.node import Node
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import String
+
+        from underground_ros.ros import topics
+
+        self.node = Node("bringup")
+        self.names = set(names)
+        self.learned_name = learned_name
+        self.ready: set[str] = set()
+        self.statuses: list[Any] = []
+        self.modes: list[str] = []
+        self.counting = False
+        deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics, deep)
+        self.node.create_subscription(DiagnosticStatus, topics.TASK_STATUS, self._on_status,
+                                      topics.subscriber_qos(topics.TASK_STATUS))
+        self.node.create_subscription(String, topics.SUPERVISOR_MODE, self._on_mode, deep)
+        self.goal_publisher = self.node.create_publisher(PoseStamped, topics.GOAL_POSE, topics.publisher_qos(topics.GOAL_POSE))
+
+    def _on_diagnostics(self, msg) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        for status in msg.status:
+            if status.name in self.names and status.level == DiagnosticStatus.OK:
+                self.ready.add(status.name)
+
+    def _on_status(self, msg) -> None:
+        self.statuses.append(msg)
+
+    def _on_mode(self, msg) -> None:
+        if self.counting:
+            self.modes.append(msg.data)
+
+    def spin(self, seconds: float) -> None:
+        import rclpy
+
+        rclpy.spin_once(self.node, timeout_sec=seconds)
+
+    def send_goal(self, goal_map: Sequence[float]) -> int:
+        """Publish a goal [m; map frame]; returns its stamp [ns], which /task/status echoes."""
+        from geometry_msgs.msg import PoseStamped
+
+        stamp_ns = time.time_ns()
+        msg = PoseStamped()
+        msg.header.frame_id = "map"
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal_map)
+        msg.pose.orientation.w = 1.0
+        self.modes.clear()
+        self.counting = True
+        self.goal_publisher.publish(msg)
+        return stamp_ns
+
+    def mode_figures(self, steps: int) -> dict[str, Any]:
+        """Mode fractions (controller names) and switches over the flight's steps."""
+        modes = self.modes[:steps] if steps else self.modes
+        names = {"learned": self.learned_name, "safety": "safety", "hover": "hover"}
+        counts: dict[str, int] = {}
+        for mode in modes:
+            counts[names.get(mode, mode)] = counts.get(names.get(mode, mode), 0) + 1
+        total = max(len(modes), 1)
+        switches = sum(1 for a, b in zip(modes, modes[1:], strict=False) if a != b)
+        return {"mode_fractions": {k: round(v / total, 4) for k, v in sorted(counts.items())}, "switches": switches}
+
+
+def _values(status) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in status.values:
+        try:
+            out[item.key] = json.loads(item.value)
+        except (json.JSONDecodeError, TypeError):
+            out[item.key] = item.value
+    return out
+
+
+class _Stop:
+    """SIGINT / SIGTERM set a flag; the main loop stops the graph."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(signum, self._handle)
+
+    def _handle(self, signum, frame) -> None:  # noqa: ARG002
+        self.signum = signum
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the graph; with --exit-on-done, fly one goal and report it."""
+    parser = argparse.ArgumentParser(prog="bringup.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_world_arguments(parser)
+    parser.add_argument("--controller", choices=CONTROLLERS, default="combined")
+    parser.add_argument("--task", type=int, help="fly task I of the world's stored set")
+    parser.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal [m; map frame, z up]")
+    parser.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                        help="start [m; map frame] (default: the world's default start, its task 0's)")
+    parser.add_argument("--model", type=Path, help="trained model directory (default: the world's shipped model)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampling controllers")
+    parser.add_argument("--record", type=Path, metavar="DIR", help="record every topic into this new bag folder")
+    parser.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lock-step")
+    parser.add_argument("--exit-on-done", action="store_true", help="print one JSON object when the flight ends and exit")
+    parser.add_argument("--timeout", type=float, help="give up after this many wall seconds (exit 1)")
+    parser.add_argument("--startup-timeout", type=float, default=300.0, help="wall seconds for the graph to come up")
+    parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
+    parser.add_argument("--json", action="store_true", help="accepted for symmetry: the report is always JSON")
+    args = parser.parse_args(argv)
+    if args.domain_id is not None and not 0 <= args.domain_id <= 101:
+        raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
+    if args.exit_on_done and args.goal is None and args.task is None:
+        raise InputError("--exit-on-done needs a flight: give --goal X Y Z or --task I")
+    if args.record is not None and args.record.exists():
+        raise InputError(f"--record {args.record} exists already: give a new folder")
+    start, goal, task = resolve_flight(args)
+    _check_models(args.controller, args.world, args.model)
+    return _run(args, start, goal, task)
+
+
+def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None, task: int | None) -> int:
+    import os
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from underground_ros.ros.launch import ProcessGroup, graph_environment, node_memory_mb
+
+    launched = time.monotonic()
+    specs = graph_specs(args, start)
+    env = graph_environment(args.domain_id)
+    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        if key in env:
+            os.environ[key] = env[key]
+    stop = _Stop()
+    group = ProcessGroup(specs, env)
+    learned_name = "mppi" if args.controller == "mppi" else "flowmppi"
+    report: dict[str, Any] = {"world": str(args.world), "controller": args.controller, "task": task,
+                              "start": start, "goal": goal}
+    code = EXIT_OK
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+    monitor = None
+    try:
+        group.start()
+        monitor = GraphMonitor([spec.name for spec in specs], learned_name)
+        code, message = _wait_until_up(monitor, group, stop, args.startup_timeout, launched, args.timeout)
+        report["startup_s"] = round(time.monotonic() - launched, 2)
+        if code != EXIT_OK:
+            report["error"] = message
+            print(f"error: {message}", file=sys.stderr)
+        elif goal is not None:
+            print(f"[launch] graph up after {report['startup_s']} s; flying to {goal} (map)", file=sys.stderr)
+            code = _fly(monitor, group, stop, goal, args, report, launched, node_memory_mb)
+        if code == EXIT_OK and not args.exit_on_done and not stop:
+            print("[launch] running: send goals with send_goal.py X Y Z; Ctrl-C stops", file=sys.stderr)
+            code = _keep_running(monitor, group, stop)
+    finally:
+        # The simulator first (nothing moves any more), then the rest, the recorder last (it drains).
+        others = [spec.name for spec in specs if spec.name not in ("simulator", "recorder")]
+        group.stop([["simulator"], others, ["recorder"]])
+        if monitor is not None:
+            monitor.node.destroy_node()
+        rclpy.try_shutdown()
+    if args.record is not None:
+        report["bag"] = str(args.record)
+    if args.exit_on_done:
+        emit(report, True)
+    return code
+
+
+def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float, timeout: float | None) -> tuple[int, str]:
+    deadline = launched + startup_timeout
+    while True:
+        if stop:
+            return EXIT_FAILED, "interrupted before the graph came up"
+        failure = group.poll(any_exit=True)
+        if failure is not None:
+            state, node = failure
+            if state == "failed":
+                return EXIT_BAD_INPUT, f"{node.name}: {node.last_error or 'bad configuration'}"
+            return EXIT_FAILED, f"{node.name} exited with code {node.exit_code}"
+        if monitor.ready >= monitor.names:
+            time.sleep(0.5)  # let the last subscriptions match before the first odometry
+            return EXIT_OK, ""
+        now = time.monotonic()
+        if now > deadline or (timeout is not None and now - launched > timeout):
+            missing = ", ".join(sorted(monitor.names - monitor.ready))
+            return EXIT_FAILED, f"the graph did not come up: waiting for {missing}"
+        monitor.spin(_POLL_S)
+
+
+def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
+    goal_stamp = monitor.send_goal(goal)
+    flight_started: float | None = None
+    while True:
+        monitor.spin(_POLL_S)
+        if stop:
+            report.update(success=False, outcome="interrupted")
+            return EXIT_FAILED
+        failure = group.poll()
+        if failure is not None:
+            report.update(success=False, outcome="node_failed", error=f"{failure[1].name} exited")
+            return EXIT_FAILED
+        if args.timeout is not None and time.monotonic() - launched > args.timeout:
+            report.update(success=False, outcome="wall_timeout", error=f"no outcome after {args.timeout} s")
+            return EXIT_FAILED
+        while monitor.statuses:
+            status = monitor.statuses.pop(0)
+            values = _values(status)
+            if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == goal_stamp:
+                report.update(success=False, outcome="rejected", error=values.get("reason"))
+                print(f"error: goal rejected: {values.get('reason')}", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            if values.get("goal_stamp_ns") != goal_stamp:
+                continue
+            if status.message == "flying" and flight_started is None:
+                flight_started = time.monotonic()
+            if status.message in ("succeeded", "collided", "timed_out"):
+                return _finish(monitor, group, status, values, report, flight_started, memory, args)
+
+
+def _finish(monitor, group, status, values, report, flight_started, memory, args) -> int:
+    wall = time.monotonic() - (flight_started or time.monotonic())
+    report["memory"] = memory(group.pids())
+    deadline = time.monotonic() + 0.5
+    while len(monitor.modes) < int(values.get("steps") or 0) and time.monotonic() < deadline:
+        monitor.spin(_POLL_S)  # the last modes may still be on their way
+    monitor.counting = False
+    sim_s = float(values.get("duration_s") or 0.0)
+    report.update({
+        "success": bool(values.get("success")),
+        "collision": bool(values.get("collision")),
+        "outcome": status.message,
+        "t_done_s": values.get("t_done_s"),
+        "mean_speed": values.get("mean_speed"),
+        "path_length_m": values.get("path_length_m"),
+        "mean_thrust_n": values.get("mean_thrust_n"),
+        "steps": values.get("steps"),
+        **monitor.mode_figures(int(values.get("steps") or 0)),
+        "wall_s": round(wall, 3),
+        "real_time_factor": round(sim_s / wall, 3) if wall > 0 else None,
+        "mode": "realtime" if args.realtime else "lock-step",
+    })
+    print(f"[launch] flight {status.message}: {json.dumps({k: report[k] for k in ('t_done_s', 'wall_s', 'real_time_factor')})}",
+          file=sys.stderr)
+    return EXIT_OK if report["success"] else EXIT_FAILED
+
+
+def _keep_running(monitor, group, stop) -> int:
+    while not stop:
+        monitor.spin(0.2)
+        failure = group.poll()
+        if failure is not None:
+            print(f"error: {failure[1].name} stopped for good", file=sys.stderr)
+            return EXIT_FAILED
+        while monitor.statuses:
+            status = monitor.statuses.pop(0)
+            values = _values(status)
+            print(f"[launch] task {status.message}: "
+                  f"{json.dumps({k: v for k, v in values.items() if k not in ('goal_stamp_ns', 'rejected_goal_stamp_ns')})}",
+                  file=sys.stderr)
+        monitor.modes.clear()
+    return EXIT_OK

@@ -1,0 +1,171 @@
+"""What every node shares: declared parameters, /diagnostics, the map subscription, ``main()``.
+
+A node of the graph subclasses :class:`GraphNode`; its module's ``main()`` is
+``run_node(TheNode)``, the ros2/demos shape (init, spin, catch KeyboardInterrupt and
+ExternalShutdownException, destroy, ``try_shutdown``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.ros import topics
+from underground_ros.ros.conversions import message_to_sdf
+
+__all__ = ["GraphNode", "run_node", "stamp_ns", "PARENT_PID_ENV", "EXIT_BAD_INPUT", "OK", "WARN", "ERROR"]
+
+OK = DiagnosticStatus.OK
+WARN = DiagnosticStatus.WARN
+ERROR = DiagnosticStatus.ERROR
+PARENT_PID_ENV = "UNDERGROUND_ROS_PARENT_PID"
+"""Set by bringup: the node dies with that process (PR_SET_PDEATHSIG), even when it is SIGKILLed."""
+_PR_SET_PDEATHSIG = 1
+EXIT_BAD_INPUT = 2
+
+
+def stamp_ns(stamp: Time) -> int:
+    """A ``builtin_interfaces/Time`` as integer nanoseconds (exact; the graph's step key)."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class GraphNode(Node):
+    """A node with declared parameters, periodic /diagnostics and a latched-map helper.
+
+    Args:
+        name: node name.
+        **kwargs: passed to :class:`rclpy.node.Node` (``context``, ``parameter_overrides`` in tests).
+    """
+
+    def __init__(self, name: str, **kwargs: Any):
+        super().__init__(name, **kwargs)
+        self.steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+        """Wall-clock timers: they run while sim time stands still (lock-step between flights)."""
+        self._level = WARN
+        self._message = "starting"
+        self._diagnostics = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
+                                                  topics.subscriber_qos(topics.DIAGNOSTICS))
+        period = self.declare_value("diagnostics_period_s", 1.0, "Period of the /diagnostics report [s, wall clock].")
+        self.create_timer(period, self.publish_diagnostics, clock=self.steady_clock)
+        self._map_subscription = None
+
+    # -- parameters --------------------------------------------------------------------------
+
+    def declare_value(self, name: str, default: Any, description: str, read_only: bool = True) -> Any:
+        """Declare one parameter with a description and return its value (file, ``-p`` or default)."""
+        descriptor = ParameterDescriptor(name=name, description=description, read_only=read_only)
+        if isinstance(default, float):
+            override = getattr(self, "_parameter_overrides", {}).get(name)
+            if override is not None and override.type_ == override.Type.INTEGER:  # `x: 1` for a float
+                return float(self.declare_parameter(name, float(override.value), descriptor,
+                                                    ignore_override=True).value)
+        return self.declare_parameter(name, default, descriptor).value
+
+    # -- diagnostics -------------------------------------------------------------------------
+
+    def set_status(self, level: int, message: str) -> None:
+        """Set this node's diagnostic level and message and publish them at once."""
+        changed = (level, message) != (self._level, self._message)
+        self._level, self._message = level, message
+        if changed:
+            self.publish_diagnostics()
+
+    @property
+    def ready(self) -> bool:
+        """The node reported itself ready (``set_status(OK, "ready")``)."""
+        return self._level == OK
+
+    def diagnostic_values(self) -> dict[str, str]:
+        """Key/values for /diagnostics (override)."""
+        return {}
+
+    def publish_diagnostics(self) -> None:
+        """Publish this node's status on /diagnostics."""
+        status = DiagnosticStatus(level=self._level, name=self.get_name(), message=self._message,
+                                  hardware_id="underground_ros")
+        try:
+            values = self.diagnostic_values()
+        except AttributeError:  # reported while the subclass is still being constructed
+            values = {}
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics.publish(array)
+
+    # -- map -----------------------------------------------------------------------------------
+
+    def wait_for_map(self, on_map: Callable[[SignedDistanceField], None]) -> None:
+        """Call ``on_map(sdf)`` once with the latched /map/sdf, then drop the subscription."""
+
+        def received(msg: Float32MultiArray) -> None:
+            if self._map_subscription is None:
+                return
+            self.destroy_subscription(self._map_subscription)
+            self._map_subscription = None
+            try:
+                field = message_to_sdf(msg)
+            except ValueError as error:
+                self.set_status(ERROR, f"bad /map/sdf: {error}")
+                return
+            on_map(field)
+
+        self.set_status(WARN, "waiting for /map/sdf")
+        self._map_subscription = self.create_subscription(
+            Float32MultiArray, topics.MAP_SDF, received, topics.subscriber_qos(topics.MAP_SDF))
+
+    def close(self) -> None:
+        """Release resources before the node is destroyed (override; the recorder closes its bag)."""
+
+
+def _die_with_parent() -> None:
+    """Ask the kernel for SIGTERM when bringup dies; exit now if it already has."""
+    parent = os.environ.get(PARENT_PID_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the parent died before prctl took effect
+        sys.exit(0)
+
+
+def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = None) -> None:
+    """The ros2/demos ``main()``: init, spin, clean shutdown on Ctrl-C / SIGTERM."""
+    _die_with_parent()
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except InputError as error:  # bad configuration: bringup does not respawn a node that exits 2
+        print(f"error: {error}", file=sys.stderr)
+        code = EXIT_BAD_INPUT
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if code:
+        sys.exit(code)

@@ -1,0 +1,144 @@
+"""What the three controller nodes share: answer the supervisor's requests, one step each.
+
+The supervisor asks a controller for the command of step k by sending it that step's odometry
+on ``/controller/<ns>/request``; the controller answers on ``/controller/<ns>/cmd`` with a
+``JointState`` stamped like the request. A request for a step already answered gets the same
+answer again (the supervisor re-asks when an answer seems lost), so a controller's internal
+state (warm start, random generator) advances exactly once per answered step, which is what
+makes lock-step runs repeatable. A command that is not finite is sent as it is (NaN), so the
+supervisor drops this controller at once instead of waiting for it.
+
+Goals come from ``/task/goal`` (the simulator's accepted goal, stamped with the flight's first
+step): the first request of a flight resets the core controller with that step's state and the
+goal, as the in-process episode runner does.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from numpy.typing import NDArray
+from sensor_msgs.msg import JointState
+
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.ros import topics
+from underground_ros.ros.conversions import (
+    ROTOR_NAMES,
+    controls_to_joint_state,
+    odometry_to_state,
+    pose_to_goal,
+)
+from underground_ros.ros.nodes.base import OK, GraphNode, stamp_ns
+from underground_ros.ros.params import declare_dataclass
+
+__all__ = ["ControllerNode", "command_message"]
+
+
+def command_message(command: NDArray[np.float64], stamp) -> JointState:
+    """A rotor command as ``JointState``; a non-finite one goes out as it is, for the supervisor to see."""
+    command = np.asarray(command, dtype=np.float64).reshape(-1)
+    if command.shape == (4,) and np.all(np.isfinite(command)):
+        return controls_to_joint_state(command, stamp)
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(ROTOR_NAMES)
+    msg.velocity = [float(v) for v in command[:4]] + [math.nan] * max(0, 4 - command.size)
+    return msg
+
+
+class ControllerNode(GraphNode):
+    """Base of the tracker, MPPI and FlowMPPI nodes.
+
+    Subclasses implement :meth:`build` (the core controller, once the map is in) and may
+    override :meth:`reset_controller` and :meth:`answer`.
+
+    Args:
+        name: node name.
+        namespace: ``safety``, ``learned`` or ``mppi`` (the topics ``/controller/<ns>/...``).
+    """
+
+    def __init__(self, name: str, namespace: str, **kwargs):
+        super().__init__(name, **kwargs)
+        self.namespace = namespace
+        self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
+        self.controller = None
+        self.goal: NDArray[np.float64] | None = None
+        self.flight_start_ns = 0
+        self.needs_reset = False
+        self.last_answer: tuple[int, JointState] | None = None
+        self.answers = 0
+        self._cmd = self.create_publisher(JointState, topics.controller_cmd(namespace),
+                                          topics.publisher_qos(topics.controller_cmd(namespace)))
+        self.wait_for_map(self._on_map)
+
+    def build(self, sdf: SignedDistanceField):
+        """The core controller for ``sdf`` (override)."""
+        raise NotImplementedError
+
+    def subscribe_requests(self) -> None:
+        """Subscribe to the request topics (the tracker adds its re-plan topic)."""
+        self.create_subscription(Odometry, topics.controller_request(self.namespace), self.on_request,
+                                 topics.subscriber_qos(topics.controller_request(self.namespace)))
+
+    def _on_map(self, sdf: SignedDistanceField) -> None:
+        self.sdf = sdf
+        self.controller = self.build(sdf)
+        # The goal subscription comes first: a goal waiting with a request is taken before it.
+        self.create_subscription(PoseStamped, topics.TASK_GOAL, self.on_goal, topics.subscriber_qos(topics.TASK_GOAL))
+        self.subscribe_requests()
+        self.set_status(OK, "ready")
+
+    def on_goal(self, msg: PoseStamped) -> None:
+        """A new flight: remember the goal; the next request resets the controller."""
+        try:
+            self.goal = pose_to_goal(msg)
+        except ValueError as error:
+            self.get_logger().warning(f"ignored goal: {error}")
+            return
+        self.flight_start_ns = stamp_ns(msg.header.stamp)
+        self.needs_reset = True
+        self.last_answer = None
+
+    def reset_controller(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
+        """Start a flight (override when the reset needs more than ``controller.reset``)."""
+        self.controller.reset(state, goal)
+
+    def on_request(self, msg: Odometry) -> None:
+        """Answer the request for one step (or repeat the answer already given)."""
+        stamp = stamp_ns(msg.header.stamp)
+        if self.goal is None or stamp < self.flight_start_ns:
+            return  # a request from before this flight
+        if self.last_answer is not None and self.last_answer[0] == stamp:
+            self._cmd.publish(self.last_answer[1])
+            return
+        try:
+            state = odometry_to_state(msg)
+        except ValueError as error:
+            self.get_logger().warning(f"ignored request: {error}")
+            return
+        self.answer(msg, state)
+
+    def time_in_flight(self, msg: Odometry) -> float:
+        """Time since the flight started [s] (what the episode runner passes to ``command``)."""
+        return (stamp_ns(msg.header.stamp) - self.flight_start_ns) * 1e-9
+
+    def answer(self, msg: Odometry, state: NDArray[np.float64]) -> None:
+        """Compute and publish the command for ``msg``'s step (override to defer)."""
+        if self.needs_reset:
+            self.reset_controller(state, self.goal)
+            self.needs_reset = False
+        self.publish_command(msg, self.controller.command(self.time_in_flight(msg), state))
+
+    def publish_command(self, msg: Odometry, command: NDArray[np.float64]) -> None:
+        """Publish ``command`` as the answer to ``msg``'s step and remember it."""
+        answer = command_message(command, msg.header.stamp)
+        self.last_answer = (stamp_ns(msg.header.stamp), answer)
+        self.answers += 1
+        self._cmd.publish(answer)
+
+    def diagnostic_values(self) -> dict[str, str]:
+        return {"answers": str(self.answers), "mode": str(getattr(self.controller, "mode", ""))}

@@ -1,0 +1,136 @@
+"""Recorder: every topic into a rosbag2-layout MCAP bag (``ros/bag.py``), nothing dropped.
+
+Subscriptions are raw (the serialised bytes go to the file untouched) with a deep history
+(``topics.RECORDER_DEPTH``) and the durability of the topic's publishers (transient_local for
+the latched ones, so the map and the plan are in the bag however late they were published). The
+graph's own topics are subscribed at start-up; any other topic (``/rosout``,
+``/parameter_events``, a user's) is picked up when it appears. Log times are sim time (the
+node uses ``use_sim_time``), like ``ros2 bag record --use-sim-time``, so a replay runs at the
+flight's pace. The bag is closed (and ``metadata.yaml`` written) when the node stops on SIGINT
+or SIGTERM. Parameters: ``config/recorder.yaml``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from underground_ros.core.errors import InputError
+from underground_ros.ros import topics
+from underground_ros.ros.bag import BagWriter, message_class
+from underground_ros.ros.nodes.base import OK, GraphNode, run_node
+
+__all__ = ["RecorderNode", "main", "GRAPH_TYPES"]
+
+GRAPH_TYPES = {
+    topics.CLOCK: "rosgraph_msgs/msg/Clock",
+    topics.ODOM: "nav_msgs/msg/Odometry",
+    topics.CMD: "sensor_msgs/msg/JointState",
+    topics.GOAL_POSE: "geometry_msgs/msg/PoseStamped",
+    topics.TASK_GOAL: "geometry_msgs/msg/PoseStamped",
+    topics.TASK_STATUS: "diagnostic_msgs/msg/DiagnosticStatus",
+    topics.MAP_SDF: "std_msgs/msg/Float32MultiArray",
+    topics.MAP_CLOUD: "sensor_msgs/msg/PointCloud2",
+    topics.PLANNER_REQUEST: "trajectory_msgs/msg/MultiDOFJointTrajectory",
+    topics.PLANNER_TRAJECTORY: "trajectory_msgs/msg/MultiDOFJointTrajectory",
+    topics.PLANNER_PATH: "nav_msgs/msg/Path",
+    topics.PLANNER_CORRIDOR: "visualization_msgs/msg/MarkerArray",
+    topics.OOD_SCORE: "std_msgs/msg/Float64",
+    topics.SUPERVISOR_MODE: "std_msgs/msg/String",
+    topics.DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    topics.SAFETY_REPLAN: "nav_msgs/msg/Odometry",
+    **{topics.controller_cmd(ns): "sensor_msgs/msg/JointState" for ns in ("safety", "learned", "mppi")},
+    **{topics.controller_request(ns): "nav_msgs/msg/Odometry" for ns in ("safety", "learned", "mppi")},
+}
+"""Every topic of the graph and its type (subscribed from the start)."""
+
+
+def _recording_qos(durability: DurabilityPolicy, reliability: ReliabilityPolicy) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=topics.RECORDER_DEPTH,
+                      durability=durability, reliability=reliability)
+
+
+class RecorderNode(GraphNode):
+    """Writes every topic to a bag; see the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("recorder", **kwargs)
+        path = self.declare_value("path", "", "Bag folder to create (must not exist).")
+        split_mb = self.declare_value("split_mb", 512.0, "Start a new MCAP file past this size [MB] (0 = never).")
+        compression = self.declare_value("compression", "zstd", "MCAP chunk compression: zstd, lz4 or none.")
+        self.exclude = set(self.declare_value("exclude", [""], "Topics not to record ('' entries are ignored)."))
+        discovery_s = self.declare_value("discovery_period_s", 0.5, "How often to look for new topics [s, wall].")
+        custom = {key: self.declare_value(key, "", f"Stored in metadata.yaml custom_data: {key}.")
+                  for key in ("world", "controller", "task")}
+        if not path:
+            raise InputError("recorder needs parameter path (the bag folder to create)")
+        if Path(path).exists():
+            raise InputError(f"bag folder {path} exists already")
+        self.bag_path = Path(path)
+        self.writer = BagWriter(self.bag_path, split_bytes=int(split_mb * 1e6), compression=compression,
+                                custom_data={key: value for key, value in custom.items() if value})
+        self.subscribed: set[str] = set()
+        self.closed = False
+        for name, msgtype in GRAPH_TYPES.items():
+            profile = topics.GRAPH_QOS[name]
+            self._subscribe(name, msgtype, _recording_qos(profile.durability, profile.reliability), [profile])
+        self.create_timer(discovery_s, self._discover, clock=self.steady_clock)
+        self.started = time.monotonic()
+        self.set_status(OK, "ready")
+
+    def _subscribe(self, name: str, msgtype: str, profile: QoSProfile, offered) -> None:
+        if name in self.subscribed or name in self.exclude:
+            return
+        try:
+            cls = message_class(msgtype)
+            self.writer.add_topic(name, msgtype, offered)
+        except (ImportError, AttributeError, KeyError, ValueError) as error:
+            self.get_logger().warning(f"cannot record {name} ({msgtype}): {error}")
+            self.exclude.add(name)
+            return
+        writer = self.writer
+        clock = self.get_clock()
+
+        def received(data: bytes, topic: str = name) -> None:
+            if not self.closed:
+                writer.write(topic, clock.now().nanoseconds, data)
+
+        self.create_subscription(cls, name, received, profile, raw=True)
+        self.subscribed.add(name)
+
+    def _discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name in self.subscribed or name in self.exclude or not types:
+                continue
+            publishers = self.get_publishers_info_by_topic(name)
+            if not publishers:
+                continue
+            offered = [info.qos_profile for info in publishers]
+            transient = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
+            reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+            self._subscribe(name, types[0],
+                            _recording_qos(DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE,
+                                           ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT),
+                            offered)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.writer.close()
+            self.get_logger().info(f"bag {self.bag_path}: {self.writer.message_count} messages in "
+                                   f"{len(self.writer.files)} file(s)")
+
+    def diagnostic_values(self) -> dict[str, str]:
+        return {"path": str(self.bag_path), "messages": str(self.writer.message_count),
+                "files": str(len(self.writer.files)), "topics": str(len(self.subscribed))}
+
+
+def main(args=None) -> None:
+    """Run the recorder (``--ros-args --params-file config/recorder.yaml -p path:=DIR``)."""
+    run_node(RecorderNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,305 @@
+"""Simulator: the core quadrotor model, the task judge, /clock and /quadrotor/odom.
+
+Lock-step (default): the simulator publishes ``/clock`` and ``/quadrotor/odom`` for step k and
+advances only when the ``/quadrotor/cmd`` stamped for step k arrives, so a run is the same
+whatever the CPU speed. ``realtime: true`` steps on the wall clock with the latest command
+(hover when it is older than ``command_timeout_s``).
+
+Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``). A goal that is not finite, not in
+``map``, outside the map or within the vehicle radius of rock is rejected on ``/task/status``
+with the reason, and the vehicle keeps doing what it did. An accepted goal starts a flight from
+the current state (the start, or where the last flight ended; after a collision the vehicle is
+put back at the start): the simulator latches it on ``/task/goal`` stamped with the flight's
+first step, then publishes that step's odometry. Collisions and success follow the paper's
+rules (``core.episode.TaskJudge``); the final ``/task/status`` carries the flight's figures
+(``core.episode.flight_metrics`` on the simulator's exact states). Between flights sim time
+stands still in lock-step.
+
+Ordering: ``/task/goal`` and ``/task/status`` are acknowledged by every subscriber before the
+step's odometry goes out, and the consumers create those subscriptions before the odometry's,
+so a node always knows the flight an odometry message belongs to.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from numpy.typing import NDArray
+from rclpy.duration import Duration
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from underground_ros.core import dynamics
+from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge, flight_metrics
+from underground_ros.core.errors import InputError
+from underground_ros.core.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.ros import topics
+from underground_ros.ros.conversions import (
+    goal_to_pose,
+    joint_state_to_controls,
+    pose_to_goal,
+    state_to_odometry,
+)
+from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
+from underground_ros.ros.params import declare_dataclass
+
+__all__ = ["SimulatorNode", "check_goal", "status_values", "main", "IDLE", "REJECTED", "TERMINAL"]
+
+IDLE = "idle"
+REJECTED = "rejected"
+TERMINAL = (Outcome.SUCCEEDED, Outcome.COLLIDED, Outcome.TIMED_OUT)
+"""Outcomes that end a flight."""
+_LEVELS = {IDLE: DiagnosticStatus.OK, Outcome.FLYING: DiagnosticStatus.OK, Outcome.SUCCEEDED: DiagnosticStatus.OK,
+           REJECTED: DiagnosticStatus.WARN, Outcome.TIMED_OUT: DiagnosticStatus.WARN,
+           Outcome.COLLIDED: DiagnosticStatus.ERROR}
+_ACK_TIMEOUT = Duration(seconds=2.0)
+
+
+def check_goal(msg: PoseStamped, sdf: SignedDistanceField, radius: float) -> NDArray[np.float64]:
+    """The goal (3,) [m; core NED] of a ``/goal_pose`` message, or why it cannot be flown.
+
+    Raises:
+        InputError: not in frame ``map``, not finite, outside the map, or within ``radius`` of rock.
+    """
+    try:
+        goal = pose_to_goal(msg)
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    shown = ", ".join(f"{v:.3f}" for v in core_to_map_points(goal))
+    if np.any(goal < sdf.lower) or np.any(goal > sdf.upper):
+        raise InputError(f"goal ({shown}) is outside the map")
+    clearance = float(sdf.query(goal))
+    if clearance <= radius:
+        where = "inside an obstacle" if clearance <= 0.0 else f"{clearance:.2f} m from rock, within the vehicle radius"
+        raise InputError(f"goal ({shown}) is {where}")
+    return goal
+
+
+def status_values(values: dict[str, object]) -> list[KeyValue]:
+    """``KeyValue`` list of a status; numbers are written so that ``json.loads`` reads them back."""
+    out = []
+    for key, value in values.items():
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif value is None:
+            text = "null"
+        else:
+            text = str(value)
+        out.append(KeyValue(key=key, value=text))
+    return out
+
+
+class SimulatorNode(GraphNode):
+    """The true model in the loop; see the module docstring for the protocol."""
+
+    def __init__(self, **kwargs):
+        super().__init__("simulator", **kwargs)
+        self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
+        self.rules = declare_dataclass(self, "rules", EpisodeRules)
+        start = self.declare_value("start", [math.nan, math.nan, math.nan],
+                                   "Start position [m; map frame, z up]; NaN = the world's default start (its task 0).")
+        self.world_name = self.declare_value("world", "", "World name, for the default start.")
+        self.realtime = self.declare_value("realtime", False, "Step on the wall clock with the latest command instead of lock-step.")
+        self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: re-publish the step's odometry when no command came for this long [s, wall].")
+        self.command_timeout_s = self.declare_value("command_timeout_s", 0.5, "Realtime: hover when the latest command is older than this [s, sim].")
+        self.start = self._start_position(start)
+        self.dt_ns = int(round(self.quadrotor.dt * 1e9))
+        self.hover = dynamics.hover_control(self.quadrotor)
+
+        self.sdf: SignedDistanceField | None = None
+        self.step_index = 0
+        self.state = dynamics.hover_state(self.start)
+        self.status = IDLE
+        self.collided = False
+        self.judge: TaskJudge | None = None
+        self.flight_start = 0
+        self.flight_states: list[NDArray[np.float64]] = []
+        self.flight_controls: list[NDArray[np.float64]] = []
+        self.goal: NDArray[np.float64] | None = None
+        self.goal_stamp_ns = 0
+        self.pending_goal: tuple[NDArray[np.float64], int] | None = None
+        self.latest_command: tuple[NDArray[np.float64], int] | None = None
+        self.last_publish_ns = 0
+        self.flights = 0
+
+        self._clock_pub = self.create_publisher(Clock, topics.CLOCK, topics.publisher_qos(topics.CLOCK))
+        self._odom = self.create_publisher(Odometry, topics.ODOM, topics.publisher_qos(topics.ODOM))
+        self._status = self.create_publisher(DiagnosticStatus, topics.TASK_STATUS, topics.publisher_qos(topics.TASK_STATUS))
+        self._task_goal = self.create_publisher(PoseStamped, topics.TASK_GOAL, topics.publisher_qos(topics.TASK_GOAL))
+        self.wait_for_map(self._on_map)
+
+    def _start_position(self, start: list[float]) -> NDArray[np.float64]:
+        if len(start) == 3 and all(math.isfinite(v) for v in start):
+            return map_to_core_points(start)
+        if not self.world_name:
+            raise InputError("simulator needs a start position (parameter start) or a world with stored tasks")
+        from underground_ros.core.tasks import load_tasks
+
+        return load_tasks(self.world_name)[0].start.copy()
+
+    # -- time and publishing --------------------------------------------------------------------
+
+    def stamp(self) -> Time:
+        """Stamp of the current step."""
+        nanoseconds = self.step_index * self.dt_ns
+        return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+    @property
+    def time_s(self) -> float:
+        """Sim time of the current step [s]."""
+        return self.step_index * self.dt_ns * 1e-9
+
+    def _publish_state(self) -> None:
+        stamp = self.stamp()
+        self._clock_pub.publish(Clock(clock=stamp))
+        self._odom.publish(state_to_odometry(self.state, stamp))
+        self.last_publish_ns = self.steady_clock.now().nanoseconds
+
+    def _publish_status(self, outcome: str, **values: object) -> None:
+        status = DiagnosticStatus(level=_LEVELS[outcome], name="task", message=outcome, hardware_id="simulator")
+        goal = None if self.goal is None else " ".join(f"{v:.3f}" for v in core_to_map_points(self.goal))
+        base: dict[str, object] = {"goal": goal, "goal_stamp_ns": self.goal_stamp_ns, "t_s": round(self.time_s, 4),
+                                   "flight": self.flights}
+        status.values = status_values({**base, **values})
+        self._status.publish(status)
+        if outcome != REJECTED:
+            self.status = outcome
+        self._status.wait_for_all_acked(_ACK_TIMEOUT)
+
+    # -- callbacks ------------------------------------------------------------------------------
+
+    def _on_map(self, sdf: SignedDistanceField) -> None:
+        self.sdf = sdf
+        self.create_subscription(PoseStamped, topics.GOAL_POSE, self._on_goal, topics.subscriber_qos(topics.GOAL_POSE))
+        self.create_subscription(JointState, topics.CMD, self._on_command, topics.subscriber_qos(topics.CMD))
+        if self.realtime:
+            self.create_timer(self.quadrotor.dt, self._realtime_tick, clock=self.steady_clock)
+        else:
+            self.create_timer(0.25, self._watchdog, clock=self.steady_clock)
+        self._publish_status(IDLE)
+        self._publish_state()
+        self.set_status(OK, "ready")
+
+    def _on_goal(self, msg: PoseStamped) -> None:
+        goal_stamp = stamp_ns(msg.header.stamp)
+        try:
+            goal = check_goal(msg, self.sdf, self.quadrotor.radius)
+        except InputError as error:
+            self.get_logger().warning(f"goal rejected: {error}")
+            self._publish_status(REJECTED, reason=str(error), rejected_goal_stamp_ns=goal_stamp)
+            return
+        if self.status == Outcome.FLYING:
+            self.pending_goal = (goal, goal_stamp)  # takes effect at the next step boundary
+        else:
+            self._start_flight(goal, goal_stamp)
+            self._publish_state()
+
+    def _start_flight(self, goal: NDArray[np.float64], goal_stamp: int) -> None:
+        if self.collided:
+            self.state = dynamics.hover_state(self.start)  # a crashed vehicle is put back at the start
+            self.collided = False
+        self.goal, self.goal_stamp_ns = goal, goal_stamp
+        self.flights += 1
+        self.judge = TaskJudge(self.sdf, goal, self.quadrotor, self.rules)
+        self.flight_start = self.step_index
+        self.flight_states = [self.state.copy()]
+        self.flight_controls = []
+        self.latest_command = None
+        self._task_goal.publish(goal_to_pose(goal, self.stamp()))
+        self._task_goal.wait_for_all_acked(_ACK_TIMEOUT)
+        self.get_logger().info(f"flight {self.flights} to {core_to_map_points(goal).round(3).tolist()} (map) "
+                               f"at t = {self.time_s:.3f} s")
+        outcome = self.judge.judge(0, self.state)
+        if outcome == Outcome.FLYING:
+            self._publish_status(Outcome.FLYING)
+        else:
+            self._end_flight(outcome)
+
+    def _on_command(self, msg: JointState) -> None:
+        try:
+            command = joint_state_to_controls(msg)
+        except ValueError as error:
+            self.get_logger().warning(f"ignored rotor command: {error}")
+            return
+        if self.realtime:
+            self.latest_command = (command, stamp_ns(msg.header.stamp))
+            return
+        if self.status != Outcome.FLYING or stamp_ns(msg.header.stamp) != self.step_index * self.dt_ns:
+            return  # not the command of the step we wait for (a duplicate, or from before a pause)
+        self._advance(command)
+        if self.status == Outcome.FLYING:
+            self._publish_state()
+
+    def _advance(self, command: NDArray[np.float64]) -> None:
+        """Apply ``command`` for one step, judge, and start a pending goal's flight."""
+        command = np.clip(command, self.quadrotor.u_min, self.quadrotor.u_max)
+        self.state = dynamics.step(self.state, command, self.quadrotor)
+        self.step_index += 1
+        self.flight_states.append(self.state.copy())
+        self.flight_controls.append(command)
+        outcome = self.judge.judge(self.step_index - self.flight_start, self.state)
+        if outcome != Outcome.FLYING:
+            self._end_flight(outcome)
+        if self.pending_goal is not None:
+            goal, goal_stamp = self.pending_goal
+            self.pending_goal = None
+            self._start_flight(goal, goal_stamp)
+            if self.status != Outcome.FLYING:
+                self._publish_state()
+
+    def _end_flight(self, outcome: str) -> None:
+        self.collided = outcome == Outcome.COLLIDED
+        states = np.array(self.flight_states)
+        controls = np.array(self.flight_controls).reshape(-1, 4)
+        times = np.arange(len(states)) * self.quadrotor.dt
+        figures = flight_metrics(times, states, controls, self.quadrotor)
+        success = outcome == Outcome.SUCCEEDED
+        self._publish_status(outcome, success=success, collision=self.collided,
+                             t_done_s=figures["duration_s"] if success else None,
+                             duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
+                             path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
+                             steps=len(controls))
+        self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
+        self._publish_state()  # the final state closes the flight's odometry
+
+    def _watchdog(self) -> None:
+        if self.status != Outcome.FLYING:
+            return
+        waited = (self.steady_clock.now().nanoseconds - self.last_publish_ns) * 1e-9
+        if waited >= self.resend_after_s:
+            self.get_logger().warning(f"no command for step {self.step_index} after {waited:.1f} s: re-publishing it")
+            self._publish_state()
+
+    def _realtime_tick(self) -> None:
+        if self.status == Outcome.FLYING:
+            command = self.hover
+            if self.latest_command is not None:
+                latest, stamp = self.latest_command
+                if self.step_index * self.dt_ns - stamp <= self.command_timeout_s * 1e9:
+                    command = latest
+            self._advance(command)
+            if self.status == Outcome.FLYING:
+                self._publish_state()
+        else:
+            self.step_index += 1  # sim time runs with the wall clock; the vehicle waits
+            self._publish_state()
+
+    def diagnostic_values(self) -> dict[str, str]:
+        return {"status": self.status, "t_s": f"{self.time_s:.3f}", "step": str(self.step_index),
+                "flights": str(self.flights), "mode": "realtime" if self.realtime else "lock-step"}
+
+
+def main(args=None) -> None:
+    """Run the simulator (``--ros-args --params-file config/simulator.yaml``)."""
+    run_node(SimulatorNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,343 @@
+"""Supervisor: the OOD score, the switching decision, and the one command the vehicle gets.
+
+Each step (``/quadrotor/odom``, stamp k) the supervisor
+
+1. computes the OOD score of the local map at the vehicle's position (``core.learning.ood``),
+   publishes it on ``/ood/score``;
+2. decides who flies with :class:`~underground_ros.core.supervisor.Supervisor` (policy
+   combined, flowmppi, mppi or safety; threshold, hysteresis and dwell from
+   ``config/supervisor.yaml``);
+3. asks that controller for step k's command by sending it the odometry
+   (``/controller/<ns>/request``; on a handover to safety ``/controller/safety/replan``, so the
+   safety controller re-plans from where the vehicle is);
+4. forwards the answer to ``/quadrotor/cmd`` stamped k, after ``/supervisor/mode`` (published
+   with every forwarded command, so a bag holds one mode per step).
+
+Only the controller that flies computes, so the graph costs what the in-process combined
+controller costs. To overlap its work with the score, the controller that flew step k-1 is asked
+for step k before the score is computed (a wasted answer at a switch, never a different flight).
+
+A controller whose answer is not finite, that does not answer (lock-step: within
+``answer_timeout_s`` of wall time; realtime: within ``supervisor.stale_after_s`` of sim time),
+or whose node is gone, is dropped for ``retry_after_s`` of sim time: the other one flies, and
+with neither the vehicle gets the hover command.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from numpy.typing import NDArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, String
+
+from underground_ros.core import dynamics
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.supervisor import POLICIES, Mode, Supervisor, SupervisorParams
+from underground_ros.ros import topics
+from underground_ros.ros.conversions import (
+    controls_to_joint_state,
+    joint_state_to_controls,
+    odometry_to_state,
+)
+from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
+from underground_ros.ros.params import declare_dataclass
+
+__all__ = ["SupervisorNode", "ControllerLink", "main", "TERMINAL_STATUSES"]
+
+TERMINAL_STATUSES = ("succeeded", "collided", "timed_out")
+
+
+class ControllerLink:
+    """The supervisor's side of one controller: requests out, answers in, dropped or not.
+
+    Args:
+        node: the supervisor node.
+        namespace: ``safety``, ``learned`` or ``mppi``.
+        on_answer: called with ``(link, stamp_ns)`` when an answer arrives.
+    """
+
+    def __init__(self, node: SupervisorNode, namespace: str, on_answer):
+        self.node = node
+        self.namespace = namespace
+        self.request_topic = topics.controller_request(namespace)
+        self._request = node.create_publisher(Odometry, self.request_topic, topics.publisher_qos(self.request_topic))
+        self._replan = (node.create_publisher(Odometry, topics.SAFETY_REPLAN, topics.publisher_qos(topics.SAFETY_REPLAN))
+                        if namespace == "safety" else None)
+        self._on_answer = on_answer
+        node.create_subscription(JointState, topics.controller_cmd(namespace), self._received,
+                                 topics.subscriber_qos(topics.controller_cmd(namespace)))
+        self.answers: dict[int, NDArray[np.float64] | None] = {}
+        self.requested: dict[int, tuple[Odometry, bool, int]] = {}  # stamp -> (msg, replan, first wall ns)
+        self.dropped_until_ns = -1
+        self.drops = 0
+        self.run_start: int | None = None
+        self.last_answer_stamp: int | None = None
+
+    def reset(self) -> None:
+        """A new flight: forget answers, requests and drops."""
+        self.answers.clear()
+        self.requested.clear()
+        self.dropped_until_ns = -1
+        self.run_start = None
+        self.last_answer_stamp = None
+
+    def ok(self, stamp: int) -> bool:
+        """May this controller fly step ``stamp``? (not dropped, and its node is there)."""
+        return stamp >= self.dropped_until_ns and self.node.count_subscribers(self.request_topic) > 0
+
+    def drop(self, stamp: int, retry_after_ns: int, why: str) -> None:
+        """Do not use this controller until ``stamp + retry_after_ns``."""
+        self.dropped_until_ns = stamp + retry_after_ns
+        self.drops += 1
+        self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {stamp * 1e-9:.3f} s: {why}")
+
+    def request(self, msg: Odometry, replan: bool = False) -> None:
+        """Ask for the command of ``msg``'s step (``replan``: re-plan from it first)."""
+        stamp = stamp_ns(msg.header.stamp)
+        if stamp in self.requested and not (replan and not self.requested[stamp][1]):
+            return
+        previous = next(iter(self.requested), None)
+        if previous is None or stamp - previous > self.node.dt_ns:
+            self.run_start = stamp  # asked again after a pause
+        self.requested = {stamp: (msg, replan, self.node.steady_clock.now().nanoseconds)}
+        (self._replan if replan else self._request).publish(msg)
+
+    def stale(self, stamp: int, stale_ns: int) -> bool:
+        """Realtime: asked for at least ``stale_ns`` and no answer that recent."""
+        if self.run_start is None or stamp - self.run_start < stale_ns:
+            return False
+        return self.last_answer_stamp is None or stamp - self.last_answer_stamp > stale_ns
+
+    def resend(self, stamp: int) -> None:
+        """Ask again (an answer may have been lost; the controller repeats it)."""
+        if stamp in self.requested:
+            msg, replan, _ = self.requested[stamp]
+            (self._replan if replan else self._request).publish(msg)
+
+    def waited_s(self, stamp: int) -> float:
+        """Wall time since the request for ``stamp`` went out [s] (0 if none)."""
+        if stamp not in self.requested:
+            return 0.0
+        return (self.node.steady_clock.now().nanoseconds - self.requested[stamp][2]) * 1e-9
+
+    def _received(self, msg: JointState) -> None:
+        stamp = stamp_ns(msg.header.stamp)
+        try:
+            command: NDArray[np.float64] | None = joint_state_to_controls(msg)
+        except ValueError:
+            command = None  # not finite (or malformed): this controller is dropped when it is asked
+        self.answers = {stamp: command}
+        self.last_answer_stamp = stamp
+        self._on_answer(self, stamp)
+
+
+class SupervisorNode(GraphNode):
+    """The switching node; see the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("supervisor", **kwargs)
+        self.policy = self.declare_value("policy", "combined", "Who may fly: combined, flowmppi, mppi or safety.")
+        if self.policy not in POLICIES:
+            raise InputError(f"unknown policy '{self.policy}': use one of {', '.join(POLICIES)}")
+        self.params = declare_dataclass(self, "supervisor", SupervisorParams)
+        self.world = self.declare_value("world", "", "World name: picks the OOD monitor's shipped model when model_dir is empty.")
+        self.model_dir = self.declare_value("model_dir", "", "Trained model directory ('' = the world's shipped model).")
+        self.score_all_modes = self.declare_value(
+            "score_all_modes", True, "Publish the OOD score in every policy when a model is available (combined needs one).")
+        self.realtime = self.declare_value("realtime", False, "The simulator steps on the wall clock (else lock-step).")
+        self.answer_timeout_s = self.declare_value("answer_timeout_s", 60.0, "Lock-step: drop a controller that has not answered in this long [s, wall].")
+        self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: ask again after this long without an answer [s, wall].")
+        retry_after_s = self.declare_value("retry_after_s", 1.0, "A dropped controller is tried again after this long [s, sim].")
+        self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
+        self.hover = dynamics.hover_control(self.quadrotor)
+        self.dt_ns = int(round(self.quadrotor.dt * 1e9))
+        self.retry_after_ns = int(round(retry_after_s * 1e9))
+        self.supervisor = Supervisor(self.params, self.policy)
+        self.monitor = None
+        self.flying = False
+        self.flight_start_ns = 0
+        self.step_stamp: int | None = None
+        self.odom: Odometry | None = None
+        self.score: float | None = None
+        self.waiting: ControllerLink | None = None
+        self.forwarded: JointState | None = None
+        self.mode_counts: dict[str, int] = {}
+        self.steps = 0
+
+        self._mode = self.create_publisher(String, topics.SUPERVISOR_MODE, topics.publisher_qos(topics.SUPERVISOR_MODE))
+        self._cmd = self.create_publisher(JointState, topics.CMD, topics.publisher_qos(topics.CMD))
+        self._score = self.create_publisher(Float64, topics.OOD_SCORE, topics.publisher_qos(topics.OOD_SCORE))
+        self.wait_for_map(self._on_map)
+
+    # -- set-up -----------------------------------------------------------------------------------
+
+    def _load_monitor(self, sdf: SignedDistanceField):
+        from underground_ros.core.learning.models import load_models
+        from underground_ros.core.learning.ood import OodMonitor
+        from underground_ros.ros.nodes.flow_mppi import model_directory
+
+        try:
+            models = load_models(model_directory(self.model_dir, self.world), self.quadrotor)
+        except InputError as error:
+            if self.policy == "combined":
+                raise
+            self.get_logger().info(f"no OOD score in this run: {error}")
+            return None
+        return OodMonitor(models, sdf, threshold=self.params.threshold)
+
+    def _on_map(self, sdf: SignedDistanceField) -> None:
+        if self.policy == "combined" or self.score_all_modes:
+            self.monitor = self._load_monitor(sdf)
+        # Goal and status before odometry: a waiting goal or status is always taken first.
+        self.create_subscription(PoseStamped, topics.TASK_GOAL, self._on_goal, topics.subscriber_qos(topics.TASK_GOAL))
+        self.create_subscription(DiagnosticStatus, topics.TASK_STATUS, self._on_status,
+                                 topics.subscriber_qos(topics.TASK_STATUS))
+        self.create_subscription(Odometry, topics.ODOM, self._on_odom, topics.subscriber_qos(topics.ODOM))
+        learned_ns = topics.LEARNED_CONTROLLERS["mppi" if self.policy == "mppi" else "flowmppi"]
+        self.learned = None if self.policy == "safety" else ControllerLink(self, learned_ns, self._on_answer)
+        self.safety = ControllerLink(self, "safety", self._on_answer)
+        self.create_timer(0.1, self._watchdog, clock=self.steady_clock)
+        self.set_status(OK, "ready")
+
+    # -- flights ----------------------------------------------------------------------------------
+
+    def _on_goal(self, msg: PoseStamped) -> None:
+        self.flying = True
+        self.flight_start_ns = stamp_ns(msg.header.stamp)
+        self.supervisor.reset()
+        self.step_stamp = None
+        self.waiting = None
+        self.forwarded = None
+        self.mode_counts = {}
+        for link in self._links():
+            link.reset()
+
+    def _on_status(self, msg: DiagnosticStatus) -> None:
+        if msg.message in TERMINAL_STATUSES:
+            self.flying = False
+            self.waiting = None
+
+    def _links(self) -> list[ControllerLink]:
+        return [link for link in (getattr(self, "learned", None), getattr(self, "safety", None)) if link is not None]
+
+    def _link(self, mode: str) -> ControllerLink | None:
+        return self.learned if mode == Mode.LEARNED else self.safety if mode == Mode.SAFETY else None
+
+    # -- steps ------------------------------------------------------------------------------------
+
+    def _on_odom(self, msg: Odometry) -> None:
+        stamp = stamp_ns(msg.header.stamp)
+        if not self.flying or stamp < self.flight_start_ns:
+            return
+        if stamp == self.step_stamp:  # the simulator re-sent the step: our command may be lost
+            if self.forwarded is not None:
+                self._cmd.publish(self.forwarded)
+            return
+        self.step_stamp, self.odom, self.forwarded, self.waiting = stamp, msg, None, None
+        early = self._link(self.supervisor.mode)
+        if early is not None and early.ok(stamp):
+            early.request(msg)  # overlap the controller's work with the score
+        self.score = None
+        if self.monitor is not None:
+            self.score = self.monitor.score(odometry_to_state(msg)[0:3])
+            self._score.publish(Float64(data=float(self.score)))
+        self._decide()
+
+    def _decide(self) -> None:
+        stamp, msg = self.step_stamp, self.odom
+        learned_ok = self.learned is not None and self.learned.ok(stamp)
+        decision = self.supervisor.update(stamp * 1e-9, self.score, learned_ok, self.safety.ok(stamp))
+        link = self._link(decision.mode)
+        if link is None:
+            self._forward(decision.mode, self.hover)
+            return
+        link.request(msg, replan=decision.handover)
+        self.waiting = link
+        if self.realtime:
+            if link.stale(stamp, int(self.params.stale_after_s * 1e9)):
+                link.drop(stamp, self.retry_after_ns, f"no fresh command for {self.params.stale_after_s} s")
+                self._decide()
+            return
+        if stamp in link.answers:
+            self._on_answer(link, stamp)
+
+    def _on_answer(self, link: ControllerLink, stamp: int) -> None:
+        if self.realtime:
+            self._on_answer_realtime(link, stamp)
+            return
+        if link is not self.waiting or stamp != self.step_stamp or self.forwarded is not None:
+            return
+        command = link.answers.get(stamp)
+        if command is None:
+            link.drop(stamp, self.retry_after_ns, "its command is not finite")
+            self._decide()
+            return
+        self._forward(self.supervisor.mode, command)
+
+    def _on_answer_realtime(self, link: ControllerLink, stamp: int) -> None:
+        if link is not self.waiting or self.step_stamp is None:
+            return
+        command = link.answers.get(stamp)
+        if command is None:
+            link.drop(self.step_stamp, self.retry_after_ns, "its command is not finite")
+            self._decide()
+        elif self.step_stamp - stamp <= self.params.stale_after_s * 1e9:
+            self._forward(self.supervisor.mode, command, stamp)
+
+    def _forward(self, mode: str, command: NDArray[np.float64], stamp: int | None = None) -> None:
+        stamp = self.step_stamp if stamp is None else stamp
+        self.waiting = None if not self.realtime else self.waiting
+        self.mode_counts[mode] = self.mode_counts.get(mode, 0) + 1
+        self.steps += 1
+        self._mode.publish(String(data=mode))
+        self.forwarded = controls_to_joint_state(command, self.odom.header.stamp if stamp == self.step_stamp
+                                                 else _time(stamp))
+        self._cmd.publish(self.forwarded)
+
+    def _watchdog(self) -> None:
+        link, stamp = self.waiting, self.step_stamp
+        if link is None or stamp is None or not self.flying:
+            return
+        if self.realtime:
+            return  # staleness is judged on the next odometry (sim time)
+        if link.node.count_subscribers(link.request_topic) == 0:
+            link.drop(stamp, self.retry_after_ns, "its node is gone")
+            self._decide()
+            return
+        waited = link.waited_s(stamp)
+        if waited >= self.answer_timeout_s:
+            link.drop(stamp, self.retry_after_ns, f"no answer in {waited:.0f} s")
+            self._decide()
+        elif waited >= self.resend_after_s and int(waited / self.resend_after_s) > int((waited - 0.1) / self.resend_after_s):
+            link.resend(stamp)
+
+    def diagnostic_values(self) -> dict[str, str]:
+        total = max(sum(self.mode_counts.values()), 1)
+        values = {"policy": self.policy, "mode": self.supervisor.mode, "switches": str(self.supervisor.switches),
+                  "monitor": "on" if self.monitor is not None else "off"}
+        values.update({f"fraction_{mode}": f"{count / total:.3f}" for mode, count in sorted(self.mode_counts.items())})
+        if self.score is not None and math.isfinite(self.score):
+            values["ood_score"] = f"{self.score:.3f}"
+        return values
+
+
+def _time(stamp: int):
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000)
+
+
+def main(args=None) -> None:
+    """Run the supervisor (``--ros-args --params-file config/supervisor.yaml``)."""
+    run_node(SupervisorNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,198 @@
+"""Plans and plan requests as standard messages (``trajectory_msgs``, ``nav_msgs``, markers).
+
+``/planner/trajectory`` (``trajectory_msgs/MultiDOFJointTrajectory``, frame ``map``): one point
+per model step (``time_from_start = i * dt``), joints ``base_link, rotor_1..rotor_4``:
+
+* joint ``base_link``: ``transforms[0]`` is the pose of base_link (FLU) in ``map`` and
+  ``velocities[0]`` its twist in base_link, exactly as in ``nav_msgs/Odometry``
+  (``conversions.state_to_odometry``), so the full core state (12,) comes back;
+* joints ``rotor_i``: ``velocities[i].angular.z`` is the rotor command u held from this point to
+  the next, the convention of ``/quadrotor/cmd`` (``JointState.velocity = u``); the last point
+  carries the hover command, which the tracker applies after the plan ends.
+
+``header.stamp`` is the stamp of the step the plan starts from (the request's). A trajectory
+with no points means "no usable plan" (the planner's diagnostics say why).
+
+``/planner/request`` (the same type): two points, the state to plan from and the goal (a pose
+with zero twist); ``header.stamp`` is the step of that state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from builtin_interfaces.msg import Duration as DurationMsg
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped, Transform, Twist
+from nav_msgs.msg import Path
+from numpy.typing import ArrayLike, NDArray
+from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+from visualization_msgs.msg import Marker, MarkerArray
+
+from underground_ros.core.frames import core_to_map_points, map_to_core_points
+from underground_ros.ros.conversions import (
+    BODY_FRAME,
+    MAP_FRAME,
+    ROTOR_NAMES,
+    odometry_to_state,
+    state_to_odometry,
+)
+
+__all__ = [
+    "TRAJECTORY_JOINTS",
+    "plan_to_trajectory",
+    "trajectory_to_plan",
+    "request_message",
+    "request_from_message",
+    "path_message",
+    "corridor_markers",
+]
+
+TRAJECTORY_JOINTS = (BODY_FRAME, *ROTOR_NAMES)
+"""Joint names of /planner/trajectory."""
+_NS = 1_000_000_000
+
+
+def _duration(nanoseconds: int) -> DurationMsg:
+    return DurationMsg(sec=nanoseconds // _NS, nanosec=nanoseconds % _NS)
+
+
+def _state_point(state: NDArray[np.float64], stamp: Time) -> tuple[Transform, Twist]:
+    odometry = state_to_odometry(state, stamp)
+    pose = odometry.pose.pose
+    transform = Transform()
+    transform.translation.x, transform.translation.y, transform.translation.z = (
+        pose.position.x, pose.position.y, pose.position.z)
+    transform.rotation = pose.orientation
+    return transform, odometry.twist.twist
+
+
+def _point_state(transform: Transform, twist: Twist) -> NDArray[np.float64]:
+    from nav_msgs.msg import Odometry
+
+    odometry = Odometry()
+    pose = odometry.pose.pose
+    pose.position.x, pose.position.y, pose.position.z = (
+        transform.translation.x, transform.translation.y, transform.translation.z)
+    pose.orientation = transform.rotation
+    odometry.twist.twist = twist
+    return odometry_to_state(odometry)
+
+
+def plan_to_trajectory(states: ArrayLike, controls: ArrayLike, dt: float, hover: float, stamp: Time) -> MultiDOFJointTrajectory:
+    """A plan (states (N, 12), controls (N-1, 4), core frame) to /planner/trajectory.
+
+    Raises:
+        ValueError: shapes do not match or values are not finite.
+    """
+    states = np.asarray(states, dtype=np.float64)
+    controls = np.asarray(controls, dtype=np.float64)
+    if states.ndim != 2 or states.shape[1] != 12 or controls.shape != (len(states) - 1, 4):
+        raise ValueError(f"plan needs states (N, 12) and controls (N-1, 4), got {states.shape} and {controls.shape}")
+    msg = MultiDOFJointTrajectory()
+    msg.header.stamp = stamp
+    msg.header.frame_id = MAP_FRAME
+    msg.joint_names = list(TRAJECTORY_JOINTS)
+    dt_ns = int(round(dt * 1e9))
+    padded = np.vstack([controls, np.full((1, 4), hover)])
+    points = []
+    for index, (state, control) in enumerate(zip(states, padded, strict=True)):
+        transform, twist = _state_point(state, stamp)
+        rotors = [Twist() for _ in ROTOR_NAMES]
+        for rotor, value in zip(rotors, control, strict=True):
+            rotor.angular.z = float(value)
+        points.append(MultiDOFJointTrajectoryPoint(
+            transforms=[transform] + [Transform() for _ in ROTOR_NAMES],
+            velocities=[twist] + rotors,
+            time_from_start=_duration(index * dt_ns)))
+    msg.points = points
+    return msg
+
+
+def trajectory_to_plan(msg: MultiDOFJointTrajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """/planner/trajectory back to states (N, 12) and controls (N-1, 4) [core frame].
+
+    Raises:
+        ValueError: other joints, or a point without a transform and velocity per joint.
+    """
+    if tuple(msg.joint_names) != TRAJECTORY_JOINTS:
+        raise ValueError(f"trajectory joints must be {', '.join(TRAJECTORY_JOINTS)}, got {list(msg.joint_names)}")
+    states, controls = [], []
+    for point in msg.points:
+        if len(point.transforms) != len(TRAJECTORY_JOINTS) or len(point.velocities) != len(TRAJECTORY_JOINTS):
+            raise ValueError("every trajectory point needs a transform and a velocity per joint")
+        states.append(_point_state(point.transforms[0], point.velocities[0]))
+        controls.append([twist.angular.z for twist in point.velocities[1:]])
+    return np.array(states).reshape(-1, 12), np.array(controls, dtype=np.float64).reshape(-1, 4)[:-1]
+
+
+def request_message(state: ArrayLike, goal: ArrayLike, stamp: Time) -> MultiDOFJointTrajectory:
+    """/planner/request: plan from ``state`` (12,) to ``goal`` (3,) [core frame], for step ``stamp``."""
+    msg = MultiDOFJointTrajectory()
+    msg.header.stamp = stamp
+    msg.header.frame_id = MAP_FRAME
+    msg.joint_names = [BODY_FRAME]
+    start_transform, start_twist = _state_point(np.asarray(state, dtype=np.float64), stamp)
+    goal_transform = Transform()
+    goal_map = core_to_map_points(np.asarray(goal, dtype=np.float64))
+    goal_transform.translation.x, goal_transform.translation.y, goal_transform.translation.z = (float(v) for v in goal_map)
+    goal_transform.rotation.w = 1.0
+    msg.points = [MultiDOFJointTrajectoryPoint(transforms=[start_transform], velocities=[start_twist]),
+                  MultiDOFJointTrajectoryPoint(transforms=[goal_transform], velocities=[Twist()])]
+    return msg
+
+
+def request_from_message(msg: MultiDOFJointTrajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """/planner/request to (start state (12,), goal (3,)) [core frame].
+
+    Raises:
+        ValueError: not two points with a transform and a velocity each, or not finite.
+    """
+    if len(msg.points) != 2 or any(len(p.transforms) != 1 or len(p.velocities) != 1 for p in msg.points):
+        raise ValueError("a plan request has two points (start state, goal) of one joint")
+    state = _point_state(msg.points[0].transforms[0], msg.points[0].velocities[0])
+    goal = msg.points[1].transforms[0].translation
+    goal_core = map_to_core_points([goal.x, goal.y, goal.z])
+    if not np.all(np.isfinite(goal_core)):
+        raise ValueError("plan request goal must be finite")
+    return state, goal_core
+
+
+def path_message(states: ArrayLike, stamp: Time, stride: int = 4) -> Path:
+    """``nav_msgs/Path`` of a plan's positions [map frame], every ``stride``-th step and the last."""
+    states = np.asarray(states, dtype=np.float64)
+    keep = list(range(0, len(states), max(int(stride), 1)))
+    if keep and keep[-1] != len(states) - 1:
+        keep.append(len(states) - 1)
+    msg = Path()
+    msg.header.stamp = stamp
+    msg.header.frame_id = MAP_FRAME
+    for position in core_to_map_points(states[keep, :3]) if keep else []:
+        pose = PoseStamped()
+        pose.header = msg.header
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (float(v) for v in position)
+        pose.pose.orientation.w = 1.0
+        msg.poses.append(pose)
+    return msg
+
+
+def corridor_markers(centers: ArrayLike, radii: ArrayLike, stamp: Time) -> MarkerArray:
+    """The sphere corridor (centres (S, 3) [m; core NED], radii (S,) [m]) as translucent spheres in ``map``.
+
+    The first marker deletes the previous corridor (``DELETEALL``).
+    """
+    centers = core_to_map_points(np.asarray(centers, dtype=np.float64).reshape(-1, 3))
+    radii = np.asarray(radii, dtype=np.float64).reshape(-1)
+    clear = Marker(action=Marker.DELETEALL)
+    clear.header.frame_id = MAP_FRAME
+    clear.header.stamp = stamp
+    markers = [clear]
+    for index, (center, radius) in enumerate(zip(centers, radii, strict=True)):
+        marker = Marker(ns="corridor", id=index, type=Marker.SPHERE, action=Marker.ADD)
+        marker.header.frame_id = MAP_FRAME
+        marker.header.stamp = stamp
+        marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = (float(v) for v in center)
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = marker.scale.y = marker.scale.z = float(2.0 * radius)
+        marker.color.r, marker.color.g, marker.color.b, marker.color.a = 0.2, 0.6, 1.0, 0.25
+        markers.append(marker)
+    return MarkerArray(markers=markers)

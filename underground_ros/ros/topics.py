@@ -1,0 +1,87 @@
+"""Topic names of the node graph and the QoS each side uses (docs/NODES.md has the table).
+
+DESIGN.md's topics (``ros/qos.py``) plus the graph's internal ones:
+
+* ``/task/goal``: the goal the simulator accepted (latched); rejected goals never reach a controller.
+* ``/controller/<name>/request``: the supervisor asks one controller for the command of one step
+  by sending it the odometry to answer; ``/controller/safety/replan`` asks the safety controller
+  to re-plan from that state first (the handover).
+* ``/planner/request``: the tracker asks the planner for a plan (two-point trajectory: the state
+  to plan from and the goal).
+
+Publishers of the volatile streams keep a deeper history than DESIGN.md's depth 1 (depth is not
+part of QoS matching): a reliable writer with depth 1 discards a sample that a slow reader (the
+recorder) has not acknowledged yet, and the recorder must see every message.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, QoSProfile
+
+from underground_ros.ros.qos import LATCHED_QOS, STREAM_QOS, TOPIC_QOS
+
+__all__ = [
+    "CLOCK", "ODOM", "CMD", "GOAL_POSE", "TASK_GOAL", "TASK_STATUS", "MAP_SDF", "MAP_CLOUD",
+    "PLANNER_REQUEST", "PLANNER_TRAJECTORY", "PLANNER_PATH", "PLANNER_CORRIDOR", "OOD_SCORE",
+    "SUPERVISOR_MODE", "DIAGNOSTICS", "controller_cmd", "controller_request", "SAFETY_REPLAN",
+    "LEARNED_CONTROLLERS", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
+]
+
+CLOCK = "/clock"
+ODOM = "/quadrotor/odom"
+CMD = "/quadrotor/cmd"
+GOAL_POSE = "/goal_pose"
+TASK_GOAL = "/task/goal"
+TASK_STATUS = "/task/status"
+MAP_SDF = "/map/sdf"
+MAP_CLOUD = "/map/cloud"
+PLANNER_REQUEST = "/planner/request"
+PLANNER_TRAJECTORY = "/planner/trajectory"
+PLANNER_PATH = "/planner/path"
+PLANNER_CORRIDOR = "/planner/corridor"
+OOD_SCORE = "/ood/score"
+SUPERVISOR_MODE = "/supervisor/mode"
+DIAGNOSTICS = "/diagnostics"
+SAFETY_REPLAN = "/controller/safety/replan"
+
+LEARNED_CONTROLLERS = {"flowmppi": "learned", "mppi": "mppi"}
+"""Controller policy -> the topic namespace of its learned controller (``/controller/<ns>/...``)."""
+
+_PUBLISHER_DEPTH = 100
+RECORDER_DEPTH = 1000
+"""History depth of the recorder's subscriptions: it must not lose a message while it writes."""
+
+
+def controller_cmd(namespace: str) -> str:
+    """``/controller/<namespace>/cmd`` (namespace: safety, learned, mppi)."""
+    return f"/controller/{namespace}/cmd"
+
+
+def controller_request(namespace: str) -> str:
+    """``/controller/<namespace>/request`` (the odometry whose command the supervisor wants)."""
+    return f"/controller/{namespace}/request"
+
+
+GRAPH_QOS: dict[str, QoSProfile] = {
+    **TOPIC_QOS,
+    TASK_GOAL: LATCHED_QOS,
+    PLANNER_REQUEST: LATCHED_QOS,  # a restarted planner still answers the pending request
+    SAFETY_REPLAN: STREAM_QOS,
+    **{controller_request(ns): STREAM_QOS for ns in ("safety", "learned", "mppi")},
+}
+"""Profile of every topic of the graph (subscriber side)."""
+
+
+def subscriber_qos(topic: str) -> QoSProfile:
+    """The profile a node subscribes ``topic`` with."""
+    return GRAPH_QOS[topic]
+
+
+def publisher_qos(topic: str) -> QoSProfile:
+    """The profile a node publishes ``topic`` with: the topic's, with a deeper history when volatile."""
+    profile = GRAPH_QOS[topic]
+    if profile.durability == DurabilityPolicy.TRANSIENT_LOCAL or profile.depth >= _PUBLISHER_DEPTH:
+        return profile
+    return QoSProfile(reliability=profile.reliability, durability=profile.durability,
+                      history=profile.history, depth=_PUBLISHER_DEPTH)
+
