@@ -30,6 +30,7 @@ from underground_ros.core.evaluation.spec import EpisodeSpec
 __all__ = ["main", "bringup_script"]
 
 LOG = logging.getLogger("benchmark")
+DEFAULT_TIME_LIMIT_S = 300.0
 
 
 def bringup_script() -> Path:
@@ -56,11 +57,14 @@ def _parser() -> argparse.ArgumentParser:
                         help="trained models for the learned methods: ROOT/block for the small suite, ROOT/tunnels "
                              "for the large one (default: the shipped models in models/)")
     parser.add_argument("--seed", type=int, default=0, help="base seed the episode seeds derive from (default 0)")
-    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit per episode [s] (default 300)")
+    parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT_S,
+                        help="sim-time limit per episode [s] (default 300)")
     parser.add_argument("--resolution", type=float, default=0.2, help="map voxel edge [m] (default 0.2, as the tasks)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per episode (default 1)")
     parser.add_argument("--through-ros", type=int, default=0, metavar="K",
                         help="also fly K of the episodes through scripts/bringup.py and compare their metrics")
+    parser.add_argument("--through-ros-tolerance", type=float, default=1e-3, metavar="REL",
+                        help="relative tolerance of the --through-ros comparison (default 1e-3)")
     parser.add_argument("--ros-domain-id", type=int, help="ROS domain for --through-ros (default: the environment's)")
     parser.add_argument("--no-plots", action="store_true", help="skip the pictures")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -82,6 +86,8 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InputError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
     if args.through_ros < 0:
         raise InputError(f"--through-ros must be at least 0, got {args.through_ros}")
+    if not args.through_ros_tolerance >= 0:
+        raise InputError(f"--through-ros-tolerance must be at least 0, got {args.through_ros_tolerance}")
     if args.through_ros and not bringup_script().is_file():
         raise InputError("--through-ros needs scripts/bringup.py, which is not available in this checkout yet")
     if args.ray is not None:
@@ -141,8 +147,9 @@ def _fly(specs: list[EpisodeSpec], store, total: int, args: argparse.Namespace) 
 def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any]:
     """Fly ``spec`` through bringup in lock-step; its one JSON line, or ``{"error": ...}``."""
     command = [sys.executable, str(bringup_script()), "--world", spec.world, "--controller", spec.controller,
-               "--task", str(spec.task), "--seed", str(spec.seed), "--time-limit", str(spec.time_limit_s),
-               "--exit-on-done", "--json"]
+               "--task", str(spec.task), "--seed", str(spec.seed), "--exit-on-done", "--json"]
+    if spec.time_limit_s != DEFAULT_TIME_LIMIT_S:  # the graph's own default is the paper's 300 s
+        command += ["--time-limit", str(spec.time_limit_s)]
     if spec.model_dir is not None:
         command += ["--model", spec.model_dir]
     if args.ros_domain_id is not None:
@@ -165,7 +172,7 @@ def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any
 
 
 def _check_through_ros(specs: list[EpisodeSpec], store, args: argparse.Namespace) -> dict[str, Any]:
-    from underground_ros.core.evaluation.consistency import compare_metrics, spread_selection
+    from underground_ros.core.evaluation.consistency import COMPARED_KEYS, compare_metrics, spread_selection
 
     flown = [spec for spec in specs if store.get(spec) is not None]
     checks = []
@@ -176,8 +183,9 @@ def _check_through_ros(specs: list[EpisodeSpec], store, args: argparse.Namespace
         if "error" in graph:
             entry.update(match=False, error=graph["error"])
         else:
-            differences = compare_metrics(store.get(spec)["metrics"], graph)
-            entry.update(match=not differences, differences={key: list(pair) for key, pair in differences.items()})
+            differences = compare_metrics(store.get(spec)["metrics"], graph, args.through_ros_tolerance)
+            entry.update(match=not differences, differences={key: list(pair) for key, pair in differences.items()},
+                         graph={key: graph.get(key) for key in (*COMPARED_KEYS, "steps")})
         checks.append(entry)
     return {"checked": len(checks), "matched": sum(entry["match"] for entry in checks), "episodes": checks}
 
