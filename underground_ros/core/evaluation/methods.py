@@ -71,7 +71,7 @@ _METHOD_LIST = (
     # learned command. Where the factory cannot build one (no trained model, an unknown name),
     # the benchmark reports the method as unavailable.
     Method("combined-calibrated", "combined-calibrated", "Combined, calibrated OOD threshold", False, learned=True),
-    Method("combined-checked", "combined-checked", "Combined, predictive check", False, learned=True),
+    Method("combined-checked", "combined-checked", "Combined, calibrated + predictive check", False, learned=True),
 )
 
 METHODS: dict[str, Method] = {method.name: method for method in _METHOD_LIST}
