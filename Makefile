@@ -26,10 +26,18 @@ $(STAMP): requirements.txt requirements.lock setup.py
 
 venv: system-packages $(STAMP)
 
+# The chamber demo: the whole node graph flies from the chamber's default start (its task 0's
+# start) to DEMO_GOAL [m; map frame], records a bag and analyses it. The combined controller
+# needs the shipped tunnels model (chamber's training pair); without it the safety controller flies.
+DEMO_GOAL ?= 16.4 24.4 5.9
+DEMO_CONTROLLER ?= $(shell test -f models/tunnels/manifest.json && echo combined || echo safety)
+
 run: venv
-	$(PY) scripts/world_info.py --world chamber --json
-	$(PY) scripts/render_world.py --world chamber --out out/chamber.png
-	@echo "picture: out/chamber.png" >&2
+	rm -rf out/chamber_bag out/chamber_plots
+	$(PY) scripts/bringup.py --world chamber --controller $(DEMO_CONTROLLER) --goal $(DEMO_GOAL) \
+		--record out/chamber_bag --exit-on-done --timeout 1800
+	$(PY) scripts/analyze_bag.py out/chamber_bag --plots out/chamber_plots --json
+	@echo "bag: out/chamber_bag, pictures: out/chamber_plots/" >&2
 
 test: venv
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -19,5 +19,10 @@ setup(
     zip_safe=False,
     description="Resilient quadrotor flight through caves and mines (ROS 2 Jazzy)",
     license="MIT",
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            f"{PACKAGE}_{node} = {PACKAGE}.ros.nodes.{node}:main"
+            for node in ("simulator", "map_server", "planner", "tracker", "flow_mppi", "mppi", "supervisor", "recorder")
+        ],
+    },
 )

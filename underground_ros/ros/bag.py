@@ -119,7 +119,10 @@ class BagWriter:
         name = f"{self.path.name}_{index}.mcap"
         self.files.append(_File(self.path / name))
         self._stream = open(self.path / name, "xb")  # noqa: SIM115 - closed in _finish_file
-        self._writer = Writer(self._stream, compression=self.compression, chunk_size=4 * 1024 * 1024)
+        # Chunks are written whole, so the file's size is known at chunk granularity: keep
+        # chunks well below the split size.
+        chunk = 4 * 1024 * 1024 if not self.split_bytes else max(64 * 1024, min(4 * 1024 * 1024, self.split_bytes // 8))
+        self._writer = Writer(self._stream, compression=self.compression, chunk_size=chunk)
         self._writer.start(profile="ros2", library="underground_ros")
         self._schemas = {}
         for topic in self.topics.values():
@@ -149,8 +152,14 @@ class BagWriter:
         """
         if name in self.topics:
             return
-        msgdef, _ = self._typestore.generate_msgdef(msgtype, ros_version=2)
-        topic = _Topic(name, msgtype, msgdef, self._typestore.hash_rihs01(msgtype), qos_dicts(offered_qos))
+        from rosbags.typesys import TypesysError
+
+        try:
+            msgdef, _ = self._typestore.generate_msgdef(msgtype, ros_version=2)
+            rihs01 = self._typestore.hash_rihs01(msgtype)
+        except TypesysError as error:
+            raise KeyError(f"{msgtype}: {error}") from None
+        topic = _Topic(name, msgtype, msgdef, rihs01, qos_dicts(offered_qos))
         self.topics[name] = topic
         self._register(topic)
 

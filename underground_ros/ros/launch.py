@@ -119,6 +119,7 @@ class NodeProcess:
                                         text=True, bufsize=1)
         self._reader = threading.Thread(target=self._copy_output, args=(self.process,), daemon=True)
         self._reader.start()
+        self.log.write(f"[launch] started {self.name} (pid {self.process.pid})\n")
 
     def _copy_output(self, process: subprocess.Popen) -> None:
         prefix = f"[{self.name}] "

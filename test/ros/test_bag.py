@@ -1,0 +1,80 @@
+"""Bag writing: rosbag2 layout, split by size, readable by rosbags and by mcap + mcap-ros2-support."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64
+
+from underground_ros.core import dynamics
+from underground_ros.ros import topics
+from underground_ros.ros.bag import BagWriter, bag_topics, read_messages
+from underground_ros.ros.conversions import seconds_to_stamp, state_to_odometry
+
+
+def write_bag(path, split_bytes=0, count=300):
+    writer = BagWriter(path, split_bytes=split_bytes, compression="none", custom_data={"world": "block"})
+    writer.add_topic("/quadrotor/odom", "nav_msgs/msg/Odometry", [topics.publisher_qos(topics.ODOM)])
+    writer.add_topic("/ood/score", "std_msgs/msg/Float64", [topics.publisher_qos(topics.OOD_SCORE)])
+    writer.add_topic("/task/goal", "geometry_msgs/msg/PoseStamped", [topics.publisher_qos(topics.TASK_GOAL)])
+    for index in range(count):
+        stamp_ns = index * 25_000_000
+        state = dynamics.hover_state([index * 0.01, 0.0, -2.0])
+        writer.write("/quadrotor/odom", stamp_ns, serialize_message(state_to_odometry(state, seconds_to_stamp(stamp_ns * 1e-9))))
+        writer.write("/ood/score", stamp_ns, serialize_message(Float64(data=float(index))))
+    writer.close()
+    return writer
+
+
+def test_split_bag_lists_every_file_and_reads_back_in_order(tmp_path):
+    bag = tmp_path / "bag"
+    writer = write_bag(bag, split_bytes=50_000)
+    files = sorted(p.name for p in bag.glob("*.mcap"))
+    assert len(files) >= 2 and len(writer.files) == len(files)
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["storage_identifier"] == "mcap" and info["version"] == 9
+    assert sorted(info["relative_file_paths"]) == files
+    assert info["message_count"] == 600 and info["custom_data"] == {"world": "block"}
+    assert bag_topics(bag)["/quadrotor/odom"] == {"type": "nav_msgs/msg/Odometry", "count": 300}
+    assert bag_topics(bag)["/task/goal"]["count"] == 0
+    qos = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"] for t in info["topics_with_message_count"]}
+    assert qos["/task/goal"][0]["durability"] == "transient_local"
+    assert qos["/quadrotor/odom"][0]["reliability"] == "reliable"
+
+    scores = [(t, m.data) for topic, t, m, _ in read_messages(bag, ["/ood/score"]) if topic == "/ood/score"]
+    assert [value for _, value in scores] == [float(i) for i in range(300)]
+    positions = [m.pose.pose.position.x for _, _, m, _ in read_messages(bag, ["/quadrotor/odom"])]
+    np.testing.assert_allclose(positions, np.arange(300) * 0.01)
+
+
+def test_mcap_ros2_reader_decodes_every_file(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    bag = tmp_path / "bag"
+    write_bag(bag, split_bytes=50_000, count=100)
+    seen = {}
+    for path in sorted(bag.glob("*.mcap")):
+        with path.open("rb") as stream:
+            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+            assert reader.get_header().profile == "ros2"
+            for schema, channel, _, decoded in reader.iter_decoded_messages():
+                assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+                assert "offered_qos_profiles" in channel.metadata
+                seen[channel.topic] = seen.get(channel.topic, 0) + 1
+                if channel.topic == "/quadrotor/odom":
+                    assert decoded.header.frame_id == "map"
+    assert seen == {"/quadrotor/odom": 100, "/ood/score": 100}
+
+
+def test_writer_refuses_an_existing_folder_and_unknown_types(tmp_path):
+    (tmp_path / "bag").mkdir()
+    with pytest.raises(FileExistsError):
+        BagWriter(tmp_path / "bag")
+    writer = BagWriter(tmp_path / "other")
+    with pytest.raises(KeyError):
+        writer.add_topic("/x", "no_such_msgs/msg/Thing")
+    writer.close()
+    assert (tmp_path / "other" / "metadata.yaml").is_file()

@@ -1,0 +1,328 @@
+"""The nodes in-process: one input message in, the expected output out (private context and domain)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from graph_harness import Harness, box_field
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray, String
+
+from underground_ros.core import dynamics
+from underground_ros.core.frames import core_to_map_points
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.ros import topics
+from underground_ros.ros.conversions import (
+    controls_to_joint_state,
+    goal_to_pose,
+    joint_state_to_controls,
+    odometry_to_state,
+    seconds_to_stamp,
+    state_to_odometry,
+)
+from underground_ros.ros.nodes.base import stamp_ns
+
+pytestmark = pytest.mark.ros
+
+START = np.array([2.0, 2.0, 4.0])  # [m; core NED] inside the box map
+GOAL = np.array([4.0, 2.5, 4.0])
+PARAMS = QuadrotorParams()
+
+
+@pytest.fixture
+def graph():
+    harness = Harness()
+    try:
+        yield harness
+    finally:
+        harness.close()
+
+
+def stamp_of(step: int):
+    return seconds_to_stamp(step * PARAMS.dt)
+
+
+def goal_message(position_map, frame: str = "map") -> PoseStamped:
+    msg = PoseStamped()
+    msg.header.frame_id = frame
+    msg.header.stamp.sec = 7  # the sender's stamp, echoed by /task/status
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in position_map)
+    msg.pose.orientation.w = 1.0
+    return msg
+
+
+def start_flight(graph: Harness) -> None:
+    """What the simulator sends when a flight starts: the accepted goal, then 'flying'."""
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(0)))
+    status = DiagnosticStatus(name="task", message="flying")
+    graph.publish(topics.TASK_STATUS, status)
+
+
+# -- map server --------------------------------------------------------------------------------
+
+
+def test_map_server_latches_the_sdf_for_a_late_subscriber(graph):
+    from underground_ros.ros.conversions import message_to_sdf
+    from underground_ros.ros.nodes.map_server import MapServerNode
+
+    graph.add(MapServerNode, world="block")
+    graph.spin_for(0.5)
+    maps = graph.listen(topics.MAP_SDF, Float32MultiArray)  # subscribes after the map went out
+    assert graph.spin_until(lambda: maps)
+    field = message_to_sdf(maps[0])
+    from underground_ros.core.world import load_world
+
+    world = load_world("block")
+    assert field.shape == world.sdf.shape and field.resolution == 0.2
+    np.testing.assert_array_equal(field.values, world.sdf.values)
+    np.testing.assert_allclose(field.origin, world.sdf.origin)
+
+
+# -- simulator ---------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def simulator(graph):
+    from underground_ros.ros.nodes.simulator import SimulatorNode
+
+    graph.publish_map(box_field())
+    node = graph.add(SimulatorNode, start=core_to_map_points(START).tolist())
+    assert graph.spin_until(lambda: node.ready)
+    return node
+
+
+@pytest.mark.parametrize(("position", "frame", "reason"), [
+    ((3.0, -2.0, -4.0), "odom", "frame 'map'"),
+    ((math.nan, -2.0, -4.0), "map", "finite"),
+    ((30.0, -2.0, -4.0), "map", "outside the map"),
+    ((0.1, -2.0, -4.0), "map", "inside an obstacle"),
+    ((0.5, -2.0, -4.0), "map", "within the vehicle radius"),
+])
+def test_simulator_rejects_a_bad_goal_and_says_why(graph, simulator, position, frame, reason):
+    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    goals = graph.listen(topics.TASK_GOAL, PoseStamped)
+    graph.publish(topics.GOAL_POSE, goal_message(position, frame))
+    assert graph.spin_until(lambda: any(s.message == "rejected" for s in statuses))
+    rejected = next(s for s in statuses if s.message == "rejected")
+    values = {kv.key: kv.value for kv in rejected.values}
+    assert reason in values["reason"]
+    assert values["rejected_goal_stamp_ns"] == str(7 * 10**9)
+    assert rejected.level == DiagnosticStatus.WARN
+    assert not goals and simulator.status == "idle"  # nothing flies; the vehicle stays where it is
+
+
+def test_simulator_advances_only_on_the_command_stamped_for_the_step(graph, simulator):
+    odometry = graph.listen(topics.ODOM, Odometry)
+    goals = graph.listen(topics.TASK_GOAL, PoseStamped)
+    graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
+    assert graph.spin_until(lambda: goals and odometry)
+    assert stamp_ns(goals[0].header.stamp) == 0
+    first = odometry_to_state(odometry[-1])
+    np.testing.assert_allclose(first, dynamics.hover_state(START), atol=1e-12)
+
+    command = np.array([2.6, 2.5, 2.5, 2.4])
+    graph.publish(topics.CMD, controls_to_joint_state(command, stamp_of(1)))  # not this step's
+    graph.spin_for(0.5)
+    assert {stamp_ns(m.header.stamp) for m in odometry} == {0}
+    graph.publish(topics.CMD, controls_to_joint_state(command, stamp_of(0)))
+    assert graph.spin_until(lambda: stamp_ns(odometry[-1].header.stamp) == 25_000_000)
+    expected = dynamics.step(dynamics.hover_state(START), command, PARAMS)
+    np.testing.assert_allclose(odometry_to_state(odometry[-1]), expected, atol=1e-12)
+
+
+def test_simulator_judges_a_collision_by_the_paper_rule(graph, simulator):
+    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    odometry = graph.listen(topics.ODOM, Odometry)
+    graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
+    assert graph.spin_until(lambda: odometry)
+    step = 0
+    while not any(s.message == "collided" for s in statuses) and step < 200:  # free fall onto the floor
+        graph.publish(topics.CMD, controls_to_joint_state(np.zeros(4), stamp_of(step)))
+        step += 1
+        assert graph.spin_until(lambda s=step: stamp_ns(odometry[-1].header.stamp) == s * 25_000_000
+                                or any(x.message == "collided" for x in statuses))
+    final = next(s for s in statuses if s.message == "collided")
+    values = {kv.key: kv.value for kv in final.values}
+    assert values["collision"] == "true" and values["success"] == "false"
+    floor_clearance = 7.4 - odometry_to_state(odometry[-1])[2]  # free space ends at z = 7.4 m (NED)
+    assert floor_clearance <= PARAMS.radius + 0.05
+
+
+# -- supervisor --------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def supervisor_for(graph):
+    from underground_ros.ros.nodes.supervisor import SupervisorNode
+
+    def make(policy: str):
+        graph.publish_map(box_field())
+        node = graph.add(SupervisorNode, policy=policy, score_all_modes=False)
+        assert graph.spin_until(lambda: node.ready)
+        return node
+
+    return make
+
+
+def answer(graph, namespace: str, step: int, command) -> None:
+    graph.publish(topics.controller_cmd(namespace), controls_to_joint_state(command, stamp_of(step))
+                  if np.all(np.isfinite(command)) else _nan_command(step))
+
+
+def _nan_command(step: int) -> JointState:
+    return JointState(name=["rotor_1", "rotor_2", "rotor_3", "rotor_4"], velocity=[math.nan] * 4,
+                      header=controls_to_joint_state(np.zeros(4), stamp_of(step)).header)
+
+
+def test_supervisor_asks_the_safety_controller_and_forwards_its_answer(graph, supervisor_for):
+    supervisor_for("safety")
+    requests = graph.listen(topics.controller_request("safety"), Odometry)
+    forwarded = graph.listen(topics.CMD, JointState)
+    modes = graph.listen(topics.SUPERVISOR_MODE, String)
+    start_flight(graph)
+    graph.spin_for(0.2)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
+    assert graph.spin_until(lambda: requests)
+    assert stamp_ns(requests[0].header.stamp) == 0
+    answer(graph, "safety", 0, [1.0, 2.0, 3.0, 4.0])
+    assert graph.spin_until(lambda: forwarded and modes)
+    assert stamp_ns(forwarded[0].header.stamp) == 0
+    np.testing.assert_array_equal(joint_state_to_controls(forwarded[0]), [1.0, 2.0, 3.0, 4.0])
+    assert modes[0].data == "safety"
+
+
+def test_supervisor_drops_a_non_finite_learned_command_and_hands_over(graph, supervisor_for):
+    supervisor_for("mppi")
+    learned = graph.listen(topics.controller_request("mppi"), Odometry)
+    graph.listen(topics.controller_request("safety"), Odometry)  # a safety controller is there
+    replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
+    forwarded = graph.listen(topics.CMD, JointState)
+    modes = graph.listen(topics.SUPERVISOR_MODE, String)
+    start_flight(graph)
+    graph.spin_for(0.2)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
+    assert graph.spin_until(lambda: learned)
+    answer(graph, "mppi", 0, [math.nan] * 4)
+    assert graph.spin_until(lambda: replans)  # a handover: the safety controller re-plans from here
+    assert stamp_ns(replans[0].header.stamp) == 0 and not forwarded
+    answer(graph, "safety", 0, [2.0, 2.0, 2.0, 2.0])
+    assert graph.spin_until(lambda: forwarded and modes)
+    np.testing.assert_array_equal(joint_state_to_controls(forwarded[0]), [2.0] * 4)
+    assert [m.data for m in modes] == ["safety"]
+
+
+def test_supervisor_hovers_when_neither_controller_answers_finitely(graph, supervisor_for):
+    supervisor_for("mppi")
+    graph.listen(topics.controller_request("mppi"), Odometry)
+    graph.listen(topics.controller_request("safety"), Odometry)
+    replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
+    forwarded = graph.listen(topics.CMD, JointState)
+    modes = graph.listen(topics.SUPERVISOR_MODE, String)
+    start_flight(graph)
+    graph.spin_for(0.2)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
+    graph.spin_for(0.3)
+    answer(graph, "mppi", 0, [math.nan] * 4)
+    assert graph.spin_until(lambda: replans)
+    answer(graph, "safety", 0, [math.nan] * 4)
+    assert graph.spin_until(lambda: forwarded and modes)
+    np.testing.assert_allclose(joint_state_to_controls(forwarded[0]), [PARAMS.hover_command] * 4)
+    assert modes[-1].data == "hover"
+
+
+# -- controllers -------------------------------------------------------------------------------
+
+
+def request_step(graph, namespace: str, state, step: int) -> None:
+    graph.publish(topics.controller_request(namespace), state_to_odometry(state, stamp_of(step)))
+
+
+def test_tracker_with_the_planner_node_flies_the_in_process_safety_command(graph):
+    from underground_ros.core.control.safety import SafetyController
+    from underground_ros.core.params import ScpParams, TrackerParams, load_params
+    from underground_ros.core.paths import CONFIG_DIR
+    from underground_ros.ros.nodes.planner import PlannerNode
+    from underground_ros.ros.nodes.tracker import TrackerNode
+
+    field = box_field()
+    graph.publish_map(field)
+    planner = graph.add(PlannerNode)
+    tracker = graph.add(TrackerNode)
+    assert graph.spin_until(lambda: planner.ready and tracker.ready)
+    answers = graph.listen(topics.controller_cmd("safety"), JointState)
+    plan_requests = graph.listen(topics.PLANNER_REQUEST, type(_trajectory()))
+    state = dynamics.hover_state(START)
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(0)))
+    graph.spin_for(0.2)
+    graph.publish(topics.ODOM, state_to_odometry(state, stamp_of(0)))  # the flight's first state: plan now
+    assert graph.spin_until(lambda: plan_requests)
+    request_step(graph, "safety", state, 0)
+    assert graph.spin_until(lambda: answers, 120.0)
+
+    scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
+    tracker_params = load_params(TrackerParams, "tracker")
+    reference = SafetyController(field, PARAMS, scp, tracker_params)
+    reference.reset(state.copy(), GOAL.copy())
+    expected = reference.command(0.0, state.copy())
+    np.testing.assert_allclose(joint_state_to_controls(answers[0]), expected, atol=1e-7)
+    assert stamp_ns(answers[0].header.stamp) == 0 and len(plan_requests) == 1
+
+
+def _trajectory():
+    from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+    return MultiDOFJointTrajectory()
+
+
+def test_mppi_node_answers_each_step_once_like_the_seeded_controller(graph):
+    from underground_ros.core.control.factory import build_controller
+    from underground_ros.ros.nodes.mppi import MppiNode
+
+    field = box_field()
+    graph.publish_map(field)
+    node = graph.add(MppiNode, seed=3)
+    assert graph.spin_until(lambda: node.ready)
+    answers = graph.listen(topics.controller_cmd("mppi"), JointState)
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(0)))
+    graph.spin_for(0.2)
+    reference = build_controller("mppi", field, PARAMS, seed=3)
+    state = dynamics.hover_state(START)
+    reference.reset(state.copy(), GOAL.copy())
+    expected = [reference.command(0.0, state.copy())]
+    request_step(graph, "mppi", state, 0)
+    assert graph.spin_until(lambda: len(answers) == 1)
+    request_step(graph, "mppi", state, 0)  # asked again: the same answer, the generator untouched
+    assert graph.spin_until(lambda: len(answers) == 2)
+    state_1 = dynamics.step(state, expected[0], PARAMS)
+    expected.append(reference.command(PARAMS.dt, state_1.copy()))
+    request_step(graph, "mppi", state_1, 1)
+    assert graph.spin_until(lambda: len(answers) == 3)
+    got = [joint_state_to_controls(msg) for msg in answers]
+    np.testing.assert_array_equal(got[0], got[1])
+    np.testing.assert_allclose(got[0], expected[0], atol=1e-6)
+    np.testing.assert_allclose(got[2], expected[1], atol=1e-5)
+
+
+# -- recorder ----------------------------------------------------------------------------------
+
+
+def test_recorder_keeps_every_message_and_the_latched_ones(graph, tmp_path):
+    from underground_ros.ros.bag import bag_topics, read_messages
+    from underground_ros.ros.nodes.recorder import RecorderNode
+
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(0)))  # latched before the recorder starts
+    recorder = graph.add(RecorderNode, path=str(tmp_path / "bag"))
+    graph.spin_for(0.5)
+    for step in range(200):  # a burst, faster than one spin per message
+        graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START + [0.01 * step, 0, 0]), stamp_of(step)))
+    assert graph.spin_until(lambda: recorder.writer.topics[topics.ODOM].count == 200)
+    recorder.close()
+    counts = {name: info["count"] for name, info in bag_topics(tmp_path / "bag").items()}
+    assert counts[topics.ODOM] == 200 and counts[topics.TASK_GOAL] == 1
+    stamps = [stamp_ns(m.header.stamp) for _, _, m, _ in read_messages(tmp_path / "bag", [topics.ODOM])]
+    assert stamps == [step * 25_000_000 for step in range(200)]

@@ -1,0 +1,109 @@
+"""``send_goal.py X Y Z [--wait] [--timeout S] [--domain-id N] --json``: fly the graph to a goal.
+
+Publishes a ``geometry_msgs/PoseStamped`` in frame ``map`` (z up) on /goal_pose, stamped with the
+wall clock so the simulator's /task/status can say which goal it answers. With ``--wait`` it
+reports the outcome: exit 0 when the flight succeeded, 1 when it collided or timed out (or no
+answer came), 2 when the simulator rejected the goal (not finite, not in ``map``, outside the map
+or inside an obstacle; the vehicle keeps hovering), with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, emit
+from underground_ros.core.errors import InputError
+
+__all__ = ["main", "send_goal"]
+
+
+def _values(status) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in status.values:
+        try:
+            out[item.key] = json.loads(item.value)
+        except (json.JSONDecodeError, TypeError):
+            out[item.key] = item.value
+    return out
+
+
+def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -> tuple[int, dict[str, Any]]:
+    """Publish the goal; with ``wait``, follow /task/status until its outcome. Returns (exit code, report)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.duration import Duration
+
+    from underground_ros.ros import topics
+
+    rclpy.init(args=[])
+    node = rclpy.create_node("send_goal")
+    statuses: list[DiagnosticStatus] = []
+    try:
+        node.create_subscription(DiagnosticStatus, topics.TASK_STATUS, statuses.append,
+                                 topics.subscriber_qos(topics.TASK_STATUS))
+        publisher = node.create_publisher(PoseStamped, topics.GOAL_POSE, topics.publisher_qos(topics.GOAL_POSE))
+        deadline = time.monotonic() + min(timeout_s, 30.0)
+        while publisher.get_subscription_count() == 0:
+            if time.monotonic() > deadline:
+                return EXIT_FAILED, {"sent": False, "error": "no simulator subscribes to /goal_pose (is bringup running?)"}
+            rclpy.spin_once(node, timeout_sec=0.1)
+        stamp_ns = time.time_ns()
+        msg = PoseStamped()
+        msg.header.frame_id = frame
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal)
+        msg.pose.orientation.w = 1.0
+        publisher.publish(msg)
+        publisher.wait_for_all_acked(Duration(seconds=5.0))
+        report: dict[str, Any] = {"sent": True, "goal": [float(v) for v in goal], "frame": frame, "stamp_ns": stamp_ns}
+        if not wait:
+            return EXIT_OK, report
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+            while statuses:
+                status = statuses.pop(0)
+                values = _values(status)
+                if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == stamp_ns:
+                    return EXIT_BAD_INPUT, {**report, "accepted": False, "outcome": "rejected", "reason": values.get("reason")}
+                if values.get("goal_stamp_ns") != stamp_ns:
+                    continue
+                report["accepted"] = True
+                if status.message in ("succeeded", "collided", "timed_out"):
+                    figures = {k: v for k, v in values.items() if k not in ("goal_stamp_ns", "goal")}
+                    report.update(outcome=status.message, **figures)
+                    return (EXIT_OK if status.message == "succeeded" else EXIT_FAILED), report
+        return EXIT_FAILED, {**report, "outcome": "no_answer", "error": f"no outcome within {timeout_s} s"}
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Send one goal; report its outcome with --wait."""
+    parser = argparse.ArgumentParser(prog="send_goal.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal [m; map frame, z up]")
+    parser.add_argument("--wait", action="store_true", help="wait for the flight's outcome")
+    parser.add_argument("--timeout", type=float, default=900.0, help="wall seconds to wait for the outcome")
+    parser.add_argument("--frame", default="map", help="frame_id of the pose (the simulator accepts only map)")
+    parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    if args.domain_id is not None:
+        if not 0 <= args.domain_id <= 101:
+            raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    code, report = send_goal(args.goal, args.frame, args.wait, args.timeout)
+    if code == EXIT_BAD_INPUT:
+        print(f"error: goal rejected: {report.get('reason')}", file=sys.stderr)
+    emit(report, args.json)
+    return code

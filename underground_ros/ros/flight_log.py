@@ -1,0 +1,230 @@
+"""Flights read back from a bag: states, commands, modes, OOD scores, and their metrics.
+
+A flight starts with a ``/task/goal`` message (stamped with its first step) and ends with the
+simulator's terminal ``/task/status`` of the same flight number. Its states are the
+``/quadrotor/odom`` messages stamped from the first step to the last (a step the simulator
+re-sent counts once), its commands the ``/quadrotor/cmd`` messages of the steps in between
+(clamped to the rotor bounds, as the simulator applies them), its modes and scores the
+``/supervisor/mode`` and ``/ood/score`` messages the supervisor published for its steps (one
+each per step, in order). Metrics come from ``core.episode.flight_metrics``, the function
+``fly.py`` uses, so a lock-step graph run and ``fly.py`` report the same numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from underground_ros.core.episode import flight_metrics
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.ros import topics
+from underground_ros.ros.bag import read_messages
+
+__all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
+
+MODE_NAMES = {"mppi": {"learned": "mppi"}, "flowmppi": {"learned": "flowmppi"}, "combined": {"learned": "flowmppi"}}
+"""Supervisor mode -> controller name per policy, so mode fractions read like fly.py's."""
+_TERMINAL = ("succeeded", "collided", "timed_out")
+
+
+def _stamp(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _values(status) -> dict[str, Any]:
+    out = {}
+    for item in status.values:
+        try:
+            out[item.key] = json.loads(item.value)
+        except (json.JSONDecodeError, TypeError):
+            out[item.key] = item.value
+    return out
+
+
+@dataclasses.dataclass(eq=False)
+class Flight:
+    """One flight of a bag (arrays in the core frame, times from the flight's start).
+
+    Attributes:
+        index: the simulator's flight number (1, 2, ...).
+        goal: (3,) [m; core NED].
+        outcome: succeeded, collided, timed_out, or flying (the bag ends first).
+        times: (N,) [s].
+        states: (N, 12).
+        controls: (N-1, 4), clamped.
+        modes: the supervisor's mode per step (learned / safety / hover).
+        scores: OOD score per step (empty when no monitor ran).
+        plans: planned paths (M, 3) [m; map frame] published during the flight.
+        status: the terminal status' values.
+    """
+
+    index: int
+    goal: NDArray[np.float64]
+    outcome: str
+    times: NDArray[np.float64]
+    states: NDArray[np.float64]
+    controls: NDArray[np.float64]
+    modes: list[str]
+    scores: NDArray[np.float64]
+    plans: list[NDArray[np.float64]]
+    status: dict[str, Any]
+
+    def metrics(self, params: QuadrotorParams, policy: str = "") -> dict[str, Any]:
+        """fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
+        mean_thrust_n, steps, mode_fractions) plus switches and OOD score statistics."""
+        figures = flight_metrics(self.times, self.states, self.controls, params)
+        success = self.outcome == "succeeded"
+        names = MODE_NAMES.get(policy, {})
+        counts: dict[str, int] = {}
+        for mode in self.modes:
+            counts[names.get(mode, mode)] = counts.get(names.get(mode, mode), 0) + 1
+        total = max(len(self.modes), 1)
+        return {
+            "success": success,
+            "collision": self.outcome == "collided",
+            "outcome": self.outcome,
+            "t_done_s": figures["duration_s"] if success else None,
+            **{key: value for key, value in figures.items() if key != "duration_s"},
+            "steps": len(self.controls),
+            "mode_fractions": {mode: round(count / total, 4) for mode, count in sorted(counts.items())},
+            "switches": sum(1 for a, b in zip(self.modes, self.modes[1:], strict=False) if a != b),
+            "ood_score": self.score_figures(),
+        }
+
+    def score_figures(self, threshold: float | None = None) -> dict[str, Any] | None:
+        """Mean, min, max, 95th percentile of the OOD score and the fraction of steps above threshold."""
+        scores = self.scores[np.isfinite(self.scores)]
+        if not len(self.scores):
+            return None
+        from underground_ros.core.supervisor import SupervisorParams
+
+        threshold = SupervisorParams().threshold if threshold is None else threshold
+        return {
+            "steps": int(len(self.scores)),
+            "non_finite": int(len(self.scores) - len(scores)),
+            "mean": round(float(scores.mean()), 4) if len(scores) else None,
+            "min": round(float(scores.min()), 4) if len(scores) else None,
+            "max": round(float(scores.max()), 4) if len(scores) else None,
+            "p95": round(float(np.percentile(scores, 95)), 4) if len(scores) else None,
+            "threshold": threshold,
+            "fraction_above_threshold": round(float(np.mean(~(self.scores <= threshold))), 4),
+        }
+
+
+@dataclasses.dataclass(eq=False)
+class BagFlights:
+    """A bag's flights and what the viewers need (map, cloud)."""
+
+    path: Path
+    flights: list[Flight]
+    custom_data: dict[str, str]
+    sdf: Any = None
+    cloud: NDArray[np.float32] | None = None
+    topic_counts: dict[str, int] = dataclasses.field(default_factory=dict)
+
+
+def _custom_data(path: Path) -> dict[str, str]:
+    import yaml
+
+    info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return dict(info.get("custom_data") or {})
+
+
+def read_flights(path: Path, with_map: bool = False) -> BagFlights:
+    """Every flight in the bag at ``path``.
+
+    Args:
+        path: the bag folder.
+        with_map: also decode /map/sdf and /map/cloud (for pictures).
+
+    Raises:
+        InputError: not a bag folder, or it holds no flight.
+    """
+    from underground_ros.ros.conversions import (
+        joint_state_to_controls,
+        message_to_sdf,
+        odometry_to_state,
+        pose_to_goal,
+    )
+    from underground_ros.ros.map_messages import cloud_to_points
+
+    path = Path(path)
+    if not (path / "metadata.yaml").is_file():
+        raise InputError(f"{path} is not a bag folder (no metadata.yaml)")
+    wanted = [topics.TASK_GOAL, topics.TASK_STATUS, topics.ODOM, topics.CMD, topics.SUPERVISOR_MODE,
+              topics.OOD_SCORE, topics.PLANNER_PATH]
+    if with_map:
+        wanted += [topics.MAP_SDF, topics.MAP_CLOUD]
+    starts: list[tuple[int, Any]] = []  # (flight number, goal msg)
+    odom: dict[int, NDArray[np.float64]] = {}
+    commands: dict[int, NDArray[np.float64]] = {}
+    per_flight: dict[int, dict[str, list]] = {}
+    ends: dict[int, tuple[str, dict[str, Any]]] = {}
+    counts: dict[str, int] = {}
+    result = BagFlights(path, [], _custom_data(path))
+    current = 0
+    try:
+        messages = list(read_messages(path, wanted))
+    except Exception as error:  # noqa: BLE001 - any reader failure means a damaged bag
+        raise InputError(f"cannot read bag {path}: {error}") from None
+    for topic, _, msg, _ in messages:
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == topics.TASK_GOAL:
+            current += 1
+            starts.append((current, msg))
+            per_flight[current] = {"modes": [], "scores": [], "plans": []}
+        elif topic == topics.TASK_STATUS and msg.message in _TERMINAL:
+            values = _values(msg)
+            ends.setdefault(int(values.get("flight", current)), (msg.message, values))
+        elif topic == topics.ODOM:
+            odom.setdefault(_stamp(msg.header), odometry_to_state(msg))
+        elif topic == topics.CMD:
+            commands.setdefault(_stamp(msg.header), joint_state_to_controls(msg))
+        elif current and topic == topics.SUPERVISOR_MODE:
+            per_flight[current]["modes"].append(str(msg.data))
+        elif current and topic == topics.OOD_SCORE:
+            per_flight[current]["scores"].append(float(msg.data))
+        elif current and topic == topics.PLANNER_PATH:
+            per_flight[current]["plans"].append(np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                                                          for p in msg.poses]).reshape(-1, 3))
+        elif topic == topics.MAP_SDF:
+            result.sdf = message_to_sdf(msg)
+        elif topic == topics.MAP_CLOUD:
+            result.cloud = cloud_to_points(msg)
+    result.topic_counts = counts
+    params = QuadrotorParams()
+    dt_ns = int(round(params.dt * 1e9))
+    for number, goal_msg in starts:
+        start_ns = _stamp(goal_msg.header)
+        outcome, values = ends.get(number, ("flying", {}))
+        steps = values.get("steps")
+        if steps is None:  # the bag ends mid-flight: take the odometry there is
+            stamps = sorted(s for s in odom if s >= start_ns)
+            steps = max(len(stamps) - 1, 0)
+        state_stamps = [start_ns + i * dt_ns for i in range(int(steps) + 1)]
+        if any(s not in odom for s in state_stamps) or any(s not in commands for s in state_stamps[:-1]):
+            missing = sum(s not in odom for s in state_stamps) + sum(s not in commands for s in state_stamps[:-1])
+            raise InputError(f"bag {path}: flight {number} misses {missing} odometry/command messages")
+        bounds = (params.u_min, params.u_max)
+        info = per_flight[number]
+        result.flights.append(Flight(
+            index=number,
+            goal=pose_to_goal(goal_msg),
+            outcome=outcome,
+            times=(np.array(state_stamps, dtype=np.int64) - start_ns) * 1e-9,
+            states=np.array([odom[s] for s in state_stamps]),
+            controls=np.clip(np.array([commands[s] for s in state_stamps[:-1]]).reshape(-1, 4), *bounds),
+            modes=info["modes"][: int(steps)],
+            scores=np.array(info["scores"][: int(steps)], dtype=np.float64),
+            plans=info["plans"],
+            status=values,
+        ))
+    if not result.flights:
+        raise InputError(f"bag {path} holds no flight (no /task/goal)")
+    return result
