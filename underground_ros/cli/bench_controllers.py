@@ -4,8 +4,9 @@ All three run K x H rollouts of the same true model (:class:`QuadrotorTorch`, fl
 same SDF cost (:class:`TrajectoryCost`) from hover in chamber, towards a goal 10 m away; each
 figure is the median of ``--repeats`` x 10 control steps after warm-up. FlowMPPI uses the
 shipped tunnels model (chamber's partner) when it is present, else untrained networks of the
-same size (same cost per step). The flow's sampling time is also measured against zuko's
-RealNVP of the same size (the library the coupling layers would otherwise come from).
+same size (same cost per step), with the flow's sampling pass in float32 (the default) and in
+bfloat16. The flow's sampling time is also measured against zuko's RealNVP of the same size
+(the library the coupling layers would otherwise come from).
 """
 
 from __future__ import annotations
@@ -82,7 +83,13 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     flow_mppi.reset(state, goal)
     flow_s = _median_step_s(lambda: flow_mppi.command(0.0, state), args.repeats)
 
+    flow_mppi_bf16 = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples, sampling_dtype="bfloat16"),
+                                        cost_params, models, torch.Generator().manual_seed(0))
+    flow_mppi_bf16.reset(state, goal)
+    flow_bf16_s = _median_step_s(lambda: flow_mppi_bf16.command(0.0, state), args.repeats)
+
     flow = models.control_flow
+    flow_bf16 = flow_mppi_bf16._sampling_flow
     context = torch.zeros(flow.params.context_size)
     noise = torch.randn(samples, flow.features, generator=torch.Generator().manual_seed(1))
     reference = zuko.flows.RealNVP(flow.features, flow.params.embedding_size, transforms=flow.params.transforms,
@@ -90,6 +97,8 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     embedding = torch.zeros(flow.params.embedding_size)
     with torch.inference_mode():
         sample_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
+        context_bf16, noise_bf16 = context.bfloat16(), noise.bfloat16()
+        sample_bf16_s = _median_step_s(lambda: flow_bf16.sample(context_bf16, noise_bf16), args.repeats)
         zuko_s = _median_step_s(lambda: reference(embedding).transform.inv(noise), args.repeats)
 
     model = dynamics.QuadrotorTorch(quadrotor, torch.float32)
@@ -110,11 +119,14 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     report.update({
         "mppi_step_ms": round(ours_s * 1e3, 2),
         "flowmppi_step_ms": round(flow_s * 1e3, 2),
+        "flowmppi_bfloat16_step_ms": round(flow_bf16_s * 1e3, 2),
         "flow_sampling_ms": round(sample_s * 1e3, 2),
+        "flow_sampling_bfloat16_ms": round(sample_bf16_s * 1e3, 2),
         "zuko_realnvp_sampling_ms": round(zuko_s * 1e3, 2),
         "pytorch_mppi_step_ms": round(pytorch_mppi_s * 1e3, 2),
         "mppi_over_control_period": round(ours_s / CONTROL_PERIOD_S, 3),
         "flowmppi_over_control_period": round(flow_s / CONTROL_PERIOD_S, 3),
+        "flowmppi_bfloat16_over_control_period": round(flow_bf16_s / CONTROL_PERIOD_S, 3),
         "pytorch_mppi_over_mppi": round(pytorch_mppi_s / ours_s, 2),
         "pytorch_mppi_over_flowmppi": round(pytorch_mppi_s / flow_s, 2),
         "zuko_over_ours_sampling": round(zuko_s / sample_s, 2),

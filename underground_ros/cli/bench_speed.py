@@ -4,7 +4,9 @@ Sections (each a function below): ``esdf`` (chamber ESDF build against the raw `
 transform of the same grid, and the cached load), ``sdf_query`` (trilinear queries for one
 control step's K x H rollout points, numpy and torch), ``safety`` (A*, corridor, SCP compile
 and solve per iteration, and the AL-iLQR tracker step against the 25 ms control period, on
-stored tasks). Medians of repeated runs in one process:
+stored tasks), ``controllers`` (MPPI and FlowMPPI control steps for K x H with the SDF cost,
+the flow's sampling time, and pytorch-mppi on the same dynamics, cost, K and H). Medians of
+repeated runs in one process:
 the machines are noisy, so compare the ratios measured side by side, not absolute times.
 """
 
@@ -19,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from underground_ros.cli.bench_controllers import bench_controllers
 from underground_ros.cli.common import EXIT_OK, emit
 
 __all__ = ["main", "median_seconds", "SECTIONS"]
@@ -150,6 +153,7 @@ SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {
     "esdf": bench_esdf,
     "sdf_query": bench_sdf_query,
     "safety": bench_safety,
+    "controllers": bench_controllers,
 }
 
 

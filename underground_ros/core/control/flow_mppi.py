@@ -25,6 +25,7 @@ Gaussian proposal around the warm start.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -41,6 +42,8 @@ from underground_ros.core.sdf import SignedDistanceField, TorchSdf
 
 __all__ = ["FlowMppiParams", "FlowMppiController"]
 
+_SAMPLING_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
 
 @dataclasses.dataclass(frozen=True)
 class FlowMppiParams:
@@ -52,12 +55,18 @@ class FlowMppiParams:
     """lambda: weights are softmax(-(C - min C) / lambda)."""
     latent_std: float = 1.0
     """sigma_z: spread of the latent samples about the warm-start mean (1 = the flow's own)."""
+    sampling_dtype: str = "float32"
+    """``float32`` or ``bfloat16``: precision of the flow's sampling pass only (rollouts, costs and
+    weights stay float32, so the weights always belong to the commands actually evaluated).
+    bfloat16 is several times faster on CPUs with AMX/AVX-512-BF16 matrix units."""
     seed: int = 0
     """Seed of the controller's own generator when none is given."""
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.temperature <= 0 or self.latent_std <= 0:
             raise ValueError("samples must be at least 1, temperature and latent_std positive")
+        if self.sampling_dtype not in _SAMPLING_DTYPES:
+            raise ValueError(f"sampling_dtype must be one of {', '.join(_SAMPLING_DTYPES)}")
 
 
 class FlowMppiController:
@@ -90,6 +99,9 @@ class FlowMppiController:
         self.params = params
         self.models = models
         self.flow = models.control_flow
+        self._sampling_dtype = _SAMPLING_DTYPES[params.sampling_dtype]
+        self._sampling_flow = self.flow if self._sampling_dtype == torch.float32 else \
+            copy.deepcopy(self.flow).to(self._sampling_dtype)
         self.horizon = self.flow.params.horizon
         self.model = QuadrotorTorch(quad_params, self.dtype)
         self.cost = TrajectoryCost(self.sdf, quad_params, cost_params)
@@ -127,7 +139,9 @@ class FlowMppiController:
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
         noise[0] = 0.0
         latents = torch.addcmul(self._latent_mean, noise, torch.tensor(self.params.latent_std, dtype=self.dtype))
-        samples = self.flow.to_controls(self.flow.sample(context, latents))
+        dtype = self._sampling_dtype
+        flow_samples = self._sampling_flow.sample(context.to(dtype), latents.to(dtype)).to(self.dtype)
+        samples = self.flow.to_controls(flow_samples)
         trajectories = self.model.rollout(state, samples)
         costs = torch.nan_to_num(self.cost(trajectories[:, 1:], samples, self._goal), nan=float("inf"))
         minimum = costs.min()

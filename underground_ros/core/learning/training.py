@@ -77,36 +77,36 @@ class TrainingConfig:
 
     seed: int = 0
     """Seed of every generator of the run."""
-    vae_patches: int = 30000
+    vae_patches: int = 20000
     """Patches drawn for the VAE and the prior."""
     holdout_fraction: float = 0.2
     """Share of patches held out (VAE validation, OOD normalisation)."""
-    vae_steps: int = 3000
+    vae_steps: int = 2500
     vae_batch: int = 256
     vae_learning_rate: float = 1e-3
-    prior_steps: int = 3000
+    prior_steps: int = 2000
     prior_batch: int = 512
     prior_learning_rate: float = 1e-3
     episodes: int = 256
     """Training episodes (Table II: 256)."""
-    episode_steps: int = 320
-    """Control steps flown per training episode (8 s)."""
+    episode_steps: int = 160
+    """Control steps flown per training episode (4 s)."""
     context_stride: int = 4
     """Every n-th state of an episode joins the context pool."""
     rounds: int = 8
     """The episodes are flown in this many rounds, with flow training between them."""
-    synthetic_contexts: int = 20000
+    synthetic_contexts: int = 10000
     """Contexts drawn over free space before the first round."""
-    flow_pretrain_steps: int = 1500
+    flow_pretrain_steps: int = 1000
     """Flow steps on the synthetic contexts before the first round."""
-    flow_steps_per_round: int = 400
+    flow_steps_per_round: int = 200
     flow_contexts_per_batch: int = 32
     flow_samples_per_context: int = 32
-    flow_learning_rate: float = 3e-4
+    flow_learning_rate: float = 1e-3
     temperature: float = 20.0
     """lambda of the objective (Table II's MPPI temperature)."""
     gradient_clip: float = 10.0
-    collection_samples: int = 256
+    collection_samples: int = 128
     """K of the FlowMPPI that flies the training episodes (smaller than 1024 for speed)."""
     threads: int = 0
     """torch threads (0: leave torch's default)."""
