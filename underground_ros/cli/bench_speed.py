@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from underground_ros.cli.bench_controllers import bench_controllers
+from underground_ros.cli.bench_graph import add_graph_arguments, bench_graph
 from underground_ros.cli.common import EXIT_OK, emit
 
 __all__ = ["main", "median_seconds", "SECTIONS"]
@@ -154,6 +155,7 @@ SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {
     "sdf_query": bench_sdf_query,
     "safety": bench_safety,
     "controllers": bench_controllers,
+    "graph": bench_graph,
 }
 
 
@@ -170,6 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="worlds for the safety section")
     parser.add_argument("--safety-tasks", type=int, default=3, help="stored tasks per world for the safety section")
     parser.add_argument("--tracker-steps", type=int, default=80, help="timed tracker steps per task")
+    add_graph_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     chosen = args.only or list(SECTIONS)
