@@ -11,18 +11,26 @@ Three phases, each seeded from ``TrainingConfig.seed``:
    of FlowMPPI in Power and Berenson). For a context C the optimal control distribution is
    q*(y | C) proportional to p(y) exp(-J(y; C) / lambda), with p = N(0, I) the prior over flow
    coordinates y (y = 0 is hover) and J the trajectory cost of :class:`TrajectoryCost` of the
-   rollout of U(y) with the true model. The flow q_theta is fitted to q* by minimising
-   KL(q* || q_theta), i.e. maximising E_{q*}[log q_theta(y | C)], estimated by self-normalised
-   importance sampling with M samples y_k ~ q_theta(. | C) of the current flow:
+   rollout of U(y) with the true model. The flow q_theta is fitted by weighted maximum
+   likelihood (minimising KL(target || q_theta)) to a target that mixes the cost-weighted
+   samples of the current flow with the prior:
 
-       L(theta) = -E_C sum_k w_k log q_theta(y_k | C),
-       w = softmax_k(-J(y_k; C) / lambda + log p(y_k) - log q_theta(y_k | C))   (held constant),
+       L(theta) = -E_C [ (1 - eta) sum_k w_k log q_theta(y_k | C) + eta mean_j log q_theta(y~_j | C) ],
+       y_k ~ q_theta(. | C),  y~_j ~ p = N(0, I),
+       w = softmax_k(-(J(y_k; C) - min_j J(y_j; C)) / lambda_C),  lambda_C = max(lambda, std_k J(y_k; C)),
 
-   the same exponentiated-cost weighting MPPI applies online, so the flow learns to propose
-   what MPPI's weighted average would choose. The rollouts need no gradients (only the
-   flow's density does), which keeps a training step to about a tenth of a second on two
-   cores; differentiating the cost through the 50-step rollout instead (the reverse KL) was
-   measured slower per step and diverged on contexts from the flown episodes.
+   with the weights held constant. The first term is the exponentiated-cost weighting MPPI
+   applies online (VI-MPC's update), so the flow learns to propose what MPPI's weighted average
+   would choose; the prior term keeps a share eta of its mass spread as widely as p, so
+   FlowMPPI always explores. Measured departures from the plain estimator, each of which failed:
+   with lambda = 20 alone the weights sit on one sample (effective sample size 1.0-1.5 of 32);
+   with the self-normalised importance ratio p / q_theta (which would make the fixed point
+   exactly p exp(-J / lambda)) the ratio's noise in 200 dimensions outweighed the cost and the
+   flow fell out of the sky; without the prior term the flow collapsed onto its elite samples
+   (entropy from 283 to below 0 nats in 700 steps) until its density overflowed; and
+   differentiating the cost through the 50-step rollout (the reverse KL) learned little per step
+   and diverged on contexts from the flown episodes. The rollouts need no gradients (only the
+   flow's density does), which keeps a training step to about a tenth of a second on two cores.
    Contexts come from a replay pool seeded with states drawn over the free space (random
    speed, attitude and rates, goals far and near), then grown with the states of the training
    episodes, flown in rounds with the current flow (FlowMPPI with ``collection_samples``
@@ -54,7 +62,6 @@ from underground_ros.core.learning.flows import (
     LatentPrior,
     LatentPriorParams,
     context_vector,
-    standard_normal_log_prob,
 )
 from underground_ros.core.learning.models import LearnedModels, OodNormalization, architecture_of
 from underground_ros.core.learning.patches import patch_features, sample_free_positions
@@ -97,12 +104,15 @@ class TrainingConfig:
     """The episodes are flown in this many rounds, with flow training between them."""
     synthetic_contexts: int = 10000
     """Contexts drawn over free space before the first round."""
-    flow_pretrain_steps: int = 1000
+    flow_pretrain_steps: int = 800
     """Flow steps on the synthetic contexts before the first round."""
-    flow_steps_per_round: int = 200
+    flow_steps_per_round: int = 120
     flow_contexts_per_batch: int = 32
     flow_samples_per_context: int = 32
-    flow_learning_rate: float = 1e-3
+    flow_learning_rate: float = 5e-4
+    prior_weight: float = 0.3
+    """eta: share of the flow's target that is the prior N(0, I) (keeps FlowMPPI exploring)."""
+    prior_samples_per_context: int = 8
     temperature: float = 20.0
     """lambda of the objective (Table II's MPPI temperature)."""
     gradient_clip: float = 10.0
@@ -246,12 +256,17 @@ def vi_mpc_loss(
     cost: TrajectoryCost,
     noise: torch.Tensor,
     temperature: float,
+    prior_noise: torch.Tensor | None = None,
+    prior_weight: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The objective L(theta) of the module docstring for a batch of contexts.
 
     Args:
         contexts: (B, 152); states: (B, 12) [core NED]; goals: (B, 3) [m; core NED].
         noise: base noise (M, B, H*4), M samples per context.
+        temperature: lambda, the lower bound of each context's temperature.
+        prior_noise: samples (J, B, H*4) of the prior p = N(0, I) for the spread term.
+        prior_weight: eta.
 
     Returns:
         ``loss`` (scalar, differentiable in the flow's parameters), ``cost`` (mean J of the
@@ -264,12 +279,17 @@ def vi_mpc_loss(
         trajectories = model.rollout(states.expand(noise.shape[0], *states.shape), controls)
         total = cost(trajectories[..., 1:, :], controls, goals[None, :, None, :])  # (M, B)
         total = torch.nan_to_num(total, nan=float("inf"), posinf=float("inf"))
-        logits = -total / temperature + standard_normal_log_prob(y) - log_q
-        weights = torch.softmax(logits, dim=0)
+        finite_costs = torch.where(torch.isfinite(total), total, torch.full_like(total, float("nan")))
+        spread = torch.from_numpy(np.nanstd(finite_costs.numpy(), axis=0)).to(total.dtype)
+        widened = torch.clamp(torch.nan_to_num(spread, nan=temperature), min=temperature)
+        weights = torch.softmax(-(total - total.min(dim=0).values) / widened, dim=0)
         usable = torch.isfinite(weights).all(dim=0)  # a context whose every rollout diverged teaches nothing
         weights = torch.where(usable[None, :], weights, torch.zeros_like(weights))
     log_density = flow.log_prob(y, contexts)
-    loss = -(weights * log_density).sum(0).sum() / usable.sum().clamp(min=1)
+    fitted = (weights * log_density).sum(0).sum() / usable.sum().clamp(min=1)
+    prior_samples = prior_noise if prior_noise is not None else torch.zeros((0, *noise.shape[1:]))
+    spread = flow.log_prob(prior_samples, contexts).mean() if len(prior_samples) else torch.zeros(())
+    loss = -((1.0 - prior_weight) * fitted + prior_weight * spread)
     finite = torch.isfinite(total)
     return {
         "loss": loss,
@@ -311,7 +331,9 @@ def _flow_steps(
         pick = _batches(len(states), config.flow_contexts_per_batch, generator)
         contexts = context_vector(latents[pick], states[pick], goals[pick])
         noise = torch.randn((config.flow_samples_per_context, len(pick), flow.features), generator=generator)
-        parts = vi_mpc_loss(flow, contexts, states[pick], goals[pick], model, cost, noise, config.temperature)
+        prior_noise = torch.randn((config.prior_samples_per_context, len(pick), flow.features), generator=generator)
+        parts = vi_mpc_loss(flow, contexts, states[pick], goals[pick], model, cost, noise, config.temperature,
+                            prior_noise, config.prior_weight)
         optimizer.zero_grad(set_to_none=True)
         if torch.isfinite(parts["loss"]):
             parts["loss"].backward()
