@@ -98,7 +98,8 @@ def graph_specs(args: argparse.Namespace, start: list[float]) -> list:
     specs += [
         NodeSpec("map_server", ("nodes.yaml", "map_server.yaml"), tuple(world_params)),
         NodeSpec("simulator", ("nodes.yaml", "quadrotor.yaml", "simulator.yaml"),
-                 (("start", start_text), ("world", _world_key(world)), ("realtime", realtime)),
+                 (("start", start_text), ("world", _world_key(world)), ("realtime", realtime),
+                  ("rules.time_limit_s", repr(float(args.time_limit)))),
                  Respawn(enabled=False, required=True)),
         NodeSpec("planner", ("nodes.yaml", "quadrotor.yaml", "planner.yaml")),
         NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "planner.yaml", "tracker.yaml"), (("realtime", realtime),)),
@@ -174,9 +175,14 @@ class GraphMonitor:
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal_map)
         msg.pose.orientation.w = 1.0
+        from rclpy.duration import Duration
+
         self.modes.clear()
         self.counting = True
-        self.goal_publisher.publish(msg)
+        for _ in range(5):  # re-sent until acknowledged; the simulator ignores repeats
+            self.goal_publisher.publish(msg)
+            if self.goal_publisher.wait_for_all_acked(Duration(seconds=1.0)):
+                break
         return stamp_ns
 
     def mode_figures(self, steps: int) -> dict[str, Any]:
@@ -231,6 +237,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--record", type=Path, metavar="DIR", help="record every topic into this new bag folder")
     parser.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lock-step")
     parser.add_argument("--exit-on-done", action="store_true", help="print one JSON object when the flight ends and exit")
+    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit of a flight [s] (the paper's 300)")
     parser.add_argument("--timeout", type=float, help="give up after this many wall seconds (exit 1)")
     parser.add_argument("--startup-timeout", type=float, default=300.0, help="wall seconds for the graph to come up")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
@@ -240,6 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
     if args.exit_on_done and args.goal is None and args.task is None:
         raise InputError("--exit-on-done needs a flight: give --goal X Y Z or --task I")
+    if not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        raise InputError(f"--time-limit must be positive, got {args.time_limit}")
     if args.record is not None and args.record.exists():
         raise InputError(f"--record {args.record} exists already: give a new folder")
     start, goal, task = resolve_flight(args)

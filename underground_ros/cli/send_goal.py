@@ -60,8 +60,10 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal)
         msg.pose.orientation.w = 1.0
-        publisher.publish(msg)
-        publisher.wait_for_all_acked(Duration(seconds=5.0))
+        for _ in range(5):  # a just-matched subscriber may miss the first copy; the simulator ignores repeats
+            publisher.publish(msg)
+            if publisher.wait_for_all_acked(Duration(seconds=1.0)):
+                break
         report: dict[str, Any] = {"sent": True, "goal": [float(v) for v in goal], "frame": frame, "stamp_ns": stamp_ns}
         if not wait:
             return EXIT_OK, report

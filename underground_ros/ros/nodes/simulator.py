@@ -128,6 +128,7 @@ class SimulatorNode(GraphNode):
         self.latest_command: tuple[NDArray[np.float64], int] | None = None
         self.last_publish_ns = 0
         self.flights = 0
+        self._last_goal: tuple | None = None
 
         self._clock_pub = self.create_publisher(Clock, topics.CLOCK, topics.publisher_qos(topics.CLOCK))
         self._odom = self.create_publisher(Odometry, topics.ODOM, topics.publisher_qos(topics.ODOM))
@@ -189,6 +190,11 @@ class SimulatorNode(GraphNode):
 
     def _on_goal(self, msg: PoseStamped) -> None:
         goal_stamp = stamp_ns(msg.header.stamp)
+        position = msg.pose.position
+        key = (goal_stamp, msg.header.frame_id, repr((position.x, position.y, position.z)))
+        if key == self._last_goal:
+            return  # the same goal again (a sender re-sends until it is acknowledged)
+        self._last_goal = key
         try:
             goal = check_goal(msg, self.sdf, self.quadrotor.radius)
         except InputError as error:

@@ -19,11 +19,13 @@ answers on ``/controller/safety/cmd``. Parameters: ``config/tracker.yaml`` (sect
 from __future__ import annotations
 
 import dataclasses
+import struct
 import types
 
 import numpy as np
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
+from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from underground_ros.core.control.safety import SafetyController
@@ -138,7 +140,8 @@ class TrackerNode(ControllerNode):
         self.create_subscription(Odometry, topics.SAFETY_REPLAN, self.on_replan, topics.subscriber_qos(topics.SAFETY_REPLAN))
         self.create_subscription(MultiDOFJointTrajectory, topics.PLANNER_TRAJECTORY, self.on_trajectory,
                                  topics.subscriber_qos(topics.PLANNER_TRAJECTORY))
-        self.create_subscription(Odometry, topics.ODOM, self.on_odom, topics.subscriber_qos(topics.ODOM))
+        # Raw: only the flight's first state is decoded, the other steps cost a stamp read.
+        self.create_subscription(Odometry, topics.ODOM, self.on_odom_raw, topics.subscriber_qos(topics.ODOM), raw=True)
 
     # -- planning ---------------------------------------------------------------------------------
 
@@ -164,10 +167,14 @@ class TrackerNode(ControllerNode):
         self.pending = None
         self.waiting = None
 
-    def on_odom(self, msg: Odometry) -> None:
+    def on_odom_raw(self, data: bytes) -> None:
         """Plan at once when a flight starts (the planner plans on each new goal)."""
-        if self.needs_reset and self.goal is not None and stamp_ns(msg.header.stamp) == self.flight_start_ns:
-            self._reset_from(msg)
+        if not self.needs_reset or self.goal is None:
+            return
+        # CDR: a 4-byte encapsulation header, then header.stamp (int32 sec, uint32 nanosec).
+        sec, nanosec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
+        if sec * 1_000_000_000 + nanosec == self.flight_start_ns:
+            self._reset_from(deserialize_message(data, Odometry))
 
     def _reset_from(self, msg: Odometry) -> None:
         from underground_ros.ros.conversions import odometry_to_state

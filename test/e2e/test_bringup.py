@@ -1,0 +1,245 @@
+"""The whole graph in subprocesses: short block flights, their bags, determinism against fly.py, shutdown.
+
+Flights are a few metres from block's default start (its task 0's start) so the suite stays short.
+Each run gets its own ROS domain; discovery stays on this host.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPTS = REPO / "scripts"
+GOAL = [25.7, 23.5, 2.1]  # [m; map frame] 3 m from block's default start (28.7, 23.5, 2.1)
+ROCK = [15.0, 15.0, 15.0]  # inside block's central cube
+FIGURES = ("success", "collision", "outcome", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n", "steps")
+_counter = iter(range(1000))
+
+
+def domain() -> int:
+    """A ROS domain for one run of this test process (0..101)."""
+    return 1 + (os.getpid() * 13 + next(_counter)) % 100
+
+
+def run_script(name: str, *args: str, timeout: float = 900.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPTS / name), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO)
+
+
+def node_pids(stderr: str) -> dict[str, int]:
+    return {name: int(pid) for name, pid in re.findall(r"\[launch\] started (\w+) \(pid (\d+)\)", stderr)}
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    state = Path(f"/proc/{pid}/stat")
+    return not (state.exists() and state.read_text().split()[2] == "Z")
+
+
+def wait_gone(pids, timeout: float = 20.0) -> list[int]:
+    deadline = time.monotonic() + timeout
+    left = list(pids)
+    while left and time.monotonic() < deadline:
+        left = [pid for pid in left if alive(pid)]
+        time.sleep(0.2)
+    return left
+
+
+def fly(tmp_path: Path, controller: str, bag: str = "bag") -> tuple[dict, subprocess.CompletedProcess]:
+    result = run_script("bringup.py", "--world", "block", "--controller", controller, "--goal", *map(str, GOAL),
+                        "--record", str(tmp_path / bag), "--exit-on-done", "--timeout", "600",
+                        "--domain-id", str(domain()))
+    assert result.stdout.strip(), result.stderr[-3000:]
+    return json.loads(result.stdout.strip().splitlines()[-1]), result
+
+
+def fly_in_process(controller: str) -> dict:
+    start = ["28.7", "23.5", "2.1"]
+    result = run_script("fly.py", "--world", "block", "--start", *start, "--goal", *map(str, GOAL),
+                        "--controller", controller, "--json")
+    assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(result.stdout)
+
+
+def analyze(bag: Path) -> dict:
+    result = run_script("analyze_bag.py", str(bag), "--json")
+    assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(result.stdout)
+
+
+def read_with_mcap(bag: Path):
+    """(topic, log_time, decoded) of every message, file by file, with the mcap reader (independent of ours)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    files = sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    for path in files:
+        with path.open("rb") as stream:
+            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+            for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+                yield channel.topic, message.log_time, decoded
+
+
+def check_bag(bag: Path, steps: int, request_topic: str | None) -> dict[str, int]:
+    """Topics, counts and stamps of a one-flight bag, read with mcap + mcap-ros2-support."""
+    counts: dict[str, int] = {}
+    log_times: list[int] = []
+    odom_stamps: list[int] = []
+    cmd_stamps: set[int] = set()
+    for topic, log_time, msg in read_with_mcap(bag):
+        counts[topic] = counts.get(topic, 0) + 1
+        log_times.append(log_time)
+        if topic == "/quadrotor/odom":
+            odom_stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        elif topic == "/quadrotor/cmd":
+            cmd_stamps.add(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+    assert log_times == sorted(log_times), "log times go backwards"
+    distinct = sorted(set(odom_stamps))
+    assert odom_stamps == sorted(odom_stamps), "odometry stamps go backwards"
+    assert distinct == [i * 25_000_000 for i in range(steps + 1)], "one odometry per step, 25 ms apart"
+    assert sorted(cmd_stamps) == distinct[:-1], "one command per step (a re-sent one repeats its stamp)"
+    assert counts["/supervisor/mode"] == steps  # one mode per forwarded step
+    # A request is re-sent when its answer is slow to come (the first steps warm up), never skipped.
+    assert request_topic is None or counts.get(request_topic, 0) >= steps
+    for topic in ("/clock", "/map/sdf", "/map/cloud", "/task/goal", "/task/status", "/planner/trajectory",
+                  "/planner/path", "/planner/corridor", "/diagnostics", "/goal_pose"):
+        assert counts.get(topic, 0) >= 1, topic
+    assert (bag / "metadata.yaml").is_file()
+    return counts
+
+
+def test_safety_flight_is_deterministic_and_recorded(tmp_path):
+    report, result = fly(tmp_path, "safety")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert report["success"] and report["mode_fractions"] == {"safety": 1.0} and report["switches"] == 0
+    assert report["real_time_factor"] > 0 and report["memory"]["rss_total_mb"] > 0
+    reference = fly_in_process("safety")
+    from_bag = analyze(tmp_path / "bag")
+    for key in FIGURES:
+        assert from_bag[key] == reference[key] == report[key], key
+    assert from_bag["mode_fractions"] == reference["mode_fractions"]
+    check_bag(tmp_path / "bag", reference["steps"], "/controller/safety/request")
+    assert not wait_gone(node_pids(result.stderr).values(), 5.0), "a node outlived bringup"
+
+
+def test_mppi_flight_is_deterministic(tmp_path):
+    report, result = fly(tmp_path, "mppi")
+    assert result.returncode == 0, result.stderr[-3000:]
+    reference = fly_in_process("mppi")
+    from_bag = analyze(tmp_path / "bag")
+    for key in FIGURES:
+        assert from_bag[key] == reference[key] == report[key], key
+    assert from_bag["mode_fractions"] == reference["mode_fractions"] == {"mppi": 1.0}
+    check_bag(tmp_path / "bag", reference["steps"], "/controller/mppi/request")
+
+
+def _shipped_block_model() -> bool:
+    return (REPO / "models" / "block" / "manifest.json").is_file()
+
+
+@pytest.mark.skipif(not _shipped_block_model(), reason="no shipped block model (models/block)")
+def test_combined_flight_succeeds_and_scores_every_step(tmp_path):
+    report, result = fly(tmp_path, "combined")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert report["success"] and set(report["mode_fractions"]) <= {"flowmppi", "safety", "hover"}
+    from_bag = analyze(tmp_path / "bag")
+    assert from_bag["success"] and from_bag["ood_score"]["steps"] == from_bag["steps"]
+    for key in FIGURES:
+        assert from_bag[key] == report[key], key
+    counts = check_bag(tmp_path / "bag", from_bag["steps"], None)
+    assert counts.get("/ood/score") == from_bag["steps"]
+
+
+def test_bad_input_exits_2_with_one_line():
+    result = run_script("bringup.py", "--world", "block", "--task", "9999", "--exit-on-done", timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1].startswith("error: task 9999 does not exist")
+    if not _shipped_block_model():
+        result = run_script("bringup.py", "--world", "block", "--controller", "combined", "--goal", *map(str, GOAL),
+                            "--exit-on-done", timeout=120)
+        assert result.returncode == 2 and "error: " in result.stderr and "model" in result.stderr
+
+
+class Graph:
+    """bringup.py running in the background (no --exit-on-done), its stderr collected."""
+
+    def __init__(self, *args: str):
+        self.domain = domain()
+        self.process = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), *args, "--domain-id", str(self.domain)],
+                                        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.process.stderr:
+            self.lines.append(line)
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, text: str, timeout: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout
+        while text not in self.stderr:
+            assert self.process.poll() is None, self.stderr[-3000:]
+            assert time.monotonic() < deadline, f"no '{text}' in time:\n{self.stderr[-3000:]}"
+            time.sleep(0.2)
+
+    def send_goal(self, goal) -> subprocess.CompletedProcess:
+        return run_script("send_goal.py", *map(str, goal), "--wait", "--json", "--timeout", "600",
+                          "--domain-id", str(self.domain))
+
+    def kill(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+
+
+def test_goals_from_send_goal_rejection_and_sigterm_leave_a_complete_bag(tmp_path):
+    graph = Graph("--world", "block", "--controller", "safety", "--record", str(tmp_path / "bag"))
+    try:
+        graph.wait_for("[launch] running")
+        rejected = graph.send_goal(ROCK)
+        assert rejected.returncode == 2, rejected.stderr
+        report = json.loads(rejected.stdout)
+        assert report["outcome"] == "rejected" and "inside an obstacle" in report["reason"]
+        flown = graph.send_goal(GOAL)
+        assert flown.returncode == 0, flown.stderr + graph.stderr[-2000:]
+        assert json.loads(flown.stdout)["outcome"] == "succeeded"
+        pids = node_pids(graph.stderr)
+        graph.process.send_signal(signal.SIGTERM)
+        assert graph.process.wait(timeout=120) == 0
+    finally:
+        graph.kill()
+    assert not wait_gone(pids.values(), 5.0), "a node outlived bringup"
+    from_bag = analyze(tmp_path / "bag")
+    assert from_bag["success"] and from_bag["flights"] == 1
+    check_bag(tmp_path / "bag", from_bag["steps"], "/controller/safety/request")
+
+
+def test_no_node_outlives_a_killed_bringup():
+    graph = Graph("--world", "block", "--controller", "safety")
+    try:
+        graph.wait_for("[launch] running")
+        pids = node_pids(graph.stderr)
+        assert set(pids) == {"map_server", "simulator", "planner", "tracker", "supervisor"}
+        graph.process.kill()  # SIGKILL: bringup cannot clean up; the kernel tells the nodes
+        graph.process.wait(timeout=30)
+    finally:
+        graph.kill()
+    assert not wait_gone(pids.values(), 30.0), "orphaned nodes"
