@@ -156,11 +156,13 @@ def _shipped_block_model() -> bool:
 def test_combined_flight_succeeds_and_scores_every_step(tmp_path):
     report, result = fly(tmp_path, "combined")
     assert result.returncode == 0, result.stderr[-3000:]
-    assert report["success"] and set(report["mode_fractions"]) <= {"flowmppi", "safety", "hover"}
+    assert report["success"] and set(report["mode_fractions"]) <= {"learned", "safety", "hover"}
     from_bag = analyze(tmp_path / "bag")
     assert from_bag["success"] and from_bag["ood_score"]["steps"] == from_bag["steps"]
+    reference = fly_in_process("combined")  # the in-process combined controller, same model and seed
     for key in FIGURES:
-        assert from_bag[key] == report[key], key
+        assert from_bag[key] == report[key] == reference[key], key
+    assert from_bag["mode_fractions"] == reference["mode_fractions"]
     counts = check_bag(tmp_path / "bag", from_bag["steps"], None)
     assert counts.get("/ood/score") == from_bag["steps"]
 
@@ -243,3 +245,11 @@ def test_no_node_outlives_a_killed_bringup():
     finally:
         graph.kill()
     assert not wait_gone(pids.values(), 30.0), "orphaned nodes"
+
+
+def test_realtime_safety_flight_succeeds(tmp_path):
+    result = run_script("bringup.py", "--world", "block", "--controller", "safety", "--goal", *map(str, GOAL),
+                        "--realtime", "--exit-on-done", "--timeout", "600", "--domain-id", str(domain()))
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert result.returncode == 0 and report["success"], result.stderr[-3000:]
+    assert report["mode"] == "realtime" and report["mode_fractions"].get("safety", 0) > 0.5

@@ -28,13 +28,14 @@ _DEFAULT_GOAL = (25.7, 23.5, 2.1)  # 3 m from block's default start
 
 
 def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
-    """--graph-world, --graph-goal, --graph-task, --graph-modes, --graph-timeout."""
+    """--graph-world, --graph-goal, --graph-task, --graph-modes, --graph-timeout, --graph-model."""
     parser.add_argument("--graph-world", default="block", help="world of the graph section's flight")
     parser.add_argument("--graph-goal", type=float, nargs=3, default=list(_DEFAULT_GOAL), metavar=("X", "Y", "Z"),
                         help="goal of the graph flight [m; map frame] from the world's default start")
     parser.add_argument("--graph-task", type=int, help="fly this stored task instead of --graph-goal")
     parser.add_argument("--graph-modes", nargs="+", choices=MODES, default=list(MODES), help="controller modes to time")
     parser.add_argument("--graph-timeout", type=float, default=1800.0, help="wall seconds per flight")
+    parser.add_argument("--graph-model", help="trained model directory for the learned modes (default: the shipped one)")
 
 
 def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
@@ -42,6 +43,8 @@ def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
     command = [sys.executable, str(REPO_ROOT / "scripts" / "bringup.py"), "--world", args.graph_world,
                "--controller", mode, *flight, "--exit-on-done", "--timeout", str(args.graph_timeout),
                "--domain-id", str(domain_id)]
+    if args.graph_model and mode in ("flowmppi", "combined"):
+        command += ["--model", args.graph_model]
     result = subprocess.run(command, capture_output=True, text=True, timeout=args.graph_timeout + 120, cwd=REPO_ROOT)
     if result.returncode == 2:
         error = result.stderr.strip().splitlines()[-1] if result.stderr.strip() else "bad input"

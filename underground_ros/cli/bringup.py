@@ -175,15 +175,15 @@ class GraphMonitor:
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal_map)
         msg.pose.orientation.w = 1.0
-        from rclpy.duration import Duration
-
         self.modes.clear()
         self.counting = True
-        for _ in range(5):  # re-sent until acknowledged; the simulator ignores repeats
-            self.goal_publisher.publish(msg)
-            if self.goal_publisher.wait_for_all_acked(Duration(seconds=1.0)):
-                break
+        self.goal_message = msg
+        self.goal_publisher.publish(msg)
         return stamp_ns
+
+    def resend_goal(self) -> None:
+        """Publish the goal again (a just-matched simulator may miss the first copy; it ignores repeats)."""
+        self.goal_publisher.publish(self.goal_message)
 
     def mode_figures(self, steps: int) -> dict[str, Any]:
         """Mode fractions (controller names) and switches over the flight's steps."""
@@ -272,7 +272,8 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
             os.environ[key] = env[key]
     stop = _Stop()
     group = ProcessGroup(specs, env)
-    learned_name = "mppi" if args.controller == "mppi" else "flowmppi"
+    # Mode fractions read like fly.py's: its combined controller says learned / safety / hover.
+    learned_name = {"mppi": "mppi", "flowmppi": "flowmppi"}.get(args.controller, "learned")
     report: dict[str, Any] = {"world": str(args.world), "controller": args.controller, "task": task,
                               "start": start, "goal": goal}
     code = EXIT_OK
@@ -329,9 +330,14 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
     goal_stamp = monitor.send_goal(goal)
+    sent_at = time.monotonic()
     flight_started: float | None = None
+    answered = False
     while True:
         monitor.spin(_POLL_S)
+        if not answered and time.monotonic() - sent_at > 2.0:
+            monitor.resend_goal()
+            sent_at = time.monotonic()
         if stop:
             report.update(success=False, outcome="interrupted")
             return EXIT_FAILED
@@ -351,6 +357,7 @@ def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: flo
                 return EXIT_BAD_INPUT
             if values.get("goal_stamp_ns") != goal_stamp:
                 continue
+            answered = True
             if status.message == "flying" and flight_started is None:
                 flight_started = time.monotonic()
             if status.message in ("succeeded", "collided", "timed_out"):

@@ -38,7 +38,6 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
     from geometry_msgs.msg import PoseStamped
-    from rclpy.duration import Duration
 
     from underground_ros.ros import topics
 
@@ -60,24 +59,28 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal)
         msg.pose.orientation.w = 1.0
-        for _ in range(5):  # a just-matched subscriber may miss the first copy; the simulator ignores repeats
-            publisher.publish(msg)
-            if publisher.wait_for_all_acked(Duration(seconds=1.0)):
-                break
+        publisher.publish(msg)
         report: dict[str, Any] = {"sent": True, "goal": [float(v) for v in goal], "frame": frame, "stamp_ns": stamp_ns}
-        if not wait:
-            return EXIT_OK, report
         deadline = time.monotonic() + timeout_s
+        sent_at, answered = time.monotonic(), False
         while time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.1)
+            if not answered and time.monotonic() - sent_at > 2.0:
+                # A just-matched simulator may miss the first copy; it ignores repeats.
+                publisher.publish(msg)
+                sent_at = time.monotonic()
             while statuses:
                 status = statuses.pop(0)
                 values = _values(status)
                 if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == stamp_ns:
+                    answered = True
                     return EXIT_BAD_INPUT, {**report, "accepted": False, "outcome": "rejected", "reason": values.get("reason")}
                 if values.get("goal_stamp_ns") != stamp_ns:
                     continue
+                answered = True
                 report["accepted"] = True
+                if not wait:
+                    return EXIT_OK, report
                 if status.message in ("succeeded", "collided", "timed_out"):
                     figures = {k: v for k, v in values.items() if k not in ("goal_stamp_ns", "goal")}
                     report.update(outcome=status.message, **figures)

@@ -28,8 +28,9 @@ from underground_ros.ros.bag import read_messages
 
 __all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
 
-MODE_NAMES = {"mppi": {"learned": "mppi"}, "flowmppi": {"learned": "flowmppi"}, "combined": {"learned": "flowmppi"}}
-"""Supervisor mode -> controller name per policy, so mode fractions read like fly.py's."""
+MODE_NAMES = {"mppi": {"learned": "mppi"}, "flowmppi": {"learned": "flowmppi"}}
+"""Supervisor mode -> controller name per policy, so mode fractions read like fly.py's (whose
+combined controller reports learned / safety / hover, like the supervisor)."""
 _TERMINAL = ("succeeded", "collided", "timed_out")
 
 

@@ -81,6 +81,8 @@ def graph_environment(domain_id: int | None) -> dict[str, str]:
         env["ROS_DOMAIN_ID"] = str(domain_id)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
+    # Idle OpenMP threads sleep instead of spinning: several torch processes share two cores.
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env.setdefault("RCUTILS_CONSOLE_OUTPUT_FORMAT", "[{severity}] [{name}]: {message}")
     env[PARENT_PID_ENV] = str(os.getpid())

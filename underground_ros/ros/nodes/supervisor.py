@@ -152,6 +152,11 @@ class SupervisorNode(GraphNode):
         self.score_all_modes = self.declare_value(
             "score_all_modes", True, "Publish the OOD score in every policy when a model is available (combined needs one).")
         self.realtime = self.declare_value("realtime", False, "The simulator steps on the wall clock (else lock-step).")
+        threads = self.declare_value("torch_threads", 1, "Torch threads of the OOD monitor (one: the controllers need the cores).")
+        if threads > 0:
+            import torch
+
+            torch.set_num_threads(threads)
         self.answer_timeout_s = self.declare_value("answer_timeout_s", 60.0, "Lock-step: drop a controller that has not answered in this long [s, wall].")
         self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: ask again after this long without an answer [s, wall].")
         retry_after_s = self.declare_value("retry_after_s", 1.0, "A dropped controller is tried again after this long [s, sim].")
