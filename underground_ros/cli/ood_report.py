@@ -34,13 +34,18 @@ def plot_histograms(scores: dict[str, np.ndarray], threshold: float, train_world
     high = float(np.percentile(finite, 99.5)) if finite.size else threshold + 1
     low = float(min(np.percentile(finite, 0.5), -3.0)) if finite.size else -3.0
     high = max(high, threshold + 1.0)
-    bins = np.linspace(low, high, 80)
+    # Linear up to 10, logarithmic beyond: in-distribution scores sit near 0, OOD ones reach thousands.
+    linear_top = min(10.0, high)
+    bins = np.linspace(low, linear_top, 40)
+    if high > linear_top:
+        bins = np.concatenate((bins, np.geomspace(linear_top, high, 41)[1:]))
     figure, axis = plt.subplots(figsize=(8, 4.5))
     for world, values in scores.items():
         label = f"{world} ({'in' if world == train_world else 'out of'} distribution)"
         axis.hist(np.clip(values, low, high), bins=bins, alpha=0.55, label=label, density=True)
     axis.axvline(threshold, color="k", ls="--", lw=1.2, label=f"threshold {threshold:g}")
-    axis.set_xlabel("OOD score (normalised NLL; values beyond the axis are clipped)")
+    axis.set_xscale("symlog", linthresh=10.0)
+    axis.set_xlabel("OOD score (normalised NLL; linear to 10, then logarithmic; extremes clipped)")
     axis.set_ylabel("density")
     axis.set_yscale("log")
     axis.set_title(f"OOD scores, model trained on {train_world}")
