@@ -15,11 +15,20 @@ from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParam
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["CONTROLLERS", "build_controller"]
+__all__ = ["CONTROLLERS", "build_controller", "build_safety_controller"]
 
 CONTROLLERS = ("safety", "mppi", "flowmppi", "combined", "combined-calibrated", "combined-checked")
 """Controller names (``safety`` is the paper's AL-iLQR method; the last two go beyond the paper,
 see :mod:`underground_ros.core.control.learned`)."""
+
+
+def build_safety_controller(sdf: SignedDistanceField, quadrotor: QuadrotorParams):
+    """The safety controller (A*, corridor, SCP, AL-iLQR) with ``config/planner.yaml`` and ``tracker.yaml``."""
+    from underground_ros.core.control.safety import SafetyController
+
+    scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
+    tracker = load_params(TrackerParams, "tracker")
+    return SafetyController(sdf, quadrotor, scp, tracker)
 
 
 def build_controller(
@@ -46,11 +55,7 @@ def build_controller(
         InputError: unknown name, or the learned model is missing, corrupt or mismatched.
     """
     if name == "safety":
-        from underground_ros.core.control.safety import SafetyController
-
-        scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
-        tracker = load_params(TrackerParams, "tracker")
-        return SafetyController(sdf, quadrotor, scp, tracker)
+        return build_safety_controller(sdf, quadrotor)
     if name == "mppi":
         from underground_ros.core.control.costs import CostParams
         from underground_ros.core.control.mppi import MppiController, MppiParams

@@ -33,6 +33,7 @@ import torch
 from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams, TrajectoryCost
+from underground_ros.core.control.mppi import SampledSequenceController
 from underground_ros.core.dynamics import QuadrotorTorch
 from underground_ros.core.learning.flows import context_vector
 from underground_ros.core.learning.models import LearnedModels
@@ -69,7 +70,7 @@ class FlowMppiParams:
             raise ValueError(f"sampling_dtype must be one of {', '.join(_SAMPLING_DTYPES)}")
 
 
-class FlowMppiController:
+class FlowMppiController(SampledSequenceController):
     """MPPI with the conditional flow as proposal; implements the runner's controller interface.
 
     Args:
@@ -152,11 +153,3 @@ class FlowMppiController:
         self.last_min_cost = float(minimum)
         self.last_effective_samples = float(1.0 / weights.square().sum())
         return sequence
-
-    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Rotor commands (4,) in [u_min, u_max] for the step starting at ``time_s`` in ``state`` (12,)."""
-        del time_s
-        with torch.inference_mode():
-            sequence = self.optimize(torch.as_tensor(np.asarray(state, dtype=np.float64), dtype=self.dtype))
-        self.last_sequence = sequence.numpy().astype(np.float64)
-        return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)

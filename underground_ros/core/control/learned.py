@@ -33,7 +33,7 @@ from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiP
 from underground_ros.core.errors import InputError
 from underground_ros.core.learning.models import ModelError, default_model_dir, load_models
 from underground_ros.core.learning.ood import OodMonitor
-from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
+from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.supervisor import Mode, Supervisor, SupervisorParams
@@ -179,7 +179,7 @@ def build_learned_controller(
     learned = _flow_controller(sdf, quadrotor, models, seed)
     if name == "flowmppi":
         return learned
-    from underground_ros.core.control.safety import SafetyController
+    from underground_ros.core.control.factory import build_safety_controller
 
     settings = {
         "combined": CombinedSettings(),
@@ -193,9 +193,7 @@ def build_learned_controller(
         threshold = calibrated_threshold(models.manifest, settings.false_alarm_rate)
         supervisor_params = dataclasses.replace(supervisor_params, threshold=threshold)
     monitor = OodMonitor(models, learned.sdf, threshold=supervisor_params.threshold)
-    scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
-    tracker = load_params(TrackerParams, "tracker")
-    safety = SafetyController(sdf, quadrotor, scp, tracker)
+    safety = build_safety_controller(sdf, quadrotor)
     return CombinedController(learned, safety, monitor, Supervisor(supervisor_params, "combined"), settings)
 
 

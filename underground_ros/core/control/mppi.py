@@ -41,7 +41,7 @@ from underground_ros.core.dynamics import QuadrotorTorch
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf import SignedDistanceField, TorchSdf
 
-__all__ = ["MppiParams", "MppiController"]
+__all__ = ["MppiParams", "MppiController", "SampledSequenceController"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +66,29 @@ class MppiParams:
             raise ValueError("temperature and variance_fraction must be positive")
 
 
-class MppiController:
+class SampledSequenceController:
+    """What MPPI and FlowMPPI share: one :meth:`optimize` per control step, then apply its first command.
+
+    Subclasses set ``dtype``, ``quad_params`` and implement ``optimize(state) -> (H, 4)``.
+    """
+
+    dtype: torch.dtype
+    quad_params: QuadrotorParams
+    last_sequence: NDArray[np.float64]
+
+    def optimize(self, state: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Rotor commands (4,) in [u_min, u_max] for the step starting at ``time_s`` in ``state`` (12,)."""
+        del time_s
+        with torch.inference_mode():
+            sequence = self.optimize(torch.as_tensor(np.asarray(state, dtype=np.float64), dtype=self.dtype))
+        self.last_sequence = sequence.numpy().astype(np.float64)
+        return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)
+
+
+class MppiController(SampledSequenceController):
     """Gaussian MPPI; implements the episode runner's controller interface (mode ``"mppi"``).
 
     Args:
@@ -141,10 +163,3 @@ class MppiController:
         self.last_effective_samples = float(1.0 / weights.square().sum())
         return sequence
 
-    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Rotor commands (4,) in [u_min, u_max] for the step starting at ``time_s`` in ``state`` (12,)."""
-        del time_s
-        with torch.inference_mode():
-            sequence = self.optimize(torch.as_tensor(np.asarray(state, dtype=np.float64), dtype=self.dtype))
-        self.last_sequence = sequence.numpy().astype(np.float64)
-        return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)
