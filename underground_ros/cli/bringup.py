@@ -197,14 +197,6 @@ class GraphMonitor:
         return {"mode_fractions": {k: round(v / total, 4) for k, v in sorted(counts.items())}, "switches": switches}
 
 
-def _values(status) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in status.values:
-        try:
-            out[item.key] = json.loads(item.value)
-        except (json.JSONDecodeError, TypeError):
-            out[item.key] = item.value
-    return out
 
 
 class _Stop:
@@ -329,6 +321,8 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
+    from underground_ros.ros.conversions import diagnostic_values
+
     goal_stamp = monitor.send_goal(goal)
     sent_at = time.monotonic()
     flight_started: float | None = None
@@ -350,7 +344,7 @@ def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: flo
             return EXIT_FAILED
         while monitor.statuses:
             status = monitor.statuses.pop(0)
-            values = _values(status)
+            values = diagnostic_values(status)
             if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == goal_stamp:
                 report.update(success=False, outcome="rejected", error=values.get("reason"))
                 print(f"error: goal rejected: {values.get('reason')}", file=sys.stderr)
@@ -392,6 +386,8 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
 
 
 def _keep_running(monitor, group, stop) -> int:
+    from underground_ros.ros.conversions import diagnostic_values
+
     while not stop:
         monitor.spin(0.2)
         failure = group.poll()
@@ -400,7 +396,7 @@ def _keep_running(monitor, group, stop) -> int:
             return EXIT_FAILED
         while monitor.statuses:
             status = monitor.statuses.pop(0)
-            values = _values(status)
+            values = diagnostic_values(status)
             print(f"[launch] task {status.message}: "
                   f"{json.dumps({k: v for k, v in values.items() if k not in ('goal_stamp_ns', 'rejected_goal_stamp_ns')})}",
                   file=sys.stderr)

@@ -10,7 +10,6 @@ or inside an obstacle; the vehicle keeps hovering), with the reason.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -23,14 +22,6 @@ from underground_ros.core.errors import InputError
 __all__ = ["main", "send_goal"]
 
 
-def _values(status) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in status.values:
-        try:
-            out[item.key] = json.loads(item.value)
-        except (json.JSONDecodeError, TypeError):
-            out[item.key] = item.value
-    return out
 
 
 def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -> tuple[int, dict[str, Any]]:
@@ -40,6 +31,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
     from geometry_msgs.msg import PoseStamped
 
     from underground_ros.ros import topics
+    from underground_ros.ros.conversions import diagnostic_values
 
     rclpy.init(args=[])
     node = rclpy.create_node("send_goal")
@@ -71,7 +63,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
                 sent_at = time.monotonic()
             while statuses:
                 status = statuses.pop(0)
-                values = _values(status)
+                values = diagnostic_values(status)
                 if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == stamp_ns:
                     answered = True
                     return EXIT_BAD_INPUT, {**report, "accepted": False, "outcome": "rejected", "reason": values.get("reason")}

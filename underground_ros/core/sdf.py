@@ -193,6 +193,13 @@ class TorchSdf:
         corner_offsets = torch.tensor([[a, b, c] for a in range(2) for b in range(2) for c in range(2)], device=self.device)
         self._corner_linear = (corner_offsets * self._strides).sum(-1)[None, :]
 
+    @classmethod
+    def of(cls, sdf: SignedDistanceField | TorchSdf, dtype: torch.dtype = torch.float32) -> TorchSdf:
+        """``sdf`` itself when it is already a torch field of ``dtype``, else a torch field of its values."""
+        if isinstance(sdf, TorchSdf):
+            return sdf if sdf.dtype == dtype else cls(sdf.field, dtype, sdf.device)
+        return cls(sdf, dtype)
+
     def _corners(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Clamped points, the 8 corner values (N, 2, 2, 2) and cell fractions (N, 3) of (N, 3) points."""
         clamped = torch.maximum(torch.minimum(points, self._upper), self._origin)

@@ -56,6 +56,7 @@ __all__ = [
     "message_to_sdf",
     "stamp_to_seconds",
     "seconds_to_stamp",
+    "diagnostic_values",
 ]
 
 MAP_FRAME = "map"
@@ -421,3 +422,16 @@ def message_to_sdf(msg: Float32MultiArray) -> SignedDistanceField:
         raise ValueError(f"SDF message origin {origin.tolist()} / resolution {resolution} are invalid")
     values = data[SDF_DATA_OFFSET:].reshape(shape).copy()
     return SignedDistanceField(values=values, origin=origin, resolution=resolution)
+
+
+def diagnostic_values(status) -> dict:
+    """The key/value pairs of a ``diagnostic_msgs/DiagnosticStatus``; values holding JSON are decoded."""
+    import json
+
+    out: dict = {}
+    for item in status.values:
+        try:
+            out[item.key] = json.loads(item.value)
+        except (json.JSONDecodeError, TypeError):
+            out[item.key] = item.value
+    return out

@@ -13,7 +13,6 @@ each per step, in order). Metrics come from ``core.episode.flight_metrics``, the
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +24,7 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.ros import topics
 from underground_ros.ros.bag import read_messages
+from underground_ros.ros.conversions import diagnostic_values
 
 __all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
 
@@ -38,14 +38,6 @@ def _stamp(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def _values(status) -> dict[str, Any]:
-    out = {}
-    for item in status.values:
-        try:
-            out[item.key] = json.loads(item.value)
-        except (json.JSONDecodeError, TypeError):
-            out[item.key] = item.value
-    return out
 
 
 @dataclasses.dataclass(eq=False)
@@ -181,7 +173,7 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             starts.append((current, msg))
             per_flight[current] = {"modes": [], "scores": [], "plans": []}
         elif topic == topics.TASK_STATUS and msg.message in _TERMINAL:
-            values = _values(msg)
+            values = diagnostic_values(msg)
             ends.setdefault(int(values.get("flight", current)), (msg.message, values))
         elif topic == topics.ODOM:
             odom.setdefault(_stamp(msg.header), odometry_to_state(msg))

@@ -94,8 +94,7 @@ class FlowMppiController(SampledSequenceController):
         generator: torch.Generator | None = None,
     ) -> None:
         self.dtype = torch.float32
-        self.sdf = sdf if isinstance(sdf, TorchSdf) and sdf.dtype == self.dtype else TorchSdf(
-            sdf.field if isinstance(sdf, TorchSdf) else sdf, self.dtype)
+        self.sdf = TorchSdf.of(sdf, self.dtype)
         self.quad_params = quad_params
         self.params = params
         self.models = models

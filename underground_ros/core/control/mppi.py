@@ -111,8 +111,7 @@ class MppiController(SampledSequenceController):
         generator: torch.Generator | None = None,
     ) -> None:
         self.dtype = torch.float32
-        self.sdf = sdf if isinstance(sdf, TorchSdf) and sdf.dtype == self.dtype else TorchSdf(
-            sdf.field if isinstance(sdf, TorchSdf) else sdf, self.dtype)
+        self.sdf = TorchSdf.of(sdf, self.dtype)
         self.quad_params = quad_params
         self.params = mppi_params
         self.model = QuadrotorTorch(quad_params, self.dtype)

@@ -43,8 +43,7 @@ class OodMonitor:
 
     def __init__(self, models: LearnedModels, sdf: SignedDistanceField | TorchSdf, threshold: float | None = None):
         self.models = models
-        self.sdf = sdf if isinstance(sdf, TorchSdf) and sdf.dtype == torch.float32 else TorchSdf(
-            sdf.field if isinstance(sdf, TorchSdf) else sdf, torch.float32)
+        self.sdf = TorchSdf.of(sdf, torch.float32)
         self.threshold = float(models.normalization.threshold if threshold is None else threshold)
 
     def encode(self, positions: torch.Tensor) -> torch.Tensor:
