@@ -31,6 +31,9 @@ def test_benchmark_writes_every_cell_then_resumes_without_flying(tmp_path, capsy
     row = first["rows"][0]
     assert row["episodes"] == 1 and row["sr"] == 0.0 and row["timeouts"] == 1 and row["t_done_s"] is None
     assert row["paper"]["sr"] == 98 and len(row["sr_ci"]) == 2
+    wall = {(item["method"], item["world"]): item for item in first["wall_time"]}
+    assert set(wall) == {("mppi", "block"), ("mppi", "pillars"), ("mppi", "all")}
+    assert wall[("mppi", "all")]["episodes"] == 2 and wall[("mppi", "block")]["wall_s"] > 0
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 and {json.loads(line)["spec"]["world"] for line in lines} == {"block", "pillars"}
     for name in ("table.md", "table_small.csv", "table.json", "sr_vs_t_done.png", "completion_times.png"):

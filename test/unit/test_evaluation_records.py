@@ -21,6 +21,8 @@ from underground_ros.core.evaluation.tables import (
     csv_table,
     markdown_table,
     rows_json,
+    wall_time_markdown,
+    wall_time_rows,
     write_tables,
 )
 
@@ -175,3 +177,28 @@ def test_learned_methods_carry_their_model_in_the_spec(tmp_path):
     by_method = {spec.method: spec for spec in specs if spec.world == "pillars"}
     assert by_method["mppi"].model is None and by_method["mppi"].model_dir is None
     assert by_method["flowmppi"].model == digest and EpisodeSpec.from_dict(by_method["flowmppi"].as_dict()) == by_method["flowmppi"]
+
+
+def test_wall_time_rows_sum_each_cell_and_each_method(tmp_path):
+    specs = plan_episodes(get_suite("small"), ["mppi", "al-ilqr"], 2, RunSettings())
+    records = {}
+    for index, spec in enumerate(specs):
+        record = _record(spec)
+        record["wall_s"] = float(index + 1)
+        records.setdefault(spec.cell, []).append(record)
+    rows = wall_time_rows(records, step_s=0.025)
+    by_key = {(row["method"], row["world"]): row for row in rows}
+    assert len(rows) == 4 + 2 and [row["world"] for row in rows[-2:]] == ["all", "all"]
+    for cell, cell_records in records.items():
+        row = by_key[cell]
+        assert row["episodes"] == 2 and row["wall_s"] == pytest.approx(sum(r["wall_s"] for r in cell_records))
+        assert row["sim_s"] == pytest.approx(2 * 100 * 0.025)
+        assert row["real_time_factor"] == pytest.approx(row["sim_s"] / row["wall_s"], rel=1e-2)
+    total = by_key[("mppi", "all")]
+    assert total["episodes"] == 4
+    assert total["wall_s"] == pytest.approx(by_key[("mppi", "block")]["wall_s"] + by_key[("mppi", "pillars")]["wall_s"])
+    text = wall_time_markdown(rows)
+    assert text.count("\n") == 2 + len(rows) and "| **MPPI** | **all** | 4 |" in text
+    write_tables(_cells(), tmp_path, wall_time=rows)
+    assert "### Wall time on this machine" in (tmp_path / "table.md").read_text()
+    assert json.loads((tmp_path / "table.json").read_text())["wall_time"] == rows

@@ -171,6 +171,13 @@ def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any
         return {"error": "bringup printed no JSON object"}
 
 
+def _step_s() -> float:
+    """The simulator's step dt [s], from config/quadrotor.yaml (the episodes' step counts are in it)."""
+    from underground_ros.core.params import QuadrotorParams, load_params
+
+    return load_params(QuadrotorParams, "quadrotor").dt
+
+
 def _check_through_ros(specs: list[EpisodeSpec], store, args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.evaluation.consistency import COMPARED_KEYS, compare_metrics, spread_selection
 
@@ -196,7 +203,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from underground_ros.core.evaluation.runner import check_task_counts, model_identity
     from underground_ros.core.evaluation.spec import RunSettings, plan_episodes
     from underground_ros.core.evaluation.store import ResultStore
-    from underground_ros.core.evaluation.tables import build_cells, markdown_table, rows_json, write_tables
+    from underground_ros.core.evaluation.tables import (
+        build_cells,
+        markdown_table,
+        rows_json,
+        wall_time_rows,
+        write_tables,
+    )
 
     started = time.perf_counter()
     args = _parser().parse_args(argv)
@@ -222,16 +235,19 @@ def main(argv: Sequence[str] | None = None) -> int:
              len(missing))
     episode_errors = _fly(missing, store, len(runnable), args)
 
-    metrics_by_cell: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    records_by_cell: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for spec in runnable:
         record = store.get(spec)
         if record is not None:
-            metrics_by_cell.setdefault(spec.cell, []).append(record["metrics"])
+            records_by_cell.setdefault(spec.cell, []).append(record)
+    metrics_by_cell = {cell: [record["metrics"] for record in records] for cell, records in records_by_cell.items()}
+    wall_time = wall_time_rows(records_by_cell, _step_s())
     cells = build_cells(suites, args.methods, metrics_by_cell, method_errors, seed=args.seed)
     run_settings = {"suite": args.suite, "methods": args.methods, "episodes": args.episodes,
                     "time_limit_s": args.time_limit, "resolution_m": args.resolution, "threads": args.threads,
                     "seed": args.seed, "models": None if args.models is None else str(args.models)}
-    files = write_tables(cells, args.out, extra={"settings": run_settings, "errors": method_errors})
+    files = write_tables(cells, args.out, extra={"settings": run_settings, "errors": method_errors},
+                         wall_time=wall_time)
     if not args.no_plots:
         from underground_ros.core.evaluation.plots import write_plots
 
@@ -244,6 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "flown": len(missing) - len(episode_errors),
         "resumed": len(runnable) - len(missing),
         "rows": rows_json(cells),
+        "wall_time": wall_time,
         "errors": method_errors,
         "episode_errors": episode_errors,
         "through_ros": through_ros,

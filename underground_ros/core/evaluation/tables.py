@@ -22,7 +22,8 @@ from underground_ros.core.evaluation.methods import Suite, get_method
 from underground_ros.core.evaluation.paper import paper_figures
 from underground_ros.core.evaluation.stats import CellStats, summarize_cell
 
-__all__ = ["Cell", "COLUMNS", "build_cells", "rows_json", "markdown_table", "csv_table", "write_tables"]
+__all__ = ["Cell", "COLUMNS", "build_cells", "rows_json", "markdown_table", "csv_table", "write_tables",
+           "wall_time_rows", "wall_time_markdown"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,13 +245,60 @@ def csv_table(cells: Sequence[Cell], suite: Suite) -> str:
     return out.getvalue()
 
 
-def write_tables(cells: Sequence[Cell], directory: Path, extra: Mapping[str, Any] | None = None) -> list[Path]:
+def wall_time_rows(records_by_cell: Mapping[tuple[str, str], Sequence[dict[str, Any]]],
+                   step_s: float) -> list[dict[str, Any]]:
+    """What each cell cost to fly here: one row per (method, world), then one per method (world "all").
+
+    Unlike the table's figures these depend on the machine, its load and the worker count.
+
+    Args:
+        records_by_cell: stored records (with ``wall_s`` and ``metrics.steps``) keyed by (method, world).
+        step_s: the simulator's step [s] (dt), to turn step counts into sim time.
+
+    Returns:
+        Rows with method, world, episodes, wall_s (sum over episodes), wall_s_per_episode,
+        sim_s (sim time flown, summed) and real_time_factor (sim_s / wall_s).
+    """
+    def row(method: str, world: str, records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        wall = sum(float(record["wall_s"]) for record in records)
+        sim = step_s * sum(int(record["metrics"]["steps"]) for record in records)
+        return {"method": method, "world": world, "episodes": len(records), "wall_s": round(wall, 1),
+                "wall_s_per_episode": round(wall / len(records), 2), "sim_s": round(sim, 1),
+                "real_time_factor": round(sim / wall, 3) if wall > 0 else None}
+
+    rows, by_method = [], {}
+    for (method, world), records in records_by_cell.items():
+        if records:
+            rows.append(row(method, world, records))
+            by_method.setdefault(method, []).extend(records)
+    rows += [row(method, "all", records) for method, records in by_method.items()]
+    return rows
+
+
+def wall_time_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """:func:`wall_time_rows` as a markdown table, the per-method totals in bold."""
+    out = io.StringIO()
+    out.write("| Method | World | n | wall (s) | wall per episode (s) | sim flown (s) | real-time factor |\n")
+    out.write("|---|---|---|---|---|---|---|\n")
+    for item in rows:
+        bold = "**" if item["world"] == "all" else ""
+        factor = "—" if item["real_time_factor"] is None else f"{item['real_time_factor']:.2f}"
+        out.write(f"| {bold}{get_method(item['method']).label}{bold} | {bold}{item['world']}{bold} | {item['episodes']} "
+                  f"| {bold}{item['wall_s']:.0f}{bold} | {item['wall_s_per_episode']:.1f} | {item['sim_s']:.0f} "
+                  f"| {factor} |\n")
+    return out.getvalue()
+
+
+def write_tables(cells: Sequence[Cell], directory: Path, extra: Mapping[str, Any] | None = None,
+                 wall_time: Sequence[dict[str, Any]] | None = None) -> list[Path]:
     """Write ``table.md``, ``table_<suite>.csv`` per suite and ``table.json`` into ``directory``.
 
     Args:
         cells: from :func:`build_cells`.
         directory: output directory.
         extra: more top-level entries for ``table.json`` (settings, errors).
+        wall_time: rows of :func:`wall_time_rows`, appended to ``table.md`` and stored in
+            ``table.json`` under ``wall_time``.
 
     Returns:
         The files written.
@@ -258,12 +306,18 @@ def write_tables(cells: Sequence[Cell], directory: Path, extra: Mapping[str, Any
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     written = [directory / "table.md"]
-    written[0].write_text(markdown_table(cells))
+    text = markdown_table(cells)
+    if wall_time:
+        text += "\n### Wall time on this machine\n\n" + wall_time_markdown(wall_time)
+    written[0].write_text(text)
     for suite, _, _ in _blocks(cells):
         path = directory / f"table_{suite.name}.csv"
         path.write_text(csv_table(cells, suite))
         written.append(path)
     path = directory / "table.json"
-    path.write_text(json.dumps({"rows": rows_json(cells), **(extra or {})}, indent=1) + "\n")
+    contents = {"rows": rows_json(cells), **(extra or {})}
+    if wall_time is not None:
+        contents["wall_time"] = list(wall_time)
+    path.write_text(json.dumps(contents, indent=1) + "\n")
     written.append(path)
     return written
