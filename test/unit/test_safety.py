@@ -99,9 +99,36 @@ def test_safety_controller_flies_a_short_task(short_plan, block):
 def test_unconverged_plan_is_never_flown_the_controller_hovers(short_plan, block):
     _, _, start, goal = short_plan
     controller = SafetyController(block.sdf, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0), TRACKER)
-    result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=3.0))
+    result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=20.0))
     assert controller.status.startswith("hover")
     assert np.max(np.linalg.norm(result.states[:, :3] - start, axis=1)) < 0.1
+    # It planned at the start and retried after 2, 6 and 14 s (the wait doubles), none flown.
+    assert len(controller.plans) == 4 and not any(plan.converged for plan in controller.plans)
+
+
+class _FailsFirst:
+    """A planner whose first plan does not converge; later plans come from the real one."""
+
+    def __init__(self, failing: SafetyPlanner, working: SafetyPlanner):
+        self.failing, self.working, self.calls = failing, working, 0
+
+    def plan(self, state, goal):
+        self.calls += 1
+        return (self.failing if self.calls == 1 else self.working).plan(state, goal)
+
+
+def test_after_a_failed_plan_the_hovering_controller_plans_again_and_flies_on(short_plan, block):
+    planner, _, start, goal = short_plan
+    controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+    failing = SafetyPlanner(block.sdf, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0))
+    controller.planner = _FailsFirst(failing, planner)
+    result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=30.0))
+    assert result.success, result.outcome
+    assert not controller.plans[0].converged and controller.plans[1].converged
+    # It held the hover until the retry (2 s), then planned once more and tracked that plan.
+    assert controller.planner.calls == 2 and controller.status == "tracking"
+    retry_step = round(controller.settings.hover_retry_interval_s / QUAD.dt)
+    assert np.max(np.linalg.norm(result.states[:retry_step, :3] - start, axis=1)) < 0.1
 
 
 def _script(name: str, *args: str) -> subprocess.CompletedProcess:

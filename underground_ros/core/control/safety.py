@@ -4,7 +4,11 @@ It plans on ``reset`` and re-plans from wherever the vehicle is when asked
 (:meth:`SafetyController.request_replan`, e.g. when it takes over from the learned controller),
 when the goal changes, and when the position tracking error grows past a bound. A plan whose
 SCP did not converge, or that comes too close to rock, is never flown: the controller then
-holds a hover at the current position and says so in :attr:`SafetyController.status`.
+holds a hover at the current position, says so in :attr:`SafetyController.status`, and plans
+again from where it is after ``hover_retry_interval_s``, doubling the wait after each failed
+retry up to ``hover_retry_max_interval_s`` (a plan from a fast state that failed usually
+converges once the vehicle has slowed into the hover; one that fails from rest fails alike
+every time, and the back-off keeps it from costing a solve every few seconds).
 
 Tracking (paper, III-D): every control step, AL-iLQR minimises the augmented Lagrangian of the
 tracking cost over a receding window of the reference, warm-started from the previous
@@ -42,6 +46,10 @@ class SafetySettings:
     """Re-plan when the position is this far from the reference [m]."""
     min_replan_interval_s: float = 1.0
     """At most one tracking-error re-plan per this interval [s]."""
+    hover_retry_interval_s: float = 2.0
+    """While holding a hover after a failed plan, plan again from the current state after this long [s]."""
+    hover_retry_max_interval_s: float = 16.0
+    """The wait doubles after each failed retry up to this [s]."""
 
 
 class SafetyController:
@@ -77,6 +85,9 @@ class SafetyController:
         self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, model.u_min), np.full(4, model.u_max))
         self._hover = dynamics.hover_control(model)
         self._replan_interval_steps = int(round(settings.min_replan_interval_s / model.dt))
+        self._first_retry_steps = max(1, int(round(settings.hover_retry_interval_s / model.dt)))
+        self._max_retry_steps = max(self._first_retry_steps, int(round(settings.hover_retry_max_interval_s / model.dt)))
+        self._retry_interval_steps = self._first_retry_steps
         self.goal = np.zeros(3)
         self.plan: SafetyPlan | None = None
         self.plans: list[SafetyPlan] = []
@@ -100,6 +111,8 @@ class SafetyController:
         self.goal = np.asarray(goal, dtype=np.float64).copy()
         self.plans = []
         self._step = 0
+        self.status = "idle"
+        self._retry_interval_steps = self._first_retry_steps
         self._replan(np.asarray(state, dtype=np.float64), raise_errors=True)
 
     def request_replan(self) -> None:
@@ -117,8 +130,12 @@ class SafetyController:
         self._reference_controls = np.zeros((0, 4))
         self._plan_step = self._step
         self._previous = None
+        if self.status.startswith("hover"):  # a retry failed: wait longer before the next
+            self._retry_interval_steps = min(2 * self._retry_interval_steps, self._max_retry_steps)
+        # One warning per reason: a retry that fails the same way again is not news.
+        level = logging.DEBUG if self.status == f"hover: {reason}" else logging.WARNING
         self.status = f"hover: {reason}"
-        LOG.warning("safety controller hovers: %s", reason)
+        LOG.log(level, "safety controller hovers: %s", reason)
 
     def _replan(self, state: NDArray[np.float64], raise_errors: bool) -> None:
         self._replan_requested = False
@@ -143,6 +160,7 @@ class SafetyController:
         self._plan_step = self._step
         self._previous = None
         self.status = "tracking"
+        self._retry_interval_steps = self._first_retry_steps
 
     # -- tracking ---------------------------------------------------------------------------
 
@@ -164,10 +182,12 @@ class SafetyController:
         offset = self._step - self._plan_step
         reference_index = min(offset, len(self._reference_states) - 1)
         error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))
-        if self._replan_requested or (
-            self.status == "tracking"
-            and error > self.settings.replan_error_m
-            and self._step - self._last_replan_step >= self._replan_interval_steps
+        since_replan = self._step - self._last_replan_step
+        tracking = self.status == "tracking"
+        if (
+            self._replan_requested
+            or (tracking and error > self.settings.replan_error_m and since_replan >= self._replan_interval_steps)
+            or (not tracking and since_replan >= self._retry_interval_steps)
         ):
             self._replan(state, raise_errors=False)
             offset = 0
