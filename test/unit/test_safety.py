@@ -77,6 +77,16 @@ def test_replanning_from_a_fast_state_stays_feasible(short_plan):
     assert np.abs(plan.scp.states[SCP.limit_relax_knots:, 6:9]).max() <= SCP.max_speed + 1e-6
 
 
+def test_a_vehicle_that_has_spun_many_turns_plans_as_if_it_had_not(short_plan):
+    planner, plan, start, goal = short_plan
+    spun = dynamics.hover_state(start, yaw=10 * np.pi + 0.2)
+    again = planner.plan(spun, goal)
+    assert again.converged and again.min_clearance_m >= QUAD.radius
+    # The plan stays on the vehicle's branch of yaw (nothing to unwind) and flies the same path.
+    assert abs(again.states[0, 3] - spun[3]) < 1e-9 and np.all(np.abs(again.states[:, 3] - 10 * np.pi) < np.pi)
+    assert np.max(np.abs(again.states[-1, :3] - plan.states[-1, :3])) < 0.05
+
+
 def test_bad_start_goal_are_input_errors(short_plan, block):
     planner, _, start, _ = short_plan
     centre = (block.grid.lower + block.grid.upper) / 2

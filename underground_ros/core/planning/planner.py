@@ -30,7 +30,7 @@ class SafetyPlan:
     Attributes:
         astar: the voxel path.
         corridor: the sphere corridor around it.
-        scp: the SCP result at its knots.
+        scp: the SCP result at its knots (yaw within half a turn of zero at the start).
         states: (N, 12) the plan at the model rate, rolled through the true model [core frame].
         controls: (N-1, 4) rotor commands at the model rate.
         dt: model step [s].
@@ -130,8 +130,15 @@ class SafetyPlanner:
         knots = self._scp.horizon(path.length_m)
         quantum = max(self.scp_params.horizon_quantum, 1)
         knots = min(int(math.ceil(knots / quantum) * quantum), max(self.scp_params.max_knots, knots))
-        result = self._scp.plan(state, goal, path.positions, corridor.centers, corridor.radii, sdf=self.sdf, horizon=knots)
+        # The simulated yaw is not wrapped: a vehicle that spun has turned many times. SCP plans
+        # from the same heading within one turn (the model only sees sin and cos of yaw), and the
+        # plan is shifted back by the whole turns so the tracker meets it without unwinding them.
+        turns = 2.0 * math.pi * round(float(state[3]) / (2.0 * math.pi))
+        local = state.copy()
+        local[3] -= turns
+        result = self._scp.plan(local, goal, path.positions, corridor.centers, corridor.radii, sdf=self.sdf, horizon=knots)
         states, controls = to_control_rate(result, self.model)  # each interval from its own knot
+        states[:, 3] += turns
         scp_s = time.perf_counter() - started
         clearance = float(self.sdf.query(states[:, :3]).min())
         return SafetyPlan(path, corridor, result, states, controls, self.model.dt, astar_s, corridor_s, scp_s, margin, clearance)
