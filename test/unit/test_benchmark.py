@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -128,3 +129,63 @@ def test_script_exits_2_with_one_error_line(tmp_path):
                               capture_output=True, text=True, timeout=120)
     assert finished.returncode == 2 and finished.stdout == ""
     assert finished.stderr.strip().splitlines()[-1].startswith("error: --episodes must be at least 1")
+
+
+def _children(pid: int) -> set[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    children = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                children.add(int(entry.name))
+    return children
+
+
+def _alive(pids: set[int]) -> set[int]:
+    alive = set()
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            alive.add(pid)
+    return alive
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("signal_name", ["SIGTERM", "SIGKILL"])
+def test_stopping_the_benchmark_stops_its_worker_processes(tmp_path, signal_name):
+    import signal
+    import time
+
+    # Two 300 s flights on two workers: far longer than the test waits.
+    argv = [sys.executable, str(SCRIPT), "--suite", "small", "--methods", "mppi", "--episodes", "1",
+            "--workers", "2", "--out", str(tmp_path), "--no-plots"]
+    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        workers: set[int] = set()
+        deadline = time.monotonic() + 120.0
+        while len(workers) < 3 and time.monotonic() < deadline:  # two workers and the resource tracker
+            time.sleep(0.5)
+            workers = _children(process.pid)
+        assert len(workers) >= 3, f"workers did not start: {process.stderr.read() if process.poll() is not None else ''}"
+        time.sleep(2.0)  # let them take their episodes
+        process.send_signal(getattr(signal, signal_name))
+        process.wait(timeout=60)
+        deadline = time.monotonic() + 30.0
+        while _alive(workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _alive(workers), "worker processes outlived the benchmark"
+        if signal_name == "SIGTERM":
+            assert process.returncode == 130 and "interrupted" in process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+        for pid in _alive(_children(process.pid)):
+            os.kill(pid, 9)

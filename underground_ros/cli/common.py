@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -59,9 +60,17 @@ def load_world_from_args(args: argparse.Namespace):
                       up_axis=args.up_axis, use_cache=not args.no_cache)
 
 
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> None:
     """Run ``main`` with logging set up; turn bad input into one line on stderr and exit 2."""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    # SIGTERM unwinds like Ctrl-C, so a job's finally blocks stop what it started (worker
+    # processes, a Ray connection) and flush what it wrote. Scripts with their own handling
+    # (bringup) install theirs inside main.
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         code = main(argv)
     except InputError as error:

@@ -7,10 +7,10 @@ worker process builds a world once and keeps it for the episodes that follow.
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import hashlib
 import multiprocessing
+import os
 import socket
 import traceback
 from collections.abc import Iterator, Sequence
@@ -19,6 +19,7 @@ from typing import Any
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.spec import EpisodeSpec
+from underground_ros.core.processes import die_with_parent
 
 __all__ = ["run_episode", "check_controller", "check_task_counts", "check_ray_address", "model_identity", "iter_records", "is_error", "METRIC_KEYS"]
 
@@ -155,14 +156,16 @@ def check_task_counts(worlds: Sequence[str], episodes: int) -> None:
 
 def _pool_records(specs: Sequence[EpisodeSpec], workers: int) -> Iterator[dict[str, Any]]:
     # spawn, not fork: torch and its thread pools must not be copied mid-flight into a child.
+    # The workers die with this process (PR_SET_PDEATHSIG), and leaving the loop early (an
+    # interrupt, SIGTERM, an error) terminates them: no episode keeps flying for nobody.
     context = multiprocessing.get_context("spawn")
-    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    pool = context.Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),))
     try:
-        futures = [pool.submit(run_episode, spec) for spec in specs]
-        for future in concurrent.futures.as_completed(futures):
-            yield future.result()
+        yield from pool.imap_unordered(run_episode, specs, chunksize=1)
+        pool.close()
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool.terminate()
+        pool.join()
 
 
 def check_ray_address(address: str | None, timeout_s: float = 5.0) -> None:

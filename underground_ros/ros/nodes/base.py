@@ -7,10 +7,8 @@ ExternalShutdownException, destroy, ``try_shutdown``).
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
-import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -25,6 +23,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.processes import die_with_parent
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import message_to_sdf
@@ -36,7 +35,6 @@ WARN = DiagnosticStatus.WARN
 ERROR = DiagnosticStatus.ERROR
 PARENT_PID_ENV = "UNDERGROUND_ROS_PARENT_PID"
 """Set by bringup: the node dies with that process (PR_SET_PDEATHSIG), even when it is SIGKILLed."""
-_PR_SET_PDEATHSIG = 1
 EXIT_BAD_INPUT = 2
 
 
@@ -136,15 +134,8 @@ class GraphNode(Node):
 def _die_with_parent() -> None:
     """Ask the kernel for SIGTERM when bringup dies; exit now if it already has."""
     parent = os.environ.get(PARENT_PID_ENV)
-    if not parent or not sys.platform.startswith("linux"):
-        return
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != int(parent):  # the parent died before prctl took effect
-        sys.exit(0)
+    if parent:
+        die_with_parent(int(parent))
 
 
 def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = None) -> None:
