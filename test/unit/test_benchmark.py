@@ -44,6 +44,14 @@ def test_benchmark_writes_every_cell_then_resumes_without_flying(tmp_path, capsy
     assert code == 0 and again["flown"] == 0 and again["resumed"] == 2 and again["rows"] == first["rows"]
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2
 
+    # --report-only with more episodes than stored: the table of what is there, nothing flown.
+    code, report = _run(capsys, [*TINY, "--episodes", "3", "--out", str(tmp_path), "--no-plots", "--report-only"])
+    assert code == 0 and report["flown"] == 0 and report["resumed"] == 2
+    assert [row["episodes"] for row in report["rows"]] == [1, 1] and report["rows"][0]["sr_ci"] == first["rows"][0]["sr_ci"]
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2
+    with pytest.raises(InputError, match="report-only"):
+        benchmark.main([*TINY, "--out", str(tmp_path), "--report-only", "--workers", "2"])
+
 
 FAKE_BRINGUP = '''
 import json, os, sys

@@ -66,6 +66,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--through-ros-tolerance", type=float, default=1e-3, metavar="REL",
                         help="relative tolerance of the --through-ros comparison (default 1e-3)")
     parser.add_argument("--ros-domain-id", type=int, help="ROS domain for --through-ros (default: the environment's)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="fly nothing: write the table and plots from the episodes already stored in --out "
+                             "(each cell with as many of its first N episodes as are there)")
     parser.add_argument("--no-plots", action="store_true", help="skip the pictures")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
@@ -84,6 +87,8 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InputError("--ray and --workers exclude each other: Ray schedules the episodes itself")
     if not math.isfinite(args.time_limit) or args.time_limit <= 0:
         raise InputError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+    if args.report_only and (args.through_ros or args.ray is not None or args.workers != 1):
+        raise InputError("--report-only flies nothing: it takes no --workers, --ray or --through-ros")
     if args.through_ros < 0:
         raise InputError(f"--through-ros must be at least 0, got {args.through_ros}")
     if not args.through_ros_tolerance >= 0:
@@ -228,12 +233,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     specs = plan_episodes(suites, args.methods, args.episodes, settings, models)
     store = ResultStore(args.out)
 
-    method_errors = _probe_methods(specs)
+    method_errors = {} if args.report_only else _probe_methods(specs)
     runnable = [spec for spec in specs if spec.method not in method_errors]
     missing = store.missing(runnable)
-    LOG.info("%d episodes: %d stored in %s, %d to fly", len(runnable), len(runnable) - len(missing), store.path,
-             len(missing))
-    episode_errors = _fly(missing, store, len(runnable), args)
+    LOG.info("%d episodes: %d stored in %s, %d %s", len(runnable), len(runnable) - len(missing), store.path,
+             len(missing), "not flown (--report-only)" if args.report_only else "to fly")
+    episode_errors = [] if args.report_only else _fly(missing, store, len(runnable), args)
 
     records_by_cell: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for spec in runnable:
@@ -257,7 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result: dict[str, Any] = {
         **run_settings,
         "out": str(args.out),
-        "flown": len(missing) - len(episode_errors),
+        "flown": 0 if args.report_only else len(missing) - len(episode_errors),
         "resumed": len(runnable) - len(missing),
         "rows": rows_json(cells),
         "wall_time": wall_time,
