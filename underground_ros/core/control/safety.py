@@ -87,7 +87,7 @@ class SafetyController:
         self._replan_interval_steps = int(round(settings.min_replan_interval_s / model.dt))
         self._first_retry_steps = max(1, int(round(settings.hover_retry_interval_s / model.dt)))
         self._max_retry_steps = max(self._first_retry_steps, int(round(settings.hover_retry_max_interval_s / model.dt)))
-        self._retry_interval_steps = self._first_retry_steps
+        self._failed_plans = 0  # in a row; sets the back-off of the next retry
         self.goal = np.zeros(3)
         self.plan: SafetyPlan | None = None
         self.plans: list[SafetyPlan] = []
@@ -112,7 +112,7 @@ class SafetyController:
         self.plans = []
         self._step = 0
         self.status = "idle"
-        self._retry_interval_steps = self._first_retry_steps
+        self._failed_plans = 0
         self._replan(np.asarray(state, dtype=np.float64), raise_errors=True)
 
     def request_replan(self) -> None:
@@ -122,6 +122,7 @@ class SafetyController:
     def set_goal(self, goal: NDArray[np.float64], state: NDArray[np.float64]) -> None:
         """Change the goal mid-flight and re-plan from ``state``."""
         self.goal = np.asarray(goal, dtype=np.float64).copy()
+        self._failed_plans = 0  # a new goal starts the back-off afresh
         self._replan(np.asarray(state, dtype=np.float64), raise_errors=False)
 
     def _hold_here(self, state: NDArray[np.float64], reason: str) -> None:
@@ -130,8 +131,7 @@ class SafetyController:
         self._reference_controls = np.zeros((0, 4))
         self._plan_step = self._step
         self._previous = None
-        if self.status.startswith("hover"):  # a retry failed: wait longer before the next
-            self._retry_interval_steps = min(2 * self._retry_interval_steps, self._max_retry_steps)
+        self._failed_plans += 1
         # One warning per reason: a retry that fails the same way again is not news.
         level = logging.DEBUG if self.status == f"hover: {reason}" else logging.WARNING
         self.status = f"hover: {reason}"
@@ -160,7 +160,12 @@ class SafetyController:
         self._plan_step = self._step
         self._previous = None
         self.status = "tracking"
-        self._retry_interval_steps = self._first_retry_steps
+        self._failed_plans = 0
+
+    def _retry_interval_steps(self) -> int:
+        """Steps to wait in the hover before the next plan: doubles with each failure in a row."""
+        doublings = min(max(self._failed_plans - 1, 0), 16)
+        return min(self._first_retry_steps << doublings, self._max_retry_steps)
 
     # -- tracking ---------------------------------------------------------------------------
 
@@ -187,7 +192,7 @@ class SafetyController:
         if (
             self._replan_requested
             or (tracking and error > self.settings.replan_error_m and since_replan >= self._replan_interval_steps)
-            or (not tracking and since_replan >= self._retry_interval_steps)
+            or (not tracking and since_replan >= self._retry_interval_steps())
         ):
             self._replan(state, raise_errors=False)
             offset = 0
