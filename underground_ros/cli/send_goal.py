@@ -4,7 +4,8 @@ Publishes a ``geometry_msgs/PoseStamped`` in frame ``map`` (z up) on /goal_pose,
 wall clock so the simulator's /task/status can say which goal it answers. With ``--wait`` it
 reports the outcome: exit 0 when the flight succeeded, 1 when it collided or timed out (or no
 answer came), 2 when the simulator rejected the goal (not finite, not in ``map``, outside the map
-or inside an obstacle; the vehicle keeps hovering), with the reason.
+or inside an obstacle; the vehicle keeps hovering), with the reason. The goal goes out once
+every subscriber of /goal_pose the graph knows (the recorder among them) is matched.
 """
 
 from __future__ import annotations
@@ -19,9 +20,45 @@ from typing import Any
 from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, emit
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "send_goal"]
+__all__ = ["main", "send_goal", "wait_for_subscribers", "SETTLE_S"]
+
+SETTLE_S = 1.0
+"""How long [s, wall] the graph's subscribers of /goal_pose must stay the same before the goal goes out.
+
+Discovery finds the graph's processes one by one, and a volatile goal reaches only the
+subscribers matched when it is published: without the wait the simulator can fly a goal that
+the recorder, matched a moment later, never saw."""
 
 
+def wait_for_subscribers(node, publisher, topic: str, answering_node: str, timeout_s: float,
+                         settle_s: float = SETTLE_S) -> bool:
+    """Wait until ``publisher`` is matched to every subscriber of ``topic`` the graph knows.
+
+    Args:
+        node: the rclpy node that owns ``publisher``.
+        publisher: the publisher on ``topic``.
+        topic: the topic's name.
+        answering_node: the node that must be among the subscribers (the one that answers).
+        timeout_s: how long to wait at most [s, wall].
+        settle_s: how long the set of subscribers and the match count must stay unchanged [s, wall].
+
+    Returns:
+        True when they are all matched and settled, False at the timeout.
+    """
+    deadline = time.monotonic() + timeout_s
+    seen: tuple | None = None
+    since = time.monotonic()
+    while time.monotonic() < deadline:
+        endpoints = node.get_subscriptions_info_by_topic(topic)
+        state = (tuple(sorted(bytes(info.endpoint_gid) for info in endpoints)), publisher.get_subscription_count())
+        now = time.monotonic()
+        if state != seen:
+            seen, since = state, now
+        elif (now - since >= settle_s and state[1] >= len(endpoints)
+              and any(info.node_name == answering_node for info in endpoints)):
+            return True
+        time.sleep(0.05)  # the middleware's threads discover and match; nothing here needs spinning
+    return False
 
 
 def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -> tuple[int, dict[str, Any]]:
@@ -40,11 +77,8 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
         node.create_subscription(DiagnosticStatus, topics.TASK_STATUS, statuses.append,
                                  topics.subscriber_qos(topics.TASK_STATUS))
         publisher = node.create_publisher(PoseStamped, topics.GOAL_POSE, topics.publisher_qos(topics.GOAL_POSE))
-        deadline = time.monotonic() + min(timeout_s, 30.0)
-        while publisher.get_subscription_count() == 0:
-            if time.monotonic() > deadline:
-                return EXIT_FAILED, {"sent": False, "error": "no simulator subscribes to /goal_pose (is bringup running?)"}
-            rclpy.spin_once(node, timeout_sec=0.1)
+        if not wait_for_subscribers(node, publisher, topics.GOAL_POSE, "simulator", min(timeout_s, 30.0)):
+            return EXIT_FAILED, {"sent": False, "error": "no simulator subscribes to /goal_pose (is bringup running?)"}
         stamp_ns = time.time_ns()
         msg = PoseStamped()
         msg.header.frame_id = frame
