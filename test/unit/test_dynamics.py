@@ -284,3 +284,14 @@ def test_torch_rejects_bad_shapes_and_mixed_dtypes(params: QuadrotorParams) -> N
         step_torch(torch.zeros(5, 11), torch.zeros(5, 4), params)
     with pytest.raises(ValueError):
         step_torch(torch.zeros(5, 12), torch.zeros(5, 4, dtype=torch.float64), params)
+
+
+def test_yaw_turns_removes_whole_turns_and_nothing_else():
+    rng = np.random.default_rng(3)
+    for yaw, toward in rng.uniform(-40.0, 40.0, size=(500, 2)):
+        turns = dynamics.yaw_turns(yaw, toward)
+        assert abs(turns / (2 * np.pi) - round(turns / (2 * np.pi))) < 1e-12  # a whole number of turns
+        assert abs(yaw - turns - toward) <= np.pi + 1e-12  # the same heading, within a half turn
+    for toward, offset in zip(rng.uniform(-20.0, 20.0, 200), rng.uniform(-3.1, 3.1, 200), strict=True):
+        assert dynamics.yaw_turns(toward + offset, toward) == 0.0  # within a half turn: exactly nothing to remove
+    assert dynamics.yaw_turns(10 * np.pi + 0.2) == pytest.approx(10 * np.pi)

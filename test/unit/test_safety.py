@@ -87,6 +87,51 @@ def test_a_vehicle_that_has_spun_many_turns_plans_as_if_it_had_not(short_plan):
     assert np.max(np.abs(again.states[-1, :3] - plan.states[-1, :3])) < 0.05
 
 
+def _wrapped(angle: float) -> float:
+    """The angle in [-pi, pi), as a yaw read from a quaternion is."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_a_wrapped_yaw_gets_the_command_of_the_same_heading(short_plan, block):
+    _, _, start, goal = short_plan
+    near_half_turn = dynamics.hover_state(start, yaw=np.pi - 0.01)
+    commands = []
+    for measured_yaw in (np.pi + 0.02, np.pi + 0.02 - 2 * np.pi, np.pi + 0.02 + 6 * np.pi):
+        controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+        controller.reset(near_half_turn, goal)
+        state = near_half_turn.copy()
+        state[3] = measured_yaw
+        commands.append(controller.command(0.0, state))
+    np.testing.assert_allclose(commands[1], commands[0], atol=1e-9)
+    np.testing.assert_allclose(commands[2], commands[0], atol=1e-9)
+
+
+def test_a_flight_through_the_half_turn_flies_as_with_the_unwrapped_yaw(short_plan, block):
+    _, _, start, goal = short_plan
+    heading = np.pi  # [rad] the plan turns from it to the goal's heading 0, through the wrap at pi
+
+    def flight(measure) -> np.ndarray:
+        controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+        state = dynamics.hover_state(start, yaw=heading)
+        controller.reset(state, goal)
+        states = [state]
+        for step in range(round(12.0 / QUAD.dt)):
+            state = dynamics.step(state, controller.command(step * QUAD.dt, measure(state)), QUAD)
+            states.append(state)
+        return np.array(states)
+
+    def wrapped_yaw(state):
+        measured = state.copy()
+        measured[3] = _wrapped(measured[3])  # as the graph's odometry gives it
+        return measured
+
+    truth, from_odometry = flight(np.copy), flight(wrapped_yaw)
+    assert np.any(np.abs(_wrapped(truth[:, 3]) - truth[:, 3]) > np.pi), "no measurement was a turn off"
+    np.testing.assert_allclose(from_odometry, truth, atol=1e-6)
+    assert np.linalg.norm(truth[-1, :3] - goal) < QUAD.radius / 2
+    assert np.all(block.sdf.query(truth[:, :3]) > QUAD.radius)
+
+
 def test_bad_start_goal_are_input_errors(short_plan, block):
     planner, _, start, _ = short_plan
     centre = (block.grid.lower + block.grid.upper) / 2

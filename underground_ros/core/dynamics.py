@@ -65,6 +65,7 @@ __all__ = [
     "step_jacobians_batch",
     "hover_control",
     "hover_state",
+    "yaw_turns",
     "QuadrotorTorch",
     "step_torch",
     "rollout_torch",
@@ -323,6 +324,17 @@ def hover_state(position: ArrayLike = (0.0, 0.0, 0.0), yaw: float = 0.0) -> NDAr
     state[POSITION] = np.asarray(position, dtype=np.float64).reshape(3)
     state[3] = yaw
     return state
+
+
+def yaw_turns(yaw: float, toward: float = 0.0) -> float:
+    """The whole turns [rad, a multiple of 2 pi] that separate ``yaw`` from ``toward`` [rad].
+
+    ``yaw - yaw_turns(yaw, toward)`` is the same heading within pi of ``toward``. The state's
+    yaw is not wrapped (the simulated vehicle may have turned many times) while one read from a
+    quaternion is, so whatever compares two yaws removes the whole turns first. The result is
+    exactly 0.0 when they are already within pi, so subtracting it changes nothing then.
+    """
+    return 2.0 * math.pi * round((float(yaw) - float(toward)) / (2.0 * math.pi))
 
 
 # ----------------------------------------------------------------------------------------------

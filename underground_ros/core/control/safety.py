@@ -197,6 +197,10 @@ class SafetyController:
             self._replan(state, raise_errors=False)
             offset = 0
         s_ref, u_ref = self._window(offset)
+        turns = dynamics.yaw_turns(state[3], s_ref[0, 3])
+        if turns:  # the reference's heading, whole turns away (a yaw read from odometry is wrapped)
+            state = state.copy()
+            state[3] -= turns
         if self._previous is not None:
             u_init = shift_sequence(self._previous.controls, 1)
         else:

@@ -14,6 +14,7 @@ import time
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from underground_ros.core import dynamics
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.astar import AstarPlanner, AstarResult, NoPathError
 from underground_ros.core.planning.corridor import Corridor, sphere_corridor
@@ -133,7 +134,7 @@ class SafetyPlanner:
         # The simulated yaw is not wrapped: a vehicle that spun has turned many times. SCP plans
         # from the same heading within one turn (the model only sees sin and cos of yaw), and the
         # plan is shifted back by the whole turns so the tracker meets it without unwinding them.
-        turns = 2.0 * math.pi * round(float(state[3]) / (2.0 * math.pi))
+        turns = dynamics.yaw_turns(state[3])
         local = state.copy()
         local[3] -= turns
         result = self._scp.plan(local, goal, path.positions, corridor.centers, corridor.radii, sdf=self.sdf, horizon=knots)
