@@ -19,6 +19,9 @@
       velocity_weight: 0.5      # w_vel [s^2/m^2] per step, near the goal
       attitude_weight: 1.0     # w_att [1/rad^2] per step, near the goal
       angular_rate_weight: 0.15 # w_rate [s^2/rad^2] per step, near the goal
+      yaw_rate_weight: 0.0      # w_yaw [s^2/rad^2] per step on (|w_z| - w_free)^2, everywhere: 0 = off, as the
+                                # results in docs/RESULTS.md were flown; 5.0 stops the spin (measured there)
+      yaw_rate_free: 1.0        # w_free [rad/s]
       max_speed: 2.0            # v_max [m/s]
       speed_weight: 3.0         # w_spd [s^2/m^2] per step, on (|v| - v_max)^2
       collision_cost: 3000.0  # W_col per step with sdf <= r

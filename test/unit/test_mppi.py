@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -128,3 +130,31 @@ def test_mppi_flies_a_short_hop_in_an_open_room(room):
     result = fly_episode(controller, start, goal, room, QUAD, EpisodeRules(time_limit_s=20.0))
     assert not result.collision
     assert result.success, result.metrics()
+
+
+def test_yaw_rate_term_charges_only_the_excess_over_the_free_rate(room):
+    base = load_params(CostParams, "cost", CONFIG)
+    assert base.yaw_rate_weight == 0.0  # off in the shipped config (the results were flown so)
+    weighted = TrajectoryCost(TorchSdf(room), QUAD, dataclasses.replace(base, yaw_rate_weight=5.0, yaw_rate_free=1.0))
+    unweighted = TrajectoryCost(TorchSdf(room), QUAD, base)
+    goal = torch.tensor([4.0, 0.0, 0.0])  # beyond the stop radius: c_stop does not see the rates
+    rates = torch.tensor([0.0, 0.5, -1.0, 1.5, -3.0, 8.0], dtype=torch.float64)
+    states = torch.zeros(len(rates), 1, 12, dtype=torch.float64)
+    states[:, 0, 11] = rates
+    controls = torch.full((len(rates), 1, 4), QUAD.hover_command, dtype=torch.float64)
+    extra = weighted(states, controls, goal) - unweighted(states, controls, goal)
+    expected = 5.0 * torch.clamp(rates.abs() - 1.0, min=0.0) ** 2
+    torch.testing.assert_close(extra, expected, atol=1e-9, rtol=0.0)
+    spun = states.clone()
+    spun[:, 0, 11] = 50.0
+    torch.testing.assert_close(unweighted(spun, controls, goal), unweighted(states, controls, goal))  # off: yaw is free
+
+
+def test_with_the_yaw_rate_term_mppi_flies_the_hop_without_spinning(room):
+    params = load_params(MppiParams, "mppi", CONFIG)
+    cost = dataclasses.replace(load_params(CostParams, "cost", CONFIG), yaw_rate_weight=5.0, yaw_rate_free=1.0)
+    controller = MppiController(room, QUAD, params, cost, torch.Generator().manual_seed(0))
+    start, goal = np.array([-3.5, 0.0, 0.0]), np.array([3.5, 0.0, 1.0])
+    result = fly_episode(controller, start, goal, room, QUAD, EpisodeRules(time_limit_s=20.0))
+    assert result.success and not result.collision, result.metrics()
+    assert np.abs(result.states[:, 11]).max() < 2.0  # [rad/s]

@@ -5,7 +5,7 @@ not charged: no sample can change it), the cost of one trajectory is
 
     C = sum_{h=1}^{H} c(s_h, u_h)
 
-    c(s, u) = c_goal + c_stop + c_speed + c_collision + c_barrier + c_control  [-]
+    c(s, u) = c_goal + c_stop + c_yaw + c_speed + c_collision + c_barrier + c_control  [-]
 
 with p = s[0:3] the position [m; core NED], d = |p - g| the distance to the goal g [m],
 v = s[6:9] [m/s], (r_y, r_x) = s[4], s[5] pitch and roll [rad], w = s[9:12] [rad/s], phi(p)
@@ -18,6 +18,10 @@ the signed distance field [m] and r the vehicle radius [m]:
                   beta(d) = clip(1 - d / R_stop, 0, 1) [-]
                   (fades in within R_stop [m] of the goal so the vehicle can come to rest there,
                   and leaves it free to fly fast and tilt on the way)
+    c_yaw       = w_yaw max(0, |w_z| - w_free)^2                    w_yaw [s^2/rad^2], w_free [rad/s]
+                  (nothing else in c charges yaw, so the samples' random yaw torques add up
+                  and the vehicle spins up to 10 rad/s; off (w_yaw = 0) in config/mppi.yaml,
+                  which the results in docs/RESULTS.md were flown with, see there)
     c_speed     = w_spd max(0, |v| - v_max)^2                       w_spd [s^2/m^2], v_max [m/s]
                   (speeds the 1.25 s horizon cannot brake from before a wall are penalised)
     c_collision = W_col [phi(p) <= r]                               W_col [-]
@@ -60,6 +64,10 @@ class CostParams:
     """w_att: cost of squared roll and pitch near the goal, per step [1/rad^2]."""
     angular_rate_weight: float = 0.15
     """w_rate: cost of squared body rates near the goal, per step [s^2/rad^2]."""
+    yaw_rate_weight: float = 0.0
+    """w_yaw: cost of the squared excess of |w_z| over w_free, everywhere, per step [s^2/rad^2] (0: off)."""
+    yaw_rate_free: float = 1.0
+    """w_free: the yaw rate below which c_yaw is 0 [rad/s]."""
     max_speed: float = 2.0
     """v_max: speed above which c_speed applies [m/s]."""
     speed_weight: float = 3.0
@@ -126,6 +134,9 @@ class TrajectoryCost:
         stop = stop + states[..., 4:6].square().sum(-1) * p.attitude_weight
         stop = stop + states[..., 9:12].square().sum(-1) * p.angular_rate_weight
         total = total + gate * stop
+        if p.yaw_rate_weight > 0.0:  # off: not even a 0 * inf = nan from a diverged rollout
+            excess_yaw_rate = torch.clamp(states[..., 11].abs() - p.yaw_rate_free, min=0.0)
+            total = total + excess_yaw_rate.square() * p.yaw_rate_weight
 
         clearance = self.sdf.query(position).to(states.dtype) - self._radius
         total = total + (clearance <= 0).to(states.dtype) * p.collision_cost
