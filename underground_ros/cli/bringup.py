@@ -321,8 +321,14 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
+    from underground_ros.cli.send_goal import wait_for_subscribers
+    from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values
 
+    # Every node is up, but the recorder's /goal_pose subscription may not be matched yet (the
+    # middleware announces a process's readers apart from its writers): let it, so the bag has
+    # the goal. Should it not settle, the goal goes out anyway (and is re-sent below).
+    wait_for_subscribers(monitor.node, monitor.goal_publisher, topics.GOAL_POSE, "simulator", 10.0)
     goal_stamp = monitor.send_goal(goal)
     sent_at = time.monotonic()
     flight_started: float | None = None
