@@ -11,8 +11,8 @@ from geometry_msgs.msg import PoseStamped
 from graph_harness import Harness, domain_for_tests
 from rclpy.node import Node
 
-from underground_ros.cli.send_goal import wait_for_subscribers
 from underground_ros.ros import topics
+from underground_ros.ros.discovery import wait_for_subscribers
 
 pytestmark = pytest.mark.ros
 

@@ -321,9 +321,9 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
-    from underground_ros.cli.send_goal import wait_for_subscribers
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values
+    from underground_ros.ros.discovery import wait_for_subscribers
 
     # Every node is up, but the recorder's /goal_pose subscription may not be matched yet (the
     # middleware announces a process's readers apart from its writers): let it, so the bag has

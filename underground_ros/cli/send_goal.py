@@ -20,45 +20,7 @@ from typing import Any
 from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, emit
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "send_goal", "wait_for_subscribers", "SETTLE_S"]
-
-SETTLE_S = 1.0
-"""How long [s, wall] the graph's subscribers of /goal_pose must stay the same before the goal goes out.
-
-Discovery finds the graph's processes one by one, and a volatile goal reaches only the
-subscribers matched when it is published: without the wait the simulator can fly a goal that
-the recorder, matched a moment later, never saw."""
-
-
-def wait_for_subscribers(node, publisher, topic: str, answering_node: str, timeout_s: float,
-                         settle_s: float = SETTLE_S) -> bool:
-    """Wait until ``publisher`` is matched to every subscriber of ``topic`` the graph knows.
-
-    Args:
-        node: the rclpy node that owns ``publisher``.
-        publisher: the publisher on ``topic``.
-        topic: the topic's name.
-        answering_node: the node that must be among the subscribers (the one that answers).
-        timeout_s: how long to wait at most [s, wall].
-        settle_s: how long the set of subscribers and the match count must stay unchanged [s, wall].
-
-    Returns:
-        True when they are all matched and settled, False at the timeout.
-    """
-    deadline = time.monotonic() + timeout_s
-    seen: tuple | None = None
-    since = time.monotonic()
-    while time.monotonic() < deadline:
-        endpoints = node.get_subscriptions_info_by_topic(topic)
-        state = (tuple(sorted(bytes(info.endpoint_gid) for info in endpoints)), publisher.get_subscription_count())
-        now = time.monotonic()
-        if state != seen:
-            seen, since = state, now
-        elif (now - since >= settle_s and state[1] >= len(endpoints)
-              and any(info.node_name == answering_node for info in endpoints)):
-            return True
-        time.sleep(0.05)  # the middleware's threads discover and match; nothing here needs spinning
-    return False
+__all__ = ["main", "send_goal"]
 
 
 def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -> tuple[int, dict[str, Any]]:
@@ -69,6 +31,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
 
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values
+    from underground_ros.ros.discovery import wait_for_subscribers
 
     rclpy.init(args=[])
     node = rclpy.create_node("send_goal")
