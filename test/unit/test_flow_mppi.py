@@ -130,3 +130,24 @@ def test_predictive_check_rejects_a_learned_command_heading_into_rock(room, mode
     controller.reset(state, np.array([0.0, 0.0, 0.0]))
     controller.command(0.0, state)
     assert controller.mode == "safety" and controller.safety.commands == 1
+
+
+@pytest.mark.parametrize("kind", ["mppi", "flowmppi"])
+def test_a_flight_with_a_fixed_seed_and_thread_count_is_reproducible(room, models, kind):
+    """Two flights with the same seed and threads are the same to the bit (both sampling controllers)."""
+    from underground_ros.core.control.mppi import MppiController, MppiParams
+
+    def build():
+        if kind == "mppi":
+            return MppiController(room, QUAD, MppiParams(samples=256, horizon=30), COST, torch.Generator().manual_seed(7))
+        return _controller(room, models, seed=7)
+
+    threads = torch.get_num_threads()
+    flights = []
+    for _ in range(2):
+        torch.set_num_threads(threads)
+        result = fly_episode(build(), np.zeros(3), np.array([2.0, 1.0, -0.5]), room, QUAD, EpisodeRules(time_limit_s=1.0))
+        flights.append(result)
+    assert np.array_equal(flights[0].states, flights[1].states)
+    assert np.array_equal(flights[0].controls, flights[1].controls)
+    assert np.linalg.norm(flights[0].states[-1, 0:3]) > 0.3  # it flew, so the comparison covers real steps

@@ -13,6 +13,7 @@ from underground_ros.core.learning.flows import (
     ControlFlow,
     ControlFlowParams,
     CouplingFlow,
+    DenseFlowSampler,
     LatentPrior,
     LatentPriorParams,
     context_vector,
@@ -120,3 +121,26 @@ def test_context_is_vehicle_centred_and_clips_far_goals():
     batch = context_vector(latent, state.expand(4, 12), goal.expand(4, 3))
     assert batch.shape == (4, 152) and torch.allclose(batch[2], context)
     assert math.isfinite(float(context_vector(latent, state, state[0:3]).abs().sum()))
+
+
+@pytest.mark.parametrize("conditional", [True, False])
+def test_dense_sampler_is_the_flow_sampling_pass(conditional):
+    """The control step's dense form equals the coupling layers to float32 rounding; bfloat16 stays close."""
+    if conditional:
+        flow = ControlFlow(ControlFlowParams(horizon=6, transforms=4, hidden_sizes=(32, 32), context_size=10,
+                                             embedding_hidden=16, embedding_size=5))
+        _randomise(flow, 3, scale=0.2)
+        coupling, embedding = flow.flow, flow.embedding(torch.randn(10, generator=torch.Generator().manual_seed(1)))
+    else:
+        prior = LatentPrior(LatentPriorParams(features=12, transforms=3, hidden_sizes=(24,)))
+        _randomise(prior, 4, scale=0.2)
+        coupling, embedding = prior.flow, None
+    noise = torch.randn(64, coupling.features, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        expected = coupling.sample(noise, embedding)
+        dense = DenseFlowSampler(coupling, torch.float32).sample(noise, embedding)
+        reduced = DenseFlowSampler(coupling, torch.bfloat16).sample(noise, embedding)
+    assert dense.dtype == torch.float32 and reduced.dtype == torch.float32
+    torch.testing.assert_close(dense, expected, rtol=1e-5, atol=1e-5)
+    assert (reduced - expected).abs().max() < 0.05 * expected.std()
+    assert not torch.equal(expected, noise)  # the layers are not the identity, so the check has teeth

@@ -1,12 +1,17 @@
 """``bench_speed.py --only controllers``: MPPI and FlowMPPI control steps against pytorch-mppi.
 
-All three run K x H rollouts of the same true model (:class:`QuadrotorTorch`, float32) with the
-same SDF cost (:class:`TrajectoryCost`) from hover in chamber, towards a goal 10 m away; each
-figure is the median of ``--repeats`` x 10 control steps after warm-up. FlowMPPI uses the
-shipped tunnels model (chamber's partner) when it is present, else untrained networks of the
-same size (same cost per step), with the flow's sampling pass in float32 (the default) and in
-bfloat16. The flow's sampling time is also measured against zuko's RealNVP of the same size
-(the library the coupling layers would otherwise come from).
+All three evaluate K x H rollouts of the same true model with the same SDF cost from hover in
+chamber, towards a goal 10 m away: MPPI and FlowMPPI through the fused kernel
+(:class:`FusedRolloutCost`), pytorch-mppi through the eager torch model and cost
+(:class:`QuadrotorTorch`, :class:`TrajectoryCost`, float32), as a user of that library would
+write them. Each figure is the median of ``--repeats`` x 10 control steps after warm-up.
+FlowMPPI uses the shipped tunnels model (chamber's partner) when it is present, else untrained
+networks of the same size (same cost per step), with the flow's matrix products in the
+precision ``sampling_dtype: auto`` picks on this CPU (``shipped``), and in float32 and
+bfloat16. Parts of a step are timed alone: the fused rollout-and-cost pass against the eager
+torch rollout and cost, and the flow's sampling pass as run in the step
+(:class:`DenseFlowSampler`) against the flow's own gather-based layers and zuko's RealNVP of
+the same size.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.control.costs import CostParams, TrajectoryCost
     from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
     from underground_ros.core.control.mppi import MppiController, MppiParams
+    from underground_ros.core.control.rollout_kernel import FusedRolloutCost
     from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
     from underground_ros.core.learning.models import (
         LearnedModels,
@@ -78,32 +84,41 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         modules = build_modules(architecture, quadrotor)
         models = LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization(0.0, 1.0), {})
         report["flowmppi_model"] = "untrained (no shipped model)"
-    flow_mppi = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples), cost_params, models,
-                                   torch.Generator().manual_seed(0))
-    flow_mppi.reset(state, goal)
-    flow_s = _median_step_s(lambda: flow_mppi.command(0.0, state), args.repeats)
-
-    flow_mppi_bf16 = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples, sampling_dtype="bfloat16"),
+    step_ms: dict[str, float] = {}
+    controllers: dict[str, FlowMppiController] = {}
+    for precision in ("auto", "float32", "bfloat16"):
+        controller = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples, sampling_dtype=precision),
                                         cost_params, models, torch.Generator().manual_seed(0))
-    flow_mppi_bf16.reset(state, goal)
-    flow_bf16_s = _median_step_s(lambda: flow_mppi_bf16.command(0.0, state), args.repeats)
+        controller.reset(state, goal)
+        step_ms[precision] = _median_step_s(lambda controller=controller: controller.command(0.0, state), args.repeats)
+        controllers[precision] = controller
+    shipped_dtype = str(controllers["auto"].sampling_dtype).removeprefix("torch.")
 
     flow = models.control_flow
-    flow_bf16 = flow_mppi_bf16._sampling_flow
     context = torch.zeros(flow.params.context_size)
     noise = torch.randn(samples, flow.features, generator=torch.Generator().manual_seed(1))
     reference = zuko.flows.RealNVP(flow.features, flow.params.embedding_size, transforms=flow.params.transforms,
                                    hidden_features=tuple(flow.params.hidden_sizes))
     embedding = torch.zeros(flow.params.embedding_size)
     with torch.inference_mode():
-        sample_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
-        context_bf16, noise_bf16 = context.bfloat16(), noise.bfloat16()
-        sample_bf16_s = _median_step_s(lambda: flow_bf16.sample(context_bf16, noise_bf16), args.repeats)
+        flow_embedding = flow.embedding(context)
+        dense_ms = {precision: _median_step_s(lambda c=controllers[precision]: c._sampler.sample(noise, flow_embedding),
+                                              args.repeats) for precision in ("float32", "bfloat16")}
+        gather_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
         zuko_s = _median_step_s(lambda: reference(embedding).transform.inv(noise), args.repeats)
 
     model = dynamics.QuadrotorTorch(quadrotor, torch.float32)
     cost = TrajectoryCost(field, quadrotor, cost_params)
     goal_tensor = torch.as_tensor(goal, dtype=torch.float32)
+    sequences = (quadrotor.hover_command + torch.randn(samples, horizon, 4, generator=torch.Generator().manual_seed(2)))
+    sequences = sequences.clamp(quadrotor.u_min, quadrotor.u_max)
+    fused = FusedRolloutCost(world.sdf, quadrotor, cost_params)
+    state_tensor = torch.as_tensor(state, dtype=torch.float32)
+    with torch.inference_mode():
+        fused_s = _median_step_s(lambda: fused(state, sequences.numpy(), goal), args.repeats)
+        eager_s = _median_step_s(lambda: cost(model.rollout(state_tensor, sequences)[:, 1:], sequences, goal_tensor),
+                                 args.repeats)
+
     sigma = float(np.sqrt(0.25 * (quadrotor.u_max - quadrotor.u_min)))
     reference_mppi = PytorchMppi(
         lambda states, actions: model.step(states, actions),
@@ -112,23 +127,30 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         u_min=torch.full((4,), quadrotor.u_min), u_max=torch.full((4,), quadrotor.u_max),
         u_init=torch.full((4,), quadrotor.hover_command), noise_mu=torch.zeros(4),
     )
-    state_tensor = torch.as_tensor(state, dtype=torch.float32)
     with torch.inference_mode():
         pytorch_mppi_s = _median_step_s(lambda: reference_mppi.command(state_tensor), args.repeats)
 
+    flow_s = step_ms["auto"]
     report.update({
+        "flowmppi_shipped_precision": shipped_dtype,
         "mppi_step_ms": round(ours_s * 1e3, 2),
         "flowmppi_step_ms": round(flow_s * 1e3, 2),
-        "flowmppi_bfloat16_step_ms": round(flow_bf16_s * 1e3, 2),
-        "flow_sampling_ms": round(sample_s * 1e3, 2),
-        "flow_sampling_bfloat16_ms": round(sample_bf16_s * 1e3, 2),
-        "zuko_realnvp_sampling_ms": round(zuko_s * 1e3, 2),
+        "flowmppi_float32_step_ms": round(step_ms["float32"] * 1e3, 2),
+        "flowmppi_bfloat16_step_ms": round(step_ms["bfloat16"] * 1e3, 2),
         "pytorch_mppi_step_ms": round(pytorch_mppi_s * 1e3, 2),
+        "fused_rollout_cost_ms": round(fused_s * 1e3, 2),
+        "eager_torch_rollout_cost_ms": round(eager_s * 1e3, 2),
+        "flow_sampling_float32_ms": round(dense_ms["float32"] * 1e3, 2),
+        "flow_sampling_bfloat16_ms": round(dense_ms["bfloat16"] * 1e3, 2),
+        "flow_sampling_gather_layers_float32_ms": round(gather_s * 1e3, 2),
+        "zuko_realnvp_sampling_ms": round(zuko_s * 1e3, 2),
+        "mppi_over_pytorch_mppi": round(ours_s / pytorch_mppi_s, 3),
         "mppi_over_control_period": round(ours_s / CONTROL_PERIOD_S, 3),
         "flowmppi_over_control_period": round(flow_s / CONTROL_PERIOD_S, 3),
-        "flowmppi_bfloat16_over_control_period": round(flow_bf16_s / CONTROL_PERIOD_S, 3),
-        "pytorch_mppi_over_mppi": round(pytorch_mppi_s / ours_s, 2),
-        "pytorch_mppi_over_flowmppi": round(pytorch_mppi_s / flow_s, 2),
-        "zuko_over_ours_sampling": round(zuko_s / sample_s, 2),
+        "flowmppi_float32_over_control_period": round(step_ms["float32"] / CONTROL_PERIOD_S, 3),
+        "flowmppi_bfloat16_over_control_period": round(step_ms["bfloat16"] / CONTROL_PERIOD_S, 3),
+        "fused_over_eager_rollout_cost": round(fused_s / eager_s, 3),
+        "dense_over_gather_sampling_float32": round(dense_ms["float32"] / gather_s, 3),
+        "zuko_over_dense_sampling_float32": round(zuko_s / dense_ms["float32"], 2),
     })
     return report

@@ -63,6 +63,8 @@ __all__ = [
     "rollout",
     "step_jacobians",
     "step_jacobians_batch",
+    "derivative_into",
+    "kernel_constants",
     "hover_control",
     "hover_state",
     "yaw_turns",
@@ -106,40 +108,54 @@ def _as_arrays(state: ArrayLike, control: ArrayLike) -> tuple[NDArray[np.float64
 # ----------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, inline="always")
+def derivative_into(state: NDArray[np.float64], u1: float, u2: float, u3: float, u4: float,
+                    constants: NDArray[np.float64], out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """f(s, u) of one state (12,) and rotor commands u1..u4 into ``out`` (12,); see the module docstring.
+
+    The one compiled copy of the equation: the batched numpy model and the fused rollout-and-cost
+    kernel (:mod:`underground_ros.core.control.rollout_kernel`) both inline it. ``constants``
+    is :func:`kernel_constants`.
+    """
+    m, k, g, ix, iy, iz, kr, b = constants[0], constants[1], constants[2], constants[3], constants[4], constants[5], constants[6], constants[7]
+    rz, ry, rx = state[3], state[4], state[5]
+    wx, wy, wz = state[9], state[10], state[11]
+    sz, cz, sy, cy, sx, cx = math.sin(rz), math.cos(rz), math.sin(ry), math.cos(ry), math.sin(rx), math.cos(rx)
+    thrust = k * (u1 + u2 + u3 + u4) / m
+    coupled = wy * sx + wz * cx
+    out[0] = state[6]
+    out[1] = state[7]
+    out[2] = state[8]
+    out[3] = coupled / cy
+    out[4] = wy * cx - wz * sx
+    out[5] = wx + coupled * sy / cy
+    out[6] = -(sx * sz + cz * cx * sy) * thrust
+    out[7] = -(cx * sz * sy - cz * sx) * thrust
+    out[8] = g - cx * cy * thrust
+    out[9] = ((iy - iz) * wy * wz + kr * (u3 * u3 - u1 * u1)) / ix
+    out[10] = ((iz - ix) * wx * wz + kr * (u4 * u4 - u2 * u2)) / iy
+    out[11] = ((ix - iy) * wx * wy + b * ((u2 * u2 + u4 * u4) - (u1 * u1 + u3 * u3))) / iz
+
+
 @numba.njit(cache=True)
 def _derivative_kernel(states: NDArray[np.float64], controls: NDArray[np.float64], constants: NDArray[np.float64],
                        out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
-    """f(s, u) for (N, 12) states and (N, 4) controls into ``out`` (N, 12); see the module docstring.
+    """f(s, u) for (N, 12) states and (N, 4) controls into ``out`` (N, 12).
 
     Compiled so that a single state costs microseconds: the trackers and planners call it
     thousands of times per second on one state at a time.
     """
-    m, k, g, ix, iy, iz, kr, b = constants[0], constants[1], constants[2], constants[3], constants[4], constants[5], constants[6], constants[7]
     for n in range(states.shape[0]):
-        rz, ry, rx = states[n, 3], states[n, 4], states[n, 5]
-        wx, wy, wz = states[n, 9], states[n, 10], states[n, 11]
-        u1, u2, u3, u4 = controls[n, 0], controls[n, 1], controls[n, 2], controls[n, 3]
-        sz, cz, sy, cy, sx, cx = math.sin(rz), math.cos(rz), math.sin(ry), math.cos(ry), math.sin(rx), math.cos(rx)
-        thrust = k * (u1 + u2 + u3 + u4) / m
-        coupled = wy * sx + wz * cx
-        out[n, 0] = states[n, 6]
-        out[n, 1] = states[n, 7]
-        out[n, 2] = states[n, 8]
-        out[n, 3] = coupled / cy
-        out[n, 4] = wy * cx - wz * sx
-        out[n, 5] = wx + coupled * sy / cy
-        out[n, 6] = -(sx * sz + cz * cx * sy) * thrust
-        out[n, 7] = -(cx * sz * sy - cz * sx) * thrust
-        out[n, 8] = g - cx * cy * thrust
-        out[n, 9] = ((iy - iz) * wy * wz + kr * (u3 * u3 - u1 * u1)) / ix
-        out[n, 10] = ((iz - ix) * wx * wz + kr * (u4 * u4 - u2 * u2)) / iy
-        out[n, 11] = ((ix - iy) * wx * wy + b * ((u2 * u2 + u4 * u4) - (u1 * u1 + u3 * u3))) / iz
+        derivative_into(states[n], controls[n, 0], controls[n, 1], controls[n, 2], controls[n, 3], constants, out[n])
 
 
 @functools.lru_cache(maxsize=32)
-def _kernel_constants(params: QuadrotorParams) -> NDArray[np.float64]:
-    return np.array([params.mass, params.thrust_coefficient, params.gravity, params.inertia_x, params.inertia_y,
+def kernel_constants(params: QuadrotorParams) -> NDArray[np.float64]:
+    """(m, k, g, I_x, I_y, I_z, k r, b) (8,): the model constants as :func:`derivative_into` reads them (read-only)."""
+    constants = np.array([params.mass, params.thrust_coefficient, params.gravity, params.inertia_x, params.inertia_y,
                      params.inertia_z, params.thrust_coefficient * params.radius, params.yaw_drag])
+    constants.flags.writeable = False  # shared by every caller through the cache
+    return constants
 
 
 def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
@@ -163,7 +179,7 @@ def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorPara
     flat_s = np.ascontiguousarray(s.reshape(-1, STATE_DIM))
     flat_u = np.ascontiguousarray(u.reshape(-1, CONTROL_DIM))
     out = np.empty_like(flat_s)
-    _derivative_kernel(flat_s, flat_u, _kernel_constants(params), out)
+    _derivative_kernel(flat_s, flat_u, kernel_constants(params), out)
     return out.reshape(batch + (STATE_DIM,))
 
 

@@ -9,16 +9,18 @@ the nearest grid point minus the distance to the grid, so it keeps falling away 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 import edt
+import numba
 import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.voxels import VoxelGrid
 
-__all__ = ["SignedDistanceField", "TorchSdf", "signed_distance_transform", "patch_offsets"]
+__all__ = ["SignedDistanceField", "TorchSdf", "signed_distance_transform", "patch_offsets", "distance_at"]
 
 
 def signed_distance_transform(occupied: NDArray[np.bool_], resolution: float) -> NDArray[np.float32]:
@@ -70,6 +72,40 @@ def patch_offsets(size_m: float, points_per_axis: int) -> NDArray[np.float64]:
     axis = (np.arange(points_per_axis) + 0.5) * cell - 0.5 * size_m
     grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1)
     return grid
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_along(value: float, low: float, count: int, inverse_resolution: float) -> tuple[int, float, float]:  # pragma: no cover - compiled
+    """Cell index, fraction in the cell and distance outside the grid [m] of one coordinate."""
+    high = low + (count - 1) / inverse_resolution
+    clamped = min(max(value, low), high)
+    coordinate = (clamped - low) * inverse_resolution
+    cell = min(max(int(math.floor(coordinate)), 0), max(count - 2, 0))
+    return cell, coordinate - cell, value - clamped
+
+
+@numba.njit(cache=True, inline="always")
+def distance_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_resolution: float,
+                x: float, y: float, z: float) -> float:  # pragma: no cover - compiled
+    """Trilinear signed distance [m] at one point (x, y, z) [m; core NED], compiled for fused kernels.
+
+    The same interpolant as :meth:`SignedDistanceField.query` and :meth:`TorchSdf.query`: the
+    point is clamped to the box of voxel centres, interpolated, and the distance from the point
+    to the box is subtracted (outside the grid is rock). ``values`` (nx, ny, nz), ``origin`` (3,)
+    the centre of voxel (0, 0, 0). The point must be finite.
+    """
+    nx, ny, nz = values.shape
+    i0, fx, ex = _cell_along(x, origin[0], nx, inverse_resolution)
+    j0, fy, ey = _cell_along(y, origin[1], ny, inverse_resolution)
+    k0, fz, ez = _cell_along(z, origin[2], nz, inverse_resolution)
+    i1, j1, k1 = min(i0 + 1, nx - 1), min(j0 + 1, ny - 1), min(k0 + 1, nz - 1)
+    c00 = values[i0, j0, k0] + fz * (values[i0, j0, k1] - values[i0, j0, k0])
+    c01 = values[i0, j1, k0] + fz * (values[i0, j1, k1] - values[i0, j1, k0])
+    c10 = values[i1, j0, k0] + fz * (values[i1, j0, k1] - values[i1, j0, k0])
+    c11 = values[i1, j1, k0] + fz * (values[i1, j1, k1] - values[i1, j1, k0])
+    c0 = c00 + fy * (c01 - c00)
+    c1 = c10 + fy * (c11 - c10)
+    return c0 + fx * (c1 - c0) - math.sqrt(ex * ex + ey * ey + ez * ez)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

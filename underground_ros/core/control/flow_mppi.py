@@ -11,11 +11,17 @@ Every control step, from the current state s_1 with goal g:
    U^k = u_min + (u_max - u_min) sigmoid(y^k + y_hover) in R^{H x 4}. With M = 0 and
    sigma_z = 1 these are exactly samples of the flow's distribution q(U | C); M carries what
    the last steps learned about this flight. Sample 0 is z = M itself.
-3. Rollout with the true model, cost C^k = sum_h c(s_h, U^k_h) (:class:`TrajectoryCost`, the
-   same cost as MPPI and as training), weights w = softmax(-(C - min C) / lambda) (the
-   temperature convention of :mod:`underground_ros.core.control.mppi`).
+3. Rollout with the true model and cost C^k = sum_h c(s_h, U^k_h) (the cost of
+   :class:`TrajectoryCost`, the same as MPPI's and training's) in one fused pass
+   (:class:`FusedRolloutCost`); weights w = softmax(-(C - min C) / lambda) (the temperature
+   convention of :mod:`underground_ros.core.control.mppi`).
 4. U* = sum_k w_k U^k; apply U*_1. Update ("P* <- update" of Algorithm 1): M <- sum_k w_k z^k,
    shifted one step (its first four entries dropped, zeros appended: the flow's mode).
+
+The flow's sampling pass runs as dense matrix products (:class:`DenseFlowSampler`), in
+bfloat16 where the CPU has AMX tiles and float32 elsewhere (``sampling_dtype: auto``); the
+rollouts, costs and weights are float64 and belong to the commands actually evaluated, so
+the precision of the proposal never biases the weighting.
 
 The flow was trained offline with the variational-inference MPC objective
 (:mod:`underground_ros.core.learning.training`) to approximate the optimal control
@@ -25,25 +31,38 @@ Gaussian proposal around the warm start.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
+import functools
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from underground_ros.core.control.costs import CostParams, TrajectoryCost
+from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.mppi import SampledSequenceController
-from underground_ros.core.dynamics import QuadrotorTorch
-from underground_ros.core.learning.flows import context_vector
+from underground_ros.core.control.rollout_kernel import FusedRolloutCost
+from underground_ros.core.learning.flows import DenseFlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf import SignedDistanceField, TorchSdf
 
-__all__ = ["FlowMppiParams", "FlowMppiController"]
+__all__ = ["FlowMppiParams", "FlowMppiController", "resolve_sampling_dtype"]
 
 _SAMPLING_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+@functools.cache
+def _has_bfloat16_matrix_units() -> bool:
+    """Whether this CPU has AMX-BF16 tiles (bfloat16 products several times faster than float32)."""
+    return bool(torch.cpu.get_capabilities().get("amx_bf16", False))
+
+
+def resolve_sampling_dtype(name: str) -> torch.dtype:
+    """The flow's matrix-product dtype for a ``sampling_dtype`` setting (``auto``: bfloat16 with AMX, else float32)."""
+    if name == "auto":
+        return torch.bfloat16 if _has_bfloat16_matrix_units() else torch.float32
+    return _SAMPLING_DTYPES[name]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,18 +75,18 @@ class FlowMppiParams:
     """lambda: weights are softmax(-(C - min C) / lambda)."""
     latent_std: float = 1.0
     """sigma_z: spread of the latent samples about the warm-start mean (1 = the flow's own)."""
-    sampling_dtype: str = "float32"
-    """``float32`` or ``bfloat16``: precision of the flow's sampling pass only (rollouts, costs and
-    weights stay float32, so the weights always belong to the commands actually evaluated).
-    bfloat16 is several times faster on CPUs with AMX/AVX-512-BF16 matrix units."""
+    sampling_dtype: str = "auto"
+    """``auto``, ``float32`` or ``bfloat16``: precision of the flow's matrix products only (the
+    samples, rollouts, costs and weights stay float32/float64). ``auto`` picks bfloat16 on CPUs
+    with AMX-BF16 tiles, where it is several times faster, and float32 elsewhere."""
     seed: int = 0
     """Seed of the controller's own generator when none is given."""
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.temperature <= 0 or self.latent_std <= 0:
             raise ValueError("samples must be at least 1, temperature and latent_std positive")
-        if self.sampling_dtype not in _SAMPLING_DTYPES:
-            raise ValueError(f"sampling_dtype must be one of {', '.join(_SAMPLING_DTYPES)}")
+        if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
+            raise ValueError(f"sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}")
 
 
 class FlowMppiController(SampledSequenceController):
@@ -97,20 +116,19 @@ class FlowMppiController(SampledSequenceController):
         self.sdf = TorchSdf.of(sdf, self.dtype)
         self.quad_params = quad_params
         self.params = params
+        self.temperature = params.temperature
         self.models = models
         self.flow = models.control_flow
-        self._sampling_dtype = _SAMPLING_DTYPES[params.sampling_dtype]
-        self._sampling_flow = self.flow if self._sampling_dtype == torch.float32 else \
-            copy.deepcopy(self.flow).to(self._sampling_dtype)
+        self.sampling_dtype = resolve_sampling_dtype(params.sampling_dtype)
+        """The dtype the flow's matrix products run in (``params.sampling_dtype`` resolved)."""
+        self._sampler = DenseFlowSampler(self.flow.flow, self.sampling_dtype)
         self.horizon = self.flow.params.horizon
-        self.model = QuadrotorTorch(quad_params, self.dtype)
-        self.cost = TrajectoryCost(self.sdf, quad_params, cost_params)
+        self.rollout_cost = FusedRolloutCost(self.sdf.field, quad_params, cost_params)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(params.seed)
         self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
         self._latent_mean = torch.zeros(self.flow.features, dtype=self.dtype)
-        self._goal = torch.zeros(3, dtype=self.dtype)
-        self.last_latent = torch.zeros(models.vae.params.latent_size)
-        """VAE encoding (128,) of the last step's patch (the OOD monitor can reuse it)."""
+        self._goal_numpy = np.zeros(3)
+        self._given_latent: torch.Tensor | None = None
         self.last_min_cost = float("nan")
         self.last_effective_samples = float("nan")
         self.last_sequence: NDArray[np.float64] = self._hover.expand(self.horizon, 4).numpy().astype(np.float64)
@@ -122,33 +140,35 @@ class FlowMppiController(SampledSequenceController):
         self.set_goal(goal)
         self._latent_mean = torch.zeros(self.flow.features, dtype=self.dtype)
 
-    def set_goal(self, goal: NDArray[np.float64]) -> None:
-        """Change the goal (3,) [m; core NED], keeping the warm start."""
-        self._goal = torch.as_tensor(np.asarray(goal, dtype=np.float64).reshape(3), dtype=self.dtype)
+    def encode(self, position: NDArray[np.float64]) -> torch.Tensor:
+        """The VAE encoding (128,) of the map patch around ``position`` (3,) [m; core NED]."""
+        with torch.inference_mode():
+            point = torch.as_tensor(np.asarray(position, dtype=np.float64).reshape(1, 3), dtype=self.dtype)
+            return self.models.vae.embed(patch_features(self.sdf, point))[0]
 
-    def context(self, state: torch.Tensor) -> torch.Tensor:
-        """The context vector (152,) at ``state`` (12,); also stores :attr:`last_latent`."""
-        latent = self.models.vae.embed(patch_features(self.sdf, state[None, 0:3]))[0]
-        self.last_latent = latent
-        return context_vector(latent, state, self._goal)
+    def command(self, time_s: float, state: NDArray[np.float64], latent: torch.Tensor | None = None) -> NDArray[np.float64]:
+        """Rotor commands (4,) for the step at ``time_s`` [s] in ``state`` (12,).
 
-    def optimize(self, state: torch.Tensor) -> torch.Tensor:
-        """One FlowMPPI iteration from ``state`` (12,) float32; returns the weighted sequence (H, 4)."""
+        ``latent`` is this state's :meth:`encode` when the caller already has it (the combined
+        controller's OOD monitor encodes the same patch), so the step does not encode twice.
+        """
+        self._given_latent = latent
+        try:
+            return super().command(time_s, state)
+        finally:
+            self._given_latent = None
+
+    def optimize(self, state: NDArray[np.float64]) -> torch.Tensor:
+        """One FlowMPPI iteration from ``state`` (12,) [core NED]; returns the weighted sequence (H, 4) float32."""
         count = self.params.samples
-        context = self.context(state)
+        latent = self._given_latent if self._given_latent is not None else self.encode(state[0:3])
+        context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype), torch.as_tensor(self._goal_numpy, dtype=self.dtype))
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
         noise[0] = 0.0
         latents = torch.addcmul(self._latent_mean, noise, torch.tensor(self.params.latent_std, dtype=self.dtype))
-        dtype = self._sampling_dtype
-        flow_samples = self._sampling_flow.sample(context.to(dtype), latents.to(dtype)).to(self.dtype)
-        samples = self.flow.to_controls(flow_samples)
-        trajectories = self.model.rollout(state, samples)
-        costs = torch.nan_to_num(self.cost(trajectories[:, 1:], samples, self._goal), nan=float("inf"))
-        minimum = costs.min()
-        weights = torch.softmax(-(costs - minimum) / self.params.temperature, dim=0)
+        samples = self.flow.to_controls(self._sampler.sample(latents, self.flow.embedding(context)))
+        weights = self.weigh(state, samples)
         sequence = (weights @ samples.reshape(count, -1)).reshape(self.horizon, 4)
         mean = weights @ latents
         self._latent_mean = torch.cat((mean[4:], torch.zeros(4, dtype=self.dtype)))
-        self.last_min_cost = float(minimum)
-        self.last_effective_samples = float(1.0 / weights.square().sum())
         return sequence

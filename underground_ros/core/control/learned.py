@@ -27,7 +27,6 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.errors import InputError
@@ -76,6 +75,7 @@ class CombinedController:
         self.supervisor = supervisor
         self.settings = settings
         self.quad_params = learned.quad_params
+        self._shared_encoder = monitor.models.vae is learned.models.vae and monitor.sdf.field is learned.sdf.field
         self._goal = np.zeros(3)
         self._safety_ready = False
         self._safety_failed = False
@@ -121,20 +121,22 @@ class CombinedController:
 
     def _rollout_is_clear(self, state: NDArray[np.float64]) -> bool:
         steps = min(self.settings.check_steps, len(self.learned.last_sequence))
-        states = dynamics.rollout(state, self.learned.last_sequence[:steps], self.quad_params)
-        clearance = self.learned.sdf.field.query(states[1:, 0:3])
-        return bool(np.all(clearance > self.quad_params.radius + self.settings.check_margin_m))
+        sequence = self.learned.last_sequence[None, :steps]
+        _, clearance = self.learned.rollout_cost.costs_and_clearances(state, sequence, self._goal)
+        return bool(clearance[0] > self.settings.check_margin_m)
 
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
         """Rotor commands (4,) for the step starting at ``time_s`` [s] in ``state`` (12,)."""
         previous = self._last_mode
-        self.last_score = self.monitor.score(state[0:3])
+        # One VAE encoding per step serves the monitor and FlowMPPI (the same patch, the same VAE).
+        latent = self.learned.encode(state[0:3]) if self._shared_encoder else None
+        self.last_score = self.monitor.score(state[0:3]) if latent is None else self.monitor.score_of_latent(latent)
         self.scores.append(self.last_score)
         decision = self.supervisor.update(time_s, self.last_score, learned_ok=True, safety_ok=not self._safety_failed)
         if decision.mode == Mode.LEARNED:
             if previous != Mode.LEARNED:
                 self.learned.reset(state, self._goal)  # its warm start went stale while safety flew
-            command = self.learned.command(time_s, state)
+            command = self.learned.command(time_s, state, latent=latent)
             if not self.settings.predictive_check or self._rollout_is_clear(state):
                 self._last_mode = Mode.LEARNED
                 return command

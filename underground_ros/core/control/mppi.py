@@ -8,10 +8,10 @@ Every control step, from the current state s_1:
    M is all hover). The variance is a quarter of the command range (III-A and Table II text):
    sigma^2 = (u_max - u_min) / 4 = 1 for u in [0, 4], so sigma = 1.
    Sample 0 is M itself (no noise), so the previous plan always competes.
-2. Rollout. s^k_{h+1} = F(s^k_h, U^k_h) with the true model (:class:`QuadrotorTorch`, float32),
-   all K sequences at once.
-3. Cost. C^k = sum_h c(s^k_{h+1}, U^k_h) (:class:`TrajectoryCost`).
-4. Weights. w = softmax(-(C - min_k C^k) / lambda).
+2. Rollout and 3. Cost, fused. s^k_{h+1} = F(s^k_h, U^k_h) with the true model and
+   C^k = sum_h c(s^k_{h+1}, U^k_h) (the cost of :class:`TrajectoryCost`), all K sequences in one
+   compiled pass (:class:`FusedRolloutCost`, float64 arithmetic).
+4. Weights. w = softmax(-(C - min_k C^k) / lambda) (:func:`sample_weights`).
 5. Update. U* = sum_k w_k U^k; apply U*_1; M <- [U*_2, ..., U*_H, u_hover].
 
 Temperature convention. Algorithm 1 writes softmax(-lambda C) while Table II calls lambda = 20
@@ -36,12 +36,28 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from underground_ros.core.control.costs import CostParams, TrajectoryCost
-from underground_ros.core.dynamics import QuadrotorTorch
+from underground_ros.core.control.costs import CostParams
+from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf import SignedDistanceField, TorchSdf
 
-__all__ = ["MppiParams", "MppiController", "SampledSequenceController"]
+__all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights"]
+
+
+def sample_weights(costs: NDArray[np.float64], temperature: float) -> NDArray[np.float64]:
+    """MPPI's weights w = softmax(-(C - min C) / lambda) (N,) of sample costs C (N,).
+
+    Non-finite costs get weight 0. When no cost is finite (every rollout diverged) all weight
+    goes to sample 0, the controllers' un-noised warm start, so the previous plan is kept.
+    """
+    finite = np.isfinite(costs)
+    weights = np.zeros(len(costs))
+    if not finite.any():
+        weights[0] = 1.0
+        return weights
+    shifted = costs[finite] - costs[finite].min()
+    weights[finite] = np.exp(-shifted / temperature)
+    return weights / weights.sum()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,21 +85,42 @@ class MppiParams:
 class SampledSequenceController:
     """What MPPI and FlowMPPI share: one :meth:`optimize` per control step, then apply its first command.
 
-    Subclasses set ``dtype``, ``quad_params`` and implement ``optimize(state) -> (H, 4)``.
+    Subclasses set ``dtype``, ``quad_params``, ``rollout_cost``, ``temperature`` and implement
+    ``optimize(state) -> (H, 4)``.
     """
 
     dtype: torch.dtype
     quad_params: QuadrotorParams
+    rollout_cost: FusedRolloutCost
+    temperature: float
     last_sequence: NDArray[np.float64]
+    last_min_cost: float
+    last_effective_samples: float
+    _goal_numpy: NDArray[np.float64]
 
-    def optimize(self, state: torch.Tensor) -> torch.Tensor:
+    def set_goal(self, goal: NDArray[np.float64]) -> None:
+        """Change the goal (3,) [m; core NED], keeping the warm start."""
+        self._goal_numpy = np.asarray(goal, dtype=np.float64).reshape(3).copy()
+
+    def weigh(self, state: NDArray[np.float64], samples: torch.Tensor) -> torch.Tensor:
+        """MPPI's weights (K,) float of the sequences ``samples`` (K, H, 4) from ``state`` (12,).
+
+        One fused rollout-and-cost pass, then :func:`sample_weights`; records the diagnostics.
+        """
+        costs = self.rollout_cost(state, samples.numpy(), self._goal_numpy)
+        weights = sample_weights(costs, self.temperature)
+        self.last_min_cost = float(costs.min())
+        self.last_effective_samples = float(1.0 / np.square(weights).sum())
+        return torch.from_numpy(weights).to(self.dtype)
+
+    def optimize(self, state: NDArray[np.float64]) -> torch.Tensor:
         raise NotImplementedError
 
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
         """Rotor commands (4,) in [u_min, u_max] for the step starting at ``time_s`` in ``state`` (12,)."""
         del time_s
         with torch.inference_mode():
-            sequence = self.optimize(torch.as_tensor(np.asarray(state, dtype=np.float64), dtype=self.dtype))
+            sequence = self.optimize(np.asarray(state, dtype=np.float64))
         self.last_sequence = sequence.numpy().astype(np.float64)
         return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)
 
@@ -111,11 +148,11 @@ class MppiController(SampledSequenceController):
         generator: torch.Generator | None = None,
     ) -> None:
         self.dtype = torch.float32
-        self.sdf = TorchSdf.of(sdf, self.dtype)
+        self.field = sdf.field if isinstance(sdf, TorchSdf) else sdf
         self.quad_params = quad_params
         self.params = mppi_params
-        self.model = QuadrotorTorch(quad_params, self.dtype)
-        self.cost = TrajectoryCost(self.sdf, quad_params, cost_params)
+        self.temperature = mppi_params.temperature
+        self.rollout_cost = FusedRolloutCost(self.field, quad_params, cost_params)
         if generator is None:
             generator = torch.Generator().manual_seed(mppi_params.seed)
         self.generator = generator
@@ -123,7 +160,7 @@ class MppiController(SampledSequenceController):
         """Proposal standard deviation per command [-]."""
         self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
         self._mean = self._hover.expand(mppi_params.horizon, 4).clone()
-        self._goal = torch.zeros(3, dtype=self.dtype)
+        self._goal_numpy = np.zeros(3)
         self.last_min_cost = float("nan")
         """Lowest sample cost of the last step [-]."""
         self.last_effective_samples = float("nan")
@@ -134,15 +171,11 @@ class MppiController(SampledSequenceController):
     def reset(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
         """New flight to ``goal`` (3,) [m; core NED]; the warm start returns to hover."""
         del state
-        self._goal = torch.as_tensor(np.asarray(goal, dtype=np.float64).reshape(3), dtype=self.dtype)
+        self.set_goal(goal)
         self._mean = self._hover.expand(self.params.horizon, 4).clone()
 
-    def set_goal(self, goal: NDArray[np.float64]) -> None:
-        """Change the goal (3,) [m; core NED] keeping the warm start."""
-        self._goal = torch.as_tensor(np.asarray(goal, dtype=np.float64).reshape(3), dtype=self.dtype)
-
-    def optimize(self, state: torch.Tensor) -> torch.Tensor:
-        """One MPPI iteration from ``state`` (12,) float32; returns the weighted sequence (H, 4).
+    def optimize(self, state: NDArray[np.float64]) -> torch.Tensor:
+        """One MPPI iteration from ``state`` (12,) [core NED]; returns the weighted sequence (H, 4) float32.
 
         Updates the warm start (shifted result) and the diagnostics.
         """
@@ -151,14 +184,8 @@ class MppiController(SampledSequenceController):
         noise = torch.randn((samples_count, horizon, 4), generator=self.generator, dtype=self.dtype)
         samples = torch.addcmul(self._mean, noise, torch.tensor(self.sigma, dtype=self.dtype)).clamp_(u_min, u_max)
         samples[0] = self._mean
-        trajectories = self.model.rollout(state, samples)
-        costs = self.cost(trajectories[:, 1:], samples, self._goal)
-        costs = torch.nan_to_num(costs, nan=float("inf"))
-        minimum = costs.min()
-        weights = torch.softmax(-(costs - minimum) / self.params.temperature, dim=0)
+        weights = self.weigh(state, samples)
         sequence = (weights @ samples.reshape(samples_count, horizon * 4)).reshape(horizon, 4)
         self._mean = torch.cat((sequence[1:], self._hover[None]), dim=0)
-        self.last_min_cost = float(minimum)
-        self.last_effective_samples = float(1.0 / weights.square().sum())
         return sequence
 

@@ -46,6 +46,7 @@ from underground_ros.core.learning.vae import mlp
 __all__ = [
     "AffineCoupling",
     "CouplingFlow",
+    "DenseFlowSampler",
     "ControlFlowParams",
     "ControlFlow",
     "LatentPriorParams",
@@ -169,6 +170,70 @@ class CouplingFlow(nn.Module):
         """log q(y) (...) [nats] of points y (..., D)."""
         z, log_det = self.inverse(y, embedding)
         return standard_normal_log_prob(z) + log_det
+
+
+class DenseFlowSampler:
+    """The sampling direction of a trained :class:`CouplingFlow` as dense matrix products (the control step's path).
+
+    Each coupling layer's gathers are folded into its weights: the first layer's weight is
+    widened to all D inputs (zeros on the transformed half x_b) and the last layer's to a
+    scale and a shift for every feature (zeros on the conditioning half x_a, where they give
+    exactly x_a' = x_a * exp(0) + 0 = x_a). A layer is then three matrix products and a fused
+    update ``x' = x * exp(S tanh(s)) + t``, with no index_select or index_copy, which are the
+    slow operations in reduced precision. The matrix products run in ``matmul_dtype``
+    (bfloat16 uses the AMX tiles of CPUs that have them); the samples x themselves, the
+    scales and the shifts stay float32, so rounding does not accumulate over the layers.
+
+    Args:
+        flow: the trained flow (read once; later changes to its weights are not seen).
+        matmul_dtype: float32 or bfloat16.
+
+    Example:
+        >>> sampler = DenseFlowSampler(control_flow.flow, torch.bfloat16)
+        >>> y = sampler.sample(noise, control_flow.embedding(context))   # (K, D), (E,) -> (K, D)
+    """
+
+    def __init__(self, flow: CouplingFlow, matmul_dtype: torch.dtype = torch.float32):
+        self.features = flow.features
+        self.matmul_dtype = matmul_dtype
+        self._layers = []
+        features = flow.features
+        with torch.no_grad():
+            for layer in flow.layers:
+                first = torch.zeros(layer.first.out_features, features)
+                first[:, layer.index_a] = layer.first.weight
+                linears = [module for module in layer.rest if isinstance(module, nn.Linear)]
+                last = linears[-1]
+                half = len(layer.index_b)
+                widened = torch.zeros(2 * features, last.in_features)
+                widened_bias = torch.zeros(2 * features)
+                # The scale rows carry 1 / S so that s = S tanh(row . h) needs no division.
+                widened[layer.index_b] = last.weight[:half] / SCALE_LIMIT
+                widened_bias[layer.index_b] = last.bias[:half] / SCALE_LIMIT
+                widened[features + layer.index_b] = last.weight[half:]
+                widened_bias[features + layer.index_b] = last.bias[half:]
+                self._layers.append((
+                    layer,
+                    first.t().contiguous().to(matmul_dtype),
+                    [(module.weight.t().contiguous().to(matmul_dtype), module.bias.to(matmul_dtype)) for module in linears[:-1]],
+                    widened.t().contiguous().to(matmul_dtype),
+                    widened_bias.to(matmul_dtype),
+                ))
+
+    def sample(self, noise: torch.Tensor, embedding: torch.Tensor | None) -> torch.Tensor:
+        """y = f(z) (N, D) float32 of base noise z (N, D), for one context embedding (E,) (or None)."""
+        dtype = self.matmul_dtype
+        x = noise.to(torch.float32)
+        for layer, first, hidden_layers, last, last_bias in self._layers:
+            bias = layer.first.bias if layer.context is None or embedding is None else \
+                layer.first.bias + layer.context(embedding.to(torch.float32))
+            hidden = nn.functional.silu(torch.addmm(bias.to(dtype), x.to(dtype), first), inplace=True)
+            for weight, hidden_bias in hidden_layers:
+                hidden = nn.functional.silu(torch.addmm(hidden_bias, hidden, weight), inplace=True)
+            out = torch.addmm(last_bias, hidden, last).to(torch.float32)
+            scale = torch.tanh(out[:, :self.features]).mul_(SCALE_LIMIT).exp_()
+            x = torch.addcmul(out[:, self.features:], x, scale)
+        return x
 
 
 def context_vector(latent: torch.Tensor, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

@@ -63,6 +63,11 @@ class OodMonitor:
                 out.append(self.scores_of_latents(self.encode(points[start:start + batch_size])))
         return torch.cat(out).double().numpy() if out else np.zeros(0)
 
+    def score_of_latent(self, latent: torch.Tensor) -> float:
+        """OOD score of one encoding (128,) (as :meth:`encode` gives it)."""
+        with torch.inference_mode():
+            return float(self.scores_of_latents(latent.reshape(1, -1))[0])
+
     def score(self, position: ArrayLike) -> float:
         """OOD score of one position (3,) [m; core NED]."""
         return float(self.scores(np.asarray(position, dtype=np.float64).reshape(1, 3))[0])

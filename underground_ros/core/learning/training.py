@@ -52,9 +52,9 @@ import numpy as np
 import torch
 
 from underground_ros.core import dynamics
-from underground_ros.core.control.costs import CostParams, TrajectoryCost
+from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
-from underground_ros.core.dynamics import QuadrotorTorch
+from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.episode import EpisodeRules, TaskJudge
 from underground_ros.core.learning.flows import (
     ControlFlow,
@@ -252,8 +252,7 @@ def vi_mpc_loss(
     contexts: torch.Tensor,
     states: torch.Tensor,
     goals: torch.Tensor,
-    model: QuadrotorTorch,
-    cost: TrajectoryCost,
+    rollout_cost: FusedRolloutCost,
     noise: torch.Tensor,
     temperature: float,
     prior_noise: torch.Tensor | None = None,
@@ -263,6 +262,7 @@ def vi_mpc_loss(
 
     Args:
         contexts: (B, 152); states: (B, 12) [core NED]; goals: (B, 3) [m; core NED].
+        rollout_cost: the true model and trajectory cost, fused (no gradient is needed through them).
         noise: base noise (M, B, H*4), M samples per context.
         temperature: lambda, the lower bound of each context's temperature.
         prior_noise: samples (J, B, H*4) of the prior p = N(0, I) for the spread term.
@@ -276,9 +276,11 @@ def vi_mpc_loss(
     with torch.no_grad():
         y, log_q = flow.sample_with_log_prob(contexts, noise)  # (M, B, D), (M, B)
         controls = flow.to_controls(y)  # (M, B, H, 4)
-        trajectories = model.rollout(states.expand(noise.shape[0], *states.shape), controls)
-        total = cost(trajectories[..., 1:, :], controls, goals[None, :, None, :])  # (M, B)
-        total = torch.nan_to_num(total, nan=float("inf"), posinf=float("inf"))
+        samples, contexts_count = controls.shape[0], controls.shape[1]
+        # Flattened sample-major, sequence m B + b starts from context b (the kernel's pairing).
+        flat = controls.reshape(samples * contexts_count, *controls.shape[2:]).numpy()
+        total = torch.from_numpy(rollout_cost(states.double().numpy(), flat, goals.double().numpy()))
+        total = total.reshape(samples, contexts_count).to(controls.dtype)  # +inf where a rollout diverged
         finite_costs = torch.where(torch.isfinite(total), total, torch.full_like(total, float("nan")))
         spread = torch.from_numpy(np.nanstd(finite_costs.numpy(), axis=0)).to(total.dtype)
         widened = torch.clamp(torch.nan_to_num(spread, nan=temperature), min=temperature)
@@ -324,7 +326,7 @@ def _encode(vae: SdfVae, sdf: TorchSdf, positions: torch.Tensor, batch: int = 40
 
 def _flow_steps(
     flow: ControlFlow, optimizer: torch.optim.Optimizer, pool: _ContextPool, steps: int, config: TrainingConfig,
-    model: QuadrotorTorch, cost: TrajectoryCost, generator: torch.Generator, bar: Any, curve: dict[str, list[float]],
+    rollout_cost: FusedRolloutCost, generator: torch.Generator, bar: Any, curve: dict[str, list[float]],
 ) -> None:
     latents, states, goals = pool.tensors()
     for _ in range(steps):
@@ -332,7 +334,7 @@ def _flow_steps(
         contexts = context_vector(latents[pick], states[pick], goals[pick])
         noise = torch.randn((config.flow_samples_per_context, len(pick), flow.features), generator=generator)
         prior_noise = torch.randn((config.prior_samples_per_context, len(pick), flow.features), generator=generator)
-        parts = vi_mpc_loss(flow, contexts, states[pick], goals[pick], model, cost, noise, config.temperature,
+        parts = vi_mpc_loss(flow, contexts, states[pick], goals[pick], rollout_cost, noise, config.temperature,
                             prior_noise, config.prior_weight)
         optimizer.zero_grad(set_to_none=True)
         if torch.isfinite(parts["loss"]):
@@ -409,8 +411,7 @@ def train_models(
     generator = _torch_generator(config.seed, 4)
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=generator)))
     flow = ControlFlow(flow_params, quadrotor.u_min, quadrotor.u_max, quadrotor.hover_command)
-    model = QuadrotorTorch(quadrotor, torch.float32)
-    cost = TrajectoryCost(torch_sdf, quadrotor, cost_params)
+    rollout_cost = FusedRolloutCost(sdf, quadrotor, cost_params)
     optimizer = torch.optim.Adam(flow.parameters(), lr=config.flow_learning_rate)
     pool = _ContextPool()
     states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius)
@@ -420,7 +421,7 @@ def train_models(
     flow_curve: dict[str, list[float]] = {}
     total_flow_steps = config.flow_pretrain_steps + config.rounds * config.flow_steps_per_round
     flow_bar = progress(total_flow_steps, "control flow")
-    _flow_steps(flow, optimizer, pool, config.flow_pretrain_steps, config, model, cost, generator, flow_bar, flow_curve)
+    _flow_steps(flow, optimizer, pool, config.flow_pretrain_steps, config, rollout_cost, generator, flow_bar, flow_curve)
 
     tasks = generate_tasks(world_name, sdf, TaskSetParams(count=max(config.episodes, 1), seed=1000 + config.seed), quadrotor) \
         if config.episodes > 0 else []
@@ -447,7 +448,7 @@ def train_models(
             episode_bar.update(1)
             episode_bar.set_postfix(**outcomes)
         flow.train()
-        _flow_steps(flow, optimizer, pool, config.flow_steps_per_round, config, model, cost, generator, flow_bar, flow_curve)
+        _flow_steps(flow, optimizer, pool, config.flow_steps_per_round, config, rollout_cost, generator, flow_bar, flow_curve)
     episode_bar.close()
     flow_bar.close()
     flow.eval()

@@ -1,0 +1,163 @@
+"""The sampling controllers' hot path in one compiled pass: rollout, SDF lookups and every cost term.
+
+MPPI, FlowMPPI, the combined controller's predictive check and the control flow's training
+all need, for N control sequences U^n (N, H, 4), the total cost
+
+    C^n = sum_{h=1}^{H} c(s^n_h, U^n_h),    s^n_h = F(s^n_{h-1}, U^n_h),    s^n_0 = s_0[n mod S]
+
+of :class:`underground_ros.core.control.costs.TrajectoryCost` (the math is in that module's
+docstring) under the Appendix model F (explicit Euler, :func:`underground_ros.core.dynamics.derivative_into`),
+and none of them needs its gradient. Eager torch spends most of such a step on per-operation
+overhead (about 20 small kernels per model step, 50 steps); here each sequence is one
+sequential loop over its H steps in registers, the N sequences run in parallel (numba
+``prange``), and the K x H states are never stored.
+
+Start states and goals come one per *context*: S rows, and sequence n belongs to context
+n mod S (one row for a control step; in training, M samples of B contexts flattened
+sample-major, so n = m B + b). Arithmetic is float64 whatever the inputs' dtype; a rollout
+that leaves the finite numbers costs +inf (the torch path's ``nan_to_num(nan=inf)``).
+
+The torch :class:`TrajectoryCost` with :class:`QuadrotorTorch` stays the reference where
+gradients are needed; ``test_rollout_kernel.py`` checks that both agree to 1e-5.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from underground_ros.core.control.costs import CostParams
+from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.sdf import SignedDistanceField, distance_at
+
+__all__ = ["FusedRolloutCost", "cost_weights_vector"]
+
+
+def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDArray[np.float64]:
+    """The cost's constants (14,) in the order the kernel reads them."""
+    return np.array([
+        params.goal_weight, params.goal_smoothing, params.stop_radius, params.velocity_weight,
+        params.attitude_weight, params.angular_rate_weight, params.yaw_rate_weight, params.yaw_rate_free,
+        params.max_speed, params.speed_weight, params.collision_cost, params.barrier_margin,
+        params.barrier_weight, params.control_weight, quad_params.radius, quad_params.hover_command,
+    ], dtype=np.float64)
+
+
+@numba.njit(cache=True, parallel=True, fastmath=False)
+def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], controls: NDArray, dt: float,
+                   model: NDArray[np.float64], weights: NDArray[np.float64], values: NDArray[np.float32],
+                   origin: NDArray[np.float64], inverse_resolution: float,
+                   costs: NDArray[np.float64], clearances: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """Fill ``costs`` (N,) and ``clearances`` (N,) (min over h of phi(p_h) - r [m]) for ``controls`` (N, H, 4)."""
+    w_goal, eps, stop_radius, w_vel = weights[0], weights[1], weights[2], weights[3]
+    w_att, w_rate, w_yaw, yaw_free = weights[4], weights[5], weights[6], weights[7]
+    v_max, w_spd, w_col, margin = weights[8], weights[9], weights[10], weights[11]
+    w_bar, w_u, radius, hover = weights[12], weights[13], weights[14], weights[15]
+    contexts = starts.shape[0]
+    horizon = controls.shape[1]
+    for n in numba.prange(controls.shape[0]):
+        context = n % contexts
+        state = starts[context].copy()
+        rate = np.empty(STATE_DIM)
+        gx, gy, gz = goals[context, 0], goals[context, 1], goals[context, 2]
+        total = 0.0
+        lowest = np.inf
+        for h in range(horizon):
+            # Widened first: numba keeps products of float32 commands in float32.
+            u1, u2 = np.float64(controls[n, h, 0]), np.float64(controls[n, h, 1])
+            u3, u4 = np.float64(controls[n, h, 2]), np.float64(controls[n, h, 3])
+            derivative_into(state, u1, u2, u3, u4, model, rate)
+            finite = True
+            for i in range(STATE_DIM):
+                state[i] += dt * rate[i]
+                finite = finite and math.isfinite(state[i])
+            if not finite:
+                total = np.inf
+                lowest = -np.inf
+                break
+            dx, dy, dz = state[0] - gx, state[1] - gy, state[2] - gz
+            distance = math.sqrt(dx * dx + dy * dy + dz * dz + eps * eps)
+            step_cost = (distance - eps) * w_goal
+            gate = max(1.0 - distance / stop_radius, 0.0)
+            speed_sq = state[6] * state[6] + state[7] * state[7] + state[8] * state[8]
+            excess = max(math.sqrt(speed_sq + 1e-12) - v_max, 0.0)
+            step_cost += excess * excess * w_spd
+            stop = speed_sq * w_vel + (state[4] * state[4] + state[5] * state[5]) * w_att
+            stop += (state[9] * state[9] + state[10] * state[10] + state[11] * state[11]) * w_rate
+            step_cost += gate * stop
+            if w_yaw > 0.0:
+                excess_yaw = max(abs(state[11]) - yaw_free, 0.0)
+                step_cost += excess_yaw * excess_yaw * w_yaw
+            clearance = distance_at(values, origin, inverse_resolution, state[0], state[1], state[2]) - radius
+            lowest = min(lowest, clearance)
+            if clearance <= 0.0:
+                step_cost += w_col
+            barrier = max(1.0 - clearance / margin, 0.0)
+            step_cost += barrier * barrier * w_bar
+            e1, e2, e3, e4 = u1 - hover, u2 - hover, u3 - hover, u4 - hover
+            step_cost += (e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4) * w_u
+            total += step_cost
+        costs[n] = total if math.isfinite(total) else np.inf
+        clearances[n] = lowest
+
+
+class FusedRolloutCost:
+    """Total trajectory cost of control sequences under the true model, in one compiled pass.
+
+    Args:
+        field: the map (its float32 values are read in place).
+        quad_params: the model's constants, the vehicle radius r and the hover command.
+        cost_params: the weights of the cost (the same as :class:`TrajectoryCost`'s).
+
+    Example:
+        >>> fused = FusedRolloutCost(world.sdf, QuadrotorParams(), CostParams())
+        >>> costs = fused(state, sequences, goal)         # (12,), (K, H, 4), (3,) -> (K,)
+    """
+
+    def __init__(self, field: SignedDistanceField, quad_params: QuadrotorParams, cost_params: CostParams):
+        self.field = field
+        self.quad_params = quad_params
+        self.cost_params = cost_params
+        self._values = np.ascontiguousarray(field.values, dtype=np.float32)
+        self._origin = np.asarray(field.origin, dtype=np.float64)
+        self._inverse_resolution = 1.0 / float(field.resolution)
+        self._model = np.array(kernel_constants(quad_params))
+        self._weights = cost_weights_vector(cost_params, quad_params)
+
+    def costs_and_clearances(
+        self, starts: ArrayLike, controls: NDArray, goals: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Costs C^n (N,) and the lowest clearance min_h phi(p^n_h) - r (N,) [m] of each sequence.
+
+        Args:
+            starts: start states (12,) or (S, 12) [core NED].
+            controls: (N, H, 4) rotor commands [-], float32 or float64 (not clamped); N a
+                multiple of S, sequence n starting from row n mod S.
+            goals: goal positions (3,) or (S, 3) [m; core NED], one per start.
+
+        Returns:
+            float64 costs (+inf for a diverged rollout) and clearances (-inf for one).
+        """
+        starts = np.ascontiguousarray(np.asarray(starts, dtype=np.float64).reshape(-1, STATE_DIM))
+        goals = np.ascontiguousarray(np.asarray(goals, dtype=np.float64).reshape(-1, 3))
+        controls = np.asarray(controls)
+        if controls.ndim != 3 or controls.shape[2] != CONTROL_DIM:
+            raise ValueError(f"controls must have shape (N, H, {CONTROL_DIM}), got {controls.shape}")
+        if controls.dtype not in (np.float32, np.float64):
+            controls = controls.astype(np.float64)
+        controls = np.ascontiguousarray(controls)
+        if len(goals) != len(starts) or len(controls) % len(starts):
+            raise ValueError(f"{len(starts)} starts, {len(goals)} goals and {len(controls)} sequences do not pair up")
+        costs = np.empty(len(controls))
+        clearances = np.empty(len(controls))
+        _rollout_costs(starts, goals, controls, float(self.quad_params.dt), self._model, self._weights,
+                       self._values, self._origin, self._inverse_resolution, costs, clearances)
+        return costs, clearances
+
+    def __call__(self, starts: ArrayLike, controls: NDArray, goals: ArrayLike) -> NDArray[np.float64]:
+        """Costs C^n (N,) of (N, H, 4) sequences; see :meth:`costs_and_clearances`."""
+        return self.costs_and_clearances(starts, controls, goals)[0]
