@@ -36,6 +36,10 @@ from underground_ros.core.sdf import SignedDistanceField, distance_at
 
 __all__ = ["FusedRolloutCost", "cost_weights_vector"]
 
+# TBB (the ``tbb`` wheel in requirements.txt) is safe under fork and under threads; GNU OpenMP,
+# numba's other choice here, aborts a forked child of a process that used it.
+numba.config.THREADING_LAYER = "safe"
+
 
 def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDArray[np.float64]:
     """The cost's constants (14,) in the order the kernel reads them."""
@@ -59,10 +63,15 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
     w_bar, w_u, radius, hover = weights[12], weights[13], weights[14], weights[15]
     contexts = starts.shape[0]
     horizon = controls.shape[1]
+    # Each sequence's state and rate live in its own rows of one buffer allocated here: numba
+    # may hoist an allocation in the loop body out of the parallel loop, and then threads
+    # would share it.
+    work = np.empty((controls.shape[0], 2, STATE_DIM))
     for n in numba.prange(controls.shape[0]):
         context = n % contexts
-        state = starts[context].copy()
-        rate = np.empty(STATE_DIM)
+        state = work[n, 0]
+        rate = work[n, 1]
+        state[:] = starts[context]
         gx, gy, gz = goals[context, 0], goals[context, 1], goals[context, 2]
         total = 0.0
         lowest = np.inf
