@@ -381,12 +381,13 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
         "path_length_m": values.get("path_length_m"),
         "mean_thrust_n": values.get("mean_thrust_n"),
         "steps": values.get("steps"),
+        "stale_steps": values.get("stale_steps"),
         **monitor.mode_figures(int(values.get("steps") or 0)),
         "wall_s": round(wall, 3),
         "real_time_factor": round(sim_s / wall, 3) if wall > 0 else None,
         "mode": "realtime" if args.realtime else "lock-step",
     })
-    print(f"[launch] flight {status.message}: {json.dumps({k: report[k] for k in ('t_done_s', 'wall_s', 'real_time_factor')})}",
+    print(f"[launch] flight {status.message}: {json.dumps({k: report[k] for k in ('t_done_s', 'wall_s', 'real_time_factor', 'stale_steps')})}",
           file=sys.stderr)
     return EXIT_OK if report["success"] else EXIT_FAILED
 

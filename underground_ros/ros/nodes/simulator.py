@@ -3,7 +3,9 @@
 Lock-step (default): the simulator publishes ``/clock`` and ``/quadrotor/odom`` for step k and
 advances only when the ``/quadrotor/cmd`` stamped for step k arrives, so a run is the same
 whatever the CPU speed. ``realtime: true`` steps on the wall clock with the latest command
-(hover when it is older than ``command_timeout_s``).
+(hover when it is older than ``command_timeout_s``). A realtime step flown with anything but the
+command stamped for that very step (an older command, or hover) counts as *stale*; the count
+per flight is in the final ``/task/status`` (``stale_steps``; always 0 in lock-step).
 
 Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``). A goal that is not finite, not in
 ``map``, outside the map or within the vehicle radius of rock is rejected on ``/task/status``
@@ -128,6 +130,8 @@ class SimulatorNode(GraphNode):
         self.latest_command: tuple[NDArray[np.float64], int] | None = None
         self.last_publish_ns = 0
         self.flights = 0
+        self.stale_steps = 0
+        """Realtime steps of the current flight flown without the command stamped for them."""
         self._last_goal: tuple | None = None
 
         self._clock_pub = self.create_publisher(Clock, topics.CLOCK, topics.publisher_qos(topics.CLOCK))
@@ -218,6 +222,7 @@ class SimulatorNode(GraphNode):
         self.flight_states = [self.state.copy()]
         self.flight_controls = []
         self.latest_command = None
+        self.stale_steps = 0
         self._task_goal.publish(goal_to_pose(goal, self.stamp()))
         self._task_goal.wait_for_all_acked(_ACK_TIMEOUT)
         self.get_logger().info(f"flight {self.flights} to {core_to_map_points(goal).round(3).tolist()} (map) "
@@ -271,7 +276,7 @@ class SimulatorNode(GraphNode):
                              t_done_s=figures["duration_s"] if success else None,
                              duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
                              path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
-                             steps=len(controls))
+                             steps=len(controls), stale_steps=self.stale_steps)
         self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
         self._publish_state()  # the final state closes the flight's odometry
 
@@ -286,10 +291,15 @@ class SimulatorNode(GraphNode):
     def _realtime_tick(self) -> None:
         if self.status == Outcome.FLYING:
             command = self.hover
+            step_stamp = self.step_index * self.dt_ns
+            fresh = False
             if self.latest_command is not None:
                 latest, stamp = self.latest_command
-                if self.step_index * self.dt_ns - stamp <= self.command_timeout_s * 1e9:
+                fresh = stamp == step_stamp
+                if step_stamp - stamp <= self.command_timeout_s * 1e9:
                     command = latest
+            if not fresh:
+                self.stale_steps += 1
             self._advance(command)
             if self.status == Outcome.FLYING:
                 self._publish_state()
@@ -299,7 +309,8 @@ class SimulatorNode(GraphNode):
 
     def diagnostic_values(self) -> dict[str, str]:
         return {"status": self.status, "t_s": f"{self.time_s:.3f}", "step": str(self.step_index),
-                "flights": str(self.flights), "mode": "realtime" if self.realtime else "lock-step"}
+                "flights": str(self.flights), "mode": "realtime" if self.realtime else "lock-step",
+                "stale_steps": str(self.stale_steps)}
 
 
 def main(args=None) -> None:
