@@ -8,17 +8,15 @@ import torch
 
 from underground_ros.core import dynamics
 from underground_ros.core.dynamics import (
-    QuadrotorTorch,
     hover_control,
     hover_state,
     rollout,
-    rollout_torch,
     state_derivative,
     step,
     step_jacobians,
     step_jacobians_batch,
-    step_torch,
 )
+from underground_ros.core.dynamics_torch import QuadrotorTorch, rollout_torch, step_torch
 from underground_ros.core.params import QuadrotorParams, load_params
 
 

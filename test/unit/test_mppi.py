@@ -14,7 +14,8 @@ from underground_ros.core.control.mppi import MppiController, MppiParams
 from underground_ros.core.episode import EpisodeRules, fly_episode
 from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.sdf_torch import TorchSdf
 from underground_ros.core.voxels import VoxelGrid
 
 QUAD = QuadrotorParams()

@@ -10,9 +10,11 @@ import torch
 
 from underground_ros.core.control.costs import CostParams, TrajectoryCost
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-from underground_ros.core.dynamics import QuadrotorTorch, hover_state
+from underground_ros.core.dynamics import hover_state
+from underground_ros.core.dynamics_torch import QuadrotorTorch
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf, signed_distance_transform
+from underground_ros.core.sdf import SignedDistanceField, signed_distance_transform
+from underground_ros.core.sdf_torch import TorchSdf
 
 QUAD = QuadrotorParams()
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf, patch_offsets
+from underground_ros.core.sdf import SignedDistanceField, patch_offsets
+from underground_ros.core.sdf_torch import TorchSdf
 from underground_ros.core.voxels import VoxelGrid, map_frame_axes
 
 RES = 0.1

@@ -43,6 +43,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
     from underground_ros.core.control.mppi import MppiController, MppiParams
     from underground_ros.core.control.rollout_kernel import FusedRolloutCost
+    from underground_ros.core.dynamics_torch import QuadrotorTorch
     from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
     from underground_ros.core.learning.models import (
         LearnedModels,
@@ -56,7 +57,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.learning.vae import VaeParams
     from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
-    from underground_ros.core.sdf import TorchSdf
+    from underground_ros.core.sdf_torch import TorchSdf
     from underground_ros.core.tasks import load_tasks
     from underground_ros.core.world import load_world
 
@@ -107,7 +108,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         gather_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
         zuko_s = _median_step_s(lambda: reference(embedding).transform.inv(noise), args.repeats)
 
-    model = dynamics.QuadrotorTorch(quadrotor, torch.float32)
+    model = QuadrotorTorch(quadrotor, torch.float32)
     cost = TrajectoryCost(field, quadrotor, cost_params)
     goal_tensor = torch.as_tensor(goal, dtype=torch.float32)
     sequences = (quadrotor.hover_command + torch.randn(samples, horizon, 4, generator=torch.Generator().manual_seed(2)))

@@ -78,7 +78,7 @@ def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
     """Signed-distance queries of K x H points (one MPPI step's rollout), numpy and torch."""
     import torch
 
-    from underground_ros.core.sdf import TorchSdf
+    from underground_ros.core.sdf_torch import TorchSdf
     from underground_ros.core.world import load_world
 
     world = load_world("chamber", resolution=0.2)

@@ -34,8 +34,9 @@ The Euler-rate rows are singular at r_y = +-pi/2 (gimbal lock); the model does n
 against it.
 
 numpy functions take float64 (anything array-like is converted) and accept extra leading
-batch dimensions; torch functions keep the dtype and device of their inputs and are
-differentiable with autograd.
+batch dimensions. The batched, differentiable torch model is in
+:mod:`underground_ros.core.dynamics_torch` (this module does not import torch, so the nodes
+that need no network stay light).
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ import math
 
 import numba
 import numpy as np
-import torch
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.params import QuadrotorParams
@@ -68,9 +68,6 @@ __all__ = [
     "hover_control",
     "hover_state",
     "yaw_turns",
-    "QuadrotorTorch",
-    "step_torch",
-    "rollout_torch",
 ]
 
 STATE_DIM = 12
@@ -351,168 +348,3 @@ def yaw_turns(yaw: float, toward: float = 0.0) -> float:
     exactly 0.0 when they are already within pi, so subtracting it changes nothing then.
     """
     return 2.0 * math.pi * round((float(yaw) - float(toward)) / (2.0 * math.pi))
-
-
-# ----------------------------------------------------------------------------------------------
-# torch
-# ----------------------------------------------------------------------------------------------
-
-
-class QuadrotorTorch:
-    """Batched, differentiable torch version of :func:`step` (the MPPI hot path).
-
-    Scalar constants are Python floats (so they follow any dtype); the few tensor constants
-    (thrust and torque maps, gravity) are cached per (dtype, device). ``dtype`` and ``device``
-    given to the constructor only pre-build that cache; outputs always follow the inputs'
-    dtype and device.
-
-    The evaluation is written for small batches on a CPU, where per-operation overhead
-    dominates: sin/cos run once on a contiguous copy of the three angles, products use fused
-    ``addcmul``, the rotor terms are two small matrix products and the derivative is built by
-    one ``torch.stack``.
-
-    Example:
-        >>> model = QuadrotorTorch(params, torch.float32)
-        >>> next_states = model.step(states, controls)          # (K, 12), (K, 4) -> (K, 12)
-        >>> trajectories = model.rollout(state, sequences)      # (12,), (K, H, 4) -> (K, H+1, 12)
-    """
-
-    def __init__(
-        self,
-        params: QuadrotorParams,
-        dtype: torch.dtype = torch.float32,
-        device: torch.device | str = "cpu",
-    ) -> None:
-        self.params = params
-        self._dt = float(params.dt)
-        ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
-        self._gyro = ((iy - iz) / ix, (iz - ix) / iy, (ix - iy) / iz)
-        kr = params.thrust_coefficient * params.radius
-        b = params.yaw_drag
-        # -k/m per rotor: sum(u) -> minus the specific thrust [m/s^2].
-        self._negative_thrust_numpy = np.full(CONTROL_DIM, -params.thrust_coefficient / params.mass)
-        # Rows u1^2..u4^2; columns their contributions to w_x', w_y', w_z' [rad/s^2].
-        self._torque_map_numpy = np.array(
-            [
-                [-kr / ix, 0.0, -b / iz],
-                [0.0, -kr / iy, b / iz],
-                [kr / ix, 0.0, -b / iz],
-                [0.0, kr / iy, b / iz],
-            ]
-        )
-        self._constants: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
-        self._constants_for(dtype, torch.device(device))
-
-    def _constants_for(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
-        key = (dtype, device)
-        cached = self._constants.get(key)
-        if cached is None:
-            cached = (
-                torch.as_tensor(self._negative_thrust_numpy, dtype=dtype, device=device),
-                torch.as_tensor(self._torque_map_numpy, dtype=dtype, device=device),
-                torch.tensor(self.params.gravity, dtype=dtype, device=device),
-            )
-            self._constants[key] = cached
-        return cached
-
-    def derivative(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """f(s, u) for states (..., 12) and controls (..., 4) (broadcast); returns (..., 12).
-
-        Inputs must share dtype and device; the result has them too. The result may be a
-        non-contiguous view (call ``.contiguous()`` if that matters).
-        """
-        if states.shape[-1] != STATE_DIM or controls.shape[-1] != CONTROL_DIM:
-            raise ValueError(
-                f"expected states (..., {STATE_DIM}) and controls (..., {CONTROL_DIM}), "
-                f"got {tuple(states.shape)} and {tuple(controls.shape)}"
-            )
-        if states.dtype != controls.dtype:
-            raise ValueError(f"states and controls dtypes differ: {states.dtype} vs {controls.dtype}")
-        if states.shape[:-1] != controls.shape[:-1]:
-            batch = torch.broadcast_shapes(states.shape[:-1], controls.shape[:-1])
-            states = states.expand(*batch, STATE_DIM)
-            controls = controls.expand(*batch, CONTROL_DIM)
-        negative_thrust_map, torque_map, gravity = self._constants_for(controls.dtype, controls.device)
-        gyro_x, gyro_y, gyro_z = self._gyro
-
-        # sin/cos are several times slower on strided views than on contiguous memory.
-        angles = states[..., 3:6].contiguous()
-        sz, sy, sx = torch.sin(angles).unbind(-1)
-        cz, cy, cx = torch.cos(angles).unbind(-1)
-        vx, vy, vz = states[..., 6:9].unbind(-1)
-        wx, wy, wz = states[..., 9:12].unbind(-1)
-
-        negative_thrust = torch.matmul(controls, negative_thrust_map)  # -k sum(u) / m
-        torque_x, torque_y, torque_z = torch.matmul(controls.square(), torque_map).unbind(-1)
-
-        inv_cy = torch.reciprocal(cy)
-        coupled = torch.addcmul(wy * sx, wz, cx)  # w_y sin r_x + w_z cos r_x
-        cx_sy = cx * sy
-        rows = (
-            vx,
-            vy,
-            vz,
-            coupled * inv_cy,
-            torch.addcmul(wy * cx, wz, sx, value=-1.0),
-            torch.addcmul(wx, coupled, sy * inv_cy),
-            torch.addcmul(sx * sz, cz, cx_sy) * negative_thrust,
-            torch.addcmul(cx_sy * sz, cz, sx, value=-1.0) * negative_thrust,
-            torch.addcmul(gravity, cx * cy, negative_thrust),
-            torch.addcmul(torque_x, wy, wz, value=gyro_x),
-            torch.addcmul(torque_y, wx, wz, value=gyro_y),
-            torch.addcmul(torque_z, wx, wy, value=gyro_z),
-        )
-        # Stacking along a new leading axis is a few contiguous copies; the transposed view is
-        # read once by the caller (stacking along the last axis is several times slower).
-        return torch.stack(rows, dim=0).movedim(0, -1)
-
-    def step(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """One explicit-Euler step: states (..., 12), controls (..., 4) -> (..., 12).
-
-        Leading dimensions broadcast; dtype and device follow the inputs. Not clamped.
-        """
-        return torch.add(states, self.derivative(states, controls), alpha=self._dt)
-
-    def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """Apply control sequences: state (..., 12), controls (..., N, 4) -> (..., N + 1, 12).
-
-        The leading dimensions of ``state`` and ``controls.shape[:-2]`` broadcast, so one
-        start state (12,) with K sequences (K, N, 4) gives (K, N + 1, 12). Element 0 along
-        the time axis is the start state.
-        """
-        if controls.dim() < 2:
-            raise ValueError(f"controls must have shape (..., N, {CONTROL_DIM}), got {tuple(controls.shape)}")
-        batch = torch.broadcast_shapes(state.shape[:-1], controls.shape[:-2])
-        current = state.expand(*batch, state.shape[-1])
-        states = [current]
-        for control in controls.unbind(-2):
-            current = self.step(current, control)
-            states.append(current)
-        return torch.stack(states, dim=-2)
-
-
-@functools.lru_cache(maxsize=16)
-def _cached_model(params: QuadrotorParams) -> QuadrotorTorch:
-    return QuadrotorTorch(params)
-
-
-def step_torch(states: torch.Tensor, controls: torch.Tensor, params: QuadrotorParams) -> torch.Tensor:
-    """Batched, differentiable explicit-Euler step (see :class:`QuadrotorTorch`).
-
-    Args:
-        states: (..., 12) states [core frame], float32 or float64, any device.
-        controls: (..., 4) rotor commands [-], same dtype and device; not clamped.
-        params: model constants (the torch model built from them is cached).
-
-    Returns:
-        (..., 12) next states, dtype and device of the inputs.
-    """
-    return _cached_model(params).step(states, controls)
-
-
-def rollout_torch(state: torch.Tensor, controls: torch.Tensor, params: QuadrotorParams) -> torch.Tensor:
-    """Batched rollout: state (..., 12), controls (..., N, 4) -> states (..., N + 1, 12).
-
-    See :meth:`QuadrotorTorch.rollout`.
-    """
-    return _cached_model(params).rollout(state, controls)

@@ -1,9 +1,11 @@
-"""Euclidean signed distance field over a voxel grid, with trilinear queries in numpy and torch.
+"""Euclidean signed distance field over a voxel grid, with trilinear queries in numpy and compiled code.
 
 Sign convention: positive in free space, negative inside rock, zero on the surface, which is
 taken to lie half a voxel from the centre of each boundary voxel. Distances are metres in the
 core (NED) frame. Points outside the grid are treated as rock: the field there is the value at
 the nearest grid point minus the distance to the grid, so it keeps falling away from the map.
+The same field as a torch tensor is :class:`underground_ros.core.sdf_torch.TorchSdf` (this
+module does not import torch).
 """
 
 from __future__ import annotations
@@ -15,12 +17,11 @@ import os
 import edt
 import numba
 import numpy as np
-import torch
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.voxels import VoxelGrid
 
-__all__ = ["SignedDistanceField", "TorchSdf", "signed_distance_transform", "patch_offsets", "distance_at"]
+__all__ = ["SignedDistanceField", "signed_distance_transform", "patch_offsets", "distance_at"]
 
 
 def signed_distance_transform(occupied: NDArray[np.bool_], resolution: float) -> NDArray[np.float32]:
@@ -202,96 +203,3 @@ class SignedDistanceField:
     def dilated_occupancy(self, radius: float) -> NDArray[np.bool_]:
         """Voxels whose centre is within ``radius`` [m] of rock: where a vehicle centre may not go."""
         return self.values <= radius
-
-
-class TorchSdf:
-    """The same field as a torch tensor, for batched queries on the controllers' hot path.
-
-    Args:
-        field: the numpy field.
-        dtype: floating dtype of the queries and results.
-        device: where the tensor lives.
-    """
-
-    def __init__(self, field: SignedDistanceField, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu"):
-        self.field = field
-        self.dtype = dtype
-        self.device = torch.device(device)
-        self._values = torch.as_tensor(field.values, dtype=dtype, device=self.device).contiguous()
-        self._flat = self._values.reshape(-1)
-        shape = field.shape
-        self._shape = torch.tensor(shape, device=self.device)
-        self._strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=self.device)
-        self._max_base = torch.clamp(self._shape - 2, min=0)
-        self._origin = torch.as_tensor(field.origin, dtype=dtype, device=self.device)
-        self._upper = torch.as_tensor(field.upper, dtype=dtype, device=self.device)
-        self._inverse_resolution = 1.0 / field.resolution
-        corner_offsets = torch.tensor([[a, b, c] for a in range(2) for b in range(2) for c in range(2)], device=self.device)
-        self._corner_linear = (corner_offsets * self._strides).sum(-1)[None, :]
-
-    @classmethod
-    def of(cls, sdf: SignedDistanceField | TorchSdf, dtype: torch.dtype = torch.float32) -> TorchSdf:
-        """``sdf`` itself when it is already a torch field of ``dtype``, else a torch field of its values."""
-        if isinstance(sdf, TorchSdf):
-            return sdf if sdf.dtype == dtype else cls(sdf.field, dtype, sdf.device)
-        return cls(sdf, dtype)
-
-    def _corners(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Clamped points, the 8 corner values (N, 2, 2, 2) and cell fractions (N, 3) of (N, 3) points."""
-        clamped = torch.maximum(torch.minimum(points, self._upper), self._origin)
-        coords = (clamped - self._origin) * self._inverse_resolution
-        base = torch.minimum(coords.detach().floor().long().clamp_(min=0), self._max_base)
-        frac = coords - base.to(self.dtype)
-        linear = (base * self._strides).sum(-1)
-        corner = self._flat[linear[:, None] + self._corner_linear].reshape(-1, 2, 2, 2)
-        return clamped, corner, frac, coords
-
-    def query(self, points: torch.Tensor) -> torch.Tensor:
-        """Signed distance (...) [m] at positions (..., 3) [m; core NED]; differentiable in points.
-
-        This is the controllers' hot path: values only, one gather of the 8 cell corners.
-        """
-        leading = points.shape[:-1]
-        flat = points.reshape(-1, 3).to(self.dtype)
-        clamped, corner, frac, _ = self._corners(flat)
-        fx, fy, fz = frac.unbind(-1)
-        # corner[n, a, b, c]: a, b, c index the x, y, z neighbours.
-        along_z = torch.lerp(corner[..., 0], corner[..., 1], fz[:, None, None])
-        along_yz = torch.lerp(along_z[..., 0], along_z[..., 1], fy[:, None])
-        distance = torch.lerp(along_yz[:, 0], along_yz[:, 1], fx)
-        distance = distance - torch.linalg.vector_norm(flat - clamped, dim=-1)
-        return distance.reshape(leading)
-
-    def query_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Distance (...) [m] and gradient (..., 3) of the trilinear interpolant.
-
-        The distance is built from differentiable tensor operations, so autograd through it
-        agrees with the returned analytic gradient.
-        """
-        leading = points.shape[:-1]
-        flat = points.reshape(-1, 3).to(self.dtype)
-        clamped, corner, frac, _ = self._corners(flat)
-        fx, fy, fz = frac.unbind(-1)
-        along_z = torch.lerp(corner[..., 0], corner[..., 1], fz[:, None, None])  # (N, 2, 2)
-        along_yz = torch.lerp(along_z[..., 0], along_z[..., 1], fy[:, None])  # (N, 2)
-        distance = torch.lerp(along_yz[:, 0], along_yz[:, 1], fx)
-        grad_x = along_yz[:, 1] - along_yz[:, 0]
-        grad_y_at_x = along_z[..., 1] - along_z[..., 0]  # (N, 2)
-        grad_y = torch.lerp(grad_y_at_x[:, 0], grad_y_at_x[:, 1], fx)
-        d_dz = corner[..., 1] - corner[..., 0]  # (N, 2, 2)
-        grad_z_at_x = torch.lerp(d_dz[..., 0], d_dz[..., 1], fy[:, None])  # (N, 2)
-        grad_z = torch.lerp(grad_z_at_x[:, 0], grad_z_at_x[:, 1], fx)
-        gradient = torch.stack([grad_x, grad_y, grad_z], dim=-1) * self._inverse_resolution
-        excess = flat - clamped
-        outside = torch.linalg.vector_norm(excess, dim=-1)
-        distance = distance - outside
-        is_clamped = excess != 0
-        direction = excess / torch.clamp(outside, min=torch.finfo(self.dtype).tiny)[:, None]
-        gradient = torch.where(is_clamped, torch.zeros_like(gradient), gradient) - direction
-        return distance.reshape(leading), gradient.reshape(*leading, 3)
-
-    def patches(self, centers: torch.Tensor, size_m: float, points_per_axis: int) -> torch.Tensor:
-        """Signed-distance patches (B, n, n, n) [m] centred at positions (B, 3) [m; core NED]."""
-        offsets = torch.as_tensor(patch_offsets(size_m, points_per_axis), dtype=self.dtype, device=self.device)
-        points = centers.to(self.dtype)[:, None, None, None, :] + offsets
-        return self.query(points)

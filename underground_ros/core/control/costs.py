@@ -43,7 +43,7 @@ import dataclasses
 import torch
 
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import TorchSdf
+from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["CostParams", "TrajectoryCost"]
 

@@ -45,7 +45,8 @@ from underground_ros.core.learning.flows import DenseFlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["FlowMppiParams", "FlowMppiController", "resolve_sampling_dtype"]
 

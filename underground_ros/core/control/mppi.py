@@ -39,7 +39,8 @@ from numpy.typing import NDArray
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights"]
 

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf, patch_offsets
+from underground_ros.core.sdf import SignedDistanceField, patch_offsets
+from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = [
     "PATCH_SIZE_M",

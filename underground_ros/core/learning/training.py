@@ -67,7 +67,8 @@ from underground_ros.core.learning.models import LearnedModels, OodNormalization
 from underground_ros.core.learning.patches import patch_features, sample_free_positions
 from underground_ros.core.learning.vae import SdfVae, VaeParams
 from underground_ros.core.params import QuadrotorParams, TaskSetParams
-from underground_ros.core.sdf import SignedDistanceField, TorchSdf
+from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.sdf_torch import TorchSdf
 from underground_ros.core.tasks import generate_tasks
 
 __all__ = ["TrainingConfig", "TrainingResult", "train_models", "vi_mpc_loss", "synthetic_contexts", "QUICK_OVERRIDES"]
