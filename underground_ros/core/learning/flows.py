@@ -12,10 +12,10 @@ z ~ N(0, I) through the layers in order; the density log q(y) = log N(z) - sum_l
 evaluated by running the exact inverse x_b = (x_b' - t) exp(-s) in reverse order.
 
 The layers are our own rather than zuko's general coupling transform because this is the
-control step's hot path: with the context's share of the first layer computed once per step
-(e is the same for all K samples) and index gathers instead of boolean masks, sampling
-K = 1024 sequences takes a fraction of zuko's time (``scripts/bench_speed.py --only flowmppi``
-prints both).
+control step's hot path: the context's share of the first layer is computed once per step
+(e is the same for all K samples), and for sampling the gathers are folded into dense weights
+(:class:`DenseFlowSampler`), whose matrix products can run in bfloat16. ``scripts/bench_speed.py
+--only controllers`` times both forms against zuko's RealNVP of the same size.
 
 Control flow (FlowMPPI, III-B). A flow over the whole control sequence y in R^{H x 4}
 (flattened, index 4 h + i for step h and rotor i), 8 coupling layers with hidden layers of 256
