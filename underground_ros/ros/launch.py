@@ -81,8 +81,10 @@ def graph_environment(domain_id: int | None) -> dict[str, str]:
         env["ROS_DOMAIN_ID"] = str(domain_id)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
-    # Idle OpenMP threads sleep instead of spinning: several torch processes share two cores.
-    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # An idle OpenMP thread spins briefly, then sleeps: long enough to bridge the gaps between
+    # the tens of parallel operations of one control step (always sleeping made FlowMPPI's step
+    # twice as slow), short enough that a waiting controller leaves the cores to the others.
+    env.setdefault("GOMP_SPINCOUNT", "20000")
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env.setdefault("RCUTILS_CONSOLE_OUTPUT_FORMAT", "[{severity}] [{name}]: {message}")
     env[PARENT_PID_ENV] = str(os.getpid())
