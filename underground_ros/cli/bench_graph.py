@@ -1,4 +1,4 @@
-"""The whole graph's speed: real-time factor in lock-step per controller mode, and its memory.
+"""The whole graph's speed: real-time factor per controller mode (lock-step, or realtime with its stale steps), and its memory.
 
 Each mode flies the same short block flight with ``bringup.py --exit-on-done`` (no recorder) in
 a fresh ROS domain; the real-time factor is the flight's sim time over its wall time (startup
@@ -36,6 +36,8 @@ def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graph-modes", nargs="+", choices=MODES, default=list(MODES), help="controller modes to time")
     parser.add_argument("--graph-timeout", type=float, default=1800.0, help="wall seconds per flight")
     parser.add_argument("--graph-model", help="trained model directory for the learned modes (default: the shipped one)")
+    parser.add_argument("--graph-realtime", action="store_true",
+                        help="fly on the wall clock (bringup --realtime) and report the steps flown with a stale command")
 
 
 def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
@@ -43,6 +45,8 @@ def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
     command = [sys.executable, str(REPO_ROOT / "scripts" / "bringup.py"), "--world", args.graph_world,
                "--controller", mode, *flight, "--exit-on-done", "--timeout", str(args.graph_timeout),
                "--domain-id", str(domain_id)]
+    if args.graph_realtime:
+        command.append("--realtime")
     if args.graph_model and mode in ("flowmppi", "combined"):
         command += ["--model", args.graph_model]
     result = subprocess.run(command, capture_output=True, text=True, timeout=args.graph_timeout + 120, cwd=REPO_ROOT)
@@ -53,7 +57,8 @@ def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
         report = json.loads(result.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
         return {"available": True, "success": False, "error": result.stderr.strip()[-500:]}
-    keys = ("success", "t_done_s", "steps", "wall_s", "real_time_factor", "startup_s", "mode_fractions", "switches")
+    keys = ("success", "t_done_s", "steps", "stale_steps", "wall_s", "real_time_factor", "startup_s", "mode_fractions",
+            "switches")
     figures = {key: report.get(key) for key in keys}
     figures["memory_rss_mb"] = report.get("memory", {}).get("rss_total_mb")
     figures["memory_pss_mb"] = report.get("memory", {}).get("pss_total_mb")
@@ -63,10 +68,10 @@ def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
 
 
 def bench_graph(args: argparse.Namespace) -> dict[str, Any]:
-    """Real-time factor and memory of the graph per mode (lock-step)."""
+    """Real-time factor, stale steps and memory of the graph per mode (lock-step unless --graph-realtime)."""
     flight = (f"task {args.graph_task}" if args.graph_task is not None
               else f"goal {list(args.graph_goal)} from the default start")
-    out: dict[str, Any] = {"world": args.graph_world, "flight": flight, "lock_step": True,
+    out: dict[str, Any] = {"world": args.graph_world, "flight": flight, "lock_step": not args.graph_realtime,
                            "cpus": os.cpu_count(), "load_average_before": [round(v, 2) for v in os.getloadavg()]}
     for index, mode in enumerate(args.graph_modes):
         domain_id = 1 + (os.getpid() * 7 + index) % 100

@@ -152,11 +152,8 @@ class SupervisorNode(GraphNode):
         self.score_all_modes = self.declare_value(
             "score_all_modes", True, "Publish the OOD score in every policy when a model is available (combined needs one).")
         self.realtime = self.declare_value("realtime", False, "The simulator steps on the wall clock (else lock-step).")
-        threads = self.declare_value("torch_threads", 1, "Torch threads of the OOD monitor (one: the controllers need the cores).")
-        if threads > 0:
-            import torch
-
-            torch.set_num_threads(threads)
+        self.torch_threads = self.declare_value(
+            "torch_threads", 1, "Torch threads of the OOD monitor (one: the controllers need the cores).")
         self.answer_timeout_s = self.declare_value("answer_timeout_s", 60.0, "Lock-step: drop a controller that has not answered in this long [s, wall].")
         self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: ask again after this long without an answer [s, wall].")
         retry_after_s = self.declare_value("retry_after_s", 1.0, "A dropped controller is tried again after this long [s, sim].")
@@ -184,6 +181,8 @@ class SupervisorNode(GraphNode):
     # -- set-up -----------------------------------------------------------------------------------
 
     def _load_monitor(self, sdf: SignedDistanceField):
+        import torch  # only with a monitor: a graph without one stays free of torch
+
         from underground_ros.core.learning.models import load_models
         from underground_ros.core.learning.ood import OodMonitor
         from underground_ros.ros.nodes.flow_mppi import model_directory
@@ -195,6 +194,8 @@ class SupervisorNode(GraphNode):
                 raise
             self.get_logger().info(f"no OOD score in this run: {error}")
             return None
+        if self.torch_threads > 0:
+            torch.set_num_threads(self.torch_threads)
         return OodMonitor(models, sdf, threshold=self.params.threshold)
 
     def _on_map(self, sdf: SignedDistanceField) -> None:
