@@ -24,6 +24,7 @@ gradients are needed; ``test_rollout_kernel.py`` checks that both agree to 1e-5.
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
@@ -36,9 +37,14 @@ from underground_ros.core.sdf import SignedDistanceField, distance_at
 
 __all__ = ["FusedRolloutCost", "cost_weights_vector"]
 
-# TBB (the ``tbb`` wheel in requirements.txt) is safe under fork and under threads; GNU OpenMP,
-# numba's other choice here, aborts a forked child of a process that used it.
-numba.config.THREADING_LAYER = "safe"
+# TBB (the ``tbb`` wheel in requirements.txt): safe under fork and under threads, and its
+# flights were the same to the bit in local worker processes and in Ray workers. numba's
+# OpenMP layer made an MPPI step about 1.5 ms faster here, but GNU OpenMP aborts a child
+# forked (without exec) from a process that ran the kernel, and a Ray worker's flight under it
+# differed from a local worker's in the fourth digit of the mean thrust (not understood yet).
+# An explicit NUMBA_THREADING_LAYER in the environment wins.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "safe"
 
 
 def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDArray[np.float64]:
