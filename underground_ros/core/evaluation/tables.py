@@ -262,8 +262,8 @@ def wall_time_rows(records_by_cell: Mapping[tuple[str, str], Sequence[dict[str, 
     def row(method: str, world: str, records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         wall = sum(float(record["wall_s"]) for record in records)
         sim = step_s * sum(int(record["metrics"]["steps"]) for record in records)
-        return {"method": method, "world": world, "episodes": len(records), "wall_s": round(wall, 1),
-                "wall_s_per_episode": round(wall / len(records), 2), "sim_s": round(sim, 1),
+        return {"method": method, "world": world, "episodes": len(records), "wall_s": round(wall, 3),
+                "wall_s_per_episode": round(wall / len(records), 3), "sim_s": round(sim, 1),
                 "real_time_factor": round(sim / wall, 3) if wall > 0 else None}
 
     rows, by_method = [], {}
