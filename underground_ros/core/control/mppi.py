@@ -183,10 +183,16 @@ class MppiController(SampledSequenceController):
         samples_count, horizon = self.params.samples, self.params.horizon
         u_min, u_max = self.quad_params.u_min, self.quad_params.u_max
         noise = torch.randn((samples_count, horizon, 4), generator=self.generator, dtype=self.dtype)
-        samples = torch.addcmul(self._mean, noise, torch.tensor(self.sigma, dtype=self.dtype)).clamp_(u_min, u_max)
-        samples[0] = self._mean
-        weights = self.weigh(state, samples)
-        sequence = (weights @ samples.reshape(samples_count, horizon * 4)).reshape(horizon, 4)
+        # The element-wise work runs in numpy on the noise's own memory: torch's thread pool
+        # would wake for each of these small operations and compete with the kernel's threads.
+        samples = noise.numpy()
+        mean = self._mean.numpy()
+        np.multiply(samples, np.float32(self.sigma), out=samples)
+        np.add(samples, mean, out=samples)
+        np.clip(samples, u_min, u_max, out=samples)
+        samples[0] = mean
+        weights = self.weigh(state, noise).numpy()
+        sequence = torch.from_numpy((weights @ samples.reshape(samples_count, horizon * 4)).reshape(horizon, 4))
         self._mean = torch.cat((sequence[1:], self._hover[None]), dim=0)
         return sequence
 
