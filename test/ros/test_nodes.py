@@ -149,8 +149,37 @@ def test_simulator_judges_a_collision_by_the_paper_rule(graph, simulator):
     final = next(s for s in statuses if s.message == "collided")
     values = {kv.key: kv.value for kv in final.values}
     assert values["collision"] == "true" and values["success"] == "false"
+    assert values["stale_steps"] == "0" and int(values["steps"]) > 0  # lock-step: every step had its own command
     floor_clearance = 7.4 - odometry_to_state(odometry[-1])[2]  # free space ends at z = 7.4 m (NED)
     assert floor_clearance <= PARAMS.radius + 0.05
+
+
+def test_realtime_simulator_counts_the_steps_flown_without_their_own_command(graph):
+    """Commands answer every other step: the steps in between are flown with a stale command."""
+    from underground_ros.ros.nodes.simulator import SimulatorNode
+
+    graph.publish_map(box_field())
+    node = graph.add(SimulatorNode, start=core_to_map_points(START).tolist(), realtime=True)
+    assert graph.spin_until(lambda: node.ready)
+    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    odometry = graph.listen(topics.ODOM, Odometry)
+    graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
+    assert graph.spin_until(lambda: odometry and node.status == "flying")
+    answered: set[int] = set()
+
+    def answer_even_steps() -> bool:
+        stamp = stamp_ns(odometry[-1].header.stamp)
+        step = stamp // 25_000_000
+        if step % 2 == 0 and step not in answered:
+            answered.add(step)
+            graph.publish(topics.CMD, controls_to_joint_state(np.zeros(4), odometry[-1].header.stamp))
+        return any(s.message == "collided" for s in statuses)
+
+    assert graph.spin_until(answer_even_steps, timeout_s=30.0)  # free fall onto the floor
+    final = next(s for s in statuses if s.message == "collided")
+    values = {kv.key: kv.value for kv in final.values}
+    steps, stale = int(values["steps"]), int(values["stale_steps"])
+    assert steps > 10 and 0.4 * steps <= stale < steps  # at least the odd steps; never all of them
 
 
 # -- supervisor --------------------------------------------------------------------------------

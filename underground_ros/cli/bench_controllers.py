@@ -103,7 +103,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     embedding = torch.zeros(flow.params.embedding_size)
     with torch.inference_mode():
         flow_embedding = flow.embedding(context)
-        dense_ms = {precision: _median_step_s(lambda c=controllers[precision]: c._sampler.sample(noise, flow_embedding),
+        dense_ms = {precision: _median_step_s(lambda c=controllers[precision]: c.sampler.sample(noise, flow_embedding),
                                               args.repeats) for precision in ("float32", "bfloat16")}
         gather_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
         zuko_s = _median_step_s(lambda: reference(embedding).transform.inv(noise), args.repeats)

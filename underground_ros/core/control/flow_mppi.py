@@ -122,14 +122,14 @@ class FlowMppiController(SampledSequenceController):
         self.flow = models.control_flow
         self.sampling_dtype = resolve_sampling_dtype(params.sampling_dtype)
         """The dtype the flow's matrix products run in (``params.sampling_dtype`` resolved)."""
-        self._sampler = DenseFlowSampler(self.flow.flow, self.sampling_dtype)
+        self.sampler = DenseFlowSampler(self.flow.flow, self.sampling_dtype)
+        """The flow's sampling pass in that precision."""
         self.horizon = self.flow.params.horizon
         self.rollout_cost = FusedRolloutCost(self.sdf.field, quad_params, cost_params)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(params.seed)
         self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
         self._latent_mean = torch.zeros(self.flow.features, dtype=self.dtype)
         self._goal_numpy = np.zeros(3)
-        self._given_latent: torch.Tensor | None = None
         self.last_min_cost = float("nan")
         self.last_effective_samples = float("nan")
         self.last_sequence: NDArray[np.float64] = self._hover.expand(self.horizon, 4).numpy().astype(np.float64)
@@ -153,22 +153,23 @@ class FlowMppiController(SampledSequenceController):
         ``latent`` is this state's :meth:`encode` when the caller already has it (the combined
         controller's OOD monitor encodes the same patch), so the step does not encode twice.
         """
-        self._given_latent = latent
-        try:
-            return super().command(time_s, state)
-        finally:
-            self._given_latent = None
+        del time_s
+        return self.apply(state, latent=latent)
 
-    def optimize(self, state: NDArray[np.float64]) -> torch.Tensor:
-        """One FlowMPPI iteration from ``state`` (12,) [core NED]; returns the weighted sequence (H, 4) float32."""
+    def optimize(self, state: NDArray[np.float64], latent: torch.Tensor | None = None) -> torch.Tensor:
+        """One FlowMPPI iteration from ``state`` (12,) [core NED]; returns the weighted sequence (H, 4) float32.
+
+        ``latent``: this state's :meth:`encode`, when the caller has it.
+        """
         count = self.params.samples
-        latent = self._given_latent if self._given_latent is not None else self.encode(state[0:3])
+        if latent is None:
+            latent = self.encode(state[0:3])
         context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype), torch.as_tensor(self._goal_numpy, dtype=self.dtype))
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
         noise[0] = 0.0
         latents = torch.addcmul(self._latent_mean, noise, torch.tensor(self.params.latent_std, dtype=self.dtype))
-        samples = self.flow.to_controls(self._sampler.sample(latents, self.flow.embedding(context)))
-        weights = self.weigh(state, samples)
+        samples = self.flow.to_controls(self.sampler.sample(latents, self.flow.embedding(context)))
+        weights = torch.from_numpy(self.weigh(state, samples))
         sequence = (weights @ samples.reshape(count, -1)).reshape(self.horizon, 4)
         mean = weights @ latents
         self._latent_mean = torch.cat((mean[4:], torch.zeros(4, dtype=self.dtype)))

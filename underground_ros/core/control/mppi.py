@@ -103,8 +103,8 @@ class SampledSequenceController:
         """Change the goal (3,) [m; core NED], keeping the warm start."""
         self._goal_numpy = np.asarray(goal, dtype=np.float64).reshape(3).copy()
 
-    def weigh(self, state: NDArray[np.float64], samples: torch.Tensor) -> torch.Tensor:
-        """MPPI's weights (K,) float of the sequences ``samples`` (K, H, 4) from ``state`` (12,).
+    def weigh(self, state: NDArray[np.float64], samples: torch.Tensor) -> NDArray[np.float32]:
+        """MPPI's weights (K,) float32 of the sequences ``samples`` (K, H, 4) from ``state`` (12,).
 
         One fused rollout-and-cost pass, then :func:`sample_weights`; records the diagnostics.
         """
@@ -112,7 +112,7 @@ class SampledSequenceController:
         weights = sample_weights(costs, self.temperature)
         self.last_min_cost = float(costs.min())
         self.last_effective_samples = float(1.0 / np.square(weights).sum())
-        return torch.from_numpy(weights).to(self.dtype)
+        return weights.astype(np.float32)
 
     def optimize(self, state: NDArray[np.float64]) -> torch.Tensor:
         raise NotImplementedError
@@ -120,8 +120,12 @@ class SampledSequenceController:
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
         """Rotor commands (4,) in [u_min, u_max] for the step starting at ``time_s`` in ``state`` (12,)."""
         del time_s
+        return self.apply(state)
+
+    def apply(self, state: NDArray[np.float64], **inputs) -> NDArray[np.float64]:
+        """Run :meth:`optimize` from ``state`` (with a subclass's extra ``inputs``) and return its first command, clamped."""
         with torch.inference_mode():
-            sequence = self.optimize(np.asarray(state, dtype=np.float64))
+            sequence = self.optimize(np.asarray(state, dtype=np.float64), **inputs)
         self.last_sequence = sequence.numpy().astype(np.float64)
         return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)
 
@@ -191,7 +195,7 @@ class MppiController(SampledSequenceController):
         np.add(samples, mean, out=samples)
         np.clip(samples, u_min, u_max, out=samples)
         samples[0] = mean
-        weights = self.weigh(state, noise).numpy()
+        weights = self.weigh(state, noise)
         sequence = torch.from_numpy((weights @ samples.reshape(samples_count, horizon * 4)).reshape(horizon, 4))
         self._mean = torch.cat((sequence[1:], self._hover[None]), dim=0)
         return sequence
