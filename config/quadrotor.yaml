@@ -1,4 +1,4 @@
-# The Appendix model's constants (DESIGN.md defaults). ROS 2 params-file layout so every node
+# The Appendix model's constants (the defaults of docs/DESIGN.md, "Frames and units"). ROS 2 params-file layout so every node
 # can load this file with --params-file; the core reads the `quadrotor` section.
 /**:
   ros__parameters:

@@ -1,5 +1,5 @@
 # Simulator node (underground_ros/ros/nodes/simulator.py). ROS 2 params-file layout; the node
-# also loads config/quadrotor.yaml. Task rules are the paper's (DESIGN.md "Task and metrics").
+# also loads config/quadrotor.yaml. Task rules are the paper's (docs/DESIGN.md "Task and metrics").
 /**:
   ros__parameters:
     use_sim_time: true

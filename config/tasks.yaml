@@ -1,4 +1,4 @@
-# How the stored task sets in maps/tasks/ are drawn (DESIGN.md "Task and metrics").
+# How the stored task sets in maps/tasks/ are drawn (docs/DESIGN.md "Task and metrics").
 /**:
   ros__parameters:
     tasks:

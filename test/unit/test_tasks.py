@@ -1,4 +1,4 @@
-"""Stored task sets: valid by DESIGN.md's definition, and regenerated identically from their seed."""
+"""Stored task sets: valid by docs/DESIGN.md's definition, and regenerated identically from their seed."""
 
 from __future__ import annotations
 

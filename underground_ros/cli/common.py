@@ -1,6 +1,6 @@
 """What every command-line tool shares: logging to stderr, JSON on stdout, exit codes.
 
-Exit codes (DESIGN.md): 0 success, 1 the job ran but failed, 2 bad input (one-line error).
+Exit codes (docs/DESIGN.md, "Command-line contract"): 0 success, 1 the job ran but failed, 2 bad input (one-line error).
 """
 
 from __future__ import annotations

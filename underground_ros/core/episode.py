@@ -1,6 +1,6 @@
 """Closed-loop flight of one task without ROS: the true model, a controller, the paper's rules.
 
-Rules (DESIGN.md, "Task and metrics"): the vehicle starts at rest and level at the start;
+Rules (docs/DESIGN.md, "Task and metrics"): the vehicle starts at rest and level at the start;
 it collides when the signed distance at its position is at most its radius r; it succeeds when
 it stays within r/2 of the goal position for 3 s in a row, before the time limit (300 s of sim
 time), without colliding. Commands are clamped to [u_min, u_max] before they are applied.
@@ -126,7 +126,7 @@ class EpisodeResult:
         return self.outcome == Outcome.COLLIDED
 
     def metrics(self) -> dict[str, object]:
-        """The DESIGN.md metrics plus steps, wall time and mode fractions."""
+        """The metrics of docs/DESIGN.md ("Task and metrics") plus steps, wall time and mode fractions."""
         figures = flight_metrics(self.times, self.states, self.controls, self.params)
         counts: dict[str, int] = {}
         for mode in self.modes:

@@ -92,7 +92,7 @@ class SdfParams:
 
 @dataclasses.dataclass(frozen=True)
 class TaskSetParams:
-    """How start/goal tasks are drawn (DESIGN.md: Task and metrics)."""
+    """How start/goal tasks are drawn (docs/DESIGN.md: Task and metrics)."""
 
     count: int = 100
     """Tasks per world."""

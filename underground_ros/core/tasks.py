@@ -1,6 +1,6 @@
 """Point-to-point tasks: start and goal pairs drawn from a world's free space, stored per world.
 
-A task (DESIGN.md) is a start and a goal in free space, more than 25 m apart, each with clearance
+A task (docs/DESIGN.md, "Task and metrics") is a start and a goal in free space, more than 25 m apart, each with clearance
 of at least 2r, both in the part of free space a vehicle of radius r can actually reach from
 the other; the vehicle starts at rest and level
 (:func:`underground_ros.core.dynamics.hover_state`). One hundred tasks per world are drawn from a

@@ -1,6 +1,6 @@
 """Message <-> numpy conversions; the one module that knows both the core and the ROS frames.
 
-Frames (DESIGN.md, "Frames and units"):
+Frames (docs/DESIGN.md, "Frames and units"):
 
 * The core works in NED: world ``x`` north, ``y`` east, ``z`` down; the body frame is FRD
   (forward, right, down). The core state is ``[x, y, z, r_z, r_y, r_x, vx, vy, vz, w_x, w_y, w_z]``:

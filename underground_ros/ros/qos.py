@@ -1,4 +1,4 @@
-"""QoS profiles of the topic table in DESIGN.md ("Topics"), one named constant per kind.
+"""QoS profiles of the topic table in docs/NODES.md ("Topics"), one named constant per kind.
 
 Publishers and subscribers of a topic must use the same profile; :data:`TOPIC_QOS` says which
 profile each topic of the graph uses, so a node writes ``TOPIC_QOS["/quadrotor/odom"]`` instead
@@ -61,4 +61,4 @@ TOPIC_QOS: dict[str, QoSProfile] = {
     "/task/status": LATCHED_QOS,
     "/diagnostics": DEFAULT_QOS,
 }
-"""Profile of every topic in DESIGN.md's table."""
+"""Profile of every topic in docs/NODES.md's table."""

@@ -1,6 +1,6 @@
 """Topic names of the node graph and the QoS each side uses (docs/NODES.md has the table).
 
-DESIGN.md's topics (``ros/qos.py``) plus the graph's internal ones:
+The shared topics (``ros/qos.py``) plus the graph's internal ones:
 
 * ``/task/goal``: the goal the simulator accepted (latched); rejected goals never reach a controller.
 * ``/controller/<name>/request``: the supervisor asks one controller for the command of one step
@@ -9,7 +9,7 @@ DESIGN.md's topics (``ros/qos.py``) plus the graph's internal ones:
 * ``/planner/request``: the tracker asks the planner for a plan (two-point trajectory: the state
   to plan from and the goal).
 
-Publishers of the volatile streams keep a deeper history than DESIGN.md's depth 1 (depth is not
+Publishers of the volatile streams keep a deeper history than the table's depth 1 (depth is not
 part of QoS matching): a reliable writer with depth 1 discards a sample that a slow reader (the
 recorder) has not acknowledged yet, and the recorder must see every message.
 """

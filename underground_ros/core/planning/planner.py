@@ -62,7 +62,7 @@ class SafetyPlan:
         return self.astar_s + self.corridor_s + self.scp_s
 
     def figures(self) -> dict[str, object]:
-        """The numbers plan.py prints (DESIGN.md contract)."""
+        """The numbers plan.py prints (docs/DESIGN.md, "Command-line contract")."""
         solve = self.scp.solve_s
         return {
             "converged": self.converged,
