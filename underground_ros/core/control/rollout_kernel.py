@@ -48,7 +48,7 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 
 def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDArray[np.float64]:
-    """The cost's constants (14,) in the order the kernel reads them."""
+    """The cost's weights, then r and the hover command: (16,) in the order the kernel reads them."""
     return np.array([
         params.goal_weight, params.goal_smoothing, params.stop_radius, params.velocity_weight,
         params.attitude_weight, params.angular_rate_weight, params.yaw_rate_weight, params.yaw_rate_free,

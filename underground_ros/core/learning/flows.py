@@ -212,8 +212,10 @@ class DenseFlowSampler:
                 widened_bias[layer.index_b] = last.bias[:half] / SCALE_LIMIT
                 widened[features + layer.index_b] = last.weight[half:]
                 widened_bias[features + layer.index_b] = last.bias[half:]
+                context_weight = None if layer.context is None else layer.context.weight.detach().clone()
                 self._layers.append((
-                    layer,
+                    layer.first.bias.detach().clone(),
+                    context_weight,
                     first.t().contiguous().to(matmul_dtype),
                     [(module.weight.t().contiguous().to(matmul_dtype), module.bias.to(matmul_dtype)) for module in linears[:-1]],
                     widened.t().contiguous().to(matmul_dtype),
@@ -224,9 +226,9 @@ class DenseFlowSampler:
         """y = f(z) (N, D) float32 of base noise z (N, D), for one context embedding (E,) (or None)."""
         dtype = self.matmul_dtype
         x = noise.to(torch.float32)
-        for layer, first, hidden_layers, last, last_bias in self._layers:
-            bias = layer.first.bias if layer.context is None or embedding is None else \
-                layer.first.bias + layer.context(embedding.to(torch.float32))
+        for first_bias, context_weight, first, hidden_layers, last, last_bias in self._layers:
+            bias = first_bias if context_weight is None or embedding is None else \
+                torch.addmv(first_bias, context_weight, embedding.to(torch.float32))
             hidden = nn.functional.silu(torch.addmm(bias.to(dtype), x.to(dtype), first), inplace=True)
             for weight, hidden_bias in hidden_layers:
                 hidden = nn.functional.silu(torch.addmm(hidden_bias, hidden, weight), inplace=True)
