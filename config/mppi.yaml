@@ -19,11 +19,18 @@
       velocity_weight: 0.5      # w_vel [s^2/m^2] per step, near the goal
       attitude_weight: 1.0     # w_att [1/rad^2] per step, near the goal
       angular_rate_weight: 0.15 # w_rate [s^2/rad^2] per step, near the goal
-      yaw_rate_weight: 0.0      # w_yaw [s^2/rad^2] per step on (|w_z| - w_free)^2, everywhere: 0 = off, as the
-                                # results in docs/RESULTS.md were flown; 5.0 stops the spin (measured there)
+      yaw_rate_weight: 0.0      # w_yaw [s^2/rad^2] per step on (|w_z| - w_free)^2, everywhere: 0 = off
       yaw_rate_free: 1.0        # w_free [rad/s]
-      max_speed: 2.0            # v_max [m/s]
+      # The goal term and the speed terms. The cost before the geodesic goal and the braking
+      # term, for measuring what each change does: goal_term: euclidean, max_speed: 2.0,
+      # brake_weight: 0.0 (docs/RESULTS.md says which results were flown with which).
+      goal_term: geodesic       # geodesic (Euclidean + the detour through free space) or euclidean
+      geodesic_stride: 2        # nodes of the geodesic search every 2 voxels (0.4 m on a 0.2 m map)
+      max_speed: 6.0            # v_max [m/s]: a plain limit, the paper's fastest mean speed was 6.6 m/s
       speed_weight: 3.0         # w_spd [s^2/m^2] per step, on (|v| - v_max)^2
+      brake_weight: 50.0        # w_brk [1/m^2] per step, on the shortfall of room to stop (0 = off)
+      brake_acceleration: 4.0   # a_brk [m/s^2]: a quarter of full thrust's 16 m/s^2, leaving attitude authority
+      reaction_time: 0.2        # t_react [s]: tilting to brake takes about this long
       collision_cost: 3000.0  # W_col per step with sdf <= r
       barrier_margin: 0.3       # delta [m] of clearance beyond r
       barrier_weight: 60.0     # w_bar per step at contact

@@ -13,6 +13,7 @@ from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.dynamics import hover_state
 from underground_ros.core.dynamics_torch import QuadrotorTorch
 from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.planning.geodesic import goal_detour_field
 from underground_ros.core.sdf import SignedDistanceField, signed_distance_transform
 from underground_ros.core.sdf_torch import TorchSdf
 
@@ -44,7 +45,13 @@ def reference(field: SignedDistanceField, cost_params: CostParams, starts: np.nd
     state = torch.as_tensor(starts[rows], dtype=dtype)
     sequences = torch.as_tensor(controls, dtype=dtype)
     trajectories = model.rollout(state, sequences)[:, 1:]
-    costs = cost(trajectories, sequences, torch.as_tensor(goals[rows], dtype=dtype)[:, None, :])
+    costs = torch.empty(count, dtype=dtype)
+    for context, goal in enumerate(goals):  # one goal, and its detour field, at a time
+        detour = None
+        if cost_params.geodesic:
+            detour = TorchSdf(goal_detour_field(field, goal, QUAD.radius, cost_params.geodesic_stride), dtype)
+        mine = torch.as_tensor(rows == context)
+        costs[mine] = cost(trajectories[mine], sequences[mine], torch.as_tensor(goal, dtype=dtype), detour)
     clearance = sdf.query(trajectories[..., 0:3]) - QUAD.radius
     return (torch.nan_to_num(costs, nan=float("inf")).double().numpy(), clearance.min(-1).values.double().numpy(),
             clearance.abs().min(-1).values.double().numpy())
@@ -58,7 +65,9 @@ def random_problem(rng: np.random.Generator, field: SignedDistanceField, context
     starts[:, 3:6] += rng.normal(0.0, 0.2, size=(contexts, 3))
     starts[:, 6:9] = rng.normal(0.0, 2.0, size=(contexts, 3))
     starts[:, 9:12] = rng.normal(0.0, 0.5, size=(contexts, 3))
-    goals = rng.uniform(low, high, size=(contexts, 3))
+    candidates = rng.uniform(low, high, size=(200 * contexts, 3))
+    goals = candidates[field.query(candidates) > 2.0 * QUAD.radius][:contexts]  # geodesic goals must be free
+    assert len(goals) == contexts
     controls = np.clip(QUAD.hover_command + rng.normal(0.0, 0.4, size=(count, horizon, 4)), QUAD.u_min, QUAD.u_max)
     return starts, controls.astype(np.float32), goals
 
@@ -67,13 +76,17 @@ def random_problem(rng: np.random.Generator, field: SignedDistanceField, context
 def test_fused_costs_equal_the_torch_reference_on_random_maps(seed: int) -> None:
     rng = np.random.default_rng(seed)
     field = random_field(rng)
-    cost_params = CostParams(yaw_rate_weight=float(rng.choice([0.0, 5.0])))
+    cost_params = CostParams(yaw_rate_weight=float(rng.choice([0.0, 5.0])), goal_term=str(rng.choice(["geodesic", "euclidean"])),
+                             brake_weight=float(rng.choice([0.0, 50.0])))
     starts, controls, goals = random_problem(rng, field, contexts=4, count=256, horizon=int(rng.integers(5, 51)))
     costs, clearances = FusedRolloutCost(field, QUAD, cost_params).costs_and_clearances(starts, controls, goals)
     # The kernel computes in float64: against the float64 reference it agrees to rounding; the
     # float32 reference carries its own rounding (positions off by up to 1e-5 m after 50 steps,
-    # which the steep barrier turns into relative cost errors of a few 1e-5).
-    for dtype, tolerance in ((torch.float64, 1e-8), (torch.float32, 1e-4)):
+    # which the steep barrier turns into relative cost errors of a few 1e-5; the braking term
+    # reads the field's gradient, which jumps at cell faces, so a rollout that grazes a face
+    # within that rounding may differ by a few 1e-4).
+    float32_tolerance = 1e-3 if cost_params.brake_weight > 0 else 1e-4
+    for dtype, tolerance in ((torch.float64, 1e-8), (torch.float32, float32_tolerance)):
         expected, expected_clearance, closest = reference(field, cost_params, starts, controls, goals, dtype)
         # The collision term is a step function of the clearance: a rollout that passes within
         # rounding of the threshold may legitimately count one step more or less.
@@ -120,7 +133,7 @@ def test_each_weight_reaches_the_kernel() -> None:
     field = random_field(rng)
     starts, controls, goals = random_problem(rng, field, contexts=2, count=32, horizon=25)
     base = CostParams(yaw_rate_weight=1.0)
-    for name in [field.name for field in dataclasses.fields(CostParams)]:
+    for name in [field.name for field in dataclasses.fields(CostParams) if field.type == "float"]:
         changed = dataclasses.replace(base, **{name: 2.0 * getattr(base, name)})
         costs = FusedRolloutCost(field, QUAD, changed)(starts, controls, goals)
         expected, _, closest = reference(field, changed, starts, controls, goals, torch.float64)

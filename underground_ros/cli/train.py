@@ -34,7 +34,7 @@ def plot_history(history: dict[str, list[float]], path: Path) -> None:
 
     figure, axes = plt.subplots(1, 3, figsize=(15, 4))
     panels = [("vae_loss", "VAE: negative ELBO per patch"), ("prior_nll_per_dim", "OOD prior: NLL per dimension [nats]"),
-              ("flow_loss", "control flow: VI-MPC loss")]
+              ("flow_loss", "control flow: target NLL per dimension")]
     for axis, (key, title) in zip(axes, panels, strict=True):
         values = history.get(key, [])
         axis.plot(values, lw=0.8)
@@ -42,10 +42,10 @@ def plot_history(history: dict[str, list[float]], path: Path) -> None:
         axis.set_xlabel("step")
         if key == "vae_loss" and values and min(values) > 0:
             axis.set_yscale("log")
-    if history.get("flow_cost"):
+    if history.get("flow_target_cost"):
         twin = axes[2].twinx()
-        twin.plot(history["flow_cost"], lw=0.6, color="tab:orange", alpha=0.6)
-        twin.set_ylabel("mean trajectory cost J", color="tab:orange")
+        twin.plot(history["flow_target_cost"], lw=0.6, color="tab:orange", alpha=0.6)
+        twin.set_ylabel("targets' elite cost J", color="tab:orange")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)

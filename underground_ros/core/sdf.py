@@ -109,6 +109,43 @@ def distance_at(values: NDArray[np.float32], origin: NDArray[np.float64], invers
     return c0 + fx * (c1 - c0) - math.sqrt(ex * ex + ey * ey + ez * ez)
 
 
+@numba.njit(cache=True, inline="always")
+def distance_and_gradient_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_resolution: float,
+                             x: float, y: float, z: float) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
+    """Trilinear signed distance [m] and its gradient (3 floats) [-] at (x, y, z) [m; core NED].
+
+    The same interpolant and gradient as :meth:`SignedDistanceField.query_with_gradient`
+    (outside the grid: the clamped axes' derivative is replaced by the direction away from the box).
+    """
+    nx, ny, nz = values.shape
+    i0, fx, ex = _cell_along(x, origin[0], nx, inverse_resolution)
+    j0, fy, ey = _cell_along(y, origin[1], ny, inverse_resolution)
+    k0, fz, ez = _cell_along(z, origin[2], nz, inverse_resolution)
+    i1, j1, k1 = min(i0 + 1, nx - 1), min(j0 + 1, ny - 1), min(k0 + 1, nz - 1)
+    v000, v001 = values[i0, j0, k0], values[i0, j0, k1]
+    v010, v011 = values[i0, j1, k0], values[i0, j1, k1]
+    v100, v101 = values[i1, j0, k0], values[i1, j0, k1]
+    v110, v111 = values[i1, j1, k0], values[i1, j1, k1]
+    c00 = v000 + fz * (v001 - v000)
+    c01 = v010 + fz * (v011 - v010)
+    c10 = v100 + fz * (v101 - v100)
+    c11 = v110 + fz * (v111 - v110)
+    c0 = c00 + fy * (c01 - c00)
+    c1 = c10 + fy * (c11 - c10)
+    grad_x = (c1 - c0) * inverse_resolution
+    grad_y = ((c01 - c00) + fx * ((c11 - c10) - (c01 - c00))) * inverse_resolution
+    dz00, dz01, dz10, dz11 = v001 - v000, v011 - v010, v101 - v100, v111 - v110
+    dz0 = dz00 + fy * (dz01 - dz00)
+    dz1 = dz10 + fy * (dz11 - dz10)
+    grad_z = (dz0 + fx * (dz1 - dz0)) * inverse_resolution
+    outside = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if outside > 0.0:
+        grad_x = -ex / outside if ex != 0.0 else grad_x
+        grad_y = -ey / outside if ey != 0.0 else grad_y
+        grad_z = -ez / outside if ez != 0.0 else grad_z
+    return c0 + fx * (c1 - c0) - outside, grad_x, grad_y, grad_z
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class SignedDistanceField:
     """Signed distances sampled at voxel centres [m; core NED].

@@ -71,6 +71,19 @@ class TorchSdf:
         distance = distance - torch.linalg.vector_norm(flat - clamped, dim=-1)
         return distance.reshape(leading)
 
+    def interpolate(self, points: torch.Tensor) -> torch.Tensor:
+        """The trilinear interpolant (...) at positions (..., 3) clamped to the grid, without the outside term.
+
+        For node grids that are not distances to rock (a goal's detour field,
+        :class:`underground_ros.core.planning.geodesic.GoalDetourField`, which this class also wraps).
+        """
+        leading = points.shape[:-1]
+        _, corner, frac, _ = self._corners(points.reshape(-1, 3).to(self.dtype))
+        fx, fy, fz = frac.unbind(-1)
+        along_z = torch.lerp(corner[..., 0], corner[..., 1], fz[:, None, None])
+        along_yz = torch.lerp(along_z[..., 0], along_z[..., 1], fy[:, None])
+        return torch.lerp(along_yz[:, 0], along_yz[:, 1], fx).reshape(leading)
+
     def query_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Distance (...) [m] and gradient (..., 3) of the trilinear interpolant.
 
@@ -95,7 +108,9 @@ class TorchSdf:
         outside = torch.linalg.vector_norm(excess, dim=-1)
         distance = distance - outside
         is_clamped = excess != 0
-        direction = excess / torch.clamp(outside, min=torch.finfo(self.dtype).tiny)[:, None]
+        # A unit denominator inside the grid (where excess is 0): dividing by a tiny one would
+        # give autograd an infinite factor, and inf * 0 = nan in the braking term's gradient.
+        direction = excess / torch.where(outside > 0, outside, torch.ones_like(outside))[:, None]
         gradient = torch.where(is_clamped, torch.zeros_like(gradient), gradient) - direction
         return distance.reshape(leading), gradient.reshape(*leading, 3)
 

@@ -5,14 +5,18 @@ not charged: no sample can change it), the cost of one trajectory is
 
     C = sum_{h=1}^{H} c(s_h, u_h)
 
-    c(s, u) = c_goal + c_stop + c_yaw + c_speed + c_collision + c_barrier + c_control  [-]
+    c(s, u) = c_goal + c_stop + c_yaw + c_speed + c_brake + c_collision + c_barrier + c_control  [-]
 
 with p = s[0:3] the position [m; core NED], d = |p - g| the distance to the goal g [m],
 v = s[6:9] [m/s], (r_y, r_x) = s[4], s[5] pitch and roll [rad], w = s[9:12] [rad/s], phi(p)
 the signed distance field [m] and r the vehicle radius [m]:
 
-    c_goal      = w_goal (sqrt(d^2 + eps^2) - eps)                  w_goal [1/m], eps [m]
-                  (distance to the goal, smoothed so it is differentiable and exactly 0 there)
+    c_goal      = w_goal (sqrt(d^2 + eps^2) - eps + E_g(p))            w_goal [1/m], eps [m]
+                  (distance to the goal, smoothed so it is differentiable and exactly 0 there,
+                  plus, with ``goal_term: geodesic``, the detour E_g >= 0 [m] that rock forces
+                  on the way, from :mod:`underground_ros.core.planning.geodesic`: the sum is the
+                  distance through free space, with no local minimum behind a wall; with
+                  ``goal_term: euclidean`` E_g = 0)
     c_stop      = beta(d) (w_vel |v|^2 + w_att (r_x^2 + r_y^2) + w_rate |w|^2)
                   w_vel [s^2/m^2], w_att [1/rad^2], w_rate [s^2/rad^2],
                   beta(d) = clip(1 - d / R_stop, 0, 1) [-]
@@ -23,7 +27,13 @@ the signed distance field [m] and r the vehicle radius [m]:
                   and the vehicle spins up to 10 rad/s; off (w_yaw = 0) in config/mppi.yaml,
                   which the results in docs/RESULTS.md were flown with, see there)
     c_speed     = w_spd max(0, |v| - v_max)^2                       w_spd [s^2/m^2], v_max [m/s]
-                  (speeds the 1.25 s horizon cannot brake from before a wall are penalised)
+                  (a plain speed limit)
+    c_brake     = w_brk max(0, v_n t_react + v_n^2 / (2 a_brk) - (phi(p) - r))^2    w_brk [1/m^2]
+                  v_n = max(0, -v . grad phi(p)) [m/s], the speed towards the nearest rock;
+                  t_react [s], a_brk [m/s^2]
+                  (the room to stop: charges a state that could not stop before rock even if
+                  the rollout ends before it gets there, and leaves speed along a wall free,
+                  so the vehicle may fly fast down a corridor and slows near rock)
     c_collision = W_col [phi(p) <= r]                               W_col [-]
                   (the task's collision rule; a step spent inside rock costs W_col)
     c_barrier   = w_bar (max(0, 1 - (phi(p) - r) / delta))^2        w_bar [-], delta [m]
@@ -45,7 +55,9 @@ import torch
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf_torch import TorchSdf
 
-__all__ = ["CostParams", "TrajectoryCost"]
+__all__ = ["CostParams", "TrajectoryCost", "GOAL_TERMS"]
+
+GOAL_TERMS = ("geodesic", "euclidean")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,10 +80,20 @@ class CostParams:
     """w_yaw: cost of the squared excess of |w_z| over w_free, everywhere, per step [s^2/rad^2] (0: off)."""
     yaw_rate_free: float = 1.0
     """w_free: the yaw rate below which c_yaw is 0 [rad/s]."""
-    max_speed: float = 2.0
+    goal_term: str = "geodesic"
+    """``geodesic`` (Euclidean distance plus the detour through free space) or ``euclidean``."""
+    geodesic_stride: int = 2
+    """Node spacing of the geodesic search, in map voxels (2 on a 0.2 m map: 0.4 m)."""
+    max_speed: float = 6.0
     """v_max: speed above which c_speed applies [m/s]."""
     speed_weight: float = 3.0
     """w_spd: cost of the squared speed excess over v_max, per step [s^2/m^2]."""
+    brake_weight: float = 50.0
+    """w_brk: cost of the squared shortfall of room to stop, per step [1/m^2] (0: off)."""
+    brake_acceleration: float = 4.0
+    """a_brk: deceleration the stopping distance assumes [m/s^2]."""
+    reaction_time: float = 0.2
+    """t_react: time before the braking starts (tilting takes time) [s]."""
     collision_cost: float = 3000.0
     """W_col: cost of one step with phi(p) <= r [-]."""
     barrier_margin: float = 0.3
@@ -83,10 +105,20 @@ class CostParams:
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
-            if getattr(self, field.name) < 0:
+            value = getattr(self, field.name)
+            if not isinstance(value, str) and value < 0:
                 raise ValueError(f"cost parameter {field.name} must be non-negative")
-        if self.stop_radius <= 0 or self.barrier_margin <= 0:
-            raise ValueError("stop_radius and barrier_margin must be positive")
+        if self.stop_radius <= 0 or self.barrier_margin <= 0 or self.brake_acceleration <= 0:
+            raise ValueError("stop_radius, barrier_margin and brake_acceleration must be positive")
+        if self.goal_term not in GOAL_TERMS:
+            raise ValueError(f"goal_term must be one of {', '.join(GOAL_TERMS)}, got {self.goal_term!r}")
+        if self.geodesic_stride < 1:
+            raise ValueError("geodesic_stride must be at least 1")
+
+    @property
+    def geodesic(self) -> bool:
+        """Whether the goal term adds the detour through free space."""
+        return self.goal_term == "geodesic"
 
 
 class TrajectoryCost:
@@ -109,12 +141,14 @@ class TrajectoryCost:
         self._radius = float(quad_params.radius)
         self._hover = float(quad_params.hover_command)
 
-    def running(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    def running(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor,
+                detour: TorchSdf | None = None) -> torch.Tensor:
         """Per-step cost c(s_h, u_h): states (..., 12), controls (..., 4), goal (3,) -> (...).
 
         Leading dimensions of states and controls must match; differentiable in both. The goal
         may also carry leading dimensions that broadcast against the states' (one goal per
-        batch row, as in training).
+        batch row, as in training). ``detour`` wraps the goal's
+        :class:`~underground_ros.core.planning.geodesic.GoalDetourField` (E_g; ``None``: E_g = 0).
         """
         if states.shape[-1] != 12 or controls.shape[-1] != 4 or states.shape[:-1] != controls.shape[:-1]:
             raise ValueError(f"expected states (..., 12) and controls (..., 4), got {tuple(states.shape)}, {tuple(controls.shape)}")
@@ -125,6 +159,8 @@ class TrajectoryCost:
         eps = p.goal_smoothing
         distance = torch.sqrt(distance_sq + eps * eps)
         total = (distance - eps) * p.goal_weight
+        if detour is not None:
+            total = total + detour.interpolate(position).to(states.dtype) * p.goal_weight
 
         gate = torch.clamp(1.0 - distance / p.stop_radius, min=0.0)
         speed_sq = states[..., 6:9].square().sum(-1)
@@ -138,17 +174,23 @@ class TrajectoryCost:
             excess_yaw_rate = torch.clamp(states[..., 11].abs() - p.yaw_rate_free, min=0.0)
             total = total + excess_yaw_rate.square() * p.yaw_rate_weight
 
-        clearance = self.sdf.query(position).to(states.dtype) - self._radius
+        distance_to_rock, normal = self.sdf.query_with_gradient(position)
+        clearance = distance_to_rock.to(states.dtype) - self._radius
+        if p.brake_weight > 0.0:
+            approach = torch.clamp(-(states[..., 6:9] * normal.to(states.dtype)).sum(-1), min=0.0)
+            stopping = approach * p.reaction_time + approach.square() / (2.0 * p.brake_acceleration)
+            total = total + torch.clamp(stopping - clearance, min=0.0).square() * p.brake_weight
         total = total + (clearance <= 0).to(states.dtype) * p.collision_cost
         total = total + torch.clamp(1.0 - clearance / p.barrier_margin, min=0.0).square() * p.barrier_weight
 
         total = total + (controls - self._hover).square().sum(-1) * p.control_weight
         return total
 
-    def __call__(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    def __call__(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor,
+                 detour: TorchSdf | None = None) -> torch.Tensor:
         """Total cost sum_h c(s_h, u_h): states (..., H, 12), controls (..., H, 4), goal (3,) -> (...).
 
         ``states`` are s_1..s_H, the states *after* each control (drop the start state of a
-        :meth:`QuadrotorTorch.rollout`).
+        :meth:`QuadrotorTorch.rollout`); ``detour`` as in :meth:`running`.
         """
-        return self.running(states, controls, goal).sum(-1)
+        return self.running(states, controls, goal, detour).sum(-1)

@@ -14,7 +14,10 @@ sequential loop over its H steps in registers, the N sequences run in parallel (
 
 Start states and goals come one per *context*: S rows, and sequence n belongs to context
 n mod S (one row for a control step; in training, M samples of B contexts flattened
-sample-major, so n = m B + b). Arithmetic is float64 whatever the inputs' dtype; a rollout
+sample-major, so n = m B + b). With ``goal_term: geodesic`` each goal's detour field
+(:mod:`underground_ros.core.planning.geodesic`) is computed on the goal's first use and kept
+in a small cache; the braking term reads the SDF's trilinear gradient in the same lookup as
+its value. Arithmetic is float64 whatever the inputs' dtype; a rollout
 that leaves the finite numbers costs +inf (the torch path's ``nan_to_num(nan=inf)``).
 
 The torch :class:`TrajectoryCost` with :class:`QuadrotorTorch` stays the reference where
@@ -33,7 +36,8 @@ from numpy.typing import ArrayLike, NDArray
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField, distance_at
+from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at
+from underground_ros.core.sdf import SignedDistanceField, distance_and_gradient_at
 
 __all__ = ["FusedRolloutCost", "cost_weights_vector"]
 
@@ -48,12 +52,13 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 
 def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDArray[np.float64]:
-    """The cost's weights, then r and the hover command: (16,) in the order the kernel reads them."""
+    """The cost's weights, r and the hover command, then the braking term's: (19,) in the kernel's order."""
     return np.array([
         params.goal_weight, params.goal_smoothing, params.stop_radius, params.velocity_weight,
         params.attitude_weight, params.angular_rate_weight, params.yaw_rate_weight, params.yaw_rate_free,
         params.max_speed, params.speed_weight, params.collision_cost, params.barrier_margin,
         params.barrier_weight, params.control_weight, quad_params.radius, quad_params.hover_command,
+        params.brake_weight, params.reaction_time, 1.0 / (2.0 * params.brake_acceleration),
     ], dtype=np.float64)
 
 
@@ -61,12 +66,19 @@ def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDA
 def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], controls: NDArray, dt: float,
                    model: NDArray[np.float64], weights: NDArray[np.float64], values: NDArray[np.float32],
                    origin: NDArray[np.float64], inverse_resolution: float,
+                   detours: NDArray[np.float32], detour_origin: NDArray[np.float64], detour_inverse_resolution: float,
+                   detour_rows: NDArray[np.int64],
                    costs: NDArray[np.float64], clearances: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
-    """Fill ``costs`` (N,) and ``clearances`` (N,) (min over h of phi(p_h) - r [m]) for ``controls`` (N, H, 4)."""
+    """Fill ``costs`` (N,) and ``clearances`` (N,) (min over h of phi(p_h) - r [m]) for ``controls`` (N, H, 4).
+
+    ``detours`` (G, gx, gy, gz) are goal detour fields on one node grid; context s uses row
+    ``detour_rows[s]``, or none (E_g = 0) where that is negative.
+    """
     w_goal, eps, stop_radius, w_vel = weights[0], weights[1], weights[2], weights[3]
     w_att, w_rate, w_yaw, yaw_free = weights[4], weights[5], weights[6], weights[7]
     v_max, w_spd, w_col, margin = weights[8], weights[9], weights[10], weights[11]
     w_bar, w_u, radius, hover = weights[12], weights[13], weights[14], weights[15]
+    w_brake, reaction, half_inverse_decel = weights[16], weights[17], weights[18]
     contexts = starts.shape[0]
     horizon = controls.shape[1]
     # Each sequence's state and rate live in its own rows of one buffer allocated here: numba
@@ -79,6 +91,7 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
         rate = work[n, 1]
         state[:] = starts[context]
         gx, gy, gz = goals[context, 0], goals[context, 1], goals[context, 2]
+        detour_row = detour_rows[context]
         total = 0.0
         lowest = np.inf
         for h in range(horizon):
@@ -97,6 +110,9 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
             dx, dy, dz = state[0] - gx, state[1] - gy, state[2] - gz
             distance = math.sqrt(dx * dx + dy * dy + dz * dz + eps * eps)
             step_cost = (distance - eps) * w_goal
+            if detour_row >= 0:
+                step_cost += w_goal * detour_at(detours[detour_row], detour_origin, detour_inverse_resolution,
+                                                state[0], state[1], state[2])
             gate = max(1.0 - distance / stop_radius, 0.0)
             speed_sq = state[6] * state[6] + state[7] * state[7] + state[8] * state[8]
             excess = max(math.sqrt(speed_sq + 1e-12) - v_max, 0.0)
@@ -107,8 +123,14 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
             if w_yaw > 0.0:
                 excess_yaw = max(abs(state[11]) - yaw_free, 0.0)
                 step_cost += excess_yaw * excess_yaw * w_yaw
-            clearance = distance_at(values, origin, inverse_resolution, state[0], state[1], state[2]) - radius
+            rock, normal_x, normal_y, normal_z = distance_and_gradient_at(
+                values, origin, inverse_resolution, state[0], state[1], state[2])
+            clearance = rock - radius
             lowest = min(lowest, clearance)
+            if w_brake > 0.0:
+                approach = max(-(state[6] * normal_x + state[7] * normal_y + state[8] * normal_z), 0.0)
+                shortfall = max(approach * reaction + approach * approach * half_inverse_decel - clearance, 0.0)
+                step_cost += shortfall * shortfall * w_brake
             if clearance <= 0.0:
                 step_cost += w_col
             barrier = max(1.0 - clearance / margin, 0.0)
@@ -127,13 +149,15 @@ class FusedRolloutCost:
         field: the map (its float32 values are read in place).
         quad_params: the model's constants, the vehicle radius r and the hover command.
         cost_params: the weights of the cost (the same as :class:`TrajectoryCost`'s).
+        detour_capacity: goals whose detour fields are kept (one call may use this many).
 
     Example:
         >>> fused = FusedRolloutCost(world.sdf, QuadrotorParams(), CostParams())
         >>> costs = fused(state, sequences, goal)         # (12,), (K, H, 4), (3,) -> (K,)
     """
 
-    def __init__(self, field: SignedDistanceField, quad_params: QuadrotorParams, cost_params: CostParams):
+    def __init__(self, field: SignedDistanceField, quad_params: QuadrotorParams, cost_params: CostParams,
+                 detour_capacity: int = 4):
         self.field = field
         self.quad_params = quad_params
         self.cost_params = cost_params
@@ -142,6 +166,11 @@ class FusedRolloutCost:
         self._inverse_resolution = 1.0 / float(field.resolution)
         self._model = np.array(kernel_constants(quad_params))
         self._weights = cost_weights_vector(cost_params, quad_params)
+        self.detours: GoalDetourCache | None = None
+        """The goals' detour fields (``goal_term: geodesic``), computed on first use of a goal."""
+        if cost_params.geodesic:
+            self.detours = GoalDetourCache(field, quad_params.radius, cost_params.geodesic_stride, detour_capacity)
+        self._no_detour = np.zeros((1, 2, 2, 2), dtype=np.float32)
 
     def costs_and_clearances(
         self, starts: ArrayLike, controls: NDArray, goals: ArrayLike
@@ -169,8 +198,15 @@ class FusedRolloutCost:
             raise ValueError(f"{len(starts)} starts, {len(goals)} goals and {len(controls)} sequences do not pair up")
         costs = np.empty(len(controls))
         clearances = np.empty(len(controls))
+        if self.detours is not None:
+            detours, rows = self.detours.stack, self.detours.indices(goals)
+            detour_origin, detour_inverse_resolution = self.detours.origin, 1.0 / self.detours.resolution
+        else:
+            detours, rows = self._no_detour, np.full(len(goals), -1, dtype=np.int64)
+            detour_origin, detour_inverse_resolution = self._origin, 1.0
         _rollout_costs(starts, goals, controls, float(self.quad_params.dt), self._model, self._weights,
-                       self._values, self._origin, self._inverse_resolution, costs, clearances)
+                       self._values, self._origin, self._inverse_resolution,
+                       detours, detour_origin, detour_inverse_resolution, rows, costs, clearances)
         return costs, clearances
 
     def __call__(self, starts: ArrayLike, controls: NDArray, goals: ArrayLike) -> NDArray[np.float64]:

@@ -7,36 +7,52 @@ Three phases, each seeded from ``TrainingConfig.seed``:
 2. **OOD prior** by maximum likelihood on the VAE encodings mu(x) of those patches; the NLL of
    a held-out in-distribution split gives the score's normalisation constants
    (:class:`OodNormalization`).
-3. **Control flow**, the variational-inference MPC objective (Okada and Taniguchi; the training
+3. **Control flow**, the variational-inference MPC setting (Okada and Taniguchi; the training
    of FlowMPPI in Power and Berenson). For a context C the optimal control distribution is
    q*(y | C) proportional to p(y) exp(-J(y; C) / lambda), with p = N(0, I) the prior over flow
    coordinates y (y = 0 is hover) and J the trajectory cost of :class:`TrajectoryCost` of the
-   rollout of U(y) with the true model. The flow q_theta is fitted by weighted maximum
-   likelihood (minimising KL(target || q_theta)) to a target that mixes the cost-weighted
-   samples of the current flow with the prior:
+   rollout of U(y) with the true model. Each training context carries its own target, a
+   diagonal Gaussian T_C = N(m_C, diag s_C^2) in y, sharpened by **iterated reweighting**
+   every time the context is drawn:
 
-       L(theta) = -E_C [ (1 - eta) sum_k w_k log q_theta(y_k | C) + eta mean_j log q_theta(y~_j | C) ],
-       y_k ~ q_theta(. | C),  y~_j ~ p = N(0, I),
-       w = softmax_k(-(J(y_k; C) - min_j J(y_j; C)) / lambda_C),  lambda_C = max(lambda, std_k J(y_k; C)),
+       samples: N_f from the current flow q_theta(. | C) and N_t from T_C (from p on the first visit);
+       elites: the E with the lowest J;   m_C <- (1 - a) m_C + a mean(elites),   s_C <- s;
+       repeated ``target_iterations`` times (later rounds from T_C only),
 
-   with the weights held constant. The first term is the exponentiated-cost weighting MPPI
-   applies online (VI-MPC's update), so the flow learns to propose what MPPI's weighted average
-   would choose; the prior term keeps a share eta of its mass spread as widely as p, so
-   FlowMPPI always explores. Measured departures from the plain estimator, each of which failed:
-   with lambda = 20 alone the weights sit on one sample (effective sample size 1.0-1.5 of 32);
-   with the self-normalised importance ratio p / q_theta (which would make the fixed point
-   exactly p exp(-J / lambda)) the ratio's noise in 200 dimensions outweighed the cost and the
-   flow fell out of the sky; without the prior term the flow collapsed onto its elite samples
-   (entropy from 283 to below 0 nats in 700 steps) until its density overflowed; and
-   differentiating the cost through the 50-step rollout (the reverse KL) learned little per step
-   and diverged on contexts from the flown episodes. The rollouts need no gradients (only the
-   flow's density does), which keeps a training step to about a tenth of a second on two cores.
+   (the cross-entropy method's mean update, the hard-threshold limit of the exponentiated-cost
+   weighting that MPPI applies online). The spread s is fixed: the elites' own spread stays
+   near the prior's in the many coordinates the cost hardly depends on, and a target that wide
+   taught the flow nothing (measured: the loss stayed at 1.33 nats per coordinate, the prior's
+   being 1.42). The flow is then fitted to the targets by **weighted maximum
+   likelihood** (minimising KL(T_C || q_theta) by samples), with a share eta of its target the
+   prior p so that FlowMPPI keeps exploring:
+
+       L(theta) = -E_C [ (1 - eta) mean_j log q_theta(y_j | C) + eta mean_i log q_theta(y~_i | C) ],
+       y_j ~ T_C,  y~_i ~ p.
+
+   Because the targets persist, the sharpening is amortised over the whole run: a context seen
+   ten times has had ten rounds of reweighting. Measured on the previous estimator (the flow's
+   own samples reweighted once at a temperature widened to the costs' spread, eta = 0.3): its
+   flow barely moved from the prior (entropy 283.8 -> 283.5 nats) and its samples cost 0.94x
+   (Block) and 0.77x (Tunnels) the prior's; with lambda = 20 alone the weights sat on one
+   sample; with the self-normalised importance ratio p / q_theta the ratio's noise in 200
+   dimensions outweighed the cost; and differentiating the cost through the 50-step rollout
+   learned little per step and diverged. The rollouts need no gradients, only the flow's
+   density does.
+
    Contexts come from a replay pool seeded with states drawn over the free space (random
-   speed, attitude and rates, goals far and near), then grown with the states of the training
-   episodes, flown in rounds with the current flow (FlowMPPI with ``collection_samples``
-   samples) between random start/goal pairs that are not the evaluation tasks (a different
-   task seed). The dynamics are known, so the model-based RL loop needs no model fitting:
-   each round widens the contexts to where the learned controller actually flies.
+   speed, attitude and rates) paired with goals from a fixed pool of ``goal_pool`` free
+   points (so the geodesic goal term needs one search per pool goal), then grown with the
+   states of the training episodes. The episodes are a curriculum of short hops (a start
+   ``hop_min_m`` to ``hop_max_m`` from a pool goal, reachable without a long detour), flown in
+   rounds with the current flow (FlowMPPI with ``collection_samples`` samples), so that they
+   do reach their goals and their states are the ones the learned controller meets. The
+   dynamics are known, so the model-based RL loop needs no model fitting.
+
+   Reported, on ``holdout_contexts`` contexts drawn with another seed: the mean J of K flow
+   samples over that of K prior samples (``flow_over_prior_cost_ratio``) and the flow's
+   entropy (mean -log q of its samples), before and after training; and the episodes' success
+   rate per round.
 """
 
 from __future__ import annotations
@@ -66,12 +82,15 @@ from underground_ros.core.learning.flows import (
 from underground_ros.core.learning.models import LearnedModels, OodNormalization, architecture_of
 from underground_ros.core.learning.patches import patch_features, sample_free_positions
 from underground_ros.core.learning.vae import SdfVae, VaeParams
-from underground_ros.core.params import QuadrotorParams, TaskSetParams
+from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.planning.geodesic import GoalDetourCache
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.sdf_torch import TorchSdf
-from underground_ros.core.tasks import generate_tasks
 
-__all__ = ["TrainingConfig", "TrainingResult", "train_models", "vi_mpc_loss", "synthetic_contexts", "QUICK_OVERRIDES"]
+__all__ = [
+    "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingResult", "flow_evaluation", "hop_tasks",
+    "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models",
+]
 
 LOG = logging.getLogger(__name__)
 
@@ -97,25 +116,48 @@ class TrainingConfig:
     prior_learning_rate: float = 1e-3
     episodes: int = 256
     """Training episodes (Table II: 256)."""
-    episode_steps: int = 160
-    """Control steps flown per training episode (4 s)."""
+    episode_steps: int = 480
+    """Control steps a training episode may fly (12 s); it ends early at success or collision."""
+    hop_min_m: float = 4.0
+    """Shortest start-goal distance of a training episode [m]."""
+    hop_max_m: float = 12.0
+    """Longest start-goal distance of a training episode [m]."""
+    goal_pool: int = 64
+    """Free points every training goal is drawn from."""
     context_stride: int = 4
     """Every n-th state of an episode joins the context pool."""
     rounds: int = 8
     """The episodes are flown in this many rounds, with flow training between them."""
-    synthetic_contexts: int = 10000
+    synthetic_contexts: int = 4000
     """Contexts drawn over free space before the first round."""
+    holdout_contexts: int = 256
+    """Contexts (another seed) for the reported cost ratio and entropy."""
+    evaluation_samples: int = 256
+    """K of the reported cost ratio: samples of the flow and of the prior per held-out context."""
     flow_pretrain_steps: int = 800
-    """Flow steps on the synthetic contexts before the first round."""
     flow_steps_per_round: int = 120
     flow_contexts_per_batch: int = 32
-    flow_samples_per_context: int = 32
-    flow_learning_rate: float = 5e-4
-    prior_weight: float = 0.3
+    flow_samples_per_context: int = 16
+    """Samples of each context's target the likelihood is fitted on, per step."""
+    flow_learning_rate: float = 1e-3
+    target_flow_samples: int = 32
+    """N_f: flow samples that may join a context's target, per visit."""
+    target_samples: int = 96
+    """N_t: samples of the target itself, per reweighting round."""
+    target_elites: int = 16
+    """E: the lowest-cost samples the target moves to."""
+    target_iterations: int = 2
+    """Reweighting rounds per visit."""
+    target_step: float = 0.7
+    """a: how far the target moves to its elites per round."""
+    target_std: float = 0.4
+    """s: the targets' spread per coordinate after the first visit (the elites' own spread stays
+    near the prior's in the many coordinates the cost hardly depends on)."""
+    prior_weight: float = 0.05
     """eta: share of the flow's target that is the prior N(0, I) (keeps FlowMPPI exploring)."""
-    prior_samples_per_context: int = 8
+    prior_samples_per_context: int = 4
     temperature: float = 20.0
-    """lambda of the objective (Table II's MPPI temperature)."""
+    """lambda of the FlowMPPI that flies the training episodes (Table II's MPPI temperature)."""
     gradient_clip: float = 10.0
     collection_samples: int = 128
     """K of the FlowMPPI that flies the training episodes (smaller than 1024 for speed)."""
@@ -127,12 +169,19 @@ class TrainingConfig:
             raise ValueError("holdout_fraction must be in (0, 1)")
         if self.rounds < 1 or self.episodes < 0:
             raise ValueError("rounds must be at least 1 and episodes non-negative")
+        if not 0 < self.hop_min_m < self.hop_max_m:
+            raise ValueError("need 0 < hop_min_m < hop_max_m")
+        if not 0 < self.target_elites <= self.target_samples or not 0 < self.target_step <= 1:
+            raise ValueError("need 0 < target_elites <= target_samples and 0 < target_step <= 1")
+        if not 0 < self.target_std <= 1:
+            raise ValueError("need 0 < target_std <= 1")
 
 
 QUICK_OVERRIDES: dict[str, Any] = {
     "vae_patches": 2000, "vae_steps": 150, "prior_steps": 150, "episodes": 4, "episode_steps": 40,
     "rounds": 2, "synthetic_contexts": 500, "flow_pretrain_steps": 30, "flow_steps_per_round": 10,
-    "flow_contexts_per_batch": 8, "flow_samples_per_context": 8, "collection_samples": 64,
+    "flow_contexts_per_batch": 8, "flow_samples_per_context": 8, "collection_samples": 64, "goal_pool": 8,
+    "holdout_contexts": 32, "evaluation_samples": 64,
 }
 """``--quick``: the same pipeline in about a minute (tests and smoke runs)."""
 
@@ -223,12 +272,14 @@ def train_prior(
     }
 
 
-def synthetic_contexts(sdf: SignedDistanceField, count: int, rng: np.random.Generator, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def synthetic_contexts(sdf: SignedDistanceField, count: int, rng: np.random.Generator, radius: float,
+                       goal_pool: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """States (count, 12) and goals (count, 3) [core NED] spread over the free space.
 
     Positions with at least 1.5 r clearance; speed uniform in [0, 2.5] m/s in a random
-    direction; yaw, pitch, roll ~ N(0, 0.15) rad; body rates ~ N(0, 0.3) rad/s. Goals: with
-    probability 0.3 within 4 m of the state (stopping and holding), else anywhere in free space.
+    direction; yaw, pitch, roll ~ N(0, 0.15) rad; body rates ~ N(0, 0.3) rad/s. Goals from
+    ``goal_pool`` (G, 3): with probability 0.5 the one nearest the state (stopping and holding
+    and short hops), else any.
     """
     positions = sample_free_positions(sdf, count, rng, 1.5 * radius)
     states = np.zeros((count, 12))
@@ -238,86 +289,142 @@ def synthetic_contexts(sdf: SignedDistanceField, count: int, rng: np.random.Gene
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     states[:, 6:9] = direction * rng.uniform(0.0, 2.5, (count, 1))
     states[:, 9:12] = rng.normal(0.0, 0.3, (count, 3))
-    goals = sample_free_positions(sdf, count, rng, 2.0 * radius)
-    near = rng.uniform(size=count) < 0.3
-    offsets = rng.normal(size=(count, 3))
-    offsets *= rng.uniform(0.0, 4.0, (count, 1)) / np.linalg.norm(offsets, axis=1, keepdims=True)
-    candidate = positions + offsets
-    usable = near & (sdf.query(candidate) >= 2.0 * radius)
-    goals[usable] = candidate[usable]
-    return states, goals
+    nearest = np.argmin(np.linalg.norm(positions[:, None, :] - goal_pool[None, :, :], axis=-1), axis=1)
+    chosen = np.where(rng.uniform(size=count) < 0.5, nearest, rng.integers(len(goal_pool), size=count))
+    return states, goal_pool[chosen].copy()
 
 
-def vi_mpc_loss(
-    flow: ControlFlow,
-    contexts: torch.Tensor,
-    states: torch.Tensor,
-    goals: torch.Tensor,
-    rollout_cost: FusedRolloutCost,
-    noise: torch.Tensor,
-    temperature: float,
-    prior_noise: torch.Tensor | None = None,
-    prior_weight: float = 0.0,
-) -> dict[str, torch.Tensor]:
-    """The objective L(theta) of the module docstring for a batch of contexts.
+def hop_tasks(sdf: SignedDistanceField, goal_pool: np.ndarray, detours: GoalDetourCache, count: int,
+              rng: np.random.Generator, radius: float, hop_min_m: float, hop_max_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``count`` (start, goal) pairs [m; core NED]: goal i from the pool in turn, a start with 2 r clearance
+    ``hop_min_m`` to ``hop_max_m`` from it and less than 2 m of detour through free space (so the
+    hop is flyable in an episode).
 
-    Args:
-        contexts: (B, 152); states: (B, 12) [core NED]; goals: (B, 3) [m; core NED].
-        rollout_cost: the true model and trajectory cost, fused (no gradient is needed through them).
-        noise: base noise (M, B, H*4), M samples per context.
-        temperature: lambda, the lower bound of each context's temperature.
-        prior_noise: samples (J, B, H*4) of the prior p = N(0, I) for the spread term.
-        prior_weight: eta.
-
-    Returns:
-        ``loss`` (scalar, differentiable in the flow's parameters), ``cost`` (mean J of the
-        samples), ``best_cost`` (mean over contexts of the lowest J), ``entropy`` (mean -log q),
-        ``effective_samples`` (mean 1 / sum w^2 per context).
+    Raises:
+        ValueError: when a pool goal has no such start.
     """
-    with torch.no_grad():
-        y, log_q = flow.sample_with_log_prob(contexts, noise)  # (M, B, D), (M, B)
-        controls = flow.to_controls(y)  # (M, B, H, 4)
-        samples, contexts_count = controls.shape[0], controls.shape[1]
-        # Flattened sample-major, sequence m B + b starts from context b (the kernel's pairing).
-        flat = controls.reshape(samples * contexts_count, *controls.shape[2:]).numpy()
-        total = torch.from_numpy(rollout_cost(states.double().numpy(), flat, goals.double().numpy()))
-        total = total.reshape(samples, contexts_count).to(controls.dtype)  # +inf where a rollout diverged
-        finite_costs = torch.where(torch.isfinite(total), total, torch.full_like(total, float("nan")))
-        spread = torch.from_numpy(np.nanstd(finite_costs.numpy(), axis=0)).to(total.dtype)
-        widened = torch.clamp(torch.nan_to_num(spread, nan=temperature), min=temperature)
-        weights = torch.softmax(-(total - total.min(dim=0).values) / widened, dim=0)
-        usable = torch.isfinite(weights).all(dim=0)  # a context whose every rollout diverged teaches nothing
-        weights = torch.where(usable[None, :], weights, torch.zeros_like(weights))
-    log_density = flow.log_prob(y, contexts)
-    fitted = (weights * log_density).sum(0).sum() / usable.sum().clamp(min=1)
-    prior_samples = prior_noise if prior_noise is not None else torch.zeros((0, *noise.shape[1:]))
-    spread = flow.log_prob(prior_samples, contexts).mean() if len(prior_samples) else torch.zeros(())
-    loss = -((1.0 - prior_weight) * fitted + prior_weight * spread)
-    finite = torch.isfinite(total)
-    return {
-        "loss": loss,
-        "cost": total[finite].mean() if finite.any() else torch.tensor(float("nan")),
-        "best_cost": total.min(dim=0).values[usable].mean() if usable.any() else torch.tensor(float("nan")),
-        "entropy": -log_q.mean(),
-        "effective_samples": (1.0 / weights[:, usable].square().sum(0)).mean() if usable.any() else torch.tensor(0.0),
-    }
+    candidates = sample_free_positions(sdf, 20000, rng, 2.0 * radius)
+    tasks = []
+    for index in range(count):
+        goal = goal_pool[index % len(goal_pool)]
+        distance = np.linalg.norm(candidates - goal, axis=1)
+        usable = np.flatnonzero((distance >= hop_min_m) & (distance <= hop_max_m))
+        usable = usable[detours.detour_field(goal).query(candidates[usable]) < 2.0]
+        if not len(usable):
+            raise ValueError(f"no start {hop_min_m}-{hop_max_m} m from training goal {goal.round(2).tolist()}")
+        tasks.append((candidates[rng.choice(usable)].copy(), goal.copy()))
+    return tasks
 
 
-class _ContextPool:
-    """Training contexts: latent (N, 128), state (N, 12), goal (N, 3), float32."""
+class ContextTargets:
+    """The training contexts and each one's target T_C = N(mean, diag std^2) over flow coordinates y.
 
-    def __init__(self) -> None:
-        self.latents: list[torch.Tensor] = []
-        self.states: list[torch.Tensor] = []
-        self.goals: list[torch.Tensor] = []
+    Latents (N, 128), states (N, 12) and goals (N, 3) float32; targets (N, D); ``visits`` (N,)
+    counts the reweighting visits (0: the target is still the prior).
+    """
+
+    def __init__(self, features: int) -> None:
+        self.features = features
+        self.latents = torch.zeros((0, 128))
+        self.states = torch.zeros((0, 12))
+        self.goals = torch.zeros((0, 3))
+        self.mean = torch.zeros((0, features))
+        self.std = torch.zeros((0, features))
+        self.visits = torch.zeros(0, dtype=torch.int64)
+
+    def __len__(self) -> int:
+        return len(self.states)
 
     def add(self, latents: torch.Tensor, states: torch.Tensor, goals: torch.Tensor) -> None:
-        self.latents.append(latents.float())
-        self.states.append(states.float())
-        self.goals.append(goals.float())
+        count = len(states)
+        self.latents = torch.cat((self.latents, latents.float()))
+        self.states = torch.cat((self.states, states.float()))
+        self.goals = torch.cat((self.goals, goals.float()))
+        self.mean = torch.cat((self.mean, torch.zeros((count, self.features))))
+        self.std = torch.cat((self.std, torch.ones((count, self.features))))
+        self.visits = torch.cat((self.visits, torch.zeros(count, dtype=torch.int64)))
 
-    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return torch.cat(self.latents), torch.cat(self.states), torch.cat(self.goals)
+    def contexts(self, rows: torch.Tensor) -> torch.Tensor:
+        """Context vectors (B, 152) of ``rows``."""
+        return context_vector(self.latents[rows], self.states[rows], self.goals[rows])
+
+
+def _sequence_costs(flow: ControlFlow, y: torch.Tensor, states: torch.Tensor, goals: torch.Tensor,
+                    rollout_cost: FusedRolloutCost) -> torch.Tensor:
+    """Costs J (M, B) float64 of flow coordinates y (M, B, D) from states (B, 12) to goals (B, 3) (+inf: diverged)."""
+    controls = flow.to_controls(y)
+    samples, contexts = controls.shape[0], controls.shape[1]
+    # Flattened sample-major: sequence m B + b starts from context b (the kernel's pairing).
+    flat = controls.reshape(samples * contexts, *controls.shape[2:]).numpy()
+    return torch.from_numpy(rollout_cost(states.double().numpy(), flat, goals.double().numpy())).reshape(samples, contexts)
+
+
+def refine_targets(flow: ControlFlow, targets: ContextTargets, rows: torch.Tensor, rollout_cost: FusedRolloutCost,
+                   config: TrainingConfig, generator: torch.Generator) -> dict[str, float]:
+    """Sharpen the targets of ``rows`` (B,) by iterated reweighting (the module docstring); returns diagnostics.
+
+    ``target_cost`` is the mean J of the elites in the last round, ``flow_share`` the share of the
+    first round's elites that came from the flow.
+    """
+    states, goals = targets.states[rows], targets.goals[rows]
+    mean, std = targets.mean[rows].clone(), targets.std[rows].clone()
+    step = torch.where(targets.visits[rows] > 0, config.target_step, 1.0)[:, None]
+    with torch.no_grad():
+        from_flow = flow.sample(targets.contexts(rows), torch.randn((config.target_flow_samples, len(rows), flow.features),
+                                                                    generator=generator))
+    flow_share = 0.0
+    elite_cost = torch.zeros(len(rows), dtype=torch.float64)
+    for iteration in range(config.target_iterations):
+        noise = torch.randn((config.target_samples, len(rows), flow.features), generator=generator)
+        samples = mean + std * noise
+        if iteration == 0:
+            samples = torch.cat((from_flow, samples))
+        costs = _sequence_costs(flow, samples, states, goals, rollout_cost)
+        costs = torch.nan_to_num(costs, nan=float("inf"))
+        elite = torch.topk(costs, config.target_elites, dim=0, largest=False).indices  # (E, B)
+        chosen = torch.gather(samples, 0, elite[..., None].expand(-1, -1, flow.features))
+        if iteration == 0:
+            flow_share = float((elite < config.target_flow_samples).double().mean())
+        mean = (1.0 - step) * mean + step * chosen.mean(0)
+        std = torch.full_like(std, config.target_std)
+        step = torch.full_like(step, config.target_step)
+        elite_cost = torch.gather(costs, 0, elite).mean(0)
+    targets.mean[rows], targets.std[rows] = mean, std
+    targets.visits[rows] += 1
+    finite = torch.isfinite(elite_cost)
+    return {"target_cost": float(elite_cost[finite].mean()) if finite.any() else float("nan"), "flow_share": flow_share}
+
+
+def target_likelihood_loss(flow: ControlFlow, targets: ContextTargets, rows: torch.Tensor, config: TrainingConfig,
+                           generator: torch.Generator) -> torch.Tensor:
+    """L(theta) of the module docstring for the contexts ``rows`` (scalar, differentiable in theta)."""
+    contexts = targets.contexts(rows)
+    embedding = flow.embedding(contexts)
+    fitted_y = targets.mean[rows] + targets.std[rows] * torch.randn(
+        (config.flow_samples_per_context, len(rows), flow.features), generator=generator)
+    prior_y = torch.randn((config.prior_samples_per_context, len(rows), flow.features), generator=generator)
+    fitted = flow.flow.log_prob(fitted_y, embedding).mean()
+    spread = flow.flow.log_prob(prior_y, embedding).mean() if config.prior_samples_per_context else torch.zeros(())
+    return -((1.0 - config.prior_weight) * fitted + config.prior_weight * spread) / flow.features
+
+
+def flow_evaluation(flow: ControlFlow, contexts: torch.Tensor, states: torch.Tensor, goals: torch.Tensor,
+                    rollout_cost: FusedRolloutCost, samples: int, generator: torch.Generator) -> dict[str, float]:
+    """The reported figures on held-out contexts (B, 152) with their states (B, 12) and goals (B, 3).
+
+    ``flow_over_prior_cost_ratio``: mean J of ``samples`` flow samples over the mean J of as many
+    samples of the prior N(0, I) in the same coordinates (only sequences finite under both
+    count); ``entropy``: mean -log q of the flow's samples [nats]; ``flow_cost``, ``prior_cost``.
+    """
+    with torch.no_grad():
+        noise = torch.randn((samples, len(contexts), flow.features), generator=generator)
+        y, log_q = flow.sample_with_log_prob(contexts, noise)
+        flow_costs = _sequence_costs(flow, y, states, goals, rollout_cost)
+        prior_costs = _sequence_costs(flow, torch.randn(noise.shape, generator=generator), states, goals, rollout_cost)
+    flow_mean = float(flow_costs[torch.isfinite(flow_costs)].mean())
+    prior_mean = float(prior_costs[torch.isfinite(prior_costs)].mean())
+    return {"flow_over_prior_cost_ratio": flow_mean / prior_mean, "entropy": float(-log_q.mean()),
+            "flow_cost": flow_mean, "prior_cost": prior_mean}
 
 
 def _encode(vae: SdfVae, sdf: TorchSdf, positions: torch.Tensor, batch: int = 4096) -> torch.Tensor:
@@ -326,27 +433,24 @@ def _encode(vae: SdfVae, sdf: TorchSdf, positions: torch.Tensor, batch: int = 40
 
 
 def _flow_steps(
-    flow: ControlFlow, optimizer: torch.optim.Optimizer, pool: _ContextPool, steps: int, config: TrainingConfig,
+    flow: ControlFlow, optimizer: torch.optim.Optimizer, targets: ContextTargets, steps: int, config: TrainingConfig,
     rollout_cost: FusedRolloutCost, generator: torch.Generator, bar: Any, curve: dict[str, list[float]],
 ) -> None:
-    latents, states, goals = pool.tensors()
     for _ in range(steps):
-        pick = _batches(len(states), config.flow_contexts_per_batch, generator)
-        contexts = context_vector(latents[pick], states[pick], goals[pick])
-        noise = torch.randn((config.flow_samples_per_context, len(pick), flow.features), generator=generator)
-        prior_noise = torch.randn((config.prior_samples_per_context, len(pick), flow.features), generator=generator)
-        parts = vi_mpc_loss(flow, contexts, states[pick], goals[pick], rollout_cost, noise, config.temperature,
-                            prior_noise, config.prior_weight)
+        rows = torch.unique(_batches(len(targets), config.flow_contexts_per_batch, generator))
+        diagnostics = refine_targets(flow, targets, rows, rollout_cost, config, generator)
+        loss = target_likelihood_loss(flow, targets, rows, config, generator)
         optimizer.zero_grad(set_to_none=True)
-        if torch.isfinite(parts["loss"]):
-            parts["loss"].backward()
+        if torch.isfinite(loss):
+            loss.backward()
             torch.nn.utils.clip_grad_norm_(flow.parameters(), config.gradient_clip)
             optimizer.step()
-        for key in ("loss", "cost", "best_cost", "entropy", "effective_samples"):
-            curve.setdefault(f"flow_{key}", []).append(float(parts[key]))
+        curve.setdefault("flow_loss", []).append(float(loss.detach()))
+        curve.setdefault("flow_target_cost", []).append(diagnostics["target_cost"])
+        curve.setdefault("flow_target_share_from_flow", []).append(diagnostics["flow_share"])
         bar.update(1)
-        bar.set_postfix(loss=f"{float(parts['loss']):.1f}", best=f"{float(parts['best_cost']):.0f}",
-                        ess=f"{float(parts['effective_samples']):.1f}", entropy=f"{float(parts['entropy']):.0f}")
+        bar.set_postfix(loss=f"{float(loss):.3f}", target=f"{diagnostics['target_cost']:.0f}",
+                        from_flow=f"{diagnostics['flow_share']:.2f}")
 
 
 def _trainable_states(states: torch.Tensor, sdf: SignedDistanceField, radius: float) -> torch.Tensor:
@@ -412,22 +516,39 @@ def train_models(
     generator = _torch_generator(config.seed, 4)
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=generator)))
     flow = ControlFlow(flow_params, quadrotor.u_min, quadrotor.u_max, quadrotor.hover_command)
-    rollout_cost = FusedRolloutCost(sdf, quadrotor, cost_params)
+    goal_pool = sample_free_positions(sdf, config.goal_pool, rng, 2.0 * quadrotor.radius)
+    rollout_cost = FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
     optimizer = torch.optim.Adam(flow.parameters(), lr=config.flow_learning_rate)
-    pool = _ContextPool()
-    states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius)
+    targets = ContextTargets(flow.features)
+    states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
     states_t = torch.as_tensor(states, dtype=torch.float32)
-    pool.add(_encode(vae, torch_sdf, states_t[:, 0:3]), states_t, torch.as_tensor(goals, dtype=torch.float32))
+    targets.add(_encode(vae, torch_sdf, states_t[:, 0:3]), states_t, torch.as_tensor(goals, dtype=torch.float32))
+    holdout_rng = np.random.default_rng([config.seed, 29])
+    holdout_states, holdout_goals = synthetic_contexts(sdf, config.holdout_contexts, holdout_rng, quadrotor.radius, goal_pool)
+    holdout_states_t = torch.as_tensor(holdout_states, dtype=torch.float32)
+    holdout_goals_t = torch.as_tensor(holdout_goals, dtype=torch.float32)
+    holdout_contexts = context_vector(_encode(vae, torch_sdf, holdout_states_t[:, 0:3]), holdout_states_t, holdout_goals_t)
+
+    def evaluate() -> dict[str, float]:
+        flow.eval()
+        figures = flow_evaluation(flow, holdout_contexts, holdout_states_t, holdout_goals_t, rollout_cost,
+                                  config.evaluation_samples, _torch_generator(config.seed, 30))
+        flow.train()
+        return figures
+
+    before = evaluate()
+    LOG.info("control flow before training: %s", before)
     models = LearnedModels(vae=vae, control_flow=flow, ood_prior=prior, normalization=normalization, manifest={})
     flow_curve: dict[str, list[float]] = {}
     total_flow_steps = config.flow_pretrain_steps + config.rounds * config.flow_steps_per_round
     flow_bar = progress(total_flow_steps, "control flow")
-    _flow_steps(flow, optimizer, pool, config.flow_pretrain_steps, config, rollout_cost, generator, flow_bar, flow_curve)
+    _flow_steps(flow, optimizer, targets, config.flow_pretrain_steps, config, rollout_cost, generator, flow_bar, flow_curve)
 
-    tasks = generate_tasks(world_name, sdf, TaskSetParams(count=max(config.episodes, 1), seed=1000 + config.seed), quadrotor) \
-        if config.episodes > 0 else []
+    detours = rollout_cost.detours or GoalDetourCache(sdf, quadrotor.radius, cost_params.geodesic_stride, config.goal_pool)
+    tasks = hop_tasks(sdf, goal_pool, detours, config.episodes, rng, quadrotor.radius, config.hop_min_m, config.hop_max_m)
     episode_bar = progress(config.episodes, "episodes")
     outcomes: dict[str, int] = {}
+    round_success: list[float] = []
     flown_contexts = 0
     per_round = math.ceil(config.episodes / config.rounds) if config.episodes else 0
     for round_index in range(config.rounds):
@@ -437,21 +558,28 @@ def train_models(
             torch_sdf, quadrotor, FlowMppiParams(samples=config.collection_samples, temperature=config.temperature),
             cost_params, models, _torch_generator(config.seed, 100 + round_index),
         )
-        for task in chosen:
-            visited, outcome = _fly_training_episode(controller, task.start, task.goal, sdf, quadrotor, config.episode_steps)
+        controller.rollout_cost = rollout_cost  # the same cost, with the goal pool's detour fields already computed
+        succeeded = 0
+        for start, goal in chosen:
+            visited, outcome = _fly_training_episode(controller, start, goal, sdf, quadrotor, config.episode_steps)
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
+            succeeded += outcome == "succeeded"
             kept = torch.as_tensor(visited[:: config.context_stride], dtype=torch.float32)
             kept = kept[_trainable_states(kept, sdf, quadrotor.radius)]
             if len(kept):
-                goal = torch.as_tensor(task.goal, dtype=torch.float32).expand(len(kept), 3)
-                pool.add(_encode(vae, torch_sdf, kept[:, 0:3]), kept, goal)
+                goal_t = torch.as_tensor(goal, dtype=torch.float32).expand(len(kept), 3)
+                targets.add(_encode(vae, torch_sdf, kept[:, 0:3]), kept, goal_t)
                 flown_contexts += len(kept)
             episode_bar.update(1)
             episode_bar.set_postfix(**outcomes)
+        if chosen:
+            round_success.append(round(succeeded / len(chosen), 4))
         flow.train()
-        _flow_steps(flow, optimizer, pool, config.flow_steps_per_round, config, rollout_cost, generator, flow_bar, flow_curve)
+        _flow_steps(flow, optimizer, targets, config.flow_steps_per_round, config, rollout_cost, generator, flow_bar, flow_curve)
     episode_bar.close()
     flow_bar.close()
+    after = evaluate()
+    LOG.info("control flow after training: %s", after)
     flow.eval()
     timings["flow_s"] = time.perf_counter() - started - timings["vae_s"] - timings["prior_s"]
     for module in (vae, flow, prior):
@@ -460,11 +588,16 @@ def train_models(
     metrics = {
         **vae_metrics,
         **prior_metrics,
+        "flow_over_prior_cost_ratio": round(after["flow_over_prior_cost_ratio"], 4),
+        "flow_over_prior_cost_ratio_before": round(before["flow_over_prior_cost_ratio"], 4),
+        "flow_entropy_before": round(before["entropy"], 2),
+        "flow_entropy_after": round(after["entropy"], 2),
+        "flow_holdout_cost": round(after["flow_cost"], 1),
+        "prior_holdout_cost": round(after["prior_cost"], 1),
         "flow_final_loss": float(np.nanmean(flow_curve["flow_loss"][-50:])),
-        "flow_final_best_cost": float(np.nanmean(flow_curve["flow_best_cost"][-50:])),
-        "flow_final_effective_samples": float(np.nanmean(flow_curve["flow_effective_samples"][-50:])),
-        "flow_final_entropy": float(np.nanmean(flow_curve["flow_entropy"][-50:])),
+        "flow_final_target_cost": float(np.nanmean(flow_curve["flow_target_cost"][-50:])),
         "episode_outcomes": outcomes,
+        "episode_success_rate_per_round": round_success,
         "contexts_synthetic": int(config.synthetic_contexts),
         "contexts_from_episodes": int(flown_contexts),
         "timings_s": {key: round(value, 1) for key, value in timings.items()},
