@@ -86,14 +86,11 @@ def _cell_along(value: float, low: float, count: int, inverse_resolution: float)
 
 
 @numba.njit(cache=True, inline="always")
-def distance_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_resolution: float,
-                x: float, y: float, z: float) -> float:  # pragma: no cover - compiled
-    """Trilinear signed distance [m] at one point (x, y, z) [m; core NED], compiled for fused kernels.
+def trilinear_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_resolution: float,
+                 x: float, y: float, z: float) -> tuple[float, float]:  # pragma: no cover - compiled
+    """Trilinear value of a node grid at (x, y, z) [m] clamped to the grid's box, and the distance outside it [m].
 
-    The same interpolant as :meth:`SignedDistanceField.query` and :meth:`TorchSdf.query`: the
-    point is clamped to the box of voxel centres, interpolated, and the distance from the point
-    to the box is subtracted (outside the grid is rock). ``values`` (nx, ny, nz), ``origin`` (3,)
-    the centre of voxel (0, 0, 0). The point must be finite.
+    ``values`` (nx, ny, nz), ``origin`` (3,) the position of node (0, 0, 0). The point must be finite.
     """
     nx, ny, nz = values.shape
     i0, fx, ex = _cell_along(x, origin[0], nx, inverse_resolution)
@@ -106,7 +103,21 @@ def distance_at(values: NDArray[np.float32], origin: NDArray[np.float64], invers
     c11 = values[i1, j1, k0] + fz * (values[i1, j1, k1] - values[i1, j1, k0])
     c0 = c00 + fy * (c01 - c00)
     c1 = c10 + fy * (c11 - c10)
-    return c0 + fx * (c1 - c0) - math.sqrt(ex * ex + ey * ey + ez * ez)
+    return c0 + fx * (c1 - c0), math.sqrt(ex * ex + ey * ey + ez * ez)
+
+
+@numba.njit(cache=True, inline="always")
+def distance_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_resolution: float,
+                x: float, y: float, z: float) -> float:  # pragma: no cover - compiled
+    """Trilinear signed distance [m] at one point (x, y, z) [m; core NED], compiled for fused kernels.
+
+    The same interpolant as :meth:`SignedDistanceField.query` and :meth:`TorchSdf.query`: the
+    point is clamped to the box of voxel centres, interpolated, and the distance from the point
+    to the box is subtracted (outside the grid is rock). ``values`` (nx, ny, nz), ``origin`` (3,)
+    the centre of voxel (0, 0, 0). The point must be finite.
+    """
+    value, outside = trilinear_at(values, origin, inverse_resolution, x, y, z)
+    return value - outside
 
 
 @numba.njit(cache=True, inline="always")

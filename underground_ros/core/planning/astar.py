@@ -125,6 +125,27 @@ def _heap_pop(heap, size):
 
 
 @numba.njit(cache=True)
+def neighbour_steps() -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover - compiled
+    """The 26 neighbour offsets (d_i, d_j, d_k) in a fixed order and their lengths [voxel]."""
+    d_i = np.empty(26, dtype=np.int64)
+    d_j = np.empty(26, dtype=np.int64)
+    d_k = np.empty(26, dtype=np.int64)
+    step = np.empty(26, dtype=np.float64)
+    count = 0
+    for a in range(-1, 2):
+        for b in range(-1, 2):
+            for c in range(-1, 2):
+                if a == 0 and b == 0 and c == 0:
+                    continue
+                d_i[count] = a
+                d_j[count] = b
+                d_k[count] = c
+                step[count] = math.sqrt(a * a + b * b + c * c)
+                count += 1
+    return d_i, d_j, d_k, step
+
+
+@numba.njit(cache=True)
 def _octile(di, dj, dk):
     """Obstacle-free 26-connected distance [voxel] of an index offset."""
     a = abs(di)
@@ -155,21 +176,7 @@ def _astar_search(blocked, nx, ny, nz, start, goal):
     came_from = np.full(n, 255, dtype=np.uint8)  # step index from the parent; 255 unseen, 26 start
     g_cost = np.empty(n, dtype=np.float64)  # valid where seen
     stride_i = ny * nz
-    d_i = np.empty(26, dtype=np.int64)
-    d_j = np.empty(26, dtype=np.int64)
-    d_k = np.empty(26, dtype=np.int64)
-    step = np.empty(26, dtype=np.float64)
-    count = 0
-    for a in range(-1, 2):
-        for b in range(-1, 2):
-            for c in range(-1, 2):
-                if a == 0 and b == 0 and c == 0:
-                    continue
-                d_i[count] = a
-                d_j[count] = b
-                d_k[count] = c
-                step[count] = math.sqrt(a * a + b * b + c * c)
-                count += 1
+    d_i, d_j, d_k, step = neighbour_steps()
     offset = d_i * stride_i + d_j * nz + d_k
     goal_i = goal // stride_i
     goal_j = (goal - goal_i * stride_i) // nz

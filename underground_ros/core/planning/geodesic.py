@@ -34,8 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError, format_point
-from underground_ros.core.planning.astar import _heap_pop, _heap_push, _octile
-from underground_ros.core.sdf import SignedDistanceField, _cell_along
+from underground_ros.core.planning.astar import _heap_pop, _heap_push, _octile, neighbour_steps
+from underground_ros.core.sdf import SignedDistanceField, trilinear_at
 
 __all__ = ["GoalDetourCache", "GoalDetourField", "goal_detour_field", "geodesic_distances", "detour_at"]
 
@@ -86,18 +86,7 @@ def detour_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_
     The same cell arithmetic as :func:`underground_ros.core.sdf.distance_at`, without its
     outside-the-grid term (a detour is not a distance to rock).
     """
-    nx, ny, nz = values.shape
-    i0, fx, _ = _cell_along(x, origin[0], nx, inverse_resolution)
-    j0, fy, _ = _cell_along(y, origin[1], ny, inverse_resolution)
-    k0, fz, _ = _cell_along(z, origin[2], nz, inverse_resolution)
-    i1, j1, k1 = min(i0 + 1, nx - 1), min(j0 + 1, ny - 1), min(k0 + 1, nz - 1)
-    c00 = values[i0, j0, k0] + fz * (values[i0, j0, k1] - values[i0, j0, k0])
-    c01 = values[i0, j1, k0] + fz * (values[i0, j1, k1] - values[i0, j1, k0])
-    c10 = values[i1, j0, k0] + fz * (values[i1, j0, k1] - values[i1, j0, k0])
-    c11 = values[i1, j1, k0] + fz * (values[i1, j1, k1] - values[i1, j1, k0])
-    c0 = c00 + fy * (c01 - c00)
-    c1 = c10 + fy * (c11 - c10)
-    return c0 + fx * (c1 - c0)
+    return trilinear_at(values, origin, inverse_resolution, x, y, z)[0]
 
 
 @numba.njit(cache=True)
@@ -106,19 +95,7 @@ def _dijkstra(blocked: NDArray[np.uint8], nx: int, ny: int, nz: int, seed: int) 
     n = nx * ny * nz
     distance = np.full(n, np.inf)
     stride_i = ny * nz
-    d_i = np.empty(26, dtype=np.int64)
-    d_j = np.empty(26, dtype=np.int64)
-    d_k = np.empty(26, dtype=np.int64)
-    step = np.empty(26, dtype=np.float64)
-    count = 0
-    for a in range(-1, 2):
-        for b in range(-1, 2):
-            for c in range(-1, 2):
-                if a == 0 and b == 0 and c == 0:
-                    continue
-                d_i[count], d_j[count], d_k[count] = a, b, c
-                step[count] = math.sqrt(a * a + b * b + c * c)
-                count += 1
+    d_i, d_j, d_k, step = neighbour_steps()
     heap = np.empty((4096, 3), dtype=np.float64)
     distance[seed] = 0.0
     size = _heap_push(heap, 0, 0.0, 0.0, seed)
