@@ -60,10 +60,10 @@ def test_reweighting_lowers_each_targets_cost() -> None:
                             torch.Generator().manual_seed(1))["prior_cost"]
     elite_costs = [refine_targets(flow, targets, rows, cost, CONFIG, generator)["target_cost"] for _ in range(5)]
     assert all(later < earlier for earlier, later in zip(elite_costs, elite_costs[1:]))
-    samples = targets.mean + targets.std * torch.randn((64, 16, targets.features), generator=generator)
+    samples = targets.mean + targets.spread(rows, CONFIG.target_std) * torch.randn((64, 16, targets.features), generator=generator)
     assert _sequence_costs(flow, samples, targets.states, targets.goals, cost).mean() < 0.7 * prior
     assert torch.all(targets.visits == 5)
-    assert torch.all(targets.std == CONFIG.target_std)
+    assert torch.all(targets.spread(rows, CONFIG.target_std) == CONFIG.target_std)
 
 
 def test_a_quickly_trained_flow_beats_its_prior_on_held_out_contexts() -> None:

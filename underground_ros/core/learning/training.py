@@ -317,7 +317,7 @@ def hop_tasks(sdf: SignedDistanceField, goal_pool: np.ndarray, detours: GoalDeto
 
 
 class ContextTargets:
-    """The training contexts and each one's target T_C = N(mean, diag std^2) over flow coordinates y.
+    """The training contexts and each one's target T_C = N(mean, s^2 I) over flow coordinates y.
 
     Latents (N, 128), states (N, 12) and goals (N, 3) float32; targets (N, D); ``visits`` (N,)
     counts the reweighting visits (0: the target is still the prior).
@@ -329,7 +329,6 @@ class ContextTargets:
         self.states = torch.zeros((0, 12))
         self.goals = torch.zeros((0, 3))
         self.mean = torch.zeros((0, features))
-        self.std = torch.zeros((0, features))
         self.visits = torch.zeros(0, dtype=torch.int64)
 
     def __len__(self) -> int:
@@ -341,8 +340,11 @@ class ContextTargets:
         self.states = torch.cat((self.states, states.float()))
         self.goals = torch.cat((self.goals, goals.float()))
         self.mean = torch.cat((self.mean, torch.zeros((count, self.features))))
-        self.std = torch.cat((self.std, torch.ones((count, self.features))))
         self.visits = torch.cat((self.visits, torch.zeros(count, dtype=torch.int64)))
+
+    def spread(self, rows: torch.Tensor, target_std: float) -> torch.Tensor:
+        """The targets' spread s (B, 1) of ``rows``: the prior's 1 before the first visit, ``target_std`` after."""
+        return torch.where(self.visits[rows] > 0, target_std, 1.0)[:, None]
 
     def contexts(self, rows: torch.Tensor) -> torch.Tensor:
         """Context vectors (B, 152) of ``rows``."""
@@ -367,7 +369,8 @@ def refine_targets(flow: ControlFlow, targets: ContextTargets, rows: torch.Tenso
     first round's elites that came from the flow.
     """
     states, goals = targets.states[rows], targets.goals[rows]
-    mean, std = targets.mean[rows].clone(), targets.std[rows].clone()
+    mean = targets.mean[rows].clone()
+    std = targets.spread(rows, config.target_std)
     step = torch.where(targets.visits[rows] > 0, config.target_step, 1.0)[:, None]
     with torch.no_grad():
         from_flow = flow.sample(targets.contexts(rows), torch.randn((config.target_flow_samples, len(rows), flow.features),
@@ -386,10 +389,10 @@ def refine_targets(flow: ControlFlow, targets: ContextTargets, rows: torch.Tenso
         if iteration == 0:
             flow_share = float((elite < config.target_flow_samples).double().mean())
         mean = (1.0 - step) * mean + step * chosen.mean(0)
-        std = torch.full_like(std, config.target_std)
+        std = torch.full_like(std, config.target_std)  # the spread of every later round and visit
         step = torch.full_like(step, config.target_step)
         elite_cost = torch.gather(costs, 0, elite).mean(0)
-    targets.mean[rows], targets.std[rows] = mean, std
+    targets.mean[rows] = mean
     targets.visits[rows] += 1
     finite = torch.isfinite(elite_cost)
     return {"target_cost": float(elite_cost[finite].mean()) if finite.any() else float("nan"), "flow_share": flow_share}
@@ -400,7 +403,7 @@ def target_likelihood_loss(flow: ControlFlow, targets: ContextTargets, rows: tor
     """L(theta) of the module docstring for the contexts ``rows`` (scalar, differentiable in theta)."""
     contexts = targets.contexts(rows)
     embedding = flow.embedding(contexts)
-    fitted_y = targets.mean[rows] + targets.std[rows] * torch.randn(
+    fitted_y = targets.mean[rows] + targets.spread(rows, config.target_std) * torch.randn(
         (config.flow_samples_per_context, len(rows), flow.features), generator=generator)
     prior_y = torch.randn((config.prior_samples_per_context, len(rows), flow.features), generator=generator)
     fitted = flow.flow.log_prob(fitted_y, embedding).mean()
