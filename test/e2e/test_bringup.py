@@ -247,6 +247,24 @@ def test_no_node_outlives_a_killed_bringup():
     assert not wait_gone(pids.values(), 30.0), "orphaned nodes"
 
 
+def test_a_task_flight_is_recorded_with_its_task_index(tmp_path):
+    """--task 5 --record: the index reaches the recorder's string parameter as text (it used to crash it)."""
+    import yaml
+
+    graph = Graph("--world", "block", "--controller", "safety", "--task", "5", "--record", str(tmp_path / "bag"))
+    try:
+        graph.wait_for("flying to")
+        time.sleep(2.0)
+        graph.process.send_signal(signal.SIGTERM)
+        graph.process.wait(timeout=120)
+    finally:
+        graph.kill()
+    assert "recorder exited" not in graph.stderr and "InvalidParameterType" not in graph.stderr, graph.stderr[-3000:]
+    metadata = yaml.safe_load((tmp_path / "bag" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["custom_data"]["task"] == "5"
+    assert metadata["message_count"] > 0
+
+
 def test_realtime_safety_flight_succeeds(tmp_path):
     result = run_script("bringup.py", "--world", "block", "--controller", "safety", "--goal", *map(str, GOAL),
                         "--realtime", "--exit-on-done", "--timeout", "600", "--domain-id", str(domain()))

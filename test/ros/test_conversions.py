@@ -146,6 +146,21 @@ def test_goal_pose_round_trip_and_frame_check():
         cv.pose_to_goal(msg)
 
 
+@pytest.mark.parametrize("orientation, reason", [((0.0, 0.0, 0.0, 0.0), "unit quaternion"),
+                                                 ((0.0, 0.0, 0.0, 2.0), "unit quaternion"),
+                                                 ((math.nan, 0.0, 0.0, 1.0), "finite"),
+                                                 ((0.0, 0.0, math.inf, 1.0), "finite")])
+def test_a_goal_with_a_malformed_orientation_is_refused(orientation, reason):
+    msg = cv.goal_to_pose(np.array([1.0, 2.0, -3.0]), STAMP)
+    o = msg.pose.orientation
+    o.x, o.y, o.z, o.w = orientation
+    with pytest.raises(ValueError, match=reason):
+        cv.pose_to_goal(msg)
+    half = math.sqrt(0.5)
+    o.x, o.y, o.z, o.w = 0.0, 0.0, half, half  # any unit quaternion is fine
+    np.testing.assert_allclose(cv.pose_to_goal(msg), [1.0, 2.0, -3.0])
+
+
 def test_stamp_conversions():
     for seconds in (0.0, 1.5, 12.345, 1e6 + 0.123456789, -0.25):
         stamp = cv.seconds_to_stamp(seconds)

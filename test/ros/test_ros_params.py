@@ -65,3 +65,20 @@ def test_override_arrives_in_dataclass(context):
         assert node.describe_parameter("tracker.horizon_steps").type == ParameterType.PARAMETER_INTEGER
     finally:
         node.destroy_node()
+
+
+@pytest.mark.parametrize("text", ["5", "true", "1e3", "[1, 2]", "it's", "block", "~/bags/2026"])
+def test_a_launch_string_value_reaches_a_string_parameter_as_that_text(text):
+    """bringup passes --task 5 and paths to nodes as ``-p name:=value``; rcl would read 5 as an int."""
+    from underground_ros.ros.launch import string_value
+
+    context = rclpy.Context()
+    rclpy.init(args=["--ros-args", "-p", f"task:={string_value(text)}"], context=context)
+    try:
+        node = Node("launch_value_test", context=context, use_global_arguments=True)
+        try:
+            assert node.declare_parameter("task", "").value == text
+        finally:
+            node.destroy_node()
+    finally:
+        context.try_shutdown()

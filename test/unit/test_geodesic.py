@@ -40,8 +40,8 @@ def brute_force_lengths(blocked: np.ndarray, seed: tuple[int, int, int]) -> np.n
     for offset in itertools.product((-1, 0, 1), repeat=3):
         if offset == (0, 0, 0):
             continue
-        source = tuple(slice(max(0, -o), n - max(0, o)) for o, n in zip(offset, shape))
-        target = tuple(slice(max(0, o), n - max(0, -o)) for o, n in zip(offset, shape))
+        source = tuple(slice(max(0, -o), n - max(0, o)) for o, n in zip(offset, shape, strict=True))
+        target = tuple(slice(max(0, o), n - max(0, -o)) for o, n in zip(offset, shape, strict=True))
         usable = ~blocked[source] & ~blocked[target]
         rows.append(index[source][usable])
         cols.append(index[target][usable])

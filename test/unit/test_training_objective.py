@@ -59,7 +59,7 @@ def test_reweighting_lowers_each_targets_cost() -> None:
     prior = flow_evaluation(flow, targets.contexts(rows), targets.states, targets.goals, cost, 64,
                             torch.Generator().manual_seed(1))["prior_cost"]
     elite_costs = [refine_targets(flow, targets, rows, cost, CONFIG, generator)["target_cost"] for _ in range(5)]
-    assert all(later < earlier for earlier, later in zip(elite_costs, elite_costs[1:]))
+    assert all(later < earlier for earlier, later in zip(elite_costs[:-1], elite_costs[1:], strict=True))
     samples = targets.mean + targets.spread(rows, CONFIG.target_std) * torch.randn((64, 16, targets.features), generator=generator)
     assert _sequence_costs(flow, samples, targets.states, targets.goals, cost).mean() < 0.7 * prior
     assert torch.all(targets.visits == 5)

@@ -37,11 +37,13 @@ def resolve_flight(args: argparse.Namespace) -> tuple[list[float], list[float] |
     """Start and goal [m; map frame] and the task index from ``--task`` / ``--start`` / ``--goal``.
 
     Raises:
-        InputError: unknown task, non-finite coordinates, or no start for a world without tasks.
+        InputError: unknown world or task, non-finite coordinates, or no start for a world without tasks.
     """
     from underground_ros.core.frames import core_to_map_points
     from underground_ros.core.tasks import load_tasks
+    from underground_ros.core.world import check_world_spec
 
+    check_world_spec(args.world)
     for name in ("start", "goal"):
         values = getattr(args, name)
         if values is not None and not all(math.isfinite(v) for v in values):
@@ -79,26 +81,27 @@ def _check_models(controller: str, world: str, model_dir: Path | None) -> None:
 
 def graph_specs(args: argparse.Namespace, start: list[float]) -> list:
     """The nodes of this run, in start order (the recorder first, so it misses nothing)."""
-    from underground_ros.ros.launch import NodeSpec, Respawn
+    from underground_ros.ros.launch import NodeSpec, Respawn, string_value
 
     world = str(args.world)
     realtime = "true" if args.realtime else "false"
-    model = (("model_dir", str(args.model)),) if args.model is not None else ()
+    model = (("model_dir", string_value(str(args.model))),) if args.model is not None else ()
     start_text = "[" + ",".join(repr(float(v)) for v in start) + "]"
-    world_params = [("world", world), ("resolution", repr(float(args.resolution))),
-                    ("up_axis", args.up_axis), ("use_cache", "false" if args.no_cache else "true")]
+    world_params = [("world", string_value(world)), ("resolution", repr(float(args.resolution))),
+                    ("up_axis", string_value(args.up_axis)), ("use_cache", "false" if args.no_cache else "true")]
     if args.free_point is not None:
-        world_params.append(("free_point", " ".join(repr(float(v)) for v in args.free_point)))
+        world_params.append(("free_point", string_value(" ".join(repr(float(v)) for v in args.free_point))))
     specs = []
     if args.record is not None:
         specs.append(NodeSpec("recorder", ("nodes.yaml", "recorder.yaml"),
-                              (("path", str(args.record)), ("world", world), ("controller", args.controller),
-                               ("task", "" if args.task is None else str(args.task))),
+                              (("path", string_value(str(args.record))), ("world", string_value(world)),
+                               ("controller", string_value(args.controller)),
+                               ("task", "" if args.task is None else string_value(str(args.task)))),
                               Respawn(enabled=False), stop_grace_s=15.0))
     specs += [
         NodeSpec("map_server", ("nodes.yaml", "map_server.yaml"), tuple(world_params)),
         NodeSpec("simulator", ("nodes.yaml", "quadrotor.yaml", "simulator.yaml"),
-                 (("start", start_text), ("world", _world_key(world)), ("realtime", realtime),
+                 (("start", start_text), ("world", string_value(_world_key(world))), ("realtime", realtime),
                   ("rules.time_limit_s", repr(float(args.time_limit)))),
                  Respawn(enabled=False, required=True)),
         NodeSpec("planner", ("nodes.yaml", "quadrotor.yaml", "planner.yaml")),
@@ -109,9 +112,9 @@ def graph_specs(args: argparse.Namespace, start: list[float]) -> list:
         specs.append(NodeSpec("mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml"), (seed,)))
     if args.controller in ("flowmppi", "combined"):
         specs.append(NodeSpec("flow_mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml", "flow_mppi.yaml"),
-                              (seed, ("world", _world_key(world)), *model)))
+                              (seed, ("world", string_value(_world_key(world))), *model)))
     specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "supervisor.yaml"),
-                          (("policy", args.controller), ("world", _world_key(world)), *model, ("realtime", realtime))))
+                          (("policy", string_value(args.controller)), ("world", string_value(_world_key(world))), *model, ("realtime", realtime))))
     return specs
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -32,13 +33,30 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
+def _without_non_finite(value: Any) -> Any:
+    """``value`` with every non-finite float (also numpy's, in lists, tuples and dicts) replaced by None."""
+    if isinstance(value, dict):
+        return {key: _without_non_finite(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_without_non_finite(item) for item in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return _without_non_finite(value.tolist())
+    return value
+
+
 def emit(result: dict[str, Any], as_json: bool) -> None:
-    """Print ``result`` as one JSON object (``--json``) or as aligned ``key: value`` lines."""
+    """Print ``result`` as one JSON object (``--json``) or as aligned ``key: value`` lines.
+
+    NaN and infinities become ``null``: JSON has no such numbers, and a reader's parser would fail.
+    """
+    result = _without_non_finite(result)
     if as_json:
-        print(json.dumps(result, default=_jsonable))
+        print(json.dumps(result, default=_jsonable, allow_nan=False))
     else:
         for key, value in result.items():
-            print(f"{key:>22}: {json.dumps(value, default=_jsonable)}")
+            print(f"{key:>22}: {json.dumps(value, default=_jsonable, allow_nan=False)}")
     sys.stdout.flush()
 
 

@@ -11,6 +11,7 @@ every subscriber of /goal_pose the graph knows (the recorder among them) is matc
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -84,19 +85,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Send one goal; report its outcome with --wait."""
     parser = argparse.ArgumentParser(prog="send_goal.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal [m; map frame, z up]")
+    # Three positionals rather than one with nargs=3: argparse cannot format a tuple metavar for
+    # a positional, and --help and every usage error would end in a traceback.
+    for axis in "xyz":
+        parser.add_argument(axis, type=float, metavar=axis.upper(), help=f"goal {axis} [m; map frame, z up]")
     parser.add_argument("--wait", action="store_true", help="wait for the flight's outcome")
     parser.add_argument("--timeout", type=float, default=900.0, help="wall seconds to wait for the outcome")
     parser.add_argument("--frame", default="map", help="frame_id of the pose (the simulator accepts only map)")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
+    goal = [args.x, args.y, args.z]
+    if not all(math.isfinite(v) for v in goal):
+        raise InputError(f"the goal must be three finite numbers, got {goal}")
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise InputError(f"--timeout must be a positive number of seconds, got {args.timeout}")
     if args.domain_id is not None:
         if not 0 <= args.domain_id <= 101:
             raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    code, report = send_goal(args.goal, args.frame, args.wait, args.timeout)
+    code, report = send_goal(goal, args.frame, args.wait, args.timeout)
     if code == EXIT_BAD_INPUT:
         print(f"error: goal rejected: {report.get('reason')}", file=sys.stderr)
     emit(report, args.json)

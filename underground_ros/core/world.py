@@ -26,7 +26,7 @@ from underground_ros.core.paths import CONFIG_DIR, cache_dir
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.voxels import VoxelGrid
 
-__all__ = ["World", "load_world", "SCAN_SUFFIXES", "CACHE_FORMAT"]
+__all__ = ["World", "load_world", "check_world_spec", "SCAN_SUFFIXES", "CACHE_FORMAT"]
 
 LOG = logging.getLogger(__name__)
 SCAN_SUFFIXES = (".obj", ".stl", ".ply", ".pcd")
@@ -155,6 +155,26 @@ def _estimate_voxels(name: str, resolution: float) -> int:
     return int(np.prod(np.ceil(extent / resolution) + 1))
 
 
+def check_world_spec(spec: str | os.PathLike) -> bool:
+    """Whether ``spec`` names a scan file (True) or a generated world (False).
+
+    Raises:
+        InputError: neither a world name nor an existing scan file of a known type.
+    """
+    from underground_ros.core.worlds import WORLD_NAMES
+
+    spec_text = os.fspath(spec)
+    if spec_text in WORLD_NAMES:
+        return False
+    path = Path(spec_text)
+    if path.suffix.lower() not in SCAN_SUFFIXES:
+        raise InputError(f"unknown world '{spec_text}': use one of {', '.join(WORLD_NAMES)} "
+                         f"or a scan file ({', '.join(SCAN_SUFFIXES)})")
+    if not path.is_file():
+        raise InputError(f"scan file not found: {spec_text}")
+    return True
+
+
 def load_world(
     spec: str | os.PathLike,
     resolution: float = 0.2,
@@ -177,21 +197,12 @@ def load_world(
     Raises:
         InputError: unknown world, unreadable scan, bad free point or resolution.
     """
-    from underground_ros.core.worlds import WORLD_NAMES
-
     resolution = _check_resolution(resolution)
     started = time.perf_counter()
     spec_text = os.fspath(spec)
-    is_scan = spec_text not in WORLD_NAMES
+    is_scan = check_world_spec(spec_text)
     if is_scan:
         path = Path(spec_text)
-        if path.suffix.lower() not in SCAN_SUFFIXES:
-            raise InputError(
-                f"unknown world '{spec_text}': use one of {', '.join(WORLD_NAMES)} "
-                f"or a scan file ({', '.join(SCAN_SUFFIXES)})"
-            )
-        if not path.is_file():
-            raise InputError(f"scan file not found: {spec_text}")
         name = path.stem
         if up_axis not in ("z", "y"):
             raise InputError(f"up axis must be 'z' or 'y', got '{up_axis}'")

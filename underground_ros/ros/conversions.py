@@ -302,19 +302,30 @@ def joint_state_to_controls(msg: JointState) -> NDArray[np.float64]:
 # goals
 
 
+QUATERNION_NORM_TOLERANCE = 1e-3
+"""How far from 1 a goal orientation's norm may be (float32 round trips stay far inside it)."""
+
+
 def pose_to_goal(msg: PoseStamped) -> NDArray[np.float64]:
     """``geometry_msgs/PoseStamped`` in frame ``map`` to a goal position (3,) [m; core NED].
 
-    The orientation is ignored (goals are positions).
+    Goals are positions: the orientation is not flown, but it must be a unit quaternion (norm
+    within ``QUATERNION_NORM_TOLERANCE`` of 1), so a malformed pose is refused, not half used.
 
     Raises:
-        ValueError: ``header.frame_id`` is not ``map`` or the position is not finite.
+        ValueError: ``header.frame_id`` is not ``map``, the position is not finite, or the
+            orientation is not a finite unit quaternion.
     """
     frame = msg.header.frame_id
     if frame != MAP_FRAME:
         raise ValueError(f"goal pose must be in frame '{MAP_FRAME}', got '{frame}'")
     position = msg.pose.position
-    return map_to_core_points(_finite_vector((position.x, position.y, position.z), 3, "goal position"))
+    goal = map_to_core_points(_finite_vector((position.x, position.y, position.z), 3, "goal position"))
+    q = msg.pose.orientation
+    norm = float(np.linalg.norm(_finite_vector((q.x, q.y, q.z, q.w), 4, "goal orientation")))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise ValueError(f"goal orientation is not a unit quaternion (norm {norm:.4g})")
+    return goal
 
 
 def goal_to_pose(goal: ArrayLike, stamp: Time) -> PoseStamped:

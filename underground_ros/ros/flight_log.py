@@ -17,11 +17,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
+from underground_ros.core import dynamics
 from underground_ros.core.episode import flight_metrics
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros import topics
 from underground_ros.ros.bag import read_messages
 from underground_ros.ros.conversions import diagnostic_values
@@ -36,6 +39,35 @@ _TERMINAL = ("succeeded", "collided", "timed_out")
 
 def _stamp(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _configured_command_timeout_s() -> float:
+    """The simulator's realtime command timeout [s] in ``config/simulator.yaml`` (for bags whose status lacks it)."""
+    settings = yaml.safe_load((CONFIG_DIR / "simulator.yaml").read_text())["/**"]["ros__parameters"]
+    return float(settings["command_timeout_s"])
+
+
+def _applied_commands(commands: dict[int, NDArray[np.float64]], step_stamps: list[int], hover: NDArray[np.float64],
+                      timeout_ns: int) -> tuple[NDArray[np.float64], int]:
+    """The commands (N, 4) the simulator applied at ``step_stamps`` [ns], and how many steps had none of their own.
+
+    Lock-step: every step has the command stamped for it. Realtime: a step without one flew the
+    latest earlier command if it is at most ``timeout_ns`` old, else hover, as the simulator does
+    (it takes the latest by arrival; commands arrive in stamp order on the reliable depth-1 topic).
+    """
+    ordered = sorted(commands)
+    applied = np.empty((len(step_stamps), 4))
+    held, cursor, latest = 0, 0, None
+    for index, stamp in enumerate(step_stamps):
+        while cursor < len(ordered) and ordered[cursor] <= stamp:
+            latest = ordered[cursor]
+            cursor += 1
+        if latest == stamp:
+            applied[index] = commands[stamp]
+            continue
+        held += 1
+        applied[index] = commands[latest] if latest is not None and stamp - latest <= timeout_ns else hover
+    return applied, held
 
 
 
@@ -55,6 +87,10 @@ class Flight:
         scores: OOD score per step (empty when no monitor ran).
         plans: planned paths (M, 3) [m; map frame] published during the flight.
         status: the terminal status' values.
+        steps_without_command: steps with no command stamped for them (realtime: the simulator
+            flew the latest earlier command, or hover; see :func:`_applied_commands`).
+        missing_odometry: steps at the flight's end whose odometry the bag lacks (a node or the
+            recorder stopped first); the flight is read up to the last recorded state.
     """
 
     index: int
@@ -67,6 +103,8 @@ class Flight:
     scores: NDArray[np.float64]
     plans: list[NDArray[np.float64]]
     status: dict[str, Any]
+    steps_without_command: int = 0
+    missing_odometry: int = 0
 
     def metrics(self, params: QuadrotorParams, policy: str = "") -> dict[str, Any]:
         """fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
@@ -88,6 +126,8 @@ class Flight:
             "mode_fractions": {mode: round(count / total, 4) for mode, count in sorted(counts.items())},
             "switches": sum(1 for a, b in zip(self.modes, self.modes[1:], strict=False) if a != b),
             "ood_score": self.score_figures(),
+            "steps_without_command": self.steps_without_command,
+            "missing_odometry": self.missing_odometry,
         }
 
     def score_figures(self, threshold: float | None = None) -> dict[str, Any] | None:
@@ -193,6 +233,7 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
     result.topic_counts = counts
     params = QuadrotorParams()
     dt_ns = int(round(params.dt * 1e9))
+    configured_timeout_s = _configured_command_timeout_s()
     for number, goal_msg in starts:
         start_ns = _stamp(goal_msg.header)
         outcome, values = ends.get(number, ("flying", {}))
@@ -201,9 +242,14 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             stamps = sorted(s for s in odom if s >= start_ns)
             steps = max(len(stamps) - 1, 0)
         state_stamps = [start_ns + i * dt_ns for i in range(int(steps) + 1)]
-        if any(s not in odom for s in state_stamps) or any(s not in commands for s in state_stamps[:-1]):
-            missing = sum(s not in odom for s in state_stamps) + sum(s not in commands for s in state_stamps[:-1])
-            raise InputError(f"bag {path}: flight {number} misses {missing} odometry/command messages")
+        recorded = next((i for i, stamp in enumerate(state_stamps) if stamp not in odom), len(state_stamps))
+        if recorded < 2:
+            raise InputError(f"bag {path}: flight {number} has no odometry for its first steps")
+        missing_odometry = len(state_stamps) - recorded
+        state_stamps = state_stamps[:recorded]
+        timeout_s = float(values.get("command_timeout_s", configured_timeout_s))
+        applied, held = _applied_commands(commands, state_stamps[:-1], dynamics.hover_control(params),
+                                          int(round(timeout_s * 1e9)))
         bounds = (params.u_min, params.u_max)
         info = per_flight[number]
         result.flights.append(Flight(
@@ -212,11 +258,13 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             outcome=outcome,
             times=(np.array(state_stamps, dtype=np.int64) - start_ns) * 1e-9,
             states=np.array([odom[s] for s in state_stamps]),
-            controls=np.clip(np.array([commands[s] for s in state_stamps[:-1]]).reshape(-1, 4), *bounds),
-            modes=info["modes"][: int(steps)],
-            scores=np.array(info["scores"][: int(steps)], dtype=np.float64),
+            controls=np.clip(applied, *bounds),
+            modes=info["modes"][: len(applied)],
+            scores=np.array(info["scores"][: len(applied)], dtype=np.float64),
             plans=info["plans"],
             status=values,
+            steps_without_command=held,
+            missing_odometry=missing_odometry,
         ))
     if not result.flights:
         raise InputError(f"bag {path} holds no flight (no /task/goal)")

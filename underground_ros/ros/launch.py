@@ -26,7 +26,7 @@ from typing import IO
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros.nodes.base import EXIT_BAD_INPUT, PARENT_PID_ENV
 
-__all__ = ["Respawn", "NodeSpec", "NodeProcess", "ProcessGroup", "stop_all", "node_memory_mb", "graph_environment"]
+__all__ = ["Respawn", "NodeSpec", "string_value", "NodeProcess", "ProcessGroup", "stop_all", "node_memory_mb", "graph_environment"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +72,15 @@ class NodeSpec:
         for key, value in self.parameters:
             command += ["-p", f"{key}:={value if value else repr('')}"]  # rcl cannot parse an empty value
         return command
+
+
+def string_value(text: str) -> str:
+    """``text`` as a ``-p name:=value`` value that rcl reads as a string.
+
+    rcl parses override values as YAML, so ``5``, ``true`` or ``1e3`` would arrive as an int, a
+    bool or a float and fail a string parameter's declaration; single quotes keep them text.
+    """
+    return "'" + str(text).replace("'", "''") + "'"
 
 
 def graph_environment(domain_id: int | None) -> dict[str, str]:

@@ -25,7 +25,6 @@ which keeps the interpolant continuous up to the walls; the collision terms char
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections import OrderedDict
 
 import numba
@@ -237,7 +236,7 @@ class GoalDetourCache:
             if key in self._slots:
                 self._slots.move_to_end(key)
         rows: dict[bytes, int] = {}
-        for key, goal in zip(keys, goals):
+        for key, goal in zip(keys, goals, strict=True):
             if key in rows:
                 continue
             if key not in self._slots:

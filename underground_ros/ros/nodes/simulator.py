@@ -8,7 +8,7 @@ command stamped for that very step (an older command, or hover) counts as *stale
 per flight is in the final ``/task/status`` (``stale_steps``; always 0 in lock-step).
 
 Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``). A goal that is not finite, not in
-``map``, outside the map or within the vehicle radius of rock is rejected on ``/task/status``
+``map``, without a unit quaternion, outside the map or within the vehicle radius of rock is rejected on ``/task/status``
 with the reason, and the vehicle keeps doing what it did. An accepted goal starts a flight from
 the current state (the start, or where the last flight ended; after a collision the vehicle is
 put back at the start): the simulator latches it on ``/task/goal`` stamped with the flight's
@@ -276,7 +276,8 @@ class SimulatorNode(GraphNode):
                              t_done_s=figures["duration_s"] if success else None,
                              duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
                              path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
-                             steps=len(controls), stale_steps=self.stale_steps)
+                             steps=len(controls), stale_steps=self.stale_steps,
+                             command_timeout_s=self.command_timeout_s)
         self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
         self._publish_state()  # the final state closes the flight's odometry
 

@@ -1,0 +1,54 @@
+"""The command-line contract: --help exits 0, bad input is one line and exit 2, --json is strict JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from underground_ros.cli.common import emit
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPTS = sorted(path.name for path in (REPO / "scripts").glob("*.py"))
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=REPO, timeout=120)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_script_prints_its_help_and_exits_0(script):
+    result = run(str(REPO / "scripts" / script), "--help")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "usage:" in result.stdout and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (("1", "2"), "required"),
+    (("nan", "2", "3", "--json"), "finite"),
+    (("1", "inf", "3"), "finite"),
+    (("1", "2", "3", "--timeout", "-1"), "--timeout"),
+])
+def test_send_goal_refuses_bad_goals_in_one_line(args, message):
+    result = run(str(REPO / "scripts" / "send_goal.py"), *args)
+    assert result.returncode == 2
+    assert message in result.stderr and "Traceback" not in result.stderr
+    assert result.stdout == ""
+
+
+def test_bringup_names_an_unknown_world():
+    result = run(str(REPO / "scripts" / "bringup.py"), "--world", "nosuch")
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1].startswith("error: unknown world 'nosuch'")
+
+
+def test_json_output_has_no_nan_or_infinity(capsys):
+    emit({"a": math.nan, "b": [1.0, math.inf, np.float32(-np.inf)], "c": {"d": np.array([np.nan, 2.0])}, "e": 3}, True)
+    printed = capsys.readouterr().out
+    assert json.loads(printed, parse_constant=lambda name: pytest.fail(f"{name} in JSON")) == {
+        "a": None, "b": [1.0, None, None], "c": {"d": [None, 2.0]}, "e": 3}
