@@ -135,6 +135,34 @@ def test_simulator_advances_only_on_the_command_stamped_for_the_step(graph, simu
     np.testing.assert_allclose(odometry_to_state(odometry[-1]), expected, atol=1e-12)
 
 
+def test_a_new_goal_during_a_flight_ends_it_with_a_preempted_status(graph, simulator):
+    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    goals = graph.listen(topics.TASK_GOAL, PoseStamped)
+    odometry = graph.listen(topics.ODOM, Odometry)
+    graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
+    assert graph.spin_until(lambda: goals and odometry)
+    hover = dynamics.hover_control(PARAMS)
+    for step in range(3):
+        graph.publish(topics.CMD, controls_to_joint_state(hover, stamp_of(step)))
+        assert graph.spin_until(lambda s=step: stamp_ns(odometry[-1].header.stamp) == (s + 1) * 25_000_000)
+    second = goal_message(core_to_map_points(GOAL + [0.0, 1.0, 0.0]))
+    second.header.stamp.sec = 8
+    graph.publish(topics.GOAL_POSE, second)
+    graph.spin_for(0.3)
+    graph.publish(topics.CMD, controls_to_joint_state(hover, stamp_of(3)))
+    assert graph.spin_until(lambda: len(goals) == 2)
+    assert graph.spin_until(lambda: any(s.message == "preempted" for s in statuses))
+    ended = {kv.key: kv.value for kv in next(s for s in statuses if s.message == "preempted").values}
+    assert ended["goal_stamp_ns"] == str(7 * 10**9) and ended["flight"] == "1" and ended["steps"] == "4"
+    assert ended["success"] == "false" and ended["collision"] == "false"
+    assert stamp_ns(goals[1].header.stamp) == 4 * 25_000_000  # the next flight starts at that very step
+    assert simulator.status == "flying" and simulator.flights == 2
+    assert graph.spin_until(lambda: stamp_ns(odometry[-1].header.stamp) == 4 * 25_000_000)
+    graph.spin_for(0.3)
+    stamps = [stamp_ns(m.header.stamp) for m in odometry]
+    assert stamps.count(4 * 25_000_000) == 1  # the step between the two flights is published once
+
+
 def test_simulator_judges_a_collision_by_the_paper_rule(graph, simulator):
     statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
     odometry = graph.listen(topics.ODOM, Odometry)
@@ -223,6 +251,24 @@ def test_supervisor_asks_the_safety_controller_and_forwards_its_answer(graph, su
     assert stamp_ns(forwarded[0].header.stamp) == 0
     np.testing.assert_array_equal(joint_state_to_controls(forwarded[0]), [1.0, 2.0, 3.0, 4.0])
     assert modes[0].data == "safety"
+
+
+def test_supervisor_keeps_flying_when_a_preempted_flight_ends_after_the_next_one_began(graph, supervisor_for):
+    """The end of flight 1 taken after flight 2's goal (two topics keep no order) must not stop flight 2."""
+    from underground_ros.ros.nodes.simulator import status_values
+
+    supervisor_for("safety")
+    requests = graph.listen(topics.controller_request("safety"), Odometry)
+    graph.publish(topics.TASK_STATUS, DiagnosticStatus(name="task", message="flying", values=status_values({"flight": 1})))
+    graph.spin_for(0.2)
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(4)))  # flight 2's goal first
+    graph.spin_for(0.2)
+    graph.publish(topics.TASK_STATUS, DiagnosticStatus(name="task", message="preempted", values=status_values({"flight": 1})))
+    graph.publish(topics.TASK_STATUS, DiagnosticStatus(name="task", message="flying", values=status_values({"flight": 2})))
+    graph.spin_for(0.3)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(4)))
+    assert graph.spin_until(lambda: requests, timeout_s=5.0), "flight 2 was taken for over"
+    assert stamp_ns(requests[0].header.stamp) == 4 * 25_000_000
 
 
 def test_supervisor_drops_a_non_finite_learned_command_and_hands_over(graph, supervisor_for):

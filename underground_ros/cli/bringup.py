@@ -324,6 +324,7 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
+    from underground_ros.core.episode import Outcome
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values
     from underground_ros.ros.discovery import wait_for_subscribers
@@ -363,7 +364,7 @@ def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: flo
             answered = True
             if status.message == "flying" and flight_started is None:
                 flight_started = time.monotonic()
-            if status.message in ("succeeded", "collided", "timed_out"):
+            if status.message in Outcome.TERMINAL:
                 return _finish(monitor, group, status, values, report, flight_started, memory, args)
 
 

@@ -2,7 +2,8 @@
 
 Publishes a ``geometry_msgs/PoseStamped`` in frame ``map`` (z up) on /goal_pose, stamped with the
 wall clock so the simulator's /task/status can say which goal it answers. With ``--wait`` it
-reports the outcome: exit 0 when the flight succeeded, 1 when it collided or timed out (or no
+reports the outcome: exit 0 when the flight succeeded, 1 when it collided, timed out or was
+preempted by a newer goal (or no
 answer came), 2 when the simulator rejected the goal (not finite, not in ``map``, outside the map
 or inside an obstacle; the vehicle keeps hovering), with the reason. The goal goes out once
 every subscriber of /goal_pose the graph knows (the recorder among them) is matched.
@@ -30,6 +31,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
     from diagnostic_msgs.msg import DiagnosticStatus
     from geometry_msgs.msg import PoseStamped
 
+    from underground_ros.core.episode import Outcome
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values
     from underground_ros.ros.discovery import wait_for_subscribers
@@ -71,7 +73,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
                 report["accepted"] = True
                 if not wait:
                     return EXIT_OK, report
-                if status.message in ("succeeded", "collided", "timed_out"):
+                if status.message in Outcome.TERMINAL:
                     figures = {k: v for k, v in values.items() if k not in ("goal_stamp_ns", "goal")}
                     report.update(outcome=status.message, **figures)
                     return (EXIT_OK if status.message == "succeeded" else EXIT_FAILED), report

@@ -56,6 +56,10 @@ class Outcome:
     SUCCEEDED = "succeeded"
     COLLIDED = "collided"
     TIMED_OUT = "timed_out"
+    PREEMPTED = "preempted"
+    """The graph only: a new goal arrived during the flight, which ends there (the judge never says it)."""
+    TERMINAL = (SUCCEEDED, COLLIDED, TIMED_OUT, PREEMPTED)
+    """Every status that ends a flight."""
 
 
 class TaskJudge:

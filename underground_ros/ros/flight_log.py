@@ -21,7 +21,7 @@ import yaml
 from numpy.typing import NDArray
 
 from underground_ros.core import dynamics
-from underground_ros.core.episode import flight_metrics
+from underground_ros.core.episode import Outcome, flight_metrics
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.paths import CONFIG_DIR
@@ -34,7 +34,7 @@ __all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
 MODE_NAMES = {"mppi": {"learned": "mppi"}, "flowmppi": {"learned": "flowmppi"}}
 """Supervisor mode -> controller name per policy, so mode fractions read like fly.py's (whose
 combined controller reports learned / safety / hover, like the supervisor)."""
-_TERMINAL = ("succeeded", "collided", "timed_out")
+_TERMINAL = Outcome.TERMINAL
 
 
 def _stamp(header) -> int:
@@ -79,7 +79,7 @@ class Flight:
     Attributes:
         index: the simulator's flight number (1, 2, ...).
         goal: (3,) [m; core NED].
-        outcome: succeeded, collided, timed_out, or flying (the bag ends first).
+        outcome: succeeded, collided, timed_out, preempted (a new goal came), or flying (the bag ends first).
         times: (N,) [s].
         states: (N, 12).
         controls: (N-1, 4), clamped.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["STREAM_QOS", "GOAL_QOS", "LATCHED_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
+__all__ = ["STREAM_QOS", "GOAL_QOS", "LATCHED_QOS", "STATUS_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
 
 STREAM_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -33,7 +33,18 @@ LATCHED_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
 )
-"""Reliable, transient local, depth 1: the last message reaches late subscribers (map, plan, mode, status)."""
+"""Reliable, transient local, depth 1: the last message reaches late subscribers (map, plan, mode)."""
+
+STATUS_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+)
+"""Reliable, transient local, depth 10: /task/status. A preempted flight's terminal status and the
+next flight's 'flying' go out back to back; with depth 1 a reader that had not taken the first
+would never see it. Late subscribers get the last ten, in order (readers match them by flight
+number and goal stamp)."""
 
 DEFAULT_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -58,7 +69,7 @@ TOPIC_QOS: dict[str, QoSProfile] = {
     "/planner/corridor": LATCHED_QOS,
     "/ood/score": STREAM_QOS,
     "/supervisor/mode": LATCHED_QOS,
-    "/task/status": LATCHED_QOS,
+    "/task/status": STATUS_QOS,
     "/diagnostics": DEFAULT_QOS,
 }
 """Profile of every topic in docs/NODES.md's table."""

@@ -56,10 +56,11 @@ __all__ = ["SimulatorNode", "check_goal", "status_values", "main", "IDLE", "REJE
 
 IDLE = "idle"
 REJECTED = "rejected"
-TERMINAL = (Outcome.SUCCEEDED, Outcome.COLLIDED, Outcome.TIMED_OUT)
+TERMINAL = Outcome.TERMINAL
 """Outcomes that end a flight."""
 _LEVELS = {IDLE: DiagnosticStatus.OK, Outcome.FLYING: DiagnosticStatus.OK, Outcome.SUCCEEDED: DiagnosticStatus.OK,
            REJECTED: DiagnosticStatus.WARN, Outcome.TIMED_OUT: DiagnosticStatus.WARN,
+           Outcome.PREEMPTED: DiagnosticStatus.WARN,
            Outcome.COLLIDED: DiagnosticStatus.ERROR}
 _ACK_TIMEOUT = Duration(seconds=2.0)
 
@@ -258,6 +259,9 @@ class SimulatorNode(GraphNode):
         outcome = self.judge.judge(self.step_index - self.flight_start, self.state)
         if outcome != Outcome.FLYING:
             self._end_flight(outcome)
+        elif self.pending_goal is not None:
+            # The next flight starts from this very state at this step: its odometry opens it.
+            self._end_flight(Outcome.PREEMPTED, publish_final_state=False)
         if self.pending_goal is not None:
             goal, goal_stamp = self.pending_goal
             self.pending_goal = None
@@ -265,7 +269,7 @@ class SimulatorNode(GraphNode):
             if self.status != Outcome.FLYING:
                 self._publish_state()
 
-    def _end_flight(self, outcome: str) -> None:
+    def _end_flight(self, outcome: str, publish_final_state: bool = True) -> None:
         self.collided = outcome == Outcome.COLLIDED
         states = np.array(self.flight_states)
         controls = np.array(self.flight_controls).reshape(-1, 4)
@@ -279,7 +283,8 @@ class SimulatorNode(GraphNode):
                              steps=len(controls), stale_steps=self.stale_steps,
                              command_timeout_s=self.command_timeout_s)
         self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
-        self._publish_state()  # the final state closes the flight's odometry
+        if publish_final_state:
+            self._publish_state()  # the final state closes the flight's odometry
 
     def _watchdog(self) -> None:
         if self.status != Outcome.FLYING:

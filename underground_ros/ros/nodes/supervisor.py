@@ -36,6 +36,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from underground_ros.core import dynamics
+from underground_ros.core.episode import Outcome
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf import SignedDistanceField
@@ -43,6 +44,7 @@ from underground_ros.core.supervisor import POLICIES, Mode, Supervisor, Supervis
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     controls_to_joint_state,
+    diagnostic_values,
     joint_state_to_controls,
     odometry_to_state,
 )
@@ -51,7 +53,7 @@ from underground_ros.ros.params import declare_dataclass
 
 __all__ = ["SupervisorNode", "ControllerLink", "main", "TERMINAL_STATUSES"]
 
-TERMINAL_STATUSES = ("succeeded", "collided", "timed_out")
+TERMINAL_STATUSES = Outcome.TERMINAL
 
 
 class ControllerLink:
@@ -165,6 +167,8 @@ class SupervisorNode(GraphNode):
         self.monitor = None
         self.flying = False
         self.flight_start_ns = 0
+        self.flight_number = 0
+        """The simulator's number of the flight the last 'flying' or terminal status was about."""
         self.step_stamp: int | None = None
         self.odom: Odometry | None = None
         self.score: float | None = None
@@ -226,7 +230,15 @@ class SupervisorNode(GraphNode):
             link.reset()
 
     def _on_status(self, msg: DiagnosticStatus) -> None:
-        if msg.message in TERMINAL_STATUSES:
+        # Statuses arrive in order on their one topic, but not in order with /task/goal: the
+        # flight number says whether an end belongs to the flight now flying (a preempted
+        # flight's end can be taken after the next flight's goal).
+        flight = int(diagnostic_values(msg).get("flight") or 0)
+        if msg.message == Outcome.FLYING:
+            self.flight_number = flight
+            self.flying = True
+        elif msg.message in TERMINAL_STATUSES and flight >= self.flight_number:
+            self.flight_number = flight
             self.flying = False
             self.waiting = None
 
