@@ -6,7 +6,8 @@
     flow_mppi:
       samples: 1024      # K (Table II)
       temperature: 20.0  # lambda (Table II), as softmax(-(C - min C) / lambda)
-      latent_std: 1.0    # not in the paper: latent samples N(M, latent_std^2) about the warm start M
+      warm_std: 1.0      # not in the paper: samples about the warm start are N(Y_w, warm_std^2) in flow coordinates (logits)
+      proposal_fraction: 0.5  # not in the paper: share of the K samples drawn from the flow itself (z ~ N(0, I)); the rest about the warm start
       sampling_dtype: auto     # auto (bfloat16 where the CPU has AMX tiles, else float32), float32 or bfloat16:
                                # the precision of the flow's matrix products only (see flow_mppi.py)
       seed: 0            # not in the paper: the controller's own generator when none is given

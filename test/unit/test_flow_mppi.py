@@ -80,6 +80,54 @@ def test_even_an_untrained_flow_steers_towards_the_goal(room, models):
     assert set(result.modes) == {"flowmppi"}
 
 
+def _scrambled(models: LearnedModels) -> LearnedModels:
+    """The fixture's models with every control-flow weight perturbed: a flow that mixes time steps, as a trained one does."""
+    flow = type(models.control_flow)(models.control_flow.params, QUAD.u_min, QUAD.u_max, QUAD.hover_command)
+    flow.load_state_dict(models.control_flow.state_dict())
+    generator = torch.Generator().manual_seed(11)
+    with torch.no_grad():
+        for parameter in flow.parameters():
+            parameter.add_(0.3 * torch.randn(parameter.shape, generator=generator))
+    flow.eval().requires_grad_(False)
+    return dataclasses.replace(models, control_flow=flow)
+
+
+@pytest.mark.parametrize("proposal_fraction", [0.0, 0.5])
+def test_the_warm_start_is_the_last_weighted_sequence_shifted_even_through_a_mixing_flow(room, models, proposal_fraction):
+    scrambled = _scrambled(models)
+    params = FlowMppiParams(samples=64, proposal_fraction=proposal_fraction, sampling_dtype="float32")
+    controller = FlowMppiController(room, QUAD, params, COST, scrambled, torch.Generator().manual_seed(2))
+    seen = []
+    weigh = controller.weigh
+    controller.weigh = lambda state, samples: (seen.append(samples.clone()), weigh(state, samples))[1]
+    state = dynamics.hover_state([0.0, 0.0, 0.0])
+    controller.reset(state, np.array([2.0, 0.0, 0.0]))
+    controller.command(0.0, state)
+    first = controller.last_sequence
+    controller.command(0.025, dynamics.step(state, first[0], QUAD))
+    expected = np.vstack((first[1:], np.full((1, 4), QUAD.hover_command)))
+    np.testing.assert_allclose(seen[1][0].numpy(), expected, atol=2e-4)
+
+
+def test_the_weighted_sequence_of_equal_samples_about_hover_does_not_sag(room, models):
+    """Averaging in flow coordinates: a step whose samples all cost the same returns hover, not below it."""
+    controller = _controller(room, models)
+    controller.rollout_cost = lambda state, samples, goal: np.zeros(len(samples))
+    state = dynamics.hover_state([0.0, 0.0, 0.0])
+    controller.reset(state, np.zeros(3))
+    params = dataclasses.replace(controller.params, samples=4096, proposal_fraction=0.0)
+    controller.params = params
+    commands = np.array([controller.command(0.025 * i, state) for i in range(20)])
+    assert abs(commands.mean() - QUAD.hover_command) < 0.05
+
+
+def test_bad_proposal_settings_are_refused():
+    with pytest.raises(ValueError):
+        FlowMppiParams(proposal_fraction=1.5)
+    with pytest.raises(ValueError):
+        FlowMppiParams(warm_std=0.0)
+
+
 class _FakeSafety:
     """Records what the combined controller asks of its safety controller."""
 

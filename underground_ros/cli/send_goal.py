@@ -3,9 +3,9 @@
 Publishes a ``geometry_msgs/PoseStamped`` in frame ``map`` (z up) on /goal_pose, stamped with the
 wall clock so the simulator's /task/status can say which goal it answers. With ``--wait`` it
 reports the outcome: exit 0 when the flight succeeded, 1 when it collided, timed out or was
-preempted by a newer goal (or no
-answer came), 2 when the simulator rejected the goal (not finite, not in ``map``, outside the map
-or inside an obstacle; the vehicle keeps hovering), with the reason. The goal goes out once
+preempted by a newer goal (or no answer came), 2 when the simulator rejected the goal (not
+finite, not in ``map``, no unit quaternion, outside the map or inside an obstacle; the vehicle
+keeps hovering), with the reason. The goal goes out once
 every subscriber of /goal_pose the graph knows (the recorder among them) is matched.
 """
 

@@ -4,19 +4,29 @@ Every control step, from the current state s_1 with goal g:
 
 1. Context. C = [mu(x), start(s_1), goal(s_1, g)] (152,), where x is the 864-feature SDF patch
    around the vehicle and mu the VAE encoder (:func:`underground_ros.core.learning.flows.context_vector`).
-2. Proposal, in the flow's latent space (as Power and Berenson run MPPI through the flow):
-   z^k = M + sigma_z eps^k, eps^k ~ N(0, I) drawn with the controller's own generator, where M
-   (H*4,) is the latent mean kept from the previous step (warm start); each z^k is pushed
-   through the conditional flow, y^k = f(z^k; C), and squashed to commands
-   U^k = u_min + (u_max - u_min) sigmoid(y^k + y_hover) in R^{H x 4}. With M = 0 and
-   sigma_z = 1 these are exactly samples of the flow's distribution q(U | C); M carries what
-   the last steps learned about this flight. Sample 0 is z = M itself.
+2. Proposal, in two parts, in the flow's coordinates y (logits of the commands about hover):
+   - ``proposal_fraction`` of the K samples come from the flow itself: y^k = f(z^k; C) with
+     z^k ~ N(0, I), exactly samples of q(U | C), the distribution training taught;
+   - the rest are drawn about the warm start Y_w, the last step's weighted sequence shifted one
+     step (hover appended): y^k = Y_w + sigma_w eps^k, eps^k ~ N(0, I); sample 0 is Y_w itself,
+     so the last plan is kept unless something beats it. This half is MPPI's proposal in the
+     flow's coordinates: it gives the step the time consistency of a warm start, which flow
+     samples alone (drawn afresh every step) lack, and it bounds the harm of a proposal that is
+     wrong for a context, whose samples then simply weigh nothing. (Flow samples added to a
+     warm-started Gaussian, as generative predictive control does, rather than the warm start
+     taken through the flow: a trained coupling flow mixes time steps, so neither a shifted
+     latent nor the latent of a shifted sequence stays where the flow was trained.)
+   Every y^k is squashed to commands U^k = u_min + (u_max - u_min) sigmoid(y^k + y_hover) in
+   R^{H x 4}; all noise is drawn with the controller's own generator.
 3. Rollout with the true model and cost C^k = sum_h c(s_h, U^k_h) (the cost of
    :class:`TrajectoryCost`, the same as MPPI's and training's) in one fused pass
    (:class:`FusedRolloutCost`); weights w = softmax(-(C - min C) / lambda) (the temperature
    convention of :mod:`underground_ros.core.control.mppi`).
-4. U* = sum_k w_k U^k; apply U*_1. Update ("P* <- update" of Algorithm 1): M <- sum_k w_k z^k,
-   shifted one step (its first four entries dropped, zeros appended: the flow's mode).
+4. The weighted sequence is averaged in flow coordinates, Y* = sum_k w_k y^k, and
+   U* = squash(Y*); apply U*_1. Averaging before the squash keeps the warm start unbiased: the
+   mean of sigmoids about hover lies below hover, so an average of commands would sag a little
+   every step. Update ("P* <- update" of Algorithm 1): Y_w becomes Y* shifted one step, zeros
+   (hover) appended.
 
 The flow's sampling pass runs as dense matrix products (:class:`DenseFlowSampler`), in
 bfloat16 where the CPU has AMX tiles and float32 elsewhere (``sampling_dtype: auto``); the
@@ -25,8 +35,9 @@ the precision of the proposal never biases the weighting.
 
 The flow was trained offline with the variational-inference MPC objective
 (:mod:`underground_ros.core.learning.training`) to approximate the optimal control
-distribution of each context; an untrained flow (the identity) makes this plain MPPI with a
-Gaussian proposal around the warm start.
+distribution of each context; with an untrained flow (about the identity) its half of the
+samples is hover-centred noise, and ``proposal_fraction: 0`` makes the step plain MPPI in the
+flow's coordinates.
 """
 
 from __future__ import annotations
@@ -74,8 +85,11 @@ class FlowMppiParams:
     """K: sequences per step."""
     temperature: float = 20.0
     """lambda: weights are softmax(-(C - min C) / lambda)."""
-    latent_std: float = 1.0
-    """sigma_z: spread of the latent samples about the warm-start mean (1 = the flow's own)."""
+    warm_std: float = 1.0
+    """sigma_w: spread of the samples about the warm start, in flow coordinates (logits)."""
+    proposal_fraction: float = 0.5
+    """Share of the K samples drawn from the flow's own distribution (z ~ N(0, I)); the rest
+    are drawn about the warm start. 0 makes the step MPPI in the flow's coordinates."""
     sampling_dtype: str = "auto"
     """``auto``, ``float32`` or ``bfloat16``: precision of the flow's matrix products only (the
     samples, rollouts, costs and weights stay float32/float64). ``auto`` picks bfloat16 on CPUs
@@ -84,8 +98,10 @@ class FlowMppiParams:
     """Seed of the controller's own generator when none is given."""
 
     def __post_init__(self) -> None:
-        if self.samples < 1 or self.temperature <= 0 or self.latent_std <= 0:
-            raise ValueError("samples must be at least 1, temperature and latent_std positive")
+        if self.samples < 1 or self.temperature <= 0 or self.warm_std <= 0:
+            raise ValueError("samples must be at least 1, temperature and warm_std positive")
+        if not 0.0 <= self.proposal_fraction <= 1.0:
+            raise ValueError("proposal_fraction must lie in [0, 1]")
         if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
             raise ValueError(f"sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}")
 
@@ -128,10 +144,13 @@ class FlowMppiController(SampledSequenceController):
         self.rollout_cost = FusedRolloutCost(self.sdf.field, quad_params, cost_params)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(params.seed)
         self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
-        self._latent_mean = torch.zeros(self.flow.features, dtype=self.dtype)
+        self._warm_y = torch.zeros(self.flow.features, dtype=self.dtype)
+        """Warm start (H*4,) in flow coordinates: the last weighted sequence shifted (0 = hover)."""
         self._goal_numpy = np.zeros(3)
         self.last_min_cost = float("nan")
         self.last_effective_samples = float("nan")
+        self.last_flow_weight = float("nan")
+        """Share of the last step's weight on the flow's own samples [0, 1]: what the learned proposal contributed."""
         self.last_sequence: NDArray[np.float64] = self._hover.expand(self.horizon, 4).numpy().astype(np.float64)
         """(H, 4) weighted sequence of the last step."""
 
@@ -139,7 +158,7 @@ class FlowMppiController(SampledSequenceController):
         """New flight to ``goal`` (3,) [m; core NED]; the warm start returns to hover."""
         del state
         self.set_goal(goal)
-        self._latent_mean = torch.zeros(self.flow.features, dtype=self.dtype)
+        self._warm_y = torch.zeros(self.flow.features, dtype=self.dtype)
 
     def encode(self, position: NDArray[np.float64]) -> torch.Tensor:
         """The VAE encoding (128,) of the map patch around ``position`` (3,) [m; core NED]."""
@@ -165,12 +184,16 @@ class FlowMppiController(SampledSequenceController):
         if latent is None:
             latent = self.encode(state[0:3])
         context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype), torch.as_tensor(self._goal_numpy, dtype=self.dtype))
+        warm_count = count - int(round(count * self.params.proposal_fraction))
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
-        noise[0] = 0.0
-        latents = torch.addcmul(self._latent_mean, noise, torch.tensor(self.params.latent_std, dtype=self.dtype))
-        samples = self.flow.to_controls(self.sampler.sample(latents, self.flow.embedding(context)))
-        weights = torch.from_numpy(self.weigh(state, samples))
-        sequence = (weights @ samples.reshape(count, -1)).reshape(self.horizon, 4)
-        mean = weights @ latents
-        self._latent_mean = torch.cat((mean[4:], torch.zeros(4, dtype=self.dtype)))
-        return sequence
+        y = torch.empty_like(noise)
+        if warm_count:
+            torch.addcmul(self._warm_y, noise[:warm_count], torch.tensor(self.params.warm_std, dtype=self.dtype), out=y[:warm_count])
+            y[0] = self._warm_y
+        if warm_count < count:
+            y[warm_count:] = self.sampler.sample(noise[warm_count:], self.flow.embedding(context))
+        weights = torch.from_numpy(self.weigh(state, self.flow.to_controls(y)))
+        self.last_flow_weight = float(weights[warm_count:].sum())
+        weighted_y = weights @ y
+        self._warm_y = torch.cat((weighted_y[4:], torch.zeros(4, dtype=self.dtype)))
+        return self.flow.to_controls(weighted_y)

@@ -467,21 +467,24 @@ def _trainable_states(states: torch.Tensor, sdf: SignedDistanceField, radius: fl
 def _fly_training_episode(
     controller: FlowMppiController, start: np.ndarray, goal: np.ndarray, sdf: SignedDistanceField,
     quadrotor: QuadrotorParams, steps: int,
-) -> tuple[np.ndarray, str]:
-    """States (n, 12) of up to ``steps`` control steps and the outcome (collided flights end early)."""
+) -> tuple[np.ndarray, str, float]:
+    """States (n, 12) of up to ``steps`` control steps, the outcome (collided flights end early) and
+    the mean share of each step's weight on the flow's own samples."""
     state = dynamics.hover_state(start)
     judge = TaskJudge(sdf, goal, quadrotor, EpisodeRules(time_limit_s=steps * quadrotor.dt))
     controller.reset(state, goal)
     visited = [state]
     outcome = "flying"
+    flow_weight = 0.0
     for index in range(steps):
         command = controller.command(index * quadrotor.dt, state)
+        flow_weight += controller.last_flow_weight
         state = dynamics.step(state, np.clip(command, quadrotor.u_min, quadrotor.u_max), quadrotor)
         visited.append(state)
         outcome = judge.judge(index + 1, state)
         if outcome != "flying":
             break
-    return np.array(visited), outcome
+    return np.array(visited), outcome, flow_weight / (len(visited) - 1)
 
 
 def train_models(
@@ -552,6 +555,7 @@ def train_models(
     episode_bar = progress(config.episodes, "episodes")
     outcomes: dict[str, int] = {}
     round_success: list[float] = []
+    round_flow_weight: list[float] = []
     flown_contexts = 0
     per_round = math.ceil(config.episodes / config.rounds) if config.episodes else 0
     for round_index in range(config.rounds):
@@ -562,9 +566,11 @@ def train_models(
             cost_params, models, _torch_generator(config.seed, 100 + round_index),
         )
         controller.rollout_cost = rollout_cost  # the same cost, with the goal pool's detour fields already computed
-        succeeded = 0
+        succeeded, flow_weight = 0, 0.0
         for start, goal in chosen:
-            visited, outcome = _fly_training_episode(controller, start, goal, sdf, quadrotor, config.episode_steps)
+            visited, outcome, episode_flow_weight = _fly_training_episode(controller, start, goal, sdf, quadrotor,
+                                                                          config.episode_steps)
+            flow_weight += episode_flow_weight
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
             succeeded += outcome == "succeeded"
             kept = torch.as_tensor(visited[:: config.context_stride], dtype=torch.float32)
@@ -577,6 +583,8 @@ def train_models(
             episode_bar.set_postfix(**outcomes)
         if chosen:
             round_success.append(round(succeeded / len(chosen), 4))
+            round_flow_weight.append(round(flow_weight / len(chosen), 4))
+            LOG.info("round %d: success %.2f, flow weight %.2f", round_index, round_success[-1], round_flow_weight[-1])
         flow.train()
         _flow_steps(flow, optimizer, targets, config.flow_steps_per_round, config, rollout_cost, generator, flow_bar, flow_curve)
     episode_bar.close()
@@ -601,6 +609,7 @@ def train_models(
         "flow_final_target_cost": float(np.nanmean(flow_curve["flow_target_cost"][-50:])),
         "episode_outcomes": outcomes,
         "episode_success_rate_per_round": round_success,
+        "episode_flow_weight_per_round": round_flow_weight,
         "contexts_synthetic": int(config.synthetic_contexts),
         "contexts_from_episodes": int(flown_contexts),
         "timings_s": {key: round(value, 1) for key, value in timings.items()},
