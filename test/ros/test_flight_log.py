@@ -9,6 +9,7 @@ from rclpy.serialization import serialize_message
 from rosbags.typesys import Stores, get_typestore
 
 from underground_ros.core import dynamics
+from underground_ros.core.control.failsafe import HoverHold
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter
@@ -73,10 +74,15 @@ def test_a_realtime_flight_holds_the_latest_command_then_hovers_as_the_simulator
     flight = read_flights(tmp_path / "bag").flights[0]
     assert len(flight.controls) == STEPS
     assert flight.steps_without_command == STEPS - len(command_steps)
+    failsafe = HoverHold(QUAD)
     for step in range(STEPS):
         latest = max(s for s in command_steps if s <= step)
-        expected = command_of(latest) if (step - latest) * DT_NS <= 0.2e9 else dynamics.hover_control(QUAD)
+        if (step - latest) * DT_NS <= 0.2e9:
+            expected = command_of(latest)
+        else:  # the simulator's failsafe, engaged at the first step past the timeout
+            expected = failsafe.command(flight.states[step])
         np.testing.assert_allclose(flight.controls[step], expected, err_msg=f"step {step}")
+    assert failsafe.engaged and np.allclose(failsafe.reference[0:3], flight.states[29][0:3])
 
 
 @pytest.mark.parametrize("lost", [1, 7])

@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from underground_ros.core import dynamics
+from underground_ros.core.control.failsafe import HoverHold
 from underground_ros.core.episode import Outcome, flight_metrics
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
@@ -47,26 +47,30 @@ def _configured_command_timeout_s() -> float:
     return float(settings["command_timeout_s"])
 
 
-def _applied_commands(commands: dict[int, NDArray[np.float64]], step_stamps: list[int], hover: NDArray[np.float64],
-                      timeout_ns: int) -> tuple[NDArray[np.float64], int]:
-    """The commands (N, 4) the simulator applied at ``step_stamps`` [ns], and how many steps had none of their own.
+def _applied_commands(commands: dict[int, NDArray[np.float64]], step_stamps: list[int], states: NDArray[np.float64],
+                      params: QuadrotorParams, timeout_ns: int) -> tuple[NDArray[np.float64], int]:
+    """The commands (N, 4) the simulator applied at ``step_stamps`` [ns] from ``states`` (N+1, 12),
+    and how many steps had none of their own.
 
     Lock-step: every step has the command stamped for it. Realtime: a step without one flew the
-    latest earlier command if it is at most ``timeout_ns`` old, else hover, as the simulator does
-    (it takes the latest by arrival; commands arrive in stamp order on the reliable depth-1 topic).
+    latest earlier command if it is at most ``timeout_ns`` old, else the failsafe hold
+    (:class:`HoverHold`, engaged where the commands stopped), as the simulator does (it takes the
+    latest by arrival; commands arrive in stamp order on the reliable depth-1 topic).
     """
     ordered = sorted(commands)
     applied = np.empty((len(step_stamps), 4))
+    failsafe = HoverHold(params)
     held, cursor, latest = 0, 0, None
     for index, stamp in enumerate(step_stamps):
         while cursor < len(ordered) and ordered[cursor] <= stamp:
             latest = ordered[cursor]
             cursor += 1
-        if latest == stamp:
-            applied[index] = commands[stamp]
-            continue
-        held += 1
-        applied[index] = commands[latest] if latest is not None and stamp - latest <= timeout_ns else hover
+        held += latest != stamp
+        if latest is not None and stamp - latest <= timeout_ns:
+            applied[index] = commands[latest]
+            failsafe.release()
+        else:
+            applied[index] = failsafe.command(states[index])
     return applied, held
 
 
@@ -88,7 +92,7 @@ class Flight:
         plans: planned paths (M, 3) [m; map frame] published during the flight.
         status: the terminal status' values.
         steps_without_command: steps with no command stamped for them (realtime: the simulator
-            flew the latest earlier command, or hover; see :func:`_applied_commands`).
+            flew the latest earlier command, or the failsafe hold; see :func:`_applied_commands`).
         missing_odometry: steps at the flight's end whose odometry the bag lacks (a node or the
             recorder stopped first); the flight is read up to the last recorded state.
     """
@@ -248,8 +252,8 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
         missing_odometry = len(state_stamps) - recorded
         state_stamps = state_stamps[:recorded]
         timeout_s = float(values.get("command_timeout_s", configured_timeout_s))
-        applied, held = _applied_commands(commands, state_stamps[:-1], dynamics.hover_control(params),
-                                          int(round(timeout_s * 1e9)))
+        states = np.array([odom[s] for s in state_stamps])
+        applied, held = _applied_commands(commands, state_stamps[:-1], states, params, int(round(timeout_s * 1e9)))
         bounds = (params.u_min, params.u_max)
         info = per_flight[number]
         result.flights.append(Flight(
@@ -257,7 +261,7 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             goal=pose_to_goal(goal_msg),
             outcome=outcome,
             times=(np.array(state_stamps, dtype=np.int64) - start_ns) * 1e-9,
-            states=np.array([odom[s] for s in state_stamps]),
+            states=states,
             controls=np.clip(applied, *bounds),
             modes=info["modes"][: len(applied)],
             scores=np.array(info["scores"][: len(applied)], dtype=np.float64),

@@ -3,9 +3,10 @@
 Lock-step (default): the simulator publishes ``/clock`` and ``/quadrotor/odom`` for step k and
 advances only when the ``/quadrotor/cmd`` stamped for step k arrives, so a run is the same
 whatever the CPU speed. ``realtime: true`` steps on the wall clock with the latest command
-(hover when it is older than ``command_timeout_s``). A realtime step flown with anything but the
-command stamped for that very step (an older command, or hover) counts as *stale*; the count
-per flight is in the final ``/task/status`` (``stale_steps``; always 0 in lock-step).
+(the failsafe hold, :class:`HoverHold`, when it is older than ``command_timeout_s``). A realtime
+step flown with anything but the command stamped for that very step (an older command, or the
+failsafe) counts as *stale*; the counts per flight are in the final ``/task/status``
+(``stale_steps``, ``failsafe_steps``; always 0 in lock-step).
 
 Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``). A goal that is not finite, not in
 ``map``, without a unit quaternion, outside the map or within the vehicle radius of rock is rejected on ``/task/status``
@@ -37,6 +38,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from underground_ros.core import dynamics
+from underground_ros.core.control.failsafe import HoverHold
 from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge, flight_metrics
 from underground_ros.core.errors import InputError
 from underground_ros.core.frames import core_to_map_points, map_to_core_points
@@ -114,7 +116,8 @@ class SimulatorNode(GraphNode):
         self.command_timeout_s = self.declare_value("command_timeout_s", 0.5, "Realtime: hover when the latest command is older than this [s, sim].")
         self.start = self._start_position(start)
         self.dt_ns = int(round(self.quadrotor.dt * 1e9))
-        self.hover = dynamics.hover_control(self.quadrotor)
+        self.failsafe = HoverHold(self.quadrotor)
+        """Realtime: what flies when no command came for ``command_timeout_s`` (core/control/failsafe.py)."""
 
         self.sdf: SignedDistanceField | None = None
         self.step_index = 0
@@ -132,6 +135,7 @@ class SimulatorNode(GraphNode):
         self.last_publish_ns = 0
         self.flights = 0
         self.stale_steps = 0
+        self.failsafe_steps = 0
         """Realtime steps of the current flight flown without the command stamped for them."""
         self._last_goal: tuple | None = None
 
@@ -224,6 +228,8 @@ class SimulatorNode(GraphNode):
         self.flight_controls = []
         self.latest_command = None
         self.stale_steps = 0
+        self.failsafe_steps = 0
+        self.failsafe.release()
         self._task_goal.publish(goal_to_pose(goal, self.stamp()))
         self._task_goal.wait_for_all_acked(_ACK_TIMEOUT)
         self.get_logger().info(f"flight {self.flights} to {core_to_map_points(goal).round(3).tolist()} (map) "
@@ -280,7 +286,7 @@ class SimulatorNode(GraphNode):
                              t_done_s=figures["duration_s"] if success else None,
                              duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
                              path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
-                             steps=len(controls), stale_steps=self.stale_steps,
+                             steps=len(controls), stale_steps=self.stale_steps, failsafe_steps=self.failsafe_steps,
                              command_timeout_s=self.command_timeout_s)
         self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
         if publish_final_state:
@@ -296,7 +302,7 @@ class SimulatorNode(GraphNode):
 
     def _realtime_tick(self) -> None:
         if self.status == Outcome.FLYING:
-            command = self.hover
+            command = None
             step_stamp = self.step_index * self.dt_ns
             fresh = False
             if self.latest_command is not None:
@@ -306,6 +312,11 @@ class SimulatorNode(GraphNode):
                     command = latest
             if not fresh:
                 self.stale_steps += 1
+            if command is None:  # no controller for command_timeout_s: hold attitude and position
+                command = self.failsafe.command(self.state)
+                self.failsafe_steps += 1
+            else:
+                self.failsafe.release()
             self._advance(command)
             if self.status == Outcome.FLYING:
                 self._publish_state()

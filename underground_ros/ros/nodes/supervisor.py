@@ -20,7 +20,8 @@ for step k before the score is computed (a wasted answer at a switch, never a di
 A controller whose answer is not finite, that does not answer (lock-step: within
 ``answer_timeout_s`` of wall time; realtime: within ``supervisor.stale_after_s`` of sim time),
 or whose node is gone, is dropped for ``retry_after_s`` of sim time: the other one flies, and
-with neither the vehicle gets the hover command.
+with neither the vehicle flies the failsafe hold (:class:`HoverHold`: attitude and position held
+about where the hover began).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
-from underground_ros.core import dynamics
+from underground_ros.core.control.failsafe import HoverHold
 from underground_ros.core.episode import Outcome
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
@@ -160,7 +161,8 @@ class SupervisorNode(GraphNode):
         self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: ask again after this long without an answer [s, wall].")
         retry_after_s = self.declare_value("retry_after_s", 1.0, "A dropped controller is tried again after this long [s, sim].")
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
-        self.hover = dynamics.hover_control(self.quadrotor)
+        self.failsafe = HoverHold(self.quadrotor)
+        """Hover mode's commands: attitude and position held about where it began (core/control/failsafe.py)."""
         self.dt_ns = int(round(self.quadrotor.dt * 1e9))
         self.retry_after_ns = int(round(retry_after_s * 1e9))
         self.supervisor = Supervisor(self.params, self.policy)
@@ -274,8 +276,9 @@ class SupervisorNode(GraphNode):
         decision = self.supervisor.update(stamp * 1e-9, self.score, learned_ok, self.safety.ok(stamp))
         link = self._link(decision.mode)
         if link is None:
-            self._forward(decision.mode, self.hover)
+            self._forward(decision.mode, self.failsafe.command(odometry_to_state(msg)))
             return
+        self.failsafe.release()
         link.request(msg, replan=decision.handover)
         self.waiting = link
         if self.realtime:

@@ -1,0 +1,66 @@
+"""The failsafe hold brings a disturbed vehicle to rest at its hold point; constant hover thrust does not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from underground_ros.core import dynamics
+from underground_ros.core.control.failsafe import HoverHold
+from underground_ros.core.params import QuadrotorParams
+
+QUAD = QuadrotorParams()
+
+
+def disturbed_state(rng: np.random.Generator) -> np.ndarray:
+    """A vehicle caught mid-manoeuvre: tilted up to 0.4 rad, moving up to 3 m/s, turning up to 1 rad/s."""
+    state = dynamics.hover_state(rng.uniform(-5.0, 5.0, 3), yaw=rng.uniform(-np.pi, np.pi))
+    state[4:6] = rng.uniform(-0.4, 0.4, 2)
+    velocity = rng.normal(size=3)
+    state[6:9] = velocity / np.linalg.norm(velocity) * rng.uniform(0.0, 3.0)
+    state[9:12] = rng.uniform(-1.0, 1.0, 3)
+    return state
+
+
+def fly(hold_command, state: np.ndarray, seconds: float) -> np.ndarray:
+    states = [state]
+    for _ in range(int(round(seconds / QUAD.dt))):
+        states.append(dynamics.step(states[-1], hold_command(states[-1]), QUAD))
+    return np.array(states)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_hold_brings_a_disturbed_vehicle_to_rest_near_where_it_engaged(seed):
+    state = disturbed_state(np.random.default_rng(seed))
+    hold = HoverHold(QUAD)
+    hold.engage(state)
+    states = fly(hold.command, state, 12.0)
+    final = states[-1]
+    assert np.abs(states[:, 4:6]).max() < 0.8, "tilted too far on the way"
+    assert np.linalg.norm(final[0:3] - state[0:3]) < 4.0  # it stops within braking distance
+    assert np.linalg.norm(final[6:9]) < 0.05 and np.abs(final[4:6]).max() < 0.01 and np.abs(final[9:12]).max() < 0.02
+    wrapped = (final[3] - state[3] + np.pi) % (2 * np.pi) - np.pi
+    assert abs(wrapped) < 0.05
+    settled = fly(hold.command, final, 5.0)
+    assert np.linalg.norm(settled[-1][0:3] - hold.reference[0:3]) < 0.05
+
+
+def test_constant_hover_thrust_flips_the_same_vehicles():
+    """Why the failsafe exists: the old fallback keeps pushing along a tilted body axis."""
+    flipped = 0
+    for seed in range(12):
+        states = fly(lambda _s: dynamics.hover_control(QUAD), disturbed_state(np.random.default_rng(seed)), 12.0)
+        flipped += np.abs(states[:, 4:6]).max() > 0.8 or np.linalg.norm(states[-1, 6:9]) > 1.0
+    assert flipped >= 10
+
+
+def test_commands_stay_within_the_rotor_bounds_and_release_reengages():
+    hold = HoverHold(QUAD)
+    state = dynamics.hover_state([0.0, 0.0, 0.0])
+    state[5] = 1.0  # a hard roll
+    command = hold.command(state)
+    assert np.all(command >= QUAD.u_min) and np.all(command <= QUAD.u_max)
+    np.testing.assert_allclose(hold.reference[0:3], 0.0)
+    hold.release()
+    hold.command(dynamics.hover_state([1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(hold.reference[0:3], [1.0, 2.0, 3.0])
