@@ -7,3 +7,4 @@
     compression: zstd       # zstd, lz4 or none
     exclude: [""]           # topics not to record
     discovery_period_s: 0.5
+    flush_period_s: 1.0     # make the bag durable this often: a killed recorder loses at most this much [s, wall]

@@ -78,3 +78,51 @@ def test_writer_refuses_an_existing_folder_and_unknown_types(tmp_path):
         writer.add_topic("/x", "no_such_msgs/msg/Thing")
     writer.close()
     assert (tmp_path / "other" / "metadata.yaml").is_file()
+
+
+def test_a_killed_recorder_loses_only_what_came_after_its_last_flush(tmp_path):
+    """Snapshot the folder while the writer is still open, as kill -9 leaves it, then recover it."""
+    import shutil
+
+    from underground_ros.ros.bag import recover_bag
+
+    bag = tmp_path / "bag"
+    writer = BagWriter(bag, compression="zstd", custom_data={"world": "block"})
+    writer.add_topic("/ood/score", "std_msgs/msg/Float64", [topics.publisher_qos(topics.OOD_SCORE)])
+    for index in range(500):
+        writer.write("/ood/score", index * 25_000_000, serialize_message(Float64(data=float(index))))
+        if index % 40 == 39:
+            writer.flush()  # the recorder flushes every second
+    flushed = 480
+    killed = tmp_path / "killed"
+    shutil.copytree(bag, killed)  # what is on disk now, the open chunk not among it
+    writer.close()
+
+    from rosbags.highlevel import AnyReader
+
+    with pytest.raises(Exception):  # noqa: B017 - the cut file has no summary: readers refuse it
+        with AnyReader([killed]) as reader:
+            list(reader.messages())
+    report = recover_bag(killed)
+    assert report["recovered"] and report["messages"] == flushed
+    assert (tmp_path / "killed.cut").is_dir()  # the files as found are kept
+    values = [m.data for topic, _, m, _ in read_messages(killed, ["/ood/score"])]
+    assert values == [float(i) for i in range(flushed)]
+    info = yaml.safe_load((killed / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["message_count"] == flushed and info["custom_data"] == {"world": "block"}
+    qos = info["topics_with_message_count"][0]["topic_metadata"]["offered_qos_profiles"]
+    assert qos[0]["reliability"] == "reliable"
+    assert recover_bag(bag) == {"recovered": False, "messages": 500, "files": 1, "kept": None}  # a whole bag is left alone
+
+
+def test_recovering_a_folder_without_bag_files_is_a_one_line_error(tmp_path):
+    from underground_ros.core.errors import InputError
+    from underground_ros.ros.bag import recover_bag
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no MCAP file"):
+        recover_bag(tmp_path / "empty")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "junk_0.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    with pytest.raises(InputError, match="no complete message"):
+        recover_bag(tmp_path / "junk")

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from graph_harness import Harness, box_field
 from nav_msgs.msg import Odometry
@@ -401,3 +401,36 @@ def test_recorder_keeps_every_message_and_the_latched_ones(graph, tmp_path):
     assert counts[topics.ODOM] == 200 and counts[topics.TASK_GOAL] == 1
     stamps = [stamp_ns(m.header.stamp) for _, _, m, _ in read_messages(tmp_path / "bag", [topics.ODOM])]
     assert stamps == [step * 25_000_000 for step in range(200)]
+
+
+def test_a_full_disk_stops_the_recording_with_an_error_and_keeps_what_was_flushed(graph, tmp_path):
+    import errno
+
+    from underground_ros.ros.bag import read_messages, recover_bag
+    from underground_ros.ros.nodes.recorder import RecorderNode
+
+    recorder = graph.add(RecorderNode, path=str(tmp_path / "bag"), flush_period_s=0.2)
+    diagnostics = graph.listen(topics.DIAGNOSTICS, DiagnosticArray)
+    graph.spin_for(0.5)
+    for step in range(50):
+        graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(step)))
+    assert graph.spin_until(lambda: recorder.writer.topics[topics.ODOM].count == 50)
+    graph.spin_for(0.5)  # a flush
+
+    def full(*_args, **_kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    recorder.writer.write = full
+    for step in range(50, 60):
+        graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(step)))
+
+    def failed() -> bool:
+        return any(s.name == "recorder" and s.level == DiagnosticStatus.ERROR and "No space left" in s.message
+                   for d in diagnostics for s in d.status)
+
+    assert graph.spin_until(failed)
+    assert recorder.failure is not None and "No space left on device" in recorder.failure
+    recorder.close()  # a failed bag is left as it is on disk, never half-closed
+    recover_bag(tmp_path / "bag")
+    stamps = [stamp_ns(m.header.stamp) for _, _, m, _ in read_messages(tmp_path / "bag", [topics.ODOM])]
+    assert stamps == [step * 25_000_000 for step in range(50)]

@@ -139,6 +139,8 @@ class GraphMonitor:
         self.names = set(names)
         self.learned_name = learned_name
         self.ready: set[str] = set()
+        self.recorder_failure: str | None = None
+        """The recorder's ERROR message (a full disk) once it stopped recording."""
         self.statuses: list[Any] = []
         self.modes: list[str] = []
         self.counting = False
@@ -155,6 +157,8 @@ class GraphMonitor:
         for status in msg.status:
             if status.name in self.names and status.level == DiagnosticStatus.OK:
                 self.ready.add(status.name)
+            if status.name == "recorder" and status.level == DiagnosticStatus.ERROR:
+                self.recorder_failure = status.message
 
     def _on_status(self, msg) -> None:
         self.statuses.append(msg)
@@ -289,6 +293,11 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
             print("[launch] running: send goals with send_goal.py X Y Z; Ctrl-C stops", file=sys.stderr)
             code = _keep_running(monitor, group, stop)
     finally:
+        recorder = next((node for node in group.nodes if node.name == "recorder"), None)
+        if recorder is not None and recorder.process is not None and monitor is not None \
+                and recorder.poll() in ("exited", "failed"):
+            monitor.recorder_failure = (f"the recorder died mid-run (exit code {recorder.exit_code}): "
+                                        f"scripts/recover_bag.py makes the bag readable")
         # The simulator first (nothing moves any more), then the rest, the recorder last (it drains).
         others = [spec.name for spec in specs if spec.name not in ("simulator", "recorder")]
         group.stop([["simulator"], others, ["recorder"]])
@@ -297,6 +306,10 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
         rclpy.try_shutdown()
     if args.record is not None:
         report["bag"] = str(args.record)
+        if monitor is not None and monitor.recorder_failure is not None:
+            report["bag_error"] = monitor.recorder_failure  # the bag holds what was flushed before it
+            print(f"error: {monitor.recorder_failure} ({args.record})", file=sys.stderr)
+            code = code or EXIT_FAILED
     if args.exit_on_done:
         emit(report, True)
     return code

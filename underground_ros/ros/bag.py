@@ -5,8 +5,11 @@ with the ``ros2`` profile, ``ros2msg`` schemas (the full message definition, gen
 ``rosbags``' Jazzy type store) and each channel's ``offered_qos_profiles``, which is what
 ``ros2 bag``, Foxglove, ``rosbags`` and the ``mcap`` reader with ``mcap-ros2-support`` read.
 When a file passes ``split_bytes`` the next one starts (``<name>_1.mcap``, ...). ``metadata.yaml``
-(rosbag2 format version 9) is rewritten at every split and on :meth:`BagWriter.close`, so even a
-bag whose recorder was killed lists its finished files.
+(rosbag2 format version 9) is written at the start, at every :meth:`BagWriter.flush` (the
+recorder flushes every second), at every split and on :meth:`BagWriter.close`. A recorder killed
+mid-flight leaves files without their MCAP summary (the index written at close); everything up to
+the last flush is in complete, synced chunks, and :func:`recover_bag` (``scripts/recover_bag.py``)
+reads them back and writes the bag whole again.
 
 Reading (:func:`read_messages`): deserialised messages of chosen topics with ``rosbags``'
 ``AnyReader`` (no ROS needed), in log-time order across the split files.
@@ -16,13 +19,16 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import os
+import shutil
+import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-__all__ = ["BagWriter", "qos_dicts", "read_messages", "bag_topics", "message_class", "INFINITE_DURATION"]
+__all__ = ["BagWriter", "qos_dicts", "recover_bag", "read_messages", "bag_topics", "message_class", "INFINITE_DURATION"]
 
 INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}
 """rosbag2's spelling of an infinite QoS duration."""
@@ -109,6 +115,7 @@ class BagWriter:
         self._writer = None
         self._schemas: dict[str, int] = {}
         self._open_next()
+        self.write_metadata()  # a folder that readers and the recovery recognise from the start
 
     # -- files ----------------------------------------------------------------------------------
 
@@ -150,6 +157,10 @@ class BagWriter:
         Raises:
             KeyError: the type is unknown to the Jazzy type store (not a standard message).
         """
+        self.add_topic_entries(name, msgtype, qos_dicts(offered_qos))
+
+    def add_topic_entries(self, name: str, msgtype: str, qos: list[dict[str, Any]]) -> None:
+        """:meth:`add_topic` with the offered QoS already as ``metadata.yaml`` entries (a recovered bag's)."""
         if name in self.topics:
             return
         from rosbags.typesys import TypesysError
@@ -159,7 +170,7 @@ class BagWriter:
             rihs01 = self._typestore.hash_rihs01(msgtype)
         except TypesysError as error:
             raise KeyError(f"{msgtype}: {error}") from None
-        topic = _Topic(name, msgtype, msgdef, rihs01, qos_dicts(offered_qos))
+        topic = _Topic(name, msgtype, msgdef, rihs01, qos)
         self.topics[name] = topic
         self._register(topic)
 
@@ -177,6 +188,18 @@ class BagWriter:
             self._finish_file()
             self.write_metadata()
             self._open_next()
+
+    def flush(self) -> None:
+        """Make everything written so far durable: the open chunk is closed and written, the file
+        synced to disk, and ``metadata.yaml`` rewritten. After a crash the bag then lacks only
+        what came after the last flush (:func:`recover_bag` rebuilds the index).
+
+        Raises:
+            OSError: the disk is full or failing.
+        """
+        self._writer.flush()
+        os.fsync(self._stream.fileno())
+        self.write_metadata()
 
     def close(self) -> None:
         """Finish the last file and write ``metadata.yaml``."""
@@ -219,6 +242,81 @@ class BagWriter:
         temporary = self.path / "metadata.yaml.tmp"
         temporary.write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
         temporary.replace(self.path / "metadata.yaml")
+
+
+def _complete_records(path: Path) -> Iterator[Any]:
+    """The records of one MCAP file up to the first incomplete or damaged one (a cut-off file ends there)."""
+    import struct
+
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import StreamReader
+
+    with path.open("rb") as stream:
+        try:
+            yield from StreamReader(stream, validate_crcs=True).records
+        except (McapError, EOFError, ValueError, OSError, AssertionError, struct.error):
+            return
+
+
+def recover_bag(path: Path) -> dict[str, Any]:
+    """Rewrite a bag whose recorder did not close it (killed, or the machine lost power) so every
+    reader opens it: each MCAP file is read up to its last complete chunk, written again with its
+    summary, and ``metadata.yaml`` is rebuilt from what was read. The files as found are kept in
+    ``<path>.cut/``. A bag that reads whole already is left alone.
+
+    Returns:
+        ``recovered`` (bool), ``messages`` (count in the bag after recovery), ``files``, ``kept``
+        (the folder of the files as found, or None).
+
+    Raises:
+        InputError: not a bag folder, or no MCAP file in it holds a readable record.
+    """
+    from mcap.records import Channel, Message, Schema
+
+    from underground_ros.core.errors import InputError
+
+    path = Path(path)
+    files = sorted(path.glob("*.mcap"), key=lambda f: (len(f.name), f.name))
+    if not files:
+        raise InputError(f"{path} holds no MCAP file")
+    try:
+        count = sum(1 for _ in read_messages(path, raw=True))
+        return {"recovered": False, "messages": count, "files": len(files), "kept": None}
+    except Exception:  # noqa: BLE001 - any failure to read whole is what recovery is for
+        pass
+    custom = {}
+    if (path / "metadata.yaml").is_file():
+        info = yaml.safe_load((path / "metadata.yaml").read_text()) or {}
+        custom = (info.get("rosbag2_bagfile_information") or {}).get("custom_data") or {}
+    staging = Path(tempfile.mkdtemp(prefix="recover-", dir=path.parent))
+    writer = BagWriter(staging / path.name, compression="zstd", custom_data=custom)
+    readable = False
+    for file in files:
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        for record in _complete_records(file):
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+                schema = schemas.get(record.schema_id)
+                if schema is not None:
+                    qos = yaml.safe_load(record.metadata.get("offered_qos_profiles", "") or "[]") or []
+                    writer.add_topic_entries(record.topic, schema.name, qos)
+            elif isinstance(record, Message) and record.channel_id in channels:
+                readable = True
+                topic = channels[record.channel_id].topic
+                if topic in writer.topics:
+                    writer.write(topic, record.log_time, bytes(record.data))
+    writer.close()
+    if not readable:
+        shutil.rmtree(staging)
+        raise InputError(f"bag {path}: no complete message in any of its files")
+    kept = path.with_name(path.name + ".cut")
+    path.rename(kept)
+    (staging / path.name).rename(path)
+    staging.rmdir()
+    return {"recovered": True, "messages": writer.message_count, "files": len(writer.files), "kept": str(kept)}
 
 
 # -------------------------------------------------------------------------------------------------

@@ -7,7 +7,11 @@ graph's own topics are subscribed at start-up; any other topic (``/rosout``,
 ``/parameter_events``, a user's) is picked up when it appears. Log times are sim time (the
 node uses ``use_sim_time``), like ``ros2 bag record --use-sim-time``, so a replay runs at the
 flight's pace. The bag is closed (and ``metadata.yaml`` written) when the node stops on SIGINT
-or SIGTERM. Parameters: ``config/recorder.yaml``.
+or SIGTERM, and flushed every ``flush_period_s`` (chunk written, file synced, metadata
+rewritten), so a recorder killed with SIGKILL loses at most that last second:
+``scripts/recover_bag.py DIR`` then rebuilds the files' index. When the disk fills or fails, the
+recorder stops writing, reports ERROR on ``/diagnostics`` with the reason and stays up; the
+flight goes on, and bringup's JSON says the bag failed. Parameters: ``config/recorder.yaml``.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from underground_ros.core.errors import InputError
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter, message_class
-from underground_ros.ros.nodes.base import OK, GraphNode, run_node
+from underground_ros.ros.nodes.base import ERROR, OK, GraphNode, run_node
 
 __all__ = ["RecorderNode", "main", "GRAPH_TYPES"]
 
@@ -62,6 +66,7 @@ class RecorderNode(GraphNode):
         compression = self.declare_value("compression", "zstd", "MCAP chunk compression: zstd, lz4 or none.")
         self.exclude = set(self.declare_value("exclude", [""], "Topics not to record ('' entries are ignored)."))
         discovery_s = self.declare_value("discovery_period_s", 0.5, "How often to look for new topics [s, wall].")
+        flush_s = self.declare_value("flush_period_s", 1.0, "How often the bag is made durable: a crash loses at most this much [s, wall].")
         custom = {key: self.declare_value(key, "", f"Stored in metadata.yaml custom_data: {key}.")
                   for key in ("world", "controller", "task")}
         if not path:
@@ -73,10 +78,13 @@ class RecorderNode(GraphNode):
                                 custom_data={key: value for key, value in custom.items() if value})
         self.subscribed: set[str] = set()
         self.closed = False
+        self.failure: str | None = None
+        """Why recording stopped (a full or failing disk); the node stays up, the flight goes on."""
         for name, msgtype in GRAPH_TYPES.items():
             profile = topics.GRAPH_QOS[name]
             self._subscribe(name, msgtype, _recording_qos(profile.durability, profile.reliability), [profile])
         self.create_timer(discovery_s, self._discover, clock=self.steady_clock)
+        self.create_timer(flush_s, self._flush, clock=self.steady_clock)
         self.started = time.monotonic()
         self.set_status(OK, "ready")
 
@@ -94,8 +102,11 @@ class RecorderNode(GraphNode):
         clock = self.get_clock()
 
         def received(data: bytes, topic: str = name) -> None:
-            if not self.closed:
-                writer.write(topic, clock.now().nanoseconds, data)
+            if not self.closed and self.failure is None:
+                try:
+                    writer.write(topic, clock.now().nanoseconds, data)
+                except OSError as error:
+                    self._fail(error)
 
         self.create_subscription(cls, name, received, profile, raw=True)
         self.subscribed.add(name)
@@ -115,7 +126,25 @@ class RecorderNode(GraphNode):
                                            ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT),
                             offered)
 
+    def _flush(self) -> None:
+        if self.closed or self.failure is not None:
+            return
+        try:
+            self.writer.flush()
+        except OSError as error:
+            self._fail(error)
+
+    def _fail(self, error: OSError) -> None:
+        """Stop recording for good: say so on /diagnostics (ERROR), keep what is on disk, let the flight go on."""
+        self.failure = f"recording stopped: {error.strerror or error}"
+        self.get_logger().error(f"bag {self.bag_path}: {self.failure}; the bag holds what was flushed before "
+                                f"(scripts/recover_bag.py {self.bag_path} makes it readable)")
+        self.set_status(ERROR, self.failure)
+
     def close(self) -> None:
+        if self.failure is not None:
+            self.closed = True
+            return
         if not self.closed:
             self.closed = True
             self.writer.close()
@@ -123,8 +152,11 @@ class RecorderNode(GraphNode):
                                    f"{len(self.writer.files)} file(s)")
 
     def diagnostic_values(self) -> dict[str, str]:
-        return {"path": str(self.bag_path), "messages": str(self.writer.message_count),
-                "files": str(len(self.writer.files)), "topics": str(len(self.subscribed))}
+        values = {"path": str(self.bag_path), "messages": str(self.writer.message_count),
+                  "files": str(len(self.writer.files)), "topics": str(len(self.subscribed))}
+        if self.failure is not None:
+            values["failure"] = self.failure
+        return values
 
 
 def main(args=None) -> None:
