@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -217,9 +218,9 @@ def test_realtime_simulator_counts_the_steps_flown_without_their_own_command(gra
 def supervisor_for(graph):
     from underground_ros.ros.nodes.supervisor import SupervisorNode
 
-    def make(policy: str):
+    def make(policy: str, **overrides):
         graph.publish_map(box_field())
-        node = graph.add(SupervisorNode, policy=policy, score_all_modes=False)
+        node = graph.add(SupervisorNode, policy=policy, score_all_modes=False, **overrides)
         assert graph.spin_until(lambda: node.ready)
         return node
 
@@ -289,6 +290,23 @@ def test_supervisor_drops_a_non_finite_learned_command_and_hands_over(graph, sup
     assert graph.spin_until(lambda: forwarded and modes)
     np.testing.assert_array_equal(joint_state_to_controls(forwarded[0]), [2.0] * 4)
     assert [m.data for m in modes] == ["safety"]
+
+
+def test_supervisor_hands_over_when_the_learned_node_stops_its_heartbeat(graph, supervisor_for):
+    """A hung or killed controller node (its subscription still matched) is dropped within the heartbeat timeout."""
+    supervisor_for("mppi", heartbeat_timeout_s=0.5, answer_timeout_s=60.0)
+    learned = graph.listen(topics.controller_request("mppi"), Odometry)
+    graph.listen(topics.controller_request("safety"), Odometry)
+    replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
+    beat = DiagnosticArray(status=[DiagnosticStatus(name="mppi", message="ready")])
+    graph.publish(topics.DIAGNOSTICS, beat)  # alive once, then silent: hung
+    start_flight(graph)
+    graph.spin_for(0.2)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
+    assert graph.spin_until(lambda: learned)
+    asked = time.monotonic()
+    assert graph.spin_until(lambda: replans, timeout_s=10.0)  # the safety controller takes over
+    assert time.monotonic() - asked < 5.0  # within the heartbeat timeout, not the 60 s answer timeout
 
 
 def test_supervisor_hovers_when_neither_controller_answers_finitely(graph, supervisor_for):

@@ -19,7 +19,8 @@ for step k before the score is computed (a wasted answer at a switch, never a di
 
 A controller whose answer is not finite, that does not answer (lock-step: within
 ``answer_timeout_s`` of wall time; realtime: within ``supervisor.stale_after_s`` of sim time),
-or whose node is gone, is dropped for ``retry_after_s`` of sim time: the other one flies, and
+whose node is gone, or whose node sent no ``/diagnostics`` heartbeat for ``heartbeat_timeout_s``
+of wall time (killed, or hung: SIGSTOP, a blocked call) is dropped for ``retry_after_s`` of sim time: the other one flies, and
 with neither the vehicle flies the failsafe hold (:class:`HoverHold`: attitude and position held
 about where the hover began).
 """
@@ -29,7 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
@@ -55,6 +56,8 @@ from underground_ros.ros.params import declare_dataclass
 __all__ = ["SupervisorNode", "ControllerLink", "main", "TERMINAL_STATUSES"]
 
 TERMINAL_STATUSES = Outcome.TERMINAL
+CONTROLLER_NODES = {"safety": "tracker", "learned": "flow_mppi", "mppi": "mppi"}
+"""Controller namespace -> the node that answers it (bringup's node names)."""
 
 
 class ControllerLink:
@@ -69,6 +72,8 @@ class ControllerLink:
     def __init__(self, node: SupervisorNode, namespace: str, on_answer):
         self.node = node
         self.namespace = namespace
+        self.node_name = CONTROLLER_NODES[namespace]
+        """The node that answers on this link: its /diagnostics are the heartbeat."""
         self.request_topic = topics.controller_request(namespace)
         self._request = node.create_publisher(Odometry, self.request_topic, topics.publisher_qos(self.request_topic))
         self._replan = (node.create_publisher(Odometry, topics.SAFETY_REPLAN, topics.publisher_qos(topics.SAFETY_REPLAN))
@@ -92,8 +97,9 @@ class ControllerLink:
         self.last_answer_stamp = None
 
     def ok(self, stamp: int) -> bool:
-        """May this controller fly step ``stamp``? (not dropped, and its node is there)."""
-        return stamp >= self.dropped_until_ns and self.node.count_subscribers(self.request_topic) > 0
+        """May this controller fly step ``stamp``? (not dropped, its node is there and alive)."""
+        return (stamp >= self.dropped_until_ns and self.node.count_subscribers(self.request_topic) > 0
+                and self.node.heartbeat_ok(self.node_name))
 
     def drop(self, stamp: int, retry_after_ns: int, why: str) -> None:
         """Do not use this controller until ``stamp + retry_after_ns``."""
@@ -158,6 +164,12 @@ class SupervisorNode(GraphNode):
         self.torch_threads = self.declare_value(
             "torch_threads", 1, "Torch threads of the OOD monitor (one: the controllers need the cores).")
         self.answer_timeout_s = self.declare_value("answer_timeout_s", 60.0, "Lock-step: drop a controller that has not answered in this long [s, wall].")
+        self.heartbeat_timeout_s = self.declare_value(
+            "heartbeat_timeout_s", 3.0, "Drop a controller whose node has sent no /diagnostics for this long (dead or hung) [s, wall].")
+        self.heartbeats: dict[str, int] = {}
+        """Node name -> wall time [ns] of its last /diagnostics (controllers only)."""
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics,
+                                 topics.subscriber_qos(topics.DIAGNOSTICS))
         self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: ask again after this long without an answer [s, wall].")
         retry_after_s = self.declare_value("retry_after_s", 1.0, "A dropped controller is tried again after this long [s, sim].")
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
@@ -322,6 +334,17 @@ class SupervisorNode(GraphNode):
                                                  else _time(stamp))
         self._cmd.publish(self.forwarded)
 
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        now = self.steady_clock.now().nanoseconds
+        for status in msg.status:
+            if status.name in CONTROLLER_NODES.values():
+                self.heartbeats[status.name] = now
+
+    def heartbeat_ok(self, name: str) -> bool:
+        """Whether the node ``name`` is alive: no heartbeat seen yet (it may not report), or one recent enough."""
+        last = self.heartbeats.get(name)
+        return last is None or self.steady_clock.now().nanoseconds - last <= self.heartbeat_timeout_s * 1e9
+
     def _watchdog(self) -> None:
         link, stamp = self.waiting, self.step_stamp
         if link is None or stamp is None or not self.flying:
@@ -330,6 +353,10 @@ class SupervisorNode(GraphNode):
             return  # staleness is judged on the next odometry (sim time)
         if link.node.count_subscribers(link.request_topic) == 0:
             link.drop(stamp, self.retry_after_ns, "its node is gone")
+            self._decide()
+            return
+        if not self.heartbeat_ok(link.node_name):
+            link.drop(stamp, self.retry_after_ns, f"no heartbeat from {link.node_name} in {self.heartbeat_timeout_s} s")
             self._decide()
             return
         waited = link.waited_s(stamp)
