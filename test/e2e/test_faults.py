@@ -87,3 +87,26 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
     for path in bag.glob("*.mcap"):
         with path.open("rb") as stream:
             assert sum(1 for _ in make_reader(stream).iter_messages()) > 0
+
+
+def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
+    same = str(domain())
+    first = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), "--world", "block", "--controller", "safety",
+                              "--domain-id", same], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(iter(first.stderr.readline, "")), daemon=True).start()
+    try:
+        deadline = time.monotonic() + 300
+        while not any("[launch] running" in line for line in lines):
+            assert first.poll() is None and time.monotonic() < deadline, "".join(lines)[-3000:]
+            time.sleep(0.1)
+        second = run_script("bringup.py", "--world", "pillars", "--controller", "safety", "--domain-id", same,
+                            "--exit-on-done", "--goal", "1", "2", "3", timeout=120)
+        assert second.returncode == 2
+        last = second.stderr.strip().splitlines()[-1]
+        assert last.startswith(f"error: another graph runs on ROS domain {same}") and "simulator" in last
+        assert "[launch] started" not in second.stderr  # none of its nodes ever started
+        assert first.poll() is None  # the first graph is untouched
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=120)

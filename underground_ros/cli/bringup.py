@@ -30,6 +30,8 @@ from underground_ros.core.errors import InputError
 __all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "CONTROLLERS"]
 
 CONTROLLERS = ("combined", "flowmppi", "mppi", "safety")
+_DISCOVERY_S = 1.0
+"""How long bringup listens for another graph on its domain before starting its own [s]."""
 _POLL_S = 0.05
 
 
@@ -167,6 +169,18 @@ class GraphMonitor:
         if self.counting:
             self.modes.append(msg.data)
 
+    def other_graph(self, seconds: float) -> list[str]:
+        """The names of graph nodes already on this domain, after ``seconds`` of discovery (before ours start)."""
+        deadline = time.monotonic() + seconds
+        found: set[str] = set()
+        while time.monotonic() < deadline:
+            self.spin(0.1)
+            names = self.node.get_node_names()  # our own "bringup" among them
+            found |= {name for name in names if name in self.names}
+            if names.count("bringup") > 1:
+                found.add("bringup")
+        return sorted(found)
+
     def spin(self, seconds: float) -> None:
         import rclpy
 
@@ -279,8 +293,13 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     monitor = None
     try:
-        group.start()
         monitor = GraphMonitor([spec.name for spec in specs], learned_name)
+        others = monitor.other_graph(_DISCOVERY_S)
+        if others:
+            domain = os.environ.get("ROS_DOMAIN_ID", "0")
+            raise InputError(f"another graph runs on ROS domain {domain} (nodes {', '.join(others)}): "
+                             f"give this one its own --domain-id")
+        group.start()
         code, message = _wait_until_up(monitor, group, stop, args.startup_timeout, launched, args.timeout)
         report["startup_s"] = round(time.monotonic() - launched, 2)
         if code != EXIT_OK:
