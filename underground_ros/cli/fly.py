@@ -67,6 +67,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--controller", choices=CONTROLLERS, default="safety")
     parser.add_argument("--model", type=Path, help="trained model directory (default: the shipped model of the world's pair)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampling controllers' generator")
+    parser.add_argument("--samples", type=int, help="K of MPPI or FlowMPPI (also the combined controller's), "
+                                                    "instead of config/mppi.yaml's or config/flow_mppi.yaml's")
     parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit [s]")
     parser.add_argument("--out", type=Path, help="write times, states, controls, goal, params_json to this .npz")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -74,7 +76,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     world = load_world_from_args(args)
     task = task_from_args(args, world.name)
     quadrotor = load_params(QuadrotorParams, "quadrotor")
+    if args.samples is not None and args.samples < 1:
+        raise InputError(f"--samples must be at least 1, got {args.samples}")
     controller = build_controller(args.controller, world, quadrotor, model_dir=args.model, seed=args.seed)
+    if args.samples is not None:
+        sampler = getattr(controller, "learned", controller)  # the combined controller's FlowMPPI
+        if not hasattr(sampler, "params") or not hasattr(sampler.params, "samples"):
+            raise InputError(f"--samples applies to mppi, flowmppi and the combined controllers, not {args.controller}")
+        sampler.params = dataclasses.replace(sampler.params, samples=args.samples)
     result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, EpisodeRules(time_limit_s=args.time_limit))
     metrics = {"world": world.name, "task": task.index, "controller": args.controller, **result.metrics()}
     if args.out is not None:
