@@ -35,9 +35,9 @@ def run_script(name: str, *args: str, timeout: float = 600.0) -> subprocess.Comp
 class Flight:
     """bringup.py --exit-on-done in the background, its stderr collected line by line."""
 
-    def __init__(self, *args: str):
+    def __init__(self, *args: str, domain_id: int | None = None):
         self.process = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), *args, "--exit-on-done",
-                                         "--domain-id", str(domain())],
+                                         "--domain-id", str(domain() if domain_id is None else domain_id)],
                                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
         threading.Thread(target=lambda: self.lines.extend(iter(self.process.stderr.readline, "")), daemon=True).start()
@@ -60,14 +60,56 @@ class Flight:
         return self.process.returncode, json.loads(out.strip().splitlines()[-1])
 
 
+class SimClock:
+    """The graph's /clock, followed from this test process (a node of its own in a private context)."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rosgraph_msgs.msg import Clock
+
+        from underground_ros.ros import topics
+
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # as the graph's nodes
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("fault_test_clock", context=self.context)
+        self.ns = 0
+        self.node.create_subscription(Clock, topics.CLOCK, self._on_clock, topics.subscriber_qos(topics.CLOCK))
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        threading.Thread(target=self._spin, daemon=True).start()
+
+    def _on_clock(self, msg) -> None:
+        self.ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+
+    def _spin(self) -> None:
+        while self.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
 def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second(tmp_path):
     bag = tmp_path / "bag"
-    flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), "--record", str(bag))
-    started = flight.wait_for("flying to")
-    time.sleep(3.0)
-    os.kill(flight.pid_of("recorder"), signal.SIGKILL)
-    killed = time.monotonic()
-    code, report = flight.report()
+    same = domain()
+    clock = SimClock(same)
+    try:
+        flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), "--record", str(bag),
+                        domain_id=same)
+        flight.wait_for("flying to")
+        deadline = time.monotonic() + 120
+        while clock.ns < 2_000_000_000:  # two seconds into the flight (it starts at sim time 0)
+            assert time.monotonic() < deadline and flight.process.poll() is None, "".join(flight.lines)[-3000:]
+            time.sleep(0.01)
+        os.kill(flight.pid_of("recorder"), signal.SIGKILL)
+        killed_at_ns = clock.ns
+        code, report = flight.report()
+    finally:
+        clock.close()
     assert report["outcome"] == "succeeded" and not report["collision"], report  # the flight goes on
     assert code == 1 and "recover_bag.py" in report["bag_error"]  # ... and the bag is not listed as good
     recovered = run_script("recover_bag.py", str(bag), "--json", timeout=120)
@@ -77,11 +119,11 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
     assert analyzed.returncode in (0, 1), analyzed.stderr[-2000:]
     figures = json.loads(analyzed.stdout)
     assert figures["outcome"] == "flying"  # the end of the flight came after the kill
-    # Sim time flown before the kill, from the flight's own pace; the bag may lack the last second
-    # of wall time (the flush period) and a little for the kill's own latency.
-    flown_before_kill = (killed - started) * report["real_time_factor"]
-    recorded = figures["steps"] * 0.025
-    assert recorded >= flown_before_kill - 1.5 * report["real_time_factor"], (recorded, flown_before_kill)
+    # The recorder flushes every wall second; in lock-step a wall second is real_time_factor sim
+    # seconds, and the kill itself takes a moment: allow 1.5 wall seconds of flight.
+    recorded_ns = figures["steps"] * 25_000_000
+    allowed_ns = 1.5 * report["real_time_factor"] * 1e9
+    assert recorded_ns >= killed_at_ns - allowed_ns, (recorded_ns * 1e-9, killed_at_ns * 1e-9, report["real_time_factor"])
     from mcap.reader import make_reader
 
     for path in bag.glob("*.mcap"):
