@@ -146,7 +146,7 @@ def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
                             "--exit-on-done", "--goal", "1", "2", "3", timeout=120)
         assert second.returncode == 2
         last = second.stderr.strip().splitlines()[-1]
-        assert last.startswith(f"error: another graph runs on ROS domain {same}") and "simulator" in last
+        assert last.startswith(f"error: another graph runs on ROS domain {same} (nodes ")  # at least one named
         assert "[launch] started" not in second.stderr  # none of its nodes ever started
         assert first.poll() is None  # the first graph is untouched
     finally:

@@ -133,6 +133,7 @@ class GraphMonitor:
         from geometry_msgs.msg import PoseStamped
         from rclpy.node import Node
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
         from std_msgs.msg import String
 
         from underground_ros.ros import topics
@@ -151,6 +152,9 @@ class GraphMonitor:
         self.node.create_subscription(DiagnosticStatus, topics.TASK_STATUS, self._on_status,
                                       topics.subscriber_qos(topics.TASK_STATUS))
         self.node.create_subscription(String, topics.SUPERVISOR_MODE, self._on_mode, deep)
+        self.clock_ns = -1
+        """The latest /clock [ns, sim]: the simulator publishes a flight's final state after its status."""
+        self.node.create_subscription(Clock, topics.CLOCK, self._on_clock, topics.subscriber_qos(topics.CLOCK))
         self.goal_publisher = self.node.create_publisher(PoseStamped, topics.GOAL_POSE, topics.publisher_qos(topics.GOAL_POSE))
 
     def _on_diagnostics(self, msg) -> None:
@@ -164,6 +168,9 @@ class GraphMonitor:
 
     def _on_status(self, msg) -> None:
         self.statuses.append(msg)
+
+    def _on_clock(self, msg) -> None:
+        self.clock_ns = int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec)
 
     def _on_mode(self, msg) -> None:
         if self.counting:
@@ -406,6 +413,12 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
     deadline = time.monotonic() + 0.5
     while len(monitor.modes) < int(values.get("steps") or 0) and time.monotonic() < deadline:
         monitor.spin(_POLL_S)  # the last modes may still be on their way
+    # The simulator publishes the final state once every reader has the status: stopping the
+    # graph before it is out would leave the flight's last odometry out of the bag.
+    final_ns = int(round(float(values.get("t_s") or 0.0) * 1e9))
+    deadline = time.monotonic() + 3.0
+    while monitor.clock_ns < final_ns and time.monotonic() < deadline:
+        monitor.spin(_POLL_S)
     monitor.counting = False
     sim_s = float(values.get("duration_s") or 0.0)
     report.update({

@@ -8,12 +8,17 @@ ExternalShutdownException, destroy, ``try_shutdown``).
 from __future__ import annotations
 
 import logging
+import math
 import os
+import signal
 import sys
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import rclpy
+import rclpy.executors
+import rclpy.signals
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
@@ -36,6 +41,8 @@ ERROR = DiagnosticStatus.ERROR
 PARENT_PID_ENV = "UNDERGROUND_ROS_PARENT_PID"
 """Set by bringup: the node dies with that process (PR_SET_PDEATHSIG), even when it is SIGKILLed."""
 EXIT_BAD_INPUT = 2
+DRAIN_IDLE_S = 0.3
+"""A draining node stops once it has taken no message for this long [s, wall]."""
 
 
 def stamp_ns(stamp: Time) -> int:
@@ -130,6 +137,10 @@ class GraphNode(Node):
     def close(self) -> None:
         """Release resources before the node is destroyed (override; the recorder closes its bag)."""
 
+    def idle_s(self) -> float:
+        """Seconds since this node last took a message (override where a drain at shutdown matters)."""
+        return math.inf
+
 
 def _die_with_parent() -> None:
     """Ask the kernel for SIGTERM when bringup dies; exit now if it already has."""
@@ -138,16 +149,47 @@ def _die_with_parent() -> None:
         die_with_parent(int(parent))
 
 
-def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = None) -> None:
-    """The ros2/demos ``main()``: init, spin, clean shutdown on Ctrl-C / SIGTERM."""
+def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
+    """Spin until SIGINT or SIGTERM, then keep taking what is already queued until the node has been
+    idle for ``DRAIN_IDLE_S`` (at most ``drain_s`` [s]), so nothing sent before the stop is lost."""
+    stopping: list[float] = []
+
+    def stop(signum: int, frame: object) -> None:
+        del signum, frame
+        if not stopping:
+            stopping.append(time.monotonic())
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    executor = rclpy.executors.SingleThreadedExecutor()
+    executor.add_node(node)
+    while not stopping:
+        executor.spin_once(timeout_sec=0.1)
+    while time.monotonic() - stopping[0] < drain_s and node.idle_s() < DRAIN_IDLE_S:
+        executor.spin_once(timeout_sec=0.05)
+    executor.remove_node(node)
+
+
+def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = None, drain_s: float = 0.0) -> None:
+    """The ros2/demos ``main()``: init, spin, clean shutdown on Ctrl-C / SIGTERM.
+
+    ``drain_s`` > 0 (the recorder): on the signal, messages already queued are still taken, until
+    the node reports itself idle (:meth:`GraphNode.idle_s`) or ``drain_s`` [s] have passed.
+    """
     _die_with_parent()
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
-    rclpy.init(args=args)
+    if drain_s > 0.0:
+        rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    else:
+        rclpy.init(args=args)
     node = None
     code = 0
     try:
         node = factory()
-        rclpy.spin(node)
+        if drain_s > 0.0:
+            _spin_then_drain(node, drain_s)
+        else:
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except InputError as error:  # bad configuration: bringup does not respawn a node that exits 2

@@ -6,8 +6,9 @@ the latched ones, so the map and the plan are in the bag however late they were 
 graph's own topics are subscribed at start-up; any other topic (``/rosout``,
 ``/parameter_events``, a user's) is picked up when it appears. Log times are sim time (the
 node uses ``use_sim_time``), like ``ros2 bag record --use-sim-time``, so a replay runs at the
-flight's pace. The bag is closed (and ``metadata.yaml`` written) when the node stops on SIGINT
-or SIGTERM, and flushed every ``flush_period_s`` (chunk written, file synced, metadata
+flight's pace. On SIGINT or SIGTERM the recorder first takes what is already queued (until it
+has been idle for 0.3 s, at most 5 s), then closes the bag (``metadata.yaml`` written); it is
+flushed every ``flush_period_s`` (chunk written, file synced, metadata
 rewritten), so a recorder killed with SIGKILL loses at most that last second:
 ``scripts/recover_bag.py DIR`` then rebuilds the files' index. When the disk fills or fails, the
 recorder stops writing, reports ERROR on ``/diagnostics`` with the reason and stays up; the
@@ -78,6 +79,7 @@ class RecorderNode(GraphNode):
                                 custom_data={key: value for key, value in custom.items() if value})
         self.subscribed: set[str] = set()
         self.closed = False
+        self.last_message = time.monotonic()
         self.failure: str | None = None
         """Why recording stopped (a full or failing disk); the node stays up, the flight goes on."""
         for name, msgtype in GRAPH_TYPES.items():
@@ -102,6 +104,7 @@ class RecorderNode(GraphNode):
         clock = self.get_clock()
 
         def received(data: bytes, topic: str = name) -> None:
+            self.last_message = time.monotonic()
             if not self.closed and self.failure is None:
                 try:
                     writer.write(topic, clock.now().nanoseconds, data)
@@ -125,6 +128,9 @@ class RecorderNode(GraphNode):
                             _recording_qos(DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE,
                                            ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT),
                             offered)
+
+    def idle_s(self) -> float:
+        return time.monotonic() - self.last_message
 
     def _flush(self) -> None:
         if self.closed or self.failure is not None:
@@ -161,7 +167,7 @@ class RecorderNode(GraphNode):
 
 def main(args=None) -> None:
     """Run the recorder (``--ros-args --params-file config/recorder.yaml -p path:=DIR``)."""
-    run_node(RecorderNode, args)
+    run_node(RecorderNode, args, drain_s=5.0)  # within bringup's 15 s stop grace
 
 
 if __name__ == "__main__":

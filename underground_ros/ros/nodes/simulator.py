@@ -172,7 +172,8 @@ class SimulatorNode(GraphNode):
         self._odom.publish(state_to_odometry(self.state, stamp))
         self.last_publish_ns = self.steady_clock.now().nanoseconds
 
-    def _publish_status(self, outcome: str, **values: object) -> None:
+    def _publish_status(self, outcome: str, wait: bool = True, **values: object) -> None:
+        """Publish ``outcome`` on /task/status; ``wait``: until every reader has it (at most 2 s)."""
         status = DiagnosticStatus(level=_LEVELS[outcome], name="task", message=outcome, hardware_id="simulator")
         goal = None if self.goal is None else " ".join(f"{v:.3f}" for v in core_to_map_points(self.goal))
         base: dict[str, object] = {"goal": goal, "goal_stamp_ns": self.goal_stamp_ns, "t_s": round(self.time_s, 4),
@@ -181,7 +182,8 @@ class SimulatorNode(GraphNode):
         self._status.publish(status)
         if outcome != REJECTED:
             self.status = outcome
-        self._status.wait_for_all_acked(_ACK_TIMEOUT)
+        if wait:
+            self._status.wait_for_all_acked(_ACK_TIMEOUT)
 
     # -- callbacks ------------------------------------------------------------------------------
 
@@ -282,15 +284,19 @@ class SimulatorNode(GraphNode):
         times = np.arange(len(states)) * self.quadrotor.dt
         figures = flight_metrics(times, states, controls, self.quadrotor)
         success = outcome == Outcome.SUCCEEDED
-        self._publish_status(outcome, success=success, collision=self.collided,
+        # The status first (readers take it before the state: nothing asks a command for a step
+        # that will not be flown), then the final state that closes the flight's odometry, and
+        # only then the wait for the readers: a graph stopped on the status still gets the state.
+        self._publish_status(outcome, wait=False, success=success, collision=self.collided,
                              t_done_s=figures["duration_s"] if success else None,
                              duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
                              path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
                              steps=len(controls), stale_steps=self.stale_steps, failsafe_steps=self.failsafe_steps,
                              command_timeout_s=self.command_timeout_s)
-        self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
         if publish_final_state:
-            self._publish_state()  # the final state closes the flight's odometry
+            self._publish_state()
+        self._status.wait_for_all_acked(_ACK_TIMEOUT)
+        self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
 
     def _watchdog(self) -> None:
         if self.status != Outcome.FLYING:

@@ -165,7 +165,7 @@ class SupervisorNode(GraphNode):
             "torch_threads", 1, "Torch threads of the OOD monitor (one: the controllers need the cores).")
         self.answer_timeout_s = self.declare_value("answer_timeout_s", 60.0, "Lock-step: drop a controller that has not answered in this long [s, wall].")
         self.heartbeat_timeout_s = self.declare_value(
-            "heartbeat_timeout_s", 3.0, "Drop a controller whose node has sent no /diagnostics for this long (dead or hung) [s, wall].")
+            "heartbeat_timeout_s", 10.0, "Drop a controller whose node has sent no /diagnostics for this long (dead, or hung longer than any step) [s, wall].")
         self.heartbeats: dict[str, int] = {}
         """Node name -> wall time [ns] of its last /diagnostics (controllers only)."""
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics,
