@@ -15,6 +15,6 @@
     realtime: false
     answer_timeout_s: 60.0  # lock-step: drop a controller silent this long [s, wall] (plans take seconds)
     heartbeat_timeout_s: 10.0 # drop a controller whose node sent no /diagnostics this long: dead, or hung [s, wall];
-                            # a busy step blocks its node's heartbeat too (the first MPPI step loads its kernel)
+                            # a busy step blocks its node's heartbeat too (3 s dropped MPPI in the e2e flight)
     resend_after_s: 2.0     # lock-step: ask again after this long [s, wall]
     retry_after_s: 1.0      # try a dropped controller again after this long [s, sim]
