@@ -93,6 +93,18 @@ class SimClock:
         self.context.try_shutdown()
 
 
+def recorded_odometry(bag: Path) -> int:
+    """Odometry messages the recorder has flushed so far, from the bag's metadata.yaml (0 until there is one)."""
+    import yaml
+
+    try:
+        info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    except (OSError, TypeError, KeyError, yaml.YAMLError):
+        return 0
+    return sum(t["message_count"] for t in info["topics_with_message_count"]
+               if t["topic_metadata"]["name"] == "/quadrotor/odom")
+
+
 def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second(tmp_path):
     bag = tmp_path / "bag"
     same = domain()
@@ -102,6 +114,9 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
                         domain_id=same)
         flight.wait_for("flying to")
         deadline = time.monotonic() + 120
+        while recorded_odometry(bag) < 3:  # the recorder is matched and has flushed the flight's start
+            assert time.monotonic() < deadline and flight.process.poll() is None, "".join(flight.lines)[-3000:]
+            time.sleep(0.05)
         while clock.ns < 2_000_000_000:  # two seconds into the flight (it starts at sim time 0)
             assert time.monotonic() < deadline and flight.process.poll() is None, "".join(flight.lines)[-3000:]
             time.sleep(0.01)

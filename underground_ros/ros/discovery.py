@@ -6,12 +6,13 @@ import time
 
 __all__ = ["SETTLE_S", "wait_for_subscribers"]
 
-SETTLE_S = 1.0
+SETTLE_S = 2.0
 """How long [s, wall] a topic's subscribers must stay the same before a message goes out.
 
 Discovery finds the graph's processes one by one (and RTPS announces a process's readers apart
 from its writers): without the wait the simulator can fly a /goal_pose goal that the recorder,
-matched a moment later, never saw."""
+matched a moment later, never saw. 2 s rather than 1: on a loaded 2-core machine a new
+process's view of one node's readers came more than a second after the others'."""
 
 
 def wait_for_subscribers(node, publisher, topic: str, answering_node: str, timeout_s: float,
