@@ -167,3 +167,37 @@ def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
     finally:
         first.send_signal(signal.SIGTERM)
         first.wait(timeout=120)
+
+
+def test_commands_from_outside_the_graph_never_reach_the_rotors(tmp_path):
+    """Zero thrust, stamped for the live step, on the rotor topic and a controller's: the flight flies on."""
+    from sensor_msgs.msg import JointState
+
+    from underground_ros.ros import topics
+    from underground_ros.ros.conversions import controls_to_joint_state, seconds_to_stamp
+
+    same = domain()
+    clock = SimClock(same)
+    try:
+        publishers = [clock.node.create_publisher(JointState, topic, topics.publisher_qos(topic))
+                      for topic in (topics.CMD, topics.controller_cmd("safety"))]
+        flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), domain_id=same)
+        flight.wait_for("flying to")
+        deadline = time.monotonic() + 120
+        while clock.ns < 500_000_000:
+            assert time.monotonic() < deadline and flight.process.poll() is None, "".join(flight.lines)[-3000:]
+            time.sleep(0.01)
+        sent = 0
+        flood_until = time.monotonic() + 3.0
+        while time.monotonic() < flood_until and flight.process.poll() is None:
+            stamp = seconds_to_stamp(clock.ns * 1e-9)
+            for publisher in publishers:
+                publisher.publish(controls_to_joint_state([0.0, 0.0, 0.0, 0.0], stamp))
+                sent += 1
+            time.sleep(0.002)
+        code, report = flight.report()
+    finally:
+        clock.close()
+    assert sent > 100
+    assert code == 0 and report["outcome"] == "succeeded" and not report["collision"], report
+    assert report["foreign_commands"] > 0  # the simulator saw them and refused them

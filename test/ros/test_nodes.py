@@ -164,6 +164,29 @@ def test_a_new_goal_during_a_flight_ends_it_with_a_preempted_status(graph, simul
     assert stamps.count(4 * 25_000_000) == 1  # the step between the two flights is published once
 
 
+def test_a_simulator_with_a_run_token_takes_only_commands_that_carry_it(graph):
+    from underground_ros.ros.nodes.simulator import SimulatorNode
+
+    graph.publish_map(box_field())
+    node = graph.add(SimulatorNode, start=core_to_map_points(START).tolist(), run_id="3f9a")
+    assert graph.spin_until(lambda: node.ready)
+    odometry = graph.listen(topics.ODOM, Odometry)
+    graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
+    assert graph.spin_until(lambda: odometry)
+    foreign = controls_to_joint_state(np.zeros(4), stamp_of(0))  # zero thrust, the right stamp, no token
+    graph.publish(topics.CMD, foreign)
+    graph.spin_for(0.3)  # depth 1: one at a time
+    foreign.header.frame_id = "another-run"
+    graph.publish(topics.CMD, foreign)
+    graph.spin_for(0.3)
+    assert {stamp_ns(m.header.stamp) for m in odometry} == {0} and node.foreign_commands == 2
+    ours = controls_to_joint_state(dynamics.hover_control(PARAMS), stamp_of(0))
+    ours.header.frame_id = "3f9a"
+    graph.publish(topics.CMD, ours)
+    assert graph.spin_until(lambda: stamp_ns(odometry[-1].header.stamp) == 25_000_000)
+    np.testing.assert_allclose(odometry_to_state(odometry[-1]), dynamics.hover_state(START), atol=1e-9)
+
+
 def test_simulator_judges_a_collision_by_the_paper_rule(graph, simulator):
     statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
     odometry = graph.listen(topics.ODOM, Odometry)
@@ -307,6 +330,25 @@ def test_supervisor_hands_over_when_the_learned_node_stops_its_heartbeat(graph, 
     asked = time.monotonic()
     assert graph.spin_until(lambda: replans, timeout_s=10.0)  # the safety controller takes over
     assert time.monotonic() - asked < 5.0  # within the heartbeat timeout, not the 60 s answer timeout
+
+
+def test_supervisor_with_a_run_token_ignores_foreign_answers_and_stamps_its_own(graph, supervisor_for):
+    supervisor = supervisor_for("safety", run_id="3f9a")
+    requests = graph.listen(topics.controller_request("safety"), Odometry)
+    forwarded = graph.listen(topics.CMD, JointState)
+    start_flight(graph)
+    graph.spin_for(0.2)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
+    assert graph.spin_until(lambda: requests)
+    answer(graph, "safety", 0, [0.0, 0.0, 0.0, 0.0])  # a stray publisher with the right stamp, no token
+    graph.spin_for(0.5)
+    assert not forwarded and supervisor.foreign_commands == 1
+    ours = controls_to_joint_state([2.0, 2.0, 2.0, 2.0], stamp_of(0))
+    ours.header.frame_id = "3f9a"
+    graph.publish(topics.controller_cmd("safety"), ours)
+    assert graph.spin_until(lambda: forwarded)
+    assert forwarded[0].header.frame_id == "3f9a"
+    np.testing.assert_array_equal(joint_state_to_controls(forwarded[0]), [2.0] * 4)
 
 
 def test_supervisor_hovers_when_neither_controller_answers_finitely(graph, supervisor_for):

@@ -15,8 +15,10 @@ SIGTERM, SIGKILL; the recorder last). Discovery stays on this host
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import secrets
 import signal
 import sys
 import time
@@ -81,7 +83,7 @@ def _check_models(controller: str, world: str, model_dir: Path | None) -> None:
     load_models(model_dir if model_dir is not None else default_model_dir(_world_key(world)))
 
 
-def graph_specs(args: argparse.Namespace, start: list[float]) -> list:
+def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") -> list:
     """The nodes of this run, in start order (the recorder first, so it misses nothing)."""
     from underground_ros.ros.launch import NodeSpec, Respawn, string_value
 
@@ -117,6 +119,9 @@ def graph_specs(args: argparse.Namespace, start: list[float]) -> list:
                               (seed, ("world", string_value(_world_key(world))), *model)))
     specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "supervisor.yaml"),
                           (("policy", string_value(args.controller)), ("world", string_value(_world_key(world))), *model, ("realtime", realtime))))
+    if run_id:  # every node of this graph takes rotor commands only with this token
+        specs = [dataclasses.replace(spec, parameters=(*spec.parameters, ("run_id", string_value(run_id))))
+                 for spec in specs]
     return specs
 
 
@@ -285,7 +290,8 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     from underground_ros.ros.launch import ProcessGroup, graph_environment, node_memory_mb
 
     launched = time.monotonic()
-    specs = graph_specs(args, start)
+    run_id = secrets.token_hex(8)
+    specs = graph_specs(args, start, run_id)
     env = graph_environment(args.domain_id)
     for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
         if key in env:
@@ -431,6 +437,7 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
         "mean_thrust_n": values.get("mean_thrust_n"),
         "steps": values.get("steps"),
         "stale_steps": values.get("stale_steps"),
+        "foreign_commands": values.get("foreign_commands"),
         **monitor.mode_figures(int(values.get("steps") or 0)),
         "wall_s": round(wall, 3),
         "real_time_factor": round(sim_s / wall, 3) if wall > 0 else None,

@@ -67,6 +67,10 @@ class GraphNode(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
                                                   topics.subscriber_qos(topics.DIAGNOSTICS))
         period = self.declare_value("diagnostics_period_s", 1.0, "Period of the /diagnostics report [s, wall clock].")
+        self.run_id = self.declare_value(
+            "run_id", "", "This graph's run token: rotor commands are taken only with header.frame_id equal to it ('' = any).")
+        self.foreign_commands = 0
+        """Commands refused because they did not carry this graph's run token."""
         self.create_timer(period, self.publish_diagnostics, clock=self.steady_clock)
         self._map_subscription = None
 
@@ -133,6 +137,17 @@ class GraphNode(Node):
         self.set_status(WARN, "waiting for /map/sdf")
         self._map_subscription = self.create_subscription(
             Float32MultiArray, topics.MAP_SDF, received, topics.subscriber_qos(topics.MAP_SDF))
+
+    def accepts_command(self, msg: Any) -> bool:
+        """Whether a rotor command (``JointState``) comes from this graph: it carries ``run_id`` in
+        ``header.frame_id``. A token on the wire keeps out stray publishers and other runs, not an
+        attacker on the same network. Refusals are counted and the first is logged."""
+        if not self.run_id or msg.header.frame_id == self.run_id:
+            return True
+        self.foreign_commands += 1
+        if self.foreign_commands == 1:
+            self.get_logger().warning("ignored a rotor command without this graph's run token (counted from now on)")
+        return False
 
     def close(self) -> None:
         """Release resources before the node is destroyed (override; the recorder closes its bag)."""

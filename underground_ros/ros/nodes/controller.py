@@ -136,6 +136,7 @@ class ControllerNode(GraphNode):
     def publish_command(self, msg: Odometry, command: NDArray[np.float64]) -> None:
         """Publish ``command`` as the answer to ``msg``'s step and remember it."""
         answer = command_message(command, msg.header.stamp)
+        answer.header.frame_id = self.run_id  # the supervisor takes only this graph's answers
         self.last_answer = (stamp_ns(msg.header.stamp), answer)
         self.answers += 1
         self._cmd.publish(answer)

@@ -243,6 +243,8 @@ class SimulatorNode(GraphNode):
             self._end_flight(outcome)
 
     def _on_command(self, msg: JointState) -> None:
+        if not self.accepts_command(msg):
+            return
         try:
             command = joint_state_to_controls(msg)
         except ValueError as error:
@@ -292,6 +294,7 @@ class SimulatorNode(GraphNode):
                              duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
                              path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
                              steps=len(controls), stale_steps=self.stale_steps, failsafe_steps=self.failsafe_steps,
+                             foreign_commands=self.foreign_commands,
                              command_timeout_s=self.command_timeout_s)
         if publish_final_state:
             self._publish_state()

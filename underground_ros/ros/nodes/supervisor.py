@@ -137,6 +137,8 @@ class ControllerLink:
         return (self.node.steady_clock.now().nanoseconds - self.requested[stamp][2]) * 1e-9
 
     def _received(self, msg: JointState) -> None:
+        if not self.node.accepts_command(msg):
+            return
         stamp = stamp_ns(msg.header.stamp)
         try:
             command: NDArray[np.float64] | None = joint_state_to_controls(msg)
@@ -332,6 +334,7 @@ class SupervisorNode(GraphNode):
         self._mode.publish(String(data=mode))
         self.forwarded = controls_to_joint_state(command, self.odom.header.stamp if stamp == self.step_stamp
                                                  else _time(stamp))
+        self.forwarded.header.frame_id = self.run_id  # the simulator takes only this graph's commands
         self._cmd.publish(self.forwarded)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
