@@ -81,7 +81,9 @@ class SimClock:
         threading.Thread(target=self._spin, daemon=True).start()
 
     def _on_clock(self, msg) -> None:
-        self.ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+        from underground_ros.ros.conversions import stamp_ns
+
+        self.ns = stamp_ns(msg.clock)
 
     def _spin(self) -> None:
         while self.context.ok():

@@ -175,7 +175,9 @@ class GraphMonitor:
         self.statuses.append(msg)
 
     def _on_clock(self, msg) -> None:
-        self.clock_ns = int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec)
+        from underground_ros.ros.conversions import stamp_ns
+
+        self.clock_ns = stamp_ns(msg.clock)
 
     def _on_mode(self, msg) -> None:
         if self.counting:

@@ -38,6 +38,7 @@ from underground_ros.core.frames import FLIP, core_to_map_points, map_to_core_po
 from underground_ros.core.sdf import SignedDistanceField
 
 __all__ = [
+    "stamp_ns",
     "MAP_FRAME",
     "BODY_FRAME",
     "ROTOR_NAMES",
@@ -155,6 +156,11 @@ def quaternion_to_matrix(quaternion: ArrayLike) -> NDArray[np.float64]:
 
 # ---------------------------------------------------------------------------------------------
 # time
+
+
+def stamp_ns(stamp: Time) -> int:
+    """A ``builtin_interfaces/Time`` as integer nanoseconds (exact; the graph's step key)."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def stamp_to_seconds(stamp: Time) -> float:

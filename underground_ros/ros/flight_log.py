@@ -27,18 +27,17 @@ from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros import topics
 from underground_ros.ros.bag import read_messages
-from underground_ros.ros.conversions import diagnostic_values
+from underground_ros.ros.conversions import diagnostic_values, stamp_ns
 
 __all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
 
 MODE_NAMES = {"mppi": {"learned": "mppi"}, "flowmppi": {"learned": "flowmppi"}}
 """Supervisor mode -> controller name per policy, so mode fractions read like fly.py's (whose
 combined controller reports learned / safety / hover, like the supervisor)."""
-_TERMINAL = Outcome.TERMINAL
 
 
 def _stamp(header) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    return stamp_ns(header.stamp)
 
 
 def _configured_command_timeout_s() -> float:
@@ -216,7 +215,7 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             current += 1
             starts.append((current, msg))
             per_flight[current] = {"modes": [], "scores": [], "plans": []}
-        elif topic == topics.TASK_STATUS and msg.message in _TERMINAL:
+        elif topic == topics.TASK_STATUS and msg.message in Outcome.TERMINAL:
             values = diagnostic_values(msg)
             ends.setdefault(int(values.get("flight", current)), (msg.message, values))
         elif topic == topics.ODOM:

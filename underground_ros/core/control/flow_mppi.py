@@ -181,16 +181,17 @@ class FlowMppiController(SampledSequenceController):
         ``latent``: this state's :meth:`encode`, when the caller has it.
         """
         count = self.params.samples
-        if latent is None:
-            latent = self.encode(state[0:3])
-        context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype), torch.as_tensor(self._goal_numpy, dtype=self.dtype))
         warm_count = count - int(round(count * self.params.proposal_fraction))
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
         y = torch.empty_like(noise)
         if warm_count:
             torch.addcmul(self._warm_y, noise[:warm_count], torch.tensor(self.params.warm_std, dtype=self.dtype), out=y[:warm_count])
             y[0] = self._warm_y
-        if warm_count < count:
+        if warm_count < count:  # only the flow's samples need the map patch and the context
+            if latent is None:
+                latent = self.encode(state[0:3])
+            context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype),
+                                     torch.as_tensor(self._goal_numpy, dtype=self.dtype))
             y[warm_count:] = self.sampler.sample(noise[warm_count:], self.flow.embedding(context))
         weights = torch.from_numpy(self.weigh(state, self.flow.to_controls(y)))
         self.last_flow_weight = float(weights[warm_count:].sum())

@@ -19,7 +19,6 @@ from typing import Any
 import rclpy
 import rclpy.executors
 import rclpy.signals
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
@@ -31,7 +30,7 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.processes import die_with_parent
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
-from underground_ros.ros.conversions import message_to_sdf
+from underground_ros.ros.conversions import message_to_sdf, stamp_ns
 
 __all__ = ["GraphNode", "run_node", "stamp_ns", "PARENT_PID_ENV", "EXIT_BAD_INPUT", "OK", "WARN", "ERROR"]
 
@@ -43,11 +42,6 @@ PARENT_PID_ENV = "UNDERGROUND_ROS_PARENT_PID"
 EXIT_BAD_INPUT = 2
 DRAIN_IDLE_S = 0.3
 """A draining node stops once it has taken no message for this long [s, wall]."""
-
-
-def stamp_ns(stamp: Time) -> int:
-    """A ``builtin_interfaces/Time`` as integer nanoseconds (exact; the graph's step key)."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 class GraphNode(Node):

@@ -54,12 +54,10 @@ from underground_ros.ros.conversions import (
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
 
-__all__ = ["SimulatorNode", "check_goal", "status_values", "main", "IDLE", "REJECTED", "TERMINAL"]
+__all__ = ["SimulatorNode", "check_goal", "status_values", "main", "IDLE", "REJECTED"]
 
 IDLE = "idle"
 REJECTED = "rejected"
-TERMINAL = Outcome.TERMINAL
-"""Outcomes that end a flight."""
 _LEVELS = {IDLE: DiagnosticStatus.OK, Outcome.FLYING: DiagnosticStatus.OK, Outcome.SUCCEEDED: DiagnosticStatus.OK,
            REJECTED: DiagnosticStatus.WARN, Outcome.TIMED_OUT: DiagnosticStatus.WARN,
            Outcome.PREEMPTED: DiagnosticStatus.WARN,

@@ -53,9 +53,8 @@ from underground_ros.ros.conversions import (
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
 
-__all__ = ["SupervisorNode", "ControllerLink", "main", "TERMINAL_STATUSES"]
+__all__ = ["SupervisorNode", "ControllerLink", "main"]
 
-TERMINAL_STATUSES = Outcome.TERMINAL
 CONTROLLER_NODES = {"safety": "tracker", "learned": "flow_mppi", "mppi": "mppi"}
 """Controller namespace -> the node that answers it (bringup's node names)."""
 
@@ -253,7 +252,7 @@ class SupervisorNode(GraphNode):
         if msg.message == Outcome.FLYING:
             self.flight_number = flight
             self.flying = True
-        elif msg.message in TERMINAL_STATUSES and flight >= self.flight_number:
+        elif msg.message in Outcome.TERMINAL and flight >= self.flight_number:
             self.flight_number = flight
             self.flying = False
             self.waiting = None
