@@ -162,10 +162,11 @@ def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
         second = run_script("bringup.py", "--world", "pillars", "--controller", "safety", "--domain-id", same,
                             "--exit-on-done", "--goal", "1", "2", "3", timeout=120)
         assert second.returncode == 2
-        last = second.stderr.strip().splitlines()[-1]
-        assert last.startswith(f"error: another graph runs on ROS domain {same} (nodes ")  # at least one named
-        assert "[launch] started" not in second.stderr  # none of its nodes ever started
-        assert first.poll() is None  # the first graph is untouched
+        # Found before its nodes start, or while they come up when discovery is slow: the one error line either way.
+        errors = [line for line in second.stderr.splitlines() if line.startswith("error: ")]
+        assert errors and errors[0].startswith(f"error: another graph runs on ROS domain {same} (nodes "), second.stderr[-2000:]
+        assert "flying to" not in second.stderr  # it never flew
+        assert first.poll() is None  # the first graph is still up
     finally:
         first.send_signal(signal.SIGTERM)
         first.wait(timeout=120)

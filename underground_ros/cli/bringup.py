@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import secrets
 import signal
 import sys
@@ -32,8 +33,10 @@ from underground_ros.core.errors import InputError
 __all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "CONTROLLERS"]
 
 CONTROLLERS = ("combined", "flowmppi", "mppi", "safety")
-_DISCOVERY_S = 1.0
-"""How long bringup listens for another graph on its domain before starting its own [s]."""
+_DISCOVERY_S = 2.0
+"""How long bringup listens for another graph on its domain before starting its own [s]; one
+found later, while its own nodes come up, still ends the run (discovery can be slower than this
+on a loaded machine)."""
 _POLL_S = 0.05
 
 
@@ -195,6 +198,11 @@ class GraphMonitor:
                 found.add("bringup")
         return sorted(found)
 
+    def named_twice(self) -> list[str]:
+        """Graph node names (ours, and "bringup") that discovery now shows more than once: a second graph."""
+        names = self.node.get_node_names()
+        return sorted(name for name in self.names | {"bringup"} if names.count(name) > 1)
+
     def spin(self, seconds: float) -> None:
         import rclpy
 
@@ -284,7 +292,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None, task: int | None) -> int:
-    import os
 
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -360,6 +367,10 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
             if state == "failed":
                 return EXIT_BAD_INPUT, f"{node.name}: {node.last_error or 'bad configuration'}"
             return EXIT_FAILED, f"{node.name} exited with code {node.exit_code}"
+        twice = monitor.named_twice()
+        if twice:  # another graph found late, while ours came up
+            return EXIT_BAD_INPUT, (f"another graph runs on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')} "
+                                    f"(nodes {', '.join(twice)} twice): give this one its own --domain-id")
         if monitor.ready >= monitor.names:
             time.sleep(0.5)  # let the last subscriptions match before the first odometry
             return EXIT_OK, ""
