@@ -276,6 +276,24 @@ class _Subproblem:
     penalty: float
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _InnerOutcome:
+    """What one inner (iLQR) loop leaves: the nominal it accepted last and its statistics."""
+
+    states: Array
+    """Nominal states (T, n)."""
+    controls: Array
+    """Nominal controls (T-1, m)."""
+    costs: tuple[float, ...]
+    """L_A at the start and after each accepted step."""
+    iterations: int
+    """Backward passes that succeeded."""
+    converged: bool
+    """The step or the decrease fell below its tolerance (not: regularisation or iterations ran out)."""
+    latest: tuple[Array, Array] | None
+    """(K (T-1, m, n), d (T-1, m)) of an unregularised backward pass about this nominal, if any."""
+
+
 class AlIlqr:
     """AL-iLQR tracking solver for ``s_{t+1} = f(s_t, u_t)`` with ``u_min <= u_t <= u_max``.
 
@@ -393,6 +411,78 @@ class AlIlqr:
         Returns:
             the nominal trajectory, the control law and the solver statistics.
         """
+        problem, controls, inner_limit, outer_limit = self._checked_problem(
+            initial_state, s_ref, u_init, u_ref, multipliers, penalty, max_iterations, max_outer_iterations
+        )
+        states = self._initial_rollout(problem.initial_state, controls)
+        iterations = outer_done = 0
+        history: list[tuple[float, ...]] = []
+        inner_converged = False
+        violation = complementarity = np.inf
+        # The last backward pass, while it still describes the nominal and multipliers (reused as
+        # the final one when it was unregularised).
+        latest: tuple[Array, Array] | None = None
+        for _ in range(outer_limit):
+            outer_done += 1
+            inner = self._inner_solve(states, controls, problem, inner_limit)
+            states, controls, latest, inner_converged = inner.states, inner.controls, inner.latest, inner.converged
+            iterations += inner.iterations
+            history.append(inner.costs)
+            values, violation, complementarity = self._constraint_residuals(controls, problem)
+            if self._satisfies_kkt(violation, complementarity):
+                break
+            # Also after the last outer iteration, so that the returned multipliers and penalty
+            # warm-start the next solve.
+            problem = self._dual_update(values, problem)
+            latest = None
+
+        states, controls, gains, feedforward = self._final_policy(states, controls, problem, latest)
+        return IlqrResult(
+            states=states,
+            controls=controls,
+            feedback_gains=gains,
+            feedforward=feedforward,
+            multipliers=problem.multipliers,
+            penalty=problem.penalty,
+            cost=self.tracking_cost(states, controls, problem.reference, problem.control_ref),
+            augmented_cost=self._subproblem_cost(states, controls, problem),
+            max_violation=violation,
+            complementarity=complementarity,
+            iterations=iterations,
+            outer_iterations=outer_done,
+            converged=bool(inner_converged and self._satisfies_kkt(violation, complementarity)),
+            cost_history=tuple(history),
+            u_min=self.u_min.copy(),
+            u_max=self.u_max.copy(),
+        )
+
+    # ------------------------------------------------------------------ solve steps
+
+    def _checked_problem(
+        self,
+        initial_state: ArrayLike,
+        s_ref: ArrayLike,
+        u_init: ArrayLike,
+        u_ref: ArrayLike | None,
+        multipliers: ArrayLike | None,
+        penalty: float | None,
+        max_iterations: int | None,
+        max_outer_iterations: int | None,
+    ) -> tuple[_Subproblem, Array, int, int]:
+        """Validate :meth:`solve`'s arguments and fill in their defaults.
+
+        Args:
+            initial_state, s_ref, u_init, u_ref, multipliers, penalty, max_iterations,
+                max_outer_iterations: as for :meth:`solve`.
+
+        Returns:
+            The first subproblem (s0 (n,), r (T, n), v (T-1, m), lambda (T-1, 2m) clipped to
+            >= 0, mu), a fresh copy of u_init (T-1, m) (not yet clipped), and the inner and outer
+            iteration limits.
+
+        Raises:
+            InputError: a wrong shape, a non-finite value, or an iteration limit below 1.
+        """
         settings = self.settings
         n_state, n_control = self.n_state, self.n_control
         state0 = np.asarray(initial_state, dtype=np.float64).reshape(-1)
@@ -428,111 +518,166 @@ class AlIlqr:
         )
         if inner_limit < 1 or outer_limit < 1:
             raise InputError("max_iterations and max_outer_iterations must be at least 1")
+        return _Subproblem(state0, reference, control_ref, lam, mu), controls, inner_limit, outer_limit
 
+    def _initial_rollout(self, state0: Array, controls: Array) -> Array:
+        """Clip ``controls`` (T-1, m) to the bounds in place and roll them out from s0 (n,).
+
+        Returns:
+            The states (T, n) of ``s_{t+1} = f(s_t, u_t)``, ``s_1 = s0``.
+
+        Raises:
+            InputError: the rollout is not finite.
+        """
         np.clip(controls, self.u_min, self.u_max, out=controls)
         states = self.dynamics.rollout(state0, controls)
         if not np.all(np.isfinite(states)):
             raise InputError("the rollout of u_init is not finite")
+        return states
 
-        problem = _Subproblem(state0, reference, control_ref, lam, mu)
+    def _inner_solve(self, states: Array, controls: Array, problem: _Subproblem, limit: int) -> _InnerOutcome:
+        """One inner loop: up to ``limit`` iLQR iterations on L_A at fixed lambda and mu.
+
+        Each iteration is a backward pass (:meth:`_backward`) about the nominal, the
+        convergence test (:meth:`_step_is_negligible`), and a line search
+        (:meth:`_line_search`). The regularisation rho starts at 0, grows by
+        ``regularization_factor`` (from at least ``regularization_min``) when the line search
+        fails, shrinks by it after a success (to 0 below ``regularization_min``), and the loop
+        gives up when rho would pass ``regularization_max``. It also stops, converged, when
+        an accepted step decreases L_A by at most ``cost_tolerance * max(1, |L_A|)``.
+
+        Args:
+            states: nominal states (T, n), the rollout of ``controls`` from s0.
+            controls: nominal controls (T-1, m).
+            problem: the subproblem (reference, multipliers, penalty).
+            limit: most iterations (backward passes that succeed).
+
+        Returns:
+            The last accepted nominal, the L_A history and the statistics.
+        """
+        settings = self.settings
+        cost = self._subproblem_cost(states, controls, problem)
+        costs = [cost]
+        converged = False
         iterations = 0
-        outer_done = 0
-        history: list[tuple[float, ...]] = []
-        inner_converged = False
-        violation = complementarity = np.inf
-        # The last backward pass, while it still describes the nominal and multipliers (reused as
-        # the final one when it was unregularised).
+        rho = 0.0
         latest: tuple[Array, Array] | None = None
-        for _ in range(outer_limit):
-            outer_done += 1
-            cost = self._subproblem_cost(states, controls, problem)
-            costs = [cost]
-            inner_converged = False
-            rho = 0.0
-            for _ in range(inner_limit):
-                gains, feedforward, expected, rho = self._backward(states, controls, problem, rho)
-                if gains is None:
-                    break  # regularisation exhausted
-                latest = (gains, feedforward) if rho == 0.0 else None
-                iterations += 1
-                step_size = np.max(np.abs(feedforward)) / (1.0 + np.max(np.abs(controls)))
-                predicted = -expected[0]
-                if step_size < settings.step_tolerance or predicted <= settings.cost_tolerance * max(
-                    1.0, abs(cost)
-                ):
-                    inner_converged = True
-                    break
-                accepted = self._line_search(states, controls, gains, feedforward, expected, cost, problem)
-                if accepted is None:
-                    rho = max(settings.regularization_min, rho * settings.regularization_factor)
-                    if rho > settings.regularization_max:
-                        break
-                    continue
-                new_states, new_controls, new_cost = accepted
-                decrease = cost - new_cost
-                states, controls, cost = new_states, new_controls, new_cost
-                latest = None
-                costs.append(cost)
-                rho = rho / settings.regularization_factor
-                if rho < settings.regularization_min:
-                    rho = 0.0
-                if decrease <= settings.cost_tolerance * max(1.0, abs(cost)):
-                    inner_converged = True
-                    break
-            history.append(tuple(costs))
-            values = self.constraints(controls)
-            violation = max(0.0, float(values.max()))
-            complementarity = self._multiplier_residual(values, lam, mu)
-            updated = np.maximum(0.0, lam + mu * values)
-            if (
-                violation <= settings.constraint_tolerance
-                and complementarity <= settings.constraint_tolerance
-            ):
+        for _ in range(limit):
+            gains, feedforward, expected, rho = self._backward(states, controls, problem, rho)
+            if gains is None:
+                break  # regularisation exhausted
+            latest = (gains, feedforward) if rho == 0.0 else None
+            iterations += 1
+            if self._step_is_negligible(feedforward, controls, expected, cost):
+                converged = True
                 break
-            # ALTRO's dual ascent and penalty growth (also after the last outer iteration, so
-            # that the returned multipliers and penalty warm-start the next solve).
-            lam = updated
-            mu = min(mu * settings.penalty_scaling, settings.penalty_max)
-            problem = dataclasses.replace(problem, multipliers=lam, penalty=mu)
-            latest = None
+            accepted = self._line_search(states, controls, gains, feedforward, expected, cost, problem)
+            if accepted is None:
+                rho = max(settings.regularization_min, rho * settings.regularization_factor)
+                if rho > settings.regularization_max:
+                    break
+                continue
+            new_states, new_controls, new_cost = accepted
+            decrease = cost - new_cost
+            states, controls, cost = new_states, new_controls, new_cost
+            latest = None  # it described the old nominal
+            costs.append(cost)
+            rho = rho / settings.regularization_factor
+            if rho < settings.regularization_min:
+                rho = 0.0
+            if decrease <= settings.cost_tolerance * max(1.0, abs(cost)):
+                converged = True
+                break
+        return _InnerOutcome(states, controls, tuple(costs), iterations, converged, latest)
 
-        converged = bool(
-            inner_converged
-            and violation <= settings.constraint_tolerance
-            and complementarity <= settings.constraint_tolerance
+    def _step_is_negligible(
+        self, feedforward: Array, controls: Array, expected: tuple[float, float], cost: float
+    ) -> bool:
+        """The inner convergence test before a line search.
+
+        True when ``max|d_t| / (1 + max|u_t|) < step_tolerance`` or the predicted decrease of a
+        full step, ``-dV1``, is at most ``cost_tolerance * max(1, |L_A|)``.
+
+        Args:
+            feedforward: d_t (T-1, m) of the backward pass.
+            controls: nominal u_t (T-1, m).
+            expected: (dV1, dV2) of the backward pass.
+            cost: L_A of the nominal.
+        """
+        settings = self.settings
+        step_size = np.max(np.abs(feedforward)) / (1.0 + np.max(np.abs(controls)))
+        predicted = -expected[0]
+        return bool(
+            step_size < settings.step_tolerance or predicted <= settings.cost_tolerance * max(1.0, abs(cost))
         )
-        # Never return controls outside the bounds; for a converged solve this removes only the
-        # residual violation, which is below constraint_tolerance.
+
+    def _constraint_residuals(self, controls: Array, problem: _Subproblem) -> tuple[Array, float, float]:
+        """Constraint values and KKT residuals of an inner solution.
+
+        Args:
+            controls: u_t (T-1, m).
+            problem: the subproblem whose lambda and mu give the implied multipliers.
+
+        Returns:
+            c_t (T-1, 2m), the violation ``max(0, max c)`` and the multiplier residual of
+            :meth:`_multiplier_residual` [control units].
+        """
+        values = self.constraints(controls)
+        violation = max(0.0, float(values.max()))
+        return values, violation, self._multiplier_residual(values, problem.multipliers, problem.penalty)
+
+    def _satisfies_kkt(self, violation: float, complementarity: float) -> bool:
+        """The outer convergence test: both residuals at most ``constraint_tolerance``."""
+        tolerance = self.settings.constraint_tolerance
+        return violation <= tolerance and complementarity <= tolerance
+
+    def _dual_update(self, values: Array, problem: _Subproblem) -> _Subproblem:
+        """ALTRO's dual ascent and penalty growth: ``lambda <- max(0, lambda + mu c)``, ``mu <- phi mu``.
+
+        Args:
+            values: c_t (T-1, 2m) of the inner solution.
+            problem: the subproblem with the current lambda (T-1, 2m) and mu.
+
+        Returns:
+            The subproblem with the new lambda and mu (mu capped at ``penalty_max``).
+        """
+        lam, mu = problem.multipliers, problem.penalty
+        updated = np.maximum(0.0, lam + mu * values)
+        mu = min(mu * self.settings.penalty_scaling, self.settings.penalty_max)
+        return dataclasses.replace(problem, multipliers=updated, penalty=mu)
+
+    def _final_policy(
+        self, states: Array, controls: Array, problem: _Subproblem, latest: tuple[Array, Array] | None
+    ) -> tuple[Array, Array, Array, Array]:
+        """The returned nominal, clipped to the bounds, and the control law about it.
+
+        Clipping removes only the residual violation of a converged solve (below
+        ``constraint_tolerance``); when it changes anything the states are rolled out again.
+        The gains come from ``latest`` (an unregularised backward pass about this very nominal
+        and multipliers) when there is one, else from a fresh backward pass with rho = 0.
+
+        Args:
+            states: nominal states (T, n).
+            controls: nominal controls (T-1, m).
+            problem: the final subproblem.
+            latest: (K (T-1, m, n), d (T-1, m)) still valid for the nominal, or None.
+
+        Returns:
+            states (T, n), controls (T-1, m), K_t (T-1, m, n), d_t (T-1, m).
+        """
         clipped = np.clip(controls, self.u_min, self.u_max)
         if not np.array_equal(clipped, controls):
             controls = clipped
-            states = self.dynamics.rollout(state0, controls)
+            states = self.dynamics.rollout(problem.initial_state, controls)
             latest = None
         if latest is not None:
             gains, feedforward = latest
         else:
             gains, feedforward, _, _ = self._backward(states, controls, problem, 0.0)
         if gains is None:  # pragma: no cover - only for indefinite user weights
-            gains = np.zeros((horizon - 1, n_control, n_state))
-            feedforward = np.zeros((horizon - 1, n_control))
-        return IlqrResult(
-            states=states,
-            controls=controls,
-            feedback_gains=gains,
-            feedforward=feedforward,
-            multipliers=lam,
-            penalty=mu,
-            cost=self.tracking_cost(states, controls, reference, control_ref),
-            augmented_cost=self.augmented_cost(states, controls, reference, control_ref, lam, mu),
-            max_violation=violation,
-            complementarity=complementarity,
-            iterations=iterations,
-            outer_iterations=outer_done,
-            converged=converged,
-            cost_history=tuple(history),
-            u_min=self.u_min.copy(),
-            u_max=self.u_max.copy(),
-        )
+            gains = np.zeros((controls.shape[0], self.n_control, self.n_state))
+            feedforward = np.zeros((controls.shape[0], self.n_control))
+        return states, controls, gains, feedforward
 
     @staticmethod
     def _multiplier_residual(values: Array, lam: Array, mu: float) -> float:

@@ -435,6 +435,305 @@ def _grow_back(labels: NDArray[np.int32], component: int, walls: NDArray[np.bool
     return owner == 1
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _WorkingGrid:
+    """The padded working grid of :func:`load_scan` [map frame, z up].
+
+    Attributes:
+        lower: (3,) the grid's lower corner [m]; voxel (i, j, k) spans ``lower + (i, j, k) * resolution``
+            up by one voxel.
+        resolution: voxel edge [m].
+        shape: the grid's voxel counts (nx, ny, nz).
+        scan_lower: (3,) the scan's bounding box, lower corner [m].
+        scan_upper: (3,) the scan's bounding box, upper corner [m].
+        box_low: (3,) int64 index of the voxel holding ``scan_lower``.
+        box_high: (3,) int64 index of the voxel holding ``scan_upper`` (inclusive).
+    """
+
+    lower: NDArray[np.float64]
+    resolution: float
+    shape: tuple[int, ...]
+    scan_lower: NDArray[np.float64]
+    scan_upper: NDArray[np.float64]
+    box_low: NDArray[np.int64]
+    box_high: NDArray[np.int64]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Closed:
+    """The closing :func:`load_scan` keeps (steps 2 to 4 of the module docstring).
+
+    Attributes:
+        radius: the closing radius [voxels].
+        labels: (nx, ny, nz) int32 face-connected free components after the closing (0: blocked).
+        caps: (nx, ny, nz) bool, the cap voxels (none inside the dilated surface).
+        component: the cave's label in ``labels``.
+    """
+
+    radius: int
+    labels: NDArray[np.int32]
+    caps: NDArray[np.bool_]
+    component: int
+
+
+def _checked_resolution(resolution: float) -> float:
+    """The resolution [m] as a float.
+
+    Raises:
+        InputError: not a number, not finite, or not positive.
+    """
+    try:
+        resolution = float(resolution)
+    except (TypeError, ValueError):
+        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
+    if not math.isfinite(resolution) or resolution <= 0.0:
+        raise InputError(f"resolution must be positive and finite, got {resolution} m")
+    return resolution
+
+
+def _checked_free_point(free_point: Sequence[float] | None) -> NDArray[np.float64] | None:
+    """The free point (3,) [m; the file's own frame] as a float array, or None when not given.
+
+    Raises:
+        InputError: not three numbers, or not finite.
+    """
+    if free_point is None:
+        return None
+    try:
+        seed_file = np.asarray(free_point, dtype=np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise InputError(f"free point must be three numbers X Y Z, got {free_point!r}") from None
+    if not np.all(np.isfinite(seed_file)):
+        raise InputError(f"free point must be finite, got {seed_file.tolist()}")
+    return seed_file
+
+
+def _working_grid(scan: Scan, resolution: float, pad: int, name: str, max_voxels: int) -> _WorkingGrid:
+    """Step 1's grid: the scan's bounding box snapped to voxels and padded by ``pad`` voxels a side.
+
+    Args:
+        scan: the geometry [m; map frame].
+        resolution: voxel edge [m].
+        pad: padding [voxels] per side (the largest closing radius plus 2, so no dilation reaches
+            the border).
+        name: the file's name, for the error message.
+        max_voxels: the most voxels the grid may have.
+
+    Raises:
+        InputError: the grid has more than ``max_voxels`` voxels.
+    """
+    scan_lower = scan.points.min(axis=0)
+    scan_upper = scan.points.max(axis=0)
+    lower = (np.floor(scan_lower / resolution) - pad) * resolution
+    upper = (np.floor(scan_upper / resolution) + 1 + pad) * resolution
+    axes = map_frame_axes(lower, upper, resolution)
+    shape = tuple(len(a) for a in axes)
+    total = math.prod(shape)
+    if total > max_voxels:
+        raise InputError(
+            f"scan {name} at {resolution:g} m needs a {shape[0]} x {shape[1]} x {shape[2]} grid "
+            f"({total:,} voxels, more than max_voxels={max_voxels:,}): use a coarser resolution"
+        )
+    return _WorkingGrid(
+        lower=lower,
+        resolution=resolution,
+        shape=shape,
+        scan_lower=scan_lower,
+        scan_upper=scan_upper,
+        box_low=np.floor((scan_lower - lower) / resolution).astype(np.int64),
+        box_high=np.floor((scan_upper - lower) / resolution).astype(np.int64),
+    )
+
+
+def _seed_voxel(
+    seed_file: NDArray[np.float64], seed_map: NDArray[np.float64], grid: _WorkingGrid, axis: str, name: str
+) -> NDArray[np.int64]:
+    """Index (3,) of the free point's voxel in the working grid.
+
+    Args:
+        seed_file: (3,) the free point [m; the file's frame], for the error message.
+        seed_map: (3,) the same point [m; map frame].
+        grid: the working grid.
+        axis: the file's up axis, to give the bounding box in the file's frame.
+        name: the file's name, for the error message.
+
+    Raises:
+        InputError: the point lies outside the scan's bounding box.
+    """
+    seed = np.floor((seed_map - grid.lower) / grid.resolution).astype(np.int64)
+    if np.any(seed < grid.box_low) or np.any(seed > grid.box_high):
+        corners = map_to_file_frame(np.stack([grid.scan_lower, grid.scan_upper]), axis)
+        raise InputError(
+            f"free point {seed_file.tolist()} lies outside the scan {name}, whose bounding box is "
+            f"{corners.min(axis=0).round(2).tolist()} .. {corners.max(axis=0).round(2).tolist()} (file frame)"
+        )
+    return seed
+
+
+class _Closing:
+    """Closings of one surface at any radius (steps 2 to 4 of the module docstring).
+
+    The surface's distance transform is made on first need and shared by every radius above 1.
+
+    Args:
+        surface: (nx, ny, nz) bool, the surface voxels.
+    """
+
+    def __init__(self, surface: NDArray[np.bool_]) -> None:
+        self.surface = surface
+        self._distance: NDArray[np.float32] | None = None
+
+    def dilated(self, radius: int) -> NDArray[np.bool_]:
+        """(nx, ny, nz) bool: voxels within ``radius`` [voxels] of the surface (a fresh array)."""
+        if radius == 1:  # the radius-1 ball is the face neighbourhood: cheaper than a transform
+            return ndimage.binary_dilation(self.surface, structure=_FACE_6)
+        if self._distance is None:
+            self._distance = _edt(~self.surface)
+        return self._distance <= radius
+
+    def close(self, radius: int) -> tuple[NDArray[np.int32], NDArray[np.bool_], NDArray[np.int64]]:
+        """Dilate by ``radius`` [voxels], cap the openings and label the free space.
+
+        Returns:
+            The free components (nx, ny, nz) int32 (face connectivity, 0: blocked), the caps
+            (nx, ny, nz) bool (outside the dilation), and the labels that touch the grid's border.
+        """
+        blocked = self.dilated(radius)
+        caps = _opening_caps(blocked, radius) & ~blocked
+        blocked |= caps
+        labels, _ = ndimage.label(~blocked, structure=_FACE_6)
+        return labels, caps, _touches_border(labels)
+
+
+def _enclosed_sizes(labels: NDArray[np.int32], leaked: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Voxel count per label, 0 for the blocked label 0 and for the components in ``leaked``."""
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    sizes[leaked] = 0
+    return sizes
+
+
+def _close_around_seed(
+    closing: _Closing,
+    radii: Sequence[int],
+    seed: NDArray[np.int64],
+    seed_file: NDArray[np.float64],
+    resolution: float,
+    name: str,
+) -> _Closed:
+    """The smallest closing radius that encloses the free point's component.
+
+    The component is the one at ``seed``, or the nearest within ``radius + 1`` voxels when the
+    seed lies in the dilation. A radius leaves it either gone or leaking out through the border;
+    then the next one is tried. Warns when the component holds less than a tenth of the largest
+    enclosed one (the point may be in a rock's hollow).
+
+    Args:
+        closing: the surface's closings.
+        radii: closing radii [voxels], increasing.
+        seed: (3,) the free point's voxel.
+        seed_file: (3,) the free point [m; the file's frame], for the messages.
+        resolution: voxel edge [m], for the messages.
+        name: the file's name, for the messages.
+
+    Raises:
+        InputError: every radius leaves the free point's space leaking or gone.
+    """
+    for radius in radii:
+        labels, caps, leaked = closing.close(radius)
+        component = _seed_component(labels, seed, radius)
+        if component == 0:
+            LOG.debug("closing radius %d voxels: no free space left near the free point", radius)
+        elif component in leaked:
+            LOG.debug("closing radius %d voxels: the free space leaks out of the scan", radius)
+        else:
+            sizes = _enclosed_sizes(labels, leaked)
+            if sizes[component] < 0.1 * sizes.max():
+                LOG.warning(
+                    "the free point's space in %s holds %.0f m^3, the largest enclosed space %.0f m^3: "
+                    "is the point inside a rock?", name, sizes[component] * resolution**3,
+                    sizes.max() * resolution**3,
+                )
+            return _Closed(radius, labels, caps, component)
+    raise InputError(
+        f"the free space around free point {seed_file.tolist()} in {name} is not enclosed even after "
+        f"closing gaps up to {radii[-1] * resolution:g} m: give a point inside the cave, or the scan has a "
+        "wide opening that does not face a side of its bounding box"
+    )
+
+
+def _close_largest_enclosed(closing: _Closing, radii: Sequence[int], grid: _WorkingGrid, name: str) -> _Closed:
+    """The largest enclosed free component over the closing radii (no free point given).
+
+    The first radius whose largest enclosed component fills :data:`AUTO_ACCEPT_FRACTION` of the
+    scan's bounding box ends the search; otherwise the largest over all radii wins (the
+    smallest radius on a tie).
+
+    Args:
+        closing: the surface's closings.
+        radii: closing radii [voxels], increasing.
+        grid: the working grid (for the bounding box's volume [voxels]).
+        name: the file's name, for the error message.
+
+    Raises:
+        InputError: no radius leaves an enclosed free component.
+    """
+    chosen = None
+    best_size = 0
+    enough = AUTO_ACCEPT_FRACTION * math.prod((grid.box_high - grid.box_low + 1).tolist())
+    for radius in radii:
+        labels, caps, leaked = closing.close(radius)
+        sizes = _enclosed_sizes(labels, leaked)
+        biggest = int(np.argmax(sizes))
+        LOG.debug("closing radius %d voxels: largest enclosed component %d voxels", radius, sizes[biggest])
+        if sizes[biggest] > best_size:
+            best_size = int(sizes[biggest])
+            chosen = _Closed(radius, labels, caps, biggest)
+        if best_size >= enough:
+            break
+        del labels, caps  # so that a rejected closing is freed before the next one is made
+    if chosen is None:
+        raise InputError(
+            f"found no enclosed free space in {name} at {grid.resolution:g} m: give a point inside the cave "
+            "with --free-point X Y Z (file frame)"
+        )
+    return chosen
+
+
+def _cave_free_space(closed: _Closed, surface: NDArray[np.bool_], grid: _WorkingGrid) -> NDArray[np.bool_]:
+    """Steps 5 and 6: grow the cave's component back over the closing's band, inside the scan's box.
+
+    Args:
+        closed: the chosen closing.
+        surface: (nx, ny, nz) bool, the original surface voxels.
+        grid: the working grid.
+
+    Returns:
+        (nx, ny, nz) bool, the cave's free voxels.
+    """
+    free = _grow_back(closed.labels, closed.component, surface | closed.caps)
+    # Nothing outside the scan's bounding box is cave (caps may leave a sliver beyond a rim).
+    low, high = grid.box_low, grid.box_high
+    inside_box = np.zeros(grid.shape, dtype=np.bool_)
+    inside_box[low[0] : high[0] + 1, low[1] : high[1] + 1, low[2] : high[2] + 1] = True
+    free &= inside_box
+    return free
+
+
+def _cropped_occupancy(free: NDArray[np.bool_], grid: _WorkingGrid) -> VoxelGrid:
+    """Step 6's crop: occupancy of the scan's box plus :data:`MARGIN_VOXELS` a side [core NED frame].
+
+    Args:
+        free: (nx, ny, nz) bool, the cave's free voxels in the working grid [map-frame axes].
+        grid: the working grid.
+    """
+    low = grid.box_low - MARGIN_VOXELS
+    high = grid.box_high + MARGIN_VOXELS + 1
+    free_map = free[low[0] : high[0], low[1] : high[1], low[2] : high[2]]
+    origin_map = grid.lower + (low + 0.5) * grid.resolution
+    return VoxelGrid.from_map_frame(~free_map, origin_map, grid.resolution)
+
+
 def load_scan(
     path: str | Path,
     resolution: float,
@@ -461,151 +760,46 @@ def load_scan(
             free space when no free point is given.
     """
     started = time.perf_counter()
-    try:
-        resolution = float(resolution)
-    except (TypeError, ValueError):
-        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
-    if not math.isfinite(resolution) or resolution <= 0.0:
-        raise InputError(f"resolution must be positive and finite, got {resolution} m")
+    resolution = _checked_resolution(resolution)
     axis = _up_axis(up_axis)
-    seed_map = None
-    if free_point is not None:
-        try:
-            seed_file = np.asarray(free_point, dtype=np.float64).reshape(3)
-        except (TypeError, ValueError):
-            raise InputError(f"free point must be three numbers X Y Z, got {free_point!r}") from None
-        if not np.all(np.isfinite(seed_file)):
-            raise InputError(f"free point must be finite, got {seed_file.tolist()}")
-        seed_map = file_to_map_frame(seed_file, axis)
-
-    radii = closing_radii(resolution)
-    pad = radii[-1] + 2
+    seed_file = _checked_free_point(free_point)
     path = Path(path)
     scan = read_scan(path, axis)
-    scan_lower = scan.points.min(axis=0)
-    scan_upper = scan.points.max(axis=0)
-    lower = (np.floor(scan_lower / resolution) - pad) * resolution
-    upper = (np.floor(scan_upper / resolution) + 1 + pad) * resolution
-    axes = map_frame_axes(lower, upper, resolution)
-    shape = tuple(len(a) for a in axes)
-    total = math.prod(shape)
-    if total > max_voxels:
-        raise InputError(
-            f"scan {path.name} at {resolution:g} m needs a {shape[0]} x {shape[1]} x {shape[2]} grid "
-            f"({total:,} voxels, more than max_voxels={max_voxels:,}): use a coarser resolution"
-        )
-    box_low = np.floor((scan_lower - lower) / resolution).astype(np.int64)
-    box_high = np.floor((scan_upper - lower) / resolution).astype(np.int64)
+    radii = closing_radii(resolution)
+    grid = _working_grid(scan, resolution, radii[-1] + 2, path.name, max_voxels)
+    seed = seed_map = None
+    if seed_file is not None:
+        seed_map = file_to_map_frame(seed_file, axis)
+        seed = _seed_voxel(seed_file, seed_map, grid, axis, path.name)
 
-    seed = None
-    if seed_map is not None:
-        seed = np.floor((seed_map - lower) / resolution).astype(np.int64)
-        if np.any(seed < box_low) or np.any(seed > box_high):
-            corners = map_to_file_frame(np.stack([scan_lower, scan_upper]), axis)
-            raise InputError(
-                f"free point {seed_file.tolist()} lies outside the scan {path.name}, whose bounding box is "
-                f"{corners.min(axis=0).round(2).tolist()} .. {corners.max(axis=0).round(2).tolist()} (file frame)"
-            )
-
-    surface = _surface_voxels(scan, lower, resolution, shape)
+    surface = _surface_voxels(scan, grid.lower, resolution, grid.shape)
     if seed is not None and surface[tuple(seed)]:
         raise InputError(f"free point {seed_file.tolist()} lies in an obstacle: its voxel holds the scan's surface")
-    distance: list[NDArray[np.float32]] = []  # the surface's distance transform, made on first need
-
-    def dilated(radius: int) -> NDArray[np.bool_]:
-        if radius == 1:  # the radius-1 ball is the face neighbourhood: cheaper than a transform
-            return ndimage.binary_dilation(surface, structure=_FACE_6)
-        if not distance:
-            distance.append(_edt(~surface))
-        return distance[0] <= radius
-
-    def close(radius: int) -> tuple[NDArray[np.int32], NDArray[np.bool_], NDArray[np.int64]]:
-        blocked = dilated(radius)
-        caps = _opening_caps(blocked, radius) & ~blocked
-        blocked |= caps
-        labels, _ = ndimage.label(~blocked, structure=_FACE_6)
-        return labels, caps, _touches_border(labels)
-
-    chosen = None  # (radius, labels, caps, component label)
+    closing = _Closing(surface)
     if seed is not None:
-        for radius in radii:
-            labels, caps, leaked = close(radius)
-            component = _seed_component(labels, seed, radius)
-            if component == 0:
-                LOG.debug("closing radius %d voxels: no free space left near the free point", radius)
-            elif component in leaked:
-                LOG.debug("closing radius %d voxels: the free space leaks out of the scan", radius)
-            else:
-                chosen = (radius, labels, caps, component)
-                sizes = np.bincount(labels.ravel())
-                sizes[0] = 0
-                sizes[leaked] = 0
-                if sizes[component] < 0.1 * sizes.max():
-                    LOG.warning(
-                        "the free point's space in %s holds %.0f m^3, the largest enclosed space %.0f m^3: "
-                        "is the point inside a rock?", path.name, sizes[component] * resolution**3,
-                        sizes.max() * resolution**3,
-                    )
-                break
-        if chosen is None:
-            raise InputError(
-                f"the free space around free point {seed_file.tolist()} in {path.name} is not enclosed even after "
-                f"closing gaps up to {radii[-1] * resolution:g} m: give a point inside the cave, or the scan has a "
-                "wide opening that does not face a side of its bounding box"
-            )
+        closed = _close_around_seed(closing, radii, seed, seed_file, resolution, path.name)
     else:
-        best_size = 0
-        enough = AUTO_ACCEPT_FRACTION * math.prod((box_high - box_low + 1).tolist())
-        for radius in radii:
-            labels, caps, leaked = close(radius)
-            sizes = np.bincount(labels.ravel())
-            sizes[0] = 0
-            sizes[leaked] = 0
-            biggest = int(np.argmax(sizes))
-            LOG.debug("closing radius %d voxels: largest enclosed component %d voxels", radius, sizes[biggest])
-            if sizes[biggest] > best_size:
-                best_size = int(sizes[biggest])
-                chosen = (radius, labels, caps, biggest)
-            if best_size >= enough:
-                break
-            del labels
-        if chosen is None:
-            raise InputError(
-                f"found no enclosed free space in {path.name} at {resolution:g} m: give a point inside the cave "
-                "with --free-point X Y Z (file frame)"
-            )
-    radius, labels, caps, component = chosen
-    del chosen
-    distance.clear()  # the transform is not needed any more
-    if seed is None:
-        seed = _deepest_voxel(labels == component)
-        seed_map = lower + (seed + 0.5) * resolution
-    free = _grow_back(labels, component, surface | caps)
-    del labels
-    # Nothing outside the scan's bounding box is cave (caps may leave a sliver beyond a rim).
-    inside_box = np.zeros(shape, dtype=np.bool_)
-    inside_box[box_low[0] : box_high[0] + 1, box_low[1] : box_high[1] + 1, box_low[2] : box_high[2] + 1] = True
-    free &= inside_box
-    del inside_box
-
-    low = box_low - MARGIN_VOXELS
-    high = box_high + MARGIN_VOXELS + 1
-    free_map = free[low[0] : high[0], low[1] : high[1], low[2] : high[2]]
-    origin_map = lower + (low + 0.5) * resolution
-    grid = VoxelGrid.from_map_frame(~free_map, origin_map, resolution)
+        closed = _close_largest_enclosed(closing, radii, grid, path.name)
+    del closing  # frees the distance transform
+    if seed_map is None:
+        seed_map = grid.lower + (_deepest_voxel(closed.labels == closed.component) + 0.5) * resolution
+    radius, capped = closed.radius, int(closed.caps.sum())
+    free = _cave_free_space(closed, surface, grid)
+    del closed  # the labels are not needed any more
+    occupancy = _cropped_occupancy(free, grid)
     elapsed = time.perf_counter() - started
     world = ScanWorld(
-        grid=grid,
+        grid=occupancy,
         free_point_map=np.asarray(seed_map, dtype=np.float64),
         free_point_file=map_to_file_frame(seed_map, axis),
         closing_radius_voxels=radius,
-        capped_voxels=int(caps.sum()),
+        capped_voxels=capped,
         is_mesh=scan.is_mesh,
         build_s=elapsed,
     )
     LOG.info(
         "scan %s: %d x %d x %d voxels at %g m, free %.0f m^3, closing radius %d voxels, %d cap voxels, free point %s (file frame), %.2f s",
-        path.name, *grid.shape, resolution, grid.free_volume_m3, radius, world.capped_voxels,
+        path.name, *occupancy.shape, resolution, occupancy.free_volume_m3, radius, world.capped_voxels,
         np.round(world.free_point_file, 2).tolist(), elapsed,
     )
     return world
