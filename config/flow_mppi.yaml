@@ -3,6 +3,8 @@
 # and for training. The network sizes live in each model's manifest (models/NAME/manifest.json).
 /**:
   ros__parameters:
+    world: ""          # the node's model: the world's shipped one when model_dir is empty
+    model_dir: ""
     flow_mppi:
       samples: 1024      # K (Table II)
       temperature: 20.0  # lambda (Table II), as softmax(-(C - min C) / lambda)
@@ -10,4 +12,3 @@
       proposal_fraction: 0.5  # not in the paper: share of the K samples drawn from the flow itself (z ~ N(0, I)); the rest about the warm start
       sampling_dtype: auto     # auto (bfloat16 where the CPU has AMX tiles, else float32), float32 or bfloat16:
                                # the precision of the flow's matrix products only (see flow_mppi.py)
-      seed: 0            # not in the paper: the controller's own generator when none is given

@@ -2,12 +2,15 @@
 # MPPI, FlowMPPI and training. ROS 2 params-file layout; the core reads `mppi` and `cost`.
 /**:
   ros__parameters:
+    # The MPPI and FlowMPPI nodes (both read this file): the run's seed, as fly.py --seed, and
+    # torch's thread count (0 = torch's default).
+    seed: 0
+    torch_threads: 0
     mppi:
       samples: 1024            # K (Table II)
       horizon: 50              # H (Table II): 1.25 s at dt = 0.025 s
       temperature: 20.0        # lambda (Table II), used as softmax(-(C - min C) / lambda) (see mppi.py)
       variance_fraction: 0.25  # proposal variance = (u_max - u_min) / 4 (III-A)
-      seed: 0                  # not in the paper: the controller's own generator when none is given
     # Not in the paper (it gives no cost weights). Scale chosen for lambda = 20: being 1 m closer
     # to the goal for the whole horizon is worth 500, a step in rock 3000. Weaker goal weights
     # (1-3 per m) left the averaged sequence too flat to beat the downward bias of clamping

@@ -1,6 +1,7 @@
 # Safety planner: A* on the radius-dilated map, sphere corridor, SCP (Table II of the paper).
 /**:
   ros__parameters:
+    path_stride: 4                   # the planner node shows every n-th plan step on /planner/path
     scp:
       state_trust_radius: 1.0        # r_s
       state_trust_decay: 0.95        # gamma_s

@@ -8,3 +8,6 @@
     exclude: [""]           # topics not to record
     discovery_period_s: 0.5
     flush_period_s: 1.0     # make the bag durable this often: a killed recorder loses at most this much [s, wall]
+    world: ""               # custom_data of metadata.yaml: bringup passes the run's world, controller and task
+    controller: ""
+    task: ""

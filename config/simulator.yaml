@@ -7,7 +7,7 @@
       goal_tolerance_radii: 0.5   # success radius r/2
       hold_s: 3.0                 # stay inside it this long [s]
       time_limit_s: 300.0         # sim-time limit of a flight [s]
-    # start: [x, y, z]           # [m; map frame]; unset = the world's default start (its stored task 0)
+    start: [.nan, .nan, .nan]     # [m; map frame]; NaN = the world's default start (its stored task 0)
     world: ""
     realtime: false               # lock-step by default (deterministic whatever the CPU)
     resend_after_s: 2.0           # lock-step: re-publish a step's odometry after this long without a command [s, wall]

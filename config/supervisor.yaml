@@ -8,11 +8,20 @@
       hysteresis: 0.5       # not in the paper: learned resumes only below threshold - hysteresis
       min_safety_s: 1.0     # not in the paper: safety keeps the vehicle at least this long [s]
       stale_after_s: 0.1    # realtime: a command older than this is stale [s, sim]
+    # The in-process combined controller and its variants (core/control/learned.py; not in the
+    # paper). The file holds the plain combined controller's; combined-calibrated sets
+    # false_alarm_rate to 0.01, combined-checked also turns on the predictive check.
+    combined:
+      false_alarm_rate: 0.0   # calibrate the threshold to this held-out false-alarm rate (0 = the fixed threshold)
+      predictive_check: false # reject learned commands whose short rollout comes near rock
+      check_steps: 20         # the check's rollout [steps] (0.5 s)
+      check_margin_m: 0.1     # clearance beyond r that rollout must keep [m]
     policy: combined        # combined, flowmppi, mppi or safety
     world: ""               # picks the OOD monitor's shipped model when model_dir is empty
     model_dir: ""
     score_all_modes: true   # publish /ood/score in every policy when a model is available
     realtime: false
+    torch_threads: 1        # the OOD monitor's torch threads (one: the controllers need the cores)
     answer_timeout_s: 60.0  # lock-step: drop a controller silent this long [s, wall] (plans take seconds)
     heartbeat_timeout_s: 10.0 # drop a controller whose node sent no /diagnostics this long: dead, or hung [s, wall];
                             # a busy step blocks its node's heartbeat too (3 s dropped MPPI in the e2e flight)

@@ -1,18 +1,27 @@
 # AL-iLQR trajectory tracking (Table II of the paper).
 /**:
   ros__parameters:
+    realtime: false                   # the tracker node: fly the latest plan from where the vehicle is (bringup sets it)
     tracker:
       position_weight: 5.0            # Q diagonal, states 1..3
       other_state_weight: 1.0         # Q diagonal, states 4..12
       final_position_weight: 100.0    # Q_T diagonal, states 1..3
       final_other_state_weight: 10.0  # Q_T diagonal, states 4..12
       control_weight: 1.0             # R = I_4
-      max_path_segments: 3
-      points_per_meter: 10.0
+      # Table II's "maximum # of path segments: 3" and "points per meter resampled to: 10" shape
+      # the reference of the paper's AL-iLQR baseline, an A* path resampled at 10 points/m. Our
+      # tracker follows the SCP plan instead, one reference state per control step (dt), so
+      # neither has anything to set here.
       # Not in the paper:
       horizon_steps: 40               # receding horizon [control steps]
-      max_iterations: 10              # iLQR iterations per AL outer iteration
-      max_outer_iterations: 5
+      max_iterations: 3               # iLQR iterations per AL outer iteration, per control step (warm-started)
+      max_outer_iterations: 2         # AL outer iterations per control step
       penalty_initial: 1.0
       penalty_scaling: 10.0
       constraint_tolerance: 1.0e-4
+    # When the safety controller re-plans (core/control/safety.py; not in the paper).
+    replanning:
+      replan_error_m: 1.0              # re-plan when the position is this far from the reference [m]
+      min_replan_interval_s: 1.0       # at most one tracking-error re-plan per this interval [s]
+      hover_retry_interval_s: 2.0      # after a failed plan, hover here and plan again after this long [s]
+      hover_retry_max_interval_s: 16.0 # the wait doubles after each failed retry, up to this [s]

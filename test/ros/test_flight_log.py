@@ -9,8 +9,8 @@ from rclpy.serialization import serialize_message
 from rosbags.typesys import Stores, get_typestore
 
 from underground_ros.core import dynamics
-from underground_ros.core.control.failsafe import HoverHold
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
+from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter
 from underground_ros.ros.conversions import goal_to_pose, seconds_to_stamp, state_to_odometry
@@ -18,6 +18,7 @@ from underground_ros.ros.flight_log import read_flights
 from underground_ros.ros.nodes.simulator import status_values
 
 QUAD = QuadrotorParams()
+FAILSAFE = load_params(FailsafeParams, "failsafe")
 DT_NS = 25_000_000
 STEPS = 40
 
@@ -74,7 +75,7 @@ def test_a_realtime_flight_holds_the_latest_command_then_hovers_as_the_simulator
     flight = read_flights(tmp_path / "bag").flights[0]
     assert len(flight.controls) == STEPS
     assert flight.steps_without_command == STEPS - len(command_steps)
-    failsafe = HoverHold(QUAD)
+    failsafe = HoverHold(QUAD, FAILSAFE)
     for step in range(STEPS):
         latest = max(s for s in command_steps if s <= step)
         if (step - latest) * DT_NS <= 0.2e9:

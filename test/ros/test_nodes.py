@@ -378,9 +378,7 @@ def request_step(graph, namespace: str, state, step: int) -> None:
 
 
 def test_tracker_with_the_planner_node_flies_the_in_process_safety_command(graph):
-    from underground_ros.core.control.safety import SafetyController
-    from underground_ros.core.params import ScpParams, TrackerParams, load_params
-    from underground_ros.core.paths import CONFIG_DIR
+    from underground_ros.core.control.factory import build_safety_controller
     from underground_ros.ros.nodes.planner import PlannerNode
     from underground_ros.ros.nodes.tracker import TrackerNode
 
@@ -399,9 +397,7 @@ def test_tracker_with_the_planner_node_flies_the_in_process_safety_command(graph
     request_step(graph, "safety", state, 0)
     assert graph.spin_until(lambda: answers, 120.0)
 
-    scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
-    tracker_params = load_params(TrackerParams, "tracker")
-    reference = SafetyController(field, PARAMS, scp, tracker_params)
+    reference = build_safety_controller(field, PARAMS)
     reference.reset(state.copy(), GOAL.copy())
     expected = reference.command(0.0, state.copy())
     np.testing.assert_allclose(joint_state_to_controls(answers[0]), expected, atol=1e-7)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from underground_ros.core import dynamics
-from underground_ros.core.control.failsafe import HoverHold
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
+from underground_ros.core.params import QuadrotorParams, load_params
 
 QUAD = QuadrotorParams()
+FAILSAFE = load_params(FailsafeParams, "failsafe")
 
 
 def disturbed_state(rng: np.random.Generator) -> np.ndarray:
@@ -32,7 +33,7 @@ def fly(hold_command, state: np.ndarray, seconds: float) -> np.ndarray:
 @pytest.mark.parametrize("seed", range(12))
 def test_the_hold_brings_a_disturbed_vehicle_to_rest_near_where_it_engaged(seed):
     state = disturbed_state(np.random.default_rng(seed))
-    hold = HoverHold(QUAD)
+    hold = HoverHold(QUAD, FAILSAFE)
     hold.engage(state)
     states = fly(hold.command, state, 12.0)
     final = states[-1]
@@ -55,7 +56,7 @@ def test_constant_hover_thrust_flips_the_same_vehicles():
 
 
 def test_commands_stay_within_the_rotor_bounds_and_release_reengages():
-    hold = HoverHold(QUAD)
+    hold = HoverHold(QUAD, FAILSAFE)
     state = dynamics.hover_state([0.0, 0.0, 0.0])
     state[5] = 1.0  # a hard roll
     command = hold.command(state)

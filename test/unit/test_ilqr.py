@@ -320,7 +320,7 @@ def test_tracking_weights_are_table_ii():
     np.testing.assert_array_equal(r_matrix, np.eye(4))
     assert np.count_nonzero(q_matrix - np.diag(np.diag(q_matrix))) == 0
     settings = IlqrSettings.from_params(TrackerParams())
-    assert (settings.max_iterations, settings.max_outer_iterations) == (10, 5)
+    assert (settings.max_iterations, settings.max_outer_iterations) == (3, 2)  # per control step, warm-started
     assert (settings.penalty_initial, settings.penalty_scaling, settings.constraint_tolerance) == (
         1.0,
         10.0,

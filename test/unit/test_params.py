@@ -33,4 +33,4 @@ def test_table_two_defaults():
     assert (scp.state_trust_radius, scp.state_trust_decay, scp.max_dynamics_slack_decay) == (1.0, 0.95, 0.5)
     assert (scp.weight_distance, scp.weight_control, scp.weight_navigation, scp.weight_dynamics) == (0.1, 0.1, 0.01, 100.0)
     tracker = TrackerParams()
-    assert (tracker.position_weight, tracker.final_position_weight, tracker.points_per_meter) == (5.0, 100.0, 10.0)
+    assert (tracker.position_weight, tracker.final_position_weight, tracker.control_weight) == (5.0, 100.0, 1.0)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from underground_ros.core import dynamics
-from underground_ros.core.control.safety import SafetyController
+from underground_ros.core.control.safety import SafetyController, SafetySettings
 from underground_ros.core.episode import EpisodeRules, fly_episode
 from underground_ros.core.errors import InputError
 from underground_ros.core.frames import map_to_core_points
@@ -26,6 +26,12 @@ ROOT = Path(__file__).resolve().parents[2]
 QUAD = QuadrotorParams()
 SCP = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
 TRACKER = load_params(TrackerParams, "tracker")
+REPLANNING = load_params(SafetySettings, "replanning", CONFIG_DIR / "tracker.yaml")
+
+
+def _controller(sdf, scp: ScpParams = SCP, planner=None) -> SafetyController:
+    """The safety controller as the factory builds it, with its own local planner unless one is given."""
+    return SafetyController(QUAD, TRACKER, REPLANNING, planner or SafetyPlanner(sdf, QUAD, scp))
 # A 9 m hop past the block's corner (map frame: the block spans -7..7 m about the centre).
 START_MAP = np.array([-10.0, -10.0, -9.0])
 GOAL_MAP = np.array([-10.0, -1.0, -9.5])
@@ -97,7 +103,7 @@ def test_a_wrapped_yaw_gets_the_command_of_the_same_heading(short_plan, block):
     near_half_turn = dynamics.hover_state(start, yaw=np.pi - 0.01)
     commands = []
     for measured_yaw in (np.pi + 0.02, np.pi + 0.02 - 2 * np.pi, np.pi + 0.02 + 6 * np.pi):
-        controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+        controller = _controller(block.sdf)
         controller.reset(near_half_turn, goal)
         state = near_half_turn.copy()
         state[3] = measured_yaw
@@ -111,7 +117,7 @@ def test_a_flight_through_the_half_turn_flies_as_with_the_unwrapped_yaw(short_pl
     heading = np.pi  # [rad] the plan turns from it to the goal's heading 0, through the wrap at pi
 
     def flight(measure) -> np.ndarray:
-        controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+        controller = _controller(block.sdf)
         state = dynamics.hover_state(start, yaw=heading)
         controller.reset(state, goal)
         states = [state]
@@ -144,7 +150,7 @@ def test_bad_start_goal_are_input_errors(short_plan, block):
 
 def test_safety_controller_flies_a_short_task(short_plan, block):
     _, _, start, goal = short_plan
-    controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
+    controller = _controller(block.sdf)
     result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=30.0))
     assert result.success, result.outcome
     assert np.all(block.sdf.query(result.states[:, :3]) > QUAD.radius)
@@ -153,7 +159,7 @@ def test_safety_controller_flies_a_short_task(short_plan, block):
 
 def test_unconverged_plan_is_never_flown_the_controller_hovers(short_plan, block):
     _, _, start, goal = short_plan
-    controller = SafetyController(block.sdf, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0), TRACKER)
+    controller = _controller(block.sdf, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0))
     result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=20.0))
     assert controller.status.startswith("hover")
     assert np.max(np.linalg.norm(result.states[:, :3] - start, axis=1)) < 0.1
@@ -174,9 +180,8 @@ class _FailsFirst:
 
 def test_after_a_failed_plan_the_hovering_controller_plans_again_and_flies_on(short_plan, block):
     planner, _, start, goal = short_plan
-    controller = SafetyController(block.sdf, QUAD, SCP, TRACKER)
     failing = SafetyPlanner(block.sdf, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0))
-    controller.planner = _FailsFirst(failing, planner)
+    controller = _controller(block.sdf, planner=_FailsFirst(failing, planner))
     result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=30.0))
     assert result.success, result.outcome
     assert not controller.plans[0].converged and controller.plans[1].converged
@@ -209,3 +214,45 @@ def test_fly_script_bad_input_exits_2(args):
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().startswith("error:") or "error:" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("limits", [(1, 1), (2, 3)])
+def test_the_tracker_runs_the_configured_iteration_limits(short_plan, block, limits):
+    """tracker.yaml's max_iterations and max_outer_iterations bound every step's AL-iLQR solve."""
+    planner, _, start, goal = short_plan
+    inner, outer = limits
+    tracker = dataclasses.replace(TRACKER, max_iterations=inner, max_outer_iterations=outer)
+    controller = SafetyController(QUAD, tracker, REPLANNING, planner)
+    state = dynamics.hover_state(start)
+    controller.reset(state, goal)
+    seen = []
+    for step in range(40):
+        state = dynamics.step(state, controller.command(step * QUAD.dt, state), QUAD)
+        seen.append((controller._previous.iterations, controller._previous.outer_iterations))
+    assert all(1 <= outer_count <= outer and count <= inner * outer_count for count, outer_count in seen)
+    assert max(count for count, _ in seen) == inner  # the inner limit is reached, and is the one set
+
+
+class _PendingFirst:
+    """A plan source that answers "pending" until ``deliver``, as the planner node's client does."""
+
+    def __init__(self, planner: SafetyPlanner):
+        self.planner, self.ready = planner, False
+
+    def plan(self, state, goal):
+        return self.planner.plan(state, goal) if self.ready else None
+
+
+def test_a_pending_plan_gives_no_command_then_the_in_process_one(short_plan, block):
+    planner, _, start, goal = short_plan
+    state = dynamics.hover_state(start)
+    source = _PendingFirst(planner)
+    controller = _controller(block.sdf, planner=source)
+    controller.reset(state, goal)
+    assert controller.pending_plan is not None and controller.status == "plan pending"
+    assert controller.command(0.0, state) is None and controller.command(0.0, state) is None
+    source.ready = True
+    reference = _controller(block.sdf, planner=planner)
+    reference.reset(state, goal)
+    np.testing.assert_array_equal(controller.command(0.0, state), reference.command(0.0, state))
+    assert controller.pending_plan is None and controller.status == "tracking"

@@ -53,7 +53,7 @@ def analyze(path: Path, flight: int | None = None, with_map: bool = False):
         **chosen.metrics(quadrotor, policy),
         "wall_s": None,  # a bag holds sim time only
     }
-    threshold = SupervisorParams().threshold
+    threshold = load_params(SupervisorParams, "supervisor").threshold
     metrics["ood_score"] = chosen.score_figures(threshold)
     metrics["topics"] = {name: info["count"] for name, info in sorted(bag_topics(path).items())}
     metrics["bag_bytes"] = sum(f.stat().st_size for f in Path(path).iterdir() if f.is_file())
@@ -180,6 +180,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     metrics, flight, bag = analyze(args.bag, args.flight, with_map=args.plots is not None)
     if args.plots is not None:
         dt = load_params(QuadrotorParams, "quadrotor").dt
-        metrics["plots"] = plot_flight(flight, bag, args.plots, SupervisorParams().threshold, dt)
+        metrics["plots"] = plot_flight(flight, bag, args.plots, load_params(SupervisorParams, "supervisor").threshold, dt)
     emit(metrics, args.json)
     return EXIT_OK if metrics["success"] else EXIT_FAILED

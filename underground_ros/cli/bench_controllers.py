@@ -64,7 +64,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     samples, horizon = args.samples, args.horizon
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     cost_params = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
-    world = load_world("chamber", resolution=0.2)
+    world = load_world("chamber")
     field = TorchSdf(world.sdf, torch.float32)
     task = load_tasks("chamber")[0]
     state = dynamics.hover_state(task.start)

@@ -81,7 +81,7 @@ def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.sdf_torch import TorchSdf
     from underground_ros.core.world import load_world
 
-    world = load_world("chamber", resolution=0.2)
+    world = load_world("chamber")
     count = args.samples * args.horizon
     rng = np.random.default_rng(0)
     points = rng.uniform(world.sdf.lower, world.sdf.upper, size=(count, 3))
@@ -104,20 +104,17 @@ def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
 def bench_safety(args: argparse.Namespace) -> dict[str, Any]:
     """Safety stack on stored tasks: A*, corridor, SCP (compile and per-iteration solve), tracker step."""
     from underground_ros.core import dynamics
-    from underground_ros.core.control.safety import SafetyController
-    from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
-    from underground_ros.core.paths import CONFIG_DIR
+    from underground_ros.core.control.factory import build_safety_controller
+    from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.tasks import load_tasks
     from underground_ros.core.world import load_world
 
     quadrotor = load_params(QuadrotorParams, "quadrotor")
-    scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
-    tracker = load_params(TrackerParams, "tracker")
     report: dict[str, Any] = {}
     for name in args.safety_worlds:
-        world = load_world(name, resolution=0.2)
+        world = load_world(name)
         tasks = load_tasks(name)[: args.safety_tasks]
-        controller = SafetyController(world.sdf, quadrotor, scp, tracker)
+        controller = build_safety_controller(world.sdf, quadrotor)
         figures = []
         step_times: list[float] = []
         for task in tasks:

@@ -22,15 +22,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, emit
+from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, add_time_limit_argument, emit
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUITES
 from underground_ros.core.evaluation.spec import EpisodeSpec
+from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
 __all__ = ["main", "bringup_script"]
 
 LOG = logging.getLogger("benchmark")
-DEFAULT_TIME_LIMIT_S = 300.0
 
 
 def bringup_script() -> Path:
@@ -57,9 +57,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="trained models for the learned methods: ROOT/block for the small suite, ROOT/tunnels "
                              "for the large one (default: the shipped models in models/)")
     parser.add_argument("--seed", type=int, default=0, help="base seed the episode seeds derive from (default 0)")
-    parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT_S,
-                        help="sim-time limit per episode [s] (default 300)")
-    parser.add_argument("--resolution", type=float, default=0.2, help="map voxel edge [m] (default 0.2, as the tasks)")
+    add_time_limit_argument(parser)
+    parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION_M,
+                        help=f"map voxel edge [m] (default {DEFAULT_RESOLUTION_M}, as the stored tasks)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per episode (default 1)")
     parser.add_argument("--through-ros", type=int, default=0, metavar="K",
                         help="also fly K of the episodes through scripts/bringup.py and compare their metrics")
@@ -153,8 +153,7 @@ def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any
     """Fly ``spec`` through bringup in lock-step; its one JSON line, or ``{"error": ...}``."""
     command = [sys.executable, str(bringup_script()), "--world", spec.world, "--controller", spec.controller,
                "--task", str(spec.task), "--seed", str(spec.seed), "--exit-on-done", "--json"]
-    if spec.time_limit_s != DEFAULT_TIME_LIMIT_S:  # the graph's own default is the paper's 300 s
-        command += ["--time-limit", str(spec.time_limit_s)]
+    command += ["--time-limit", str(spec.time_limit_s)]
     if spec.model_dir is not None:
         command += ["--model", spec.model_dir]
     if args.ros_domain_id is not None:

@@ -27,7 +27,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, add_world_arguments, emit
+from underground_ros.cli.common import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_OK,
+    add_time_limit_argument,
+    add_world_arguments,
+    emit,
+)
 from underground_ros.core.errors import InputError
 
 __all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "CONTROLLERS"]
@@ -107,12 +114,12 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
                               Respawn(enabled=False), stop_grace_s=15.0))
     specs += [
         NodeSpec("map_server", ("nodes.yaml", "map_server.yaml"), tuple(world_params)),
-        NodeSpec("simulator", ("nodes.yaml", "quadrotor.yaml", "simulator.yaml"),
+        NodeSpec("simulator", ("nodes.yaml", "quadrotor.yaml", "failsafe.yaml", "simulator.yaml"),
                  (("start", start_text), ("world", string_value(_world_key(world))), ("realtime", realtime),
                   ("rules.time_limit_s", repr(float(args.time_limit)))),
                  Respawn(enabled=False, required=True)),
         NodeSpec("planner", ("nodes.yaml", "quadrotor.yaml", "planner.yaml")),
-        NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "planner.yaml", "tracker.yaml"), (("realtime", realtime),)),
+        NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "tracker.yaml"), (("realtime", realtime),)),
     ]
     seed = ("seed", str(args.seed))
     if args.controller == "mppi":
@@ -120,7 +127,7 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
     if args.controller in ("flowmppi", "combined"):
         specs.append(NodeSpec("flow_mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml", "flow_mppi.yaml"),
                               (seed, ("world", string_value(_world_key(world))), *model)))
-    specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "supervisor.yaml"),
+    specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "failsafe.yaml", "supervisor.yaml"),
                           (("policy", string_value(args.controller)), ("world", string_value(_world_key(world))), *model, ("realtime", realtime))))
     if run_id:  # every node of this graph takes rotor commands only with this token
         specs = [dataclasses.replace(spec, parameters=(*spec.parameters, ("run_id", string_value(run_id))))
@@ -212,10 +219,12 @@ class GraphMonitor:
         """Publish a goal [m; map frame]; returns its stamp [ns], which /task/status echoes."""
         from geometry_msgs.msg import PoseStamped
 
+        from underground_ros.ros.conversions import ns_to_stamp
+
         stamp_ns = time.time_ns()
         msg = PoseStamped()
         msg.header.frame_id = "map"
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.header.stamp = ns_to_stamp(stamp_ns)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal_map)
         msg.pose.orientation.w = 1.0
         self.modes.clear()
@@ -272,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--record", type=Path, metavar="DIR", help="record every topic into this new bag folder")
     parser.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lock-step")
     parser.add_argument("--exit-on-done", action="store_true", help="print one JSON object when the flight ends and exit")
-    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit of a flight [s] (the paper's 300)")
+    add_time_limit_argument(parser)
     parser.add_argument("--timeout", type=float, help="give up after this many wall seconds (exit 1)")
     parser.add_argument("--startup-timeout", type=float, default=300.0, help="wall seconds for the graph to come up")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
@@ -422,11 +431,13 @@ def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: flo
             answered = True
             if status.message == "flying" and flight_started is None:
                 flight_started = time.monotonic()
-            if status.message in Outcome.TERMINAL:
+            if Outcome.ends_flight(status.message):
                 return _finish(monitor, group, status, values, report, flight_started, memory, args)
 
 
 def _finish(monitor, group, status, values, report, flight_started, memory, args) -> int:
+    from underground_ros.ros.conversions import seconds_to_ns
+
     wall = time.monotonic() - (flight_started or time.monotonic())
     report["memory"] = memory(group.pids())
     deadline = time.monotonic() + 0.5
@@ -434,7 +445,7 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
         monitor.spin(_POLL_S)  # the last modes may still be on their way
     # The simulator publishes the final state once every reader has the status: stopping the
     # graph before it is out would leave the flight's last odometry out of the bag.
-    final_ns = int(round(float(values.get("t_s") or 0.0) * 1e9))
+    final_ns = seconds_to_ns(float(values.get("t_s") or 0.0))
     deadline = time.monotonic() + 3.0
     while monitor.clock_ns < final_ns and time.monotonic() < deadline:
         monitor.spin(_POLL_S)

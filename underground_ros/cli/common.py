@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main"]
 
@@ -63,11 +64,21 @@ def emit(result: dict[str, Any], as_json: bool) -> None:
 def add_world_arguments(parser: argparse.ArgumentParser) -> None:
     """--world, --resolution, --free-point, --up-axis, --no-cache."""
     parser.add_argument("--world", required=True, help="block, pillars, tunnels, chamber, or a mesh/point-cloud file")
-    parser.add_argument("--resolution", type=float, default=0.2, help="voxel edge [m] (default 0.2)")
+    parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION_M,
+                        help=f"voxel edge [m] (default {DEFAULT_RESOLUTION_M}, as the stored tasks)")
     parser.add_argument("--free-point", type=float, nargs=3, metavar=("X", "Y", "Z"),
                         help="for scans: a point in free space, in the file's own coordinates")
     parser.add_argument("--up-axis", choices=("z", "y"), default="z", help="for scans: the file's up axis (default z)")
     parser.add_argument("--no-cache", action="store_true", help="build the map from scratch and do not cache it")
+
+
+def add_time_limit_argument(parser: argparse.ArgumentParser) -> None:
+    """--time-limit, defaulting to ``config/simulator.yaml``'s ``rules.time_limit_s``."""
+    from underground_ros.core.episode import configured_rules
+
+    limit = configured_rules().time_limit_s
+    parser.add_argument("--time-limit", type=float, default=limit,
+                        help=f"sim-time limit of a flight [s] (default {limit:g}: config/simulator.yaml, rules)")
 
 
 def load_world_from_args(args: argparse.Namespace):

@@ -20,7 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from underground_ros.cli.common import EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.cli.common import (
+    EXIT_OK,
+    add_time_limit_argument,
+    add_world_arguments,
+    emit,
+    load_world_from_args,
+)
 from underground_ros.core.errors import InputError
 
 __all__ = ["COST_VARIANTS", "main"]
@@ -56,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from underground_ros.cli.fly import task_by_index
     from underground_ros.core.control.costs import CostParams
     from underground_ros.core.control.mppi import MppiController, MppiParams
-    from underground_ros.core.episode import EpisodeRules, fly_episode
+    from underground_ros.core.episode import configured_rules, fly_episode
     from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
 
@@ -65,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tasks", type=int, default=20, help="the first N stored tasks (default 20)")
     parser.add_argument("--variants", nargs="+", default=list(COST_VARIANTS), metavar="NAME",
                         help=f"of {', '.join(COST_VARIANTS)} (default: all)")
-    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit [s] (default 300)")
+    add_time_limit_argument(parser)
     parser.add_argument("--seed", type=int, default=0, help="seed of MPPI's generator")
     parser.add_argument("--out", type=Path, default=Path("out/cost_ablation"), help="record directory")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -81,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     record_file = args.out / "ablation.jsonl"
     records = [json.loads(line) for line in record_file.read_text().splitlines()] if record_file.exists() else []
     done = {(r["world"], r["variant"], r["task"], r["seed"], r["time_limit_s"]) for r in records}
-    rules = EpisodeRules(time_limit_s=args.time_limit)
+    rules = configured_rules(args.time_limit)
     for variant in args.variants:
         cost = dataclasses.replace(shipped, **COST_VARIANTS[variant])
         for index in range(args.tasks):

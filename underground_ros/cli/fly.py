@@ -10,7 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
-from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    add_time_limit_argument,
+    add_world_arguments,
+    emit,
+    load_world_from_args,
+)
 from underground_ros.core.control.factory import CONTROLLERS
 from underground_ros.core.errors import InputError
 
@@ -58,7 +65,7 @@ def task_by_index(world_name: str, index: int):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Fly a task with the true model in the loop; exit 1 when it fails (collision or timeout)."""
-    from underground_ros.core.episode import EpisodeRules, fly_episode
+    from underground_ros.core.episode import configured_rules, fly_episode
     from underground_ros.core.params import QuadrotorParams, load_params
 
     parser = argparse.ArgumentParser(prog="fly.py", description=__doc__)
@@ -69,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampling controllers' generator")
     parser.add_argument("--samples", type=int, help="K of MPPI or FlowMPPI (also the combined controller's), "
                                                     "instead of config/mppi.yaml's or config/flow_mppi.yaml's")
-    parser.add_argument("--time-limit", type=float, default=300.0, help="sim-time limit [s]")
+    add_time_limit_argument(parser)
     parser.add_argument("--out", type=Path, help="write times, states, controls, goal, params_json to this .npz")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
@@ -84,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not hasattr(sampler, "params") or not hasattr(sampler.params, "samples"):
             raise InputError(f"--samples applies to mppi, flowmppi and the combined controllers, not {args.controller}")
         sampler.params = dataclasses.replace(sampler.params, samples=args.samples)
-    result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, EpisodeRules(time_limit_s=args.time_limit))
+    result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, configured_rules(args.time_limit))
     metrics = {"world": world.name, "task": task.index, "controller": args.controller, **result.metrics()}
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

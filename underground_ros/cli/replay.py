@@ -49,6 +49,7 @@ def replay(path: Path, rate: float, exclude: set[str]) -> dict[str, Any]:
     from rosgraph_msgs.msg import Clock
 
     from underground_ros.ros.bag import message_class, read_messages
+    from underground_ros.ros.conversions import ns_to_seconds, ns_to_stamp
 
     profiles = _profiles(path)
     rclpy.init(args=[])
@@ -65,12 +66,12 @@ def replay(path: Path, rate: float, exclude: set[str]) -> dict[str, Any]:
         wall0 = time.monotonic()
         for topic, log_time, data, _ in read_messages(path, list(publishers), raw=True):
             first = log_time if first is None else first
-            delay = wall0 + (log_time - first) * 1e-9 / rate - time.monotonic()
+            delay = wall0 + ns_to_seconds(log_time - first) / rate - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
             if clock is not None:
                 stamp = Clock()
-                stamp.clock.sec, stamp.clock.nanosec = divmod(log_time, 1_000_000_000)
+                stamp.clock = ns_to_stamp(log_time)
                 clock.publish(stamp)
             publishers[topic].publish(data)
             counts[topic] = counts.get(topic, 0) + 1

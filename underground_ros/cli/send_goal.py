@@ -33,7 +33,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
 
     from underground_ros.core.episode import Outcome
     from underground_ros.ros import topics
-    from underground_ros.ros.conversions import diagnostic_values
+    from underground_ros.ros.conversions import diagnostic_values, ns_to_stamp
     from underground_ros.ros.discovery import wait_for_subscribers
 
     rclpy.init(args=[])
@@ -48,7 +48,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
         stamp_ns = time.time_ns()
         msg = PoseStamped()
         msg.header.frame_id = frame
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.header.stamp = ns_to_stamp(stamp_ns)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal)
         msg.pose.orientation.w = 1.0
         publisher.publish(msg)
@@ -73,10 +73,10 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
                 report["accepted"] = True
                 if not wait:
                     return EXIT_OK, report
-                if status.message in Outcome.TERMINAL:
+                if Outcome.ends_flight(status.message):
                     figures = {k: v for k, v in values.items() if k not in ("goal_stamp_ns", "goal")}
                     report.update(outcome=status.message, **figures)
-                    return (EXIT_OK if status.message == "succeeded" else EXIT_FAILED), report
+                    return (EXIT_OK if status.message == Outcome.SUCCEEDED else EXIT_FAILED), report
         return EXIT_FAILED, {**report, "outcome": "no_answer", "error": f"no outcome within {timeout_s} s"}
     finally:
         node.destroy_node()

@@ -2,25 +2,30 @@
 
 Rules (docs/DESIGN.md, "Task and metrics"): the vehicle starts at rest and level at the start;
 it collides when the signed distance at its position is at most its radius r; it succeeds when
-it stays within r/2 of the goal position for 3 s in a row, before the time limit (300 s of sim
-time), without colliding. Commands are clamped to [u_min, u_max] before they are applied.
+it stays within r/2 of the goal position for 3 s in a row, before the time limit, without
+colliding. The rules' values are ``config/simulator.yaml``'s section ``rules``
+(:func:`configured_rules`), which every entry point flies: the simulator node, ``fly.py``, the
+benchmark. Commands are clamped to [u_min, u_max] before they are applied.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Mapping
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from underground_ros.core import dynamics
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.params import QuadrotorParams, check_numbers, load_params
+from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["Controller", "EpisodeRules", "EpisodeResult", "Outcome", "fly_episode", "flight_metrics", "TaskJudge"]
+__all__ = ["Controller", "EpisodeRules", "configured_rules", "flight_figures", "mode_fractions", "EpisodeResult", "Outcome", "fly_episode", "flight_metrics", "TaskJudge"]
 
 
 class Controller(Protocol):
@@ -46,11 +51,24 @@ class EpisodeRules:
     hold_s: float = 3.0
     """Time to stay within the success radius [s]."""
     time_limit_s: float = 300.0
-    """Sim-time limit [s]."""
+    """Sim-time limit [s] (our choice: the paper states none)."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("goal_tolerance_radii", "time_limit_s"), non_negative=("hold_s",))
 
 
-class Outcome:
-    """Task status values (shared with /task/status)."""
+def configured_rules(time_limit_s: float | None = None) -> EpisodeRules:
+    """The task rules of ``config/simulator.yaml`` (section ``rules``), with ``time_limit_s`` [s] when given.
+
+    Raises:
+        InputError: the file or the time limit is bad.
+    """
+    rules = load_params(EpisodeRules, "rules", CONFIG_DIR / "simulator.yaml")
+    return rules if time_limit_s is None else dataclasses.replace(rules, time_limit_s=float(time_limit_s))
+
+
+class Outcome(enum.StrEnum):
+    """A flight's status (the text of /task/status; equal to its string, as JSON writes it)."""
 
     FLYING = "flying"
     SUCCEEDED = "succeeded"
@@ -58,8 +76,11 @@ class Outcome:
     TIMED_OUT = "timed_out"
     PREEMPTED = "preempted"
     """The graph only: a new goal arrived during the flight, which ends there (the judge never says it)."""
-    TERMINAL = (SUCCEEDED, COLLIDED, TIMED_OUT, PREEMPTED)
-    """Every status that ends a flight."""
+
+    @classmethod
+    def ends_flight(cls, status: str) -> bool:
+        """Whether ``status`` (an outcome or any /task/status text) is one that ends a flight."""
+        return status in (cls.SUCCEEDED, cls.COLLIDED, cls.TIMED_OUT, cls.PREEMPTED)
 
 
 class TaskJudge:
@@ -131,21 +152,34 @@ class EpisodeResult:
 
     def metrics(self) -> dict[str, object]:
         """The metrics of docs/DESIGN.md ("Task and metrics") plus steps, wall time and mode fractions."""
-        figures = flight_metrics(self.times, self.states, self.controls, self.params)
-        counts: dict[str, int] = {}
-        for mode in self.modes:
-            counts[mode] = counts.get(mode, 0) + 1
-        total = max(len(self.modes), 1)
-        return {
-            "success": self.success,
-            "collision": self.collision,
-            "outcome": self.outcome,
-            "t_done_s": figures["duration_s"] if self.success else None,
-            **{key: value for key, value in figures.items() if key != "duration_s"},
-            "steps": len(self.controls),
-            "wall_s": round(self.wall_s, 3),
-            "mode_fractions": {mode: round(count / total, 4) for mode, count in sorted(counts.items())},
-        }
+        figures = flight_figures(self.outcome, self.times, self.states, self.controls, self.params)
+        return {**figures, "wall_s": round(self.wall_s, 3), "mode_fractions": mode_fractions(Counter(self.modes))}
+
+
+def flight_figures(outcome: str, times: NDArray[np.float64], states: NDArray[np.float64],
+                   controls: NDArray[np.float64], params: QuadrotorParams) -> dict[str, object]:
+    """What every flight reports, in-process, from the simulator node and from a bag.
+
+    Returns:
+        success, collision, outcome, t_done_s (the duration of a successful flight, else None),
+        mean_speed, path_length_m, mean_thrust_n (:func:`flight_metrics`) and steps (commands applied).
+    """
+    figures = flight_metrics(times, states, controls, params)
+    success = outcome == Outcome.SUCCEEDED
+    return {
+        "success": success,
+        "collision": outcome == Outcome.COLLIDED,
+        "outcome": str(outcome),
+        "t_done_s": figures["duration_s"] if success else None,
+        **{key: value for key, value in figures.items() if key != "duration_s"},
+        "steps": len(controls),
+    }
+
+
+def mode_fractions(counts: Mapping[str, int]) -> dict[str, float]:
+    """Share of the steps each mode flew, from steps per mode (names sorted, 4 decimals)."""
+    total = max(sum(counts.values()), 1)
+    return {mode: round(count / total, 4) for mode, count in sorted(counts.items())}
 
 
 def flight_metrics(

@@ -18,17 +18,45 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.paths import CONFIG_DIR
 
 __all__ = [
+    "DEFAULT_RESOLUTION_M",
     "QuadrotorParams",
-    "SdfParams",
     "TaskSetParams",
     "ScpParams",
     "TrackerParams",
+    "check_numbers",
     "load_section",
     "from_mapping",
     "load_params",
 ]
 
 T = TypeVar("T")
+
+DEFAULT_RESOLUTION_M = 0.2
+"""The voxel edge worlds are built at unless asked otherwise [m]: the stored task sets were drawn
+and checked on it (``TaskSetParams.resolution``)."""
+
+
+def check_numbers(settings: Any, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = (),
+                  unit_interval: tuple[str, ...] = ()) -> None:
+    """Refuse non-finite numeric fields of dataclass ``settings`` and the named out-of-range ones.
+
+    Raises:
+        InputError: one line naming the class, the field and the value.
+    """
+    label = type(settings).__name__
+    for field in dataclasses.fields(settings):
+        value = getattr(settings, field.name)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isfinite(value):
+            raise InputError(f"{label}.{field.name} must be finite, got {value}")
+    for name in positive:
+        if not getattr(settings, name) > 0:
+            raise InputError(f"{label}.{name} must be positive, got {getattr(settings, name)}")
+    for name in non_negative:
+        if not getattr(settings, name) >= 0:
+            raise InputError(f"{label}.{name} must be non-negative, got {getattr(settings, name)}")
+    for name in unit_interval:
+        if not 0.0 <= getattr(settings, name) <= 1.0:
+            raise InputError(f"{label}.{name} must lie in [0, 1], got {getattr(settings, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,18 +107,6 @@ class QuadrotorParams:
 
 
 @dataclasses.dataclass(frozen=True)
-class SdfParams:
-    """Voxel map and signed distance field settings."""
-
-    resolution: float = 0.2
-    """Voxel edge length [m]."""
-    max_voxels: int = 400_000_000
-    """Refuse grids larger than this (about 2 GB of float32 distances)."""
-    patch_size_m: float = 6.0
-    """Edge of the cubic local neighbourhood around the vehicle [m] (Table II)."""
-
-
-@dataclasses.dataclass(frozen=True)
 class TaskSetParams:
     """How start/goal tasks are drawn (docs/DESIGN.md: Task and metrics)."""
 
@@ -102,8 +118,11 @@ class TaskSetParams:
     """Start and goal are strictly farther apart than this [m]."""
     clearance_radii: float = 2.0
     """Required clearance of start and goal, in vehicle radii (2r)."""
-    resolution: float = 0.2
+    resolution: float = DEFAULT_RESOLUTION_M
     """Map resolution the tasks are drawn and checked on [m]."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("count", "min_separation_m", "clearance_radii", "resolution"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,6 +180,19 @@ class ScpParams:
     dynamics_tolerance: float = 0.05
     """Largest true knot defect max|F(s_t, u_t) - s_{t+1}| of a converged plan (not in the paper)."""
 
+    def __post_init__(self) -> None:
+        check_numbers(
+            self,
+            positive=("state_trust_radius", "control_trust_radius", "max_dynamics_slack", "navigation_sigma",
+                      "max_iterations", "cruise_speed", "knot_substeps", "min_knots", "max_knots",
+                      "horizon_quantum", "max_speed", "max_tilt_rad", "dynamics_tolerance"),
+            non_negative=("min_improvement", "weight_distance", "weight_control", "weight_navigation",
+                          "weight_dynamics", "astar_margin", "corridor_buffer", "limit_relax_knots"),
+            unit_interval=("state_trust_decay", "control_trust_decay", "max_dynamics_slack_decay"),
+        )
+        if self.min_knots > self.max_knots:
+            raise InputError(f"ScpParams.min_knots ({self.min_knots}) exceeds max_knots ({self.max_knots})")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrackerParams:
@@ -176,16 +208,13 @@ class TrackerParams:
     """Q_T diagonal for the other nine states."""
     control_weight: float = 1.0
     """R = control_weight * I_4."""
-    max_path_segments: int = 3
-    """Maximum number of path segments in the tracked reference."""
-    points_per_meter: float = 10.0
-    """Resampling density of the reference path [1/m]."""
     horizon_steps: int = 40
     """Receding-horizon length in control steps (not in the paper)."""
-    max_iterations: int = 10
-    """iLQR iterations per outer augmented-Lagrangian iteration (not in the paper)."""
-    max_outer_iterations: int = 5
-    """Augmented-Lagrangian outer iterations (not in the paper)."""
+    max_iterations: int = 3
+    """iLQR iterations per outer augmented-Lagrangian iteration, per control step (not in the
+    paper): each step warm-starts from the last one's solution, so a few iterations suffice."""
+    max_outer_iterations: int = 2
+    """Augmented-Lagrangian outer iterations per control step (not in the paper)."""
     penalty_initial: float = 1.0
     """Initial AL penalty mu (not in the paper)."""
     penalty_scaling: float = 10.0
@@ -193,9 +222,25 @@ class TrackerParams:
     constraint_tolerance: float = 1e-4
     """Largest allowed control-bound violation before another outer iteration."""
 
+    def __post_init__(self) -> None:
+        check_numbers(
+            self,
+            positive=("horizon_steps", "max_iterations", "max_outer_iterations", "penalty_initial",
+                      "penalty_scaling", "constraint_tolerance"),
+            non_negative=("position_weight", "other_state_weight", "final_position_weight",
+                          "final_other_state_weight", "control_weight"),
+        )
+
+
+ROS_BUILT_IN_PARAMETERS = ("use_sim_time",)
+"""Top-level keys of the params files that rclpy itself declares, not our settings."""
+
 
 def load_section(path: Path, section: str) -> dict[str, Any]:
     """Read ``section`` of a ROS 2 params YAML (or of a plain mapping) as a dict.
+
+    ``section`` ``""`` reads the file's top-level values that are not sections (a node's own
+    settings, declared as bare parameters), without rclpy's own (``use_sim_time``).
 
     Raises:
         InputError: the file is missing or unreadable, or the section is absent.
@@ -210,34 +255,68 @@ def load_section(path: Path, section: str) -> dict[str, Any]:
         raise InputError(f"parameter file {path} does not hold a mapping")
     if "/**" in document:
         document = document["/**"].get("ros__parameters", {})
+    if section == "":
+        return {key: value for key, value in document.items()
+                if not isinstance(value, dict) and key not in ROS_BUILT_IN_PARAMETERS}
     if section not in document or not isinstance(document[section], dict):
         raise InputError(f"parameter file {path} has no section '{section}'")
     return dict(document[section])
 
 
 def from_mapping(cls: type[T], values: dict[str, Any]) -> T:
-    """Build dataclass ``cls`` from ``values``, converting numbers and refusing unknown keys."""
+    """Build dataclass ``cls`` from ``values``, converting numbers and refusing unknown keys.
+
+    Raises:
+        InputError: an unknown key, a value of the wrong kind (``mass: heavy``) or one the
+            dataclass's own checks refuse; always one line.
+    """
     fields = {field.name: field for field in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(values) - set(fields))
     if unknown:
         raise InputError(f"unknown {cls.__name__} parameter(s): {', '.join(unknown)}")
-    converted: dict[str, Any] = {}
-    for name, value in values.items():
-        default = getattr(cls, name, None)
-        if isinstance(default, bool):
-            converted[name] = bool(value)
-        elif isinstance(default, int):
-            converted[name] = int(value)
-        elif isinstance(default, float):
-            converted[name] = float(value)
-        elif isinstance(default, tuple):
-            converted[name] = tuple(value)
-        else:
-            converted[name] = value
-    return cls(**converted)
+    converted = {name: _converted(cls, name, value) for name, value in values.items()}
+    try:
+        return cls(**converted)
+    except InputError:
+        raise
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{cls.__name__}: {error}") from None
+
+
+def _converted(cls: type, name: str, value: Any) -> Any:
+    """``value`` as the type of field ``name``'s default (YAML gives ``1`` for ``1.0``).
+
+    Raises:
+        InputError: the value is not of that kind (``true`` for a number, ``1.5`` for an integer).
+    """
+    default = getattr(cls, name, None)
+    if isinstance(default, bool):
+        accepted = isinstance(value, bool)
+    elif isinstance(default, int):
+        accepted = isinstance(value, (int, float)) and not isinstance(value, bool) and float(value).is_integer()
+    elif isinstance(default, float):
+        accepted = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif isinstance(default, tuple):
+        accepted = isinstance(value, (list, tuple))
+    elif isinstance(default, str):
+        accepted = isinstance(value, str)
+    else:
+        return value
+    if not accepted:
+        raise InputError(f"{cls.__name__}.{name} must be a {type(default).__name__}, got {value!r}")
+    return type(default)(value)
 
 
 def load_params(cls: type[T], section: str, path: Path | None = None) -> T:
-    """Load ``section`` of ``path`` (default ``config/<section>.yaml``) into ``cls``."""
+    """Load ``section`` of ``path`` (default ``config/<section>.yaml``) into ``cls`` (``""``: the bare values).
+
+    Raises:
+        InputError: the file is missing or unreadable, or a value is refused; the message names
+            the file and the section.
+    """
     path = Path(path) if path is not None else CONFIG_DIR / f"{section}.yaml"
-    return from_mapping(cls, load_section(path, section))
+    values = load_section(path, section)
+    try:
+        return from_mapping(cls, values)
+    except InputError as error:
+        raise InputError(f"{path} [{section or 'top level'}]: {error}") from None

@@ -8,7 +8,9 @@ from pathlib import Path
 __all__ = ["REPO_ROOT", "CONFIG_DIR", "MAPS_DIR", "MODELS_DIR", "TASKS_DIR", "cache_dir"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-CONFIG_DIR = REPO_ROOT / "config"
+CONFIG_DIR = Path(os.environ.get("UNDERGROUND_ROS_CONFIG_DIR") or REPO_ROOT / "config")
+"""The parameter files: ``config/`` of the repository, or ``UNDERGROUND_ROS_CONFIG_DIR`` (a whole
+copy of it, e.g. to try other settings without editing the repository's)."""
 MAPS_DIR = REPO_ROOT / "maps"
 MODELS_DIR = REPO_ROOT / "models"
 TASKS_DIR = MAPS_DIR / "tasks"

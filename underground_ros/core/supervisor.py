@@ -89,7 +89,7 @@ class Supervisor:
         InputError: unknown policy.
     """
 
-    def __init__(self, params: SupervisorParams = SupervisorParams(), policy: str = "combined"):
+    def __init__(self, params: SupervisorParams, policy: str = "combined"):
         if policy not in POLICIES:
             raise InputError(f"unknown supervisor policy '{policy}': use one of {', '.join(POLICIES)}")
         self.params = params

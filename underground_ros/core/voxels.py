@@ -15,7 +15,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.frames import FLIP
 
-__all__ = ["VoxelGrid", "map_frame_axes"]
+__all__ = ["MAX_VOXELS", "VoxelGrid", "map_frame_axes"]
+
+MAX_VOXELS = 400_000_000
+"""Worlds and scans refuse grids larger than this (about 2 GB of float32 distances)."""
 
 
 def map_frame_axes(

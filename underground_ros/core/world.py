@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.params import DEFAULT_RESOLUTION_M
 from underground_ros.core.paths import CONFIG_DIR, cache_dir
 from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.voxels import MAX_VOXELS, VoxelGrid
 
 __all__ = ["World", "load_world", "check_world_spec", "SCAN_SUFFIXES", "CACHE_FORMAT"]
 
@@ -177,11 +178,11 @@ def check_world_spec(spec: str | os.PathLike) -> bool:
 
 def load_world(
     spec: str | os.PathLike,
-    resolution: float = 0.2,
+    resolution: float = DEFAULT_RESOLUTION_M,
     free_point: Sequence[float] | None = None,
     up_axis: str = "z",
     use_cache: bool = True,
-    max_voxels: int = 400_000_000,
+    max_voxels: int = MAX_VOXELS,
 ) -> World:
     """Build or load a world by name or scan path.
 

@@ -39,6 +39,9 @@ from underground_ros.core.sdf import SignedDistanceField
 
 __all__ = [
     "stamp_ns",
+    "ns_to_stamp",
+    "ns_to_seconds",
+    "seconds_to_ns",
     "MAP_FRAME",
     "BODY_FRAME",
     "ROTOR_NAMES",
@@ -161,6 +164,22 @@ def quaternion_to_matrix(quaternion: ArrayLike) -> NDArray[np.float64]:
 def stamp_ns(stamp: Time) -> int:
     """A ``builtin_interfaces/Time`` as integer nanoseconds (exact; the graph's step key)."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(nanoseconds: int) -> Time:
+    """Integer nanoseconds to ``builtin_interfaces/Time`` (exact)."""
+    sec, nanosec = divmod(int(nanoseconds), _NANOSECONDS)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def ns_to_seconds(nanoseconds):
+    """Nanoseconds (an int, or an integer array) to seconds [s] (float, or a float array)."""
+    return nanoseconds * 1e-9
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Seconds [s] to integer nanoseconds, rounded to the nearest (a step of dt = 0.025 s is 25 000 000 ns)."""
+    return int(round(seconds * 1e9))
 
 
 def stamp_to_seconds(stamp: Time) -> float:
@@ -286,7 +305,8 @@ def joint_state_to_controls(msg: JointState) -> NDArray[np.float64]:
     """``sensor_msgs/JointState`` to rotor commands u (4,) [-] in rotor_1..4 order.
 
     The joints may come in any order; they are sorted by name. Range limits are not applied
-    here (the model clips to [u_min, u_max]).
+    here: the simulator clamps commands to [u_min, u_max] before it applies them (the model
+    itself does not).
 
     Raises:
         ValueError: the names are not exactly rotor_1..rotor_4, the velocity count differs,

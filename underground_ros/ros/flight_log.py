@@ -13,6 +13,7 @@ each per step, in order). Metrics come from ``core.episode.flight_metrics``, the
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -20,14 +21,15 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from underground_ros.core.control.failsafe import HoverHold
-from underground_ros.core.episode import Outcome, flight_metrics
+from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
+from underground_ros.core.episode import Outcome, flight_figures, mode_fractions
 from underground_ros.core.errors import InputError
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros import topics
 from underground_ros.ros.bag import read_messages
-from underground_ros.ros.conversions import diagnostic_values, stamp_ns
+from underground_ros.ros.conversions import diagnostic_values, ns_to_seconds, seconds_to_ns, stamp_ns
+from underground_ros.ros.settings import SimulatorSettings
 
 __all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
 
@@ -42,8 +44,7 @@ def _stamp(header) -> int:
 
 def _configured_command_timeout_s() -> float:
     """The simulator's realtime command timeout [s] in ``config/simulator.yaml`` (for bags whose status lacks it)."""
-    settings = yaml.safe_load((CONFIG_DIR / "simulator.yaml").read_text())["/**"]["ros__parameters"]
-    return float(settings["command_timeout_s"])
+    return load_params(SimulatorSettings, "", CONFIG_DIR / "simulator.yaml").command_timeout_s
 
 
 def _applied_commands(commands: dict[int, NDArray[np.float64]], step_stamps: list[int], states: NDArray[np.float64],
@@ -58,7 +59,7 @@ def _applied_commands(commands: dict[int, NDArray[np.float64]], step_stamps: lis
     """
     ordered = sorted(commands)
     applied = np.empty((len(step_stamps), 4))
-    failsafe = HoverHold(params)
+    failsafe = HoverHold(params, load_params(FailsafeParams, "failsafe"))
     held, cursor, latest = 0, 0, None
     for index, stamp in enumerate(step_stamps):
         while cursor < len(ordered) and ordered[cursor] <= stamp:
@@ -112,21 +113,10 @@ class Flight:
     def metrics(self, params: QuadrotorParams, policy: str = "") -> dict[str, Any]:
         """fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
         mean_thrust_n, steps, mode_fractions) plus switches and OOD score statistics."""
-        figures = flight_metrics(self.times, self.states, self.controls, params)
-        success = self.outcome == "succeeded"
         names = MODE_NAMES.get(policy, {})
-        counts: dict[str, int] = {}
-        for mode in self.modes:
-            counts[names.get(mode, mode)] = counts.get(names.get(mode, mode), 0) + 1
-        total = max(len(self.modes), 1)
         return {
-            "success": success,
-            "collision": self.outcome == "collided",
-            "outcome": self.outcome,
-            "t_done_s": figures["duration_s"] if success else None,
-            **{key: value for key, value in figures.items() if key != "duration_s"},
-            "steps": len(self.controls),
-            "mode_fractions": {mode: round(count / total, 4) for mode, count in sorted(counts.items())},
+            **flight_figures(self.outcome, self.times, self.states, self.controls, params),
+            "mode_fractions": mode_fractions(Counter(names.get(mode, mode) for mode in self.modes)),
             "switches": sum(1 for a, b in zip(self.modes, self.modes[1:], strict=False) if a != b),
             "ood_score": self.score_figures(),
             "steps_without_command": self.steps_without_command,
@@ -140,7 +130,7 @@ class Flight:
             return None
         from underground_ros.core.supervisor import SupervisorParams
 
-        threshold = SupervisorParams().threshold if threshold is None else threshold
+        threshold = load_params(SupervisorParams, "supervisor").threshold if threshold is None else threshold
         return {
             "steps": int(len(self.scores)),
             "non_finite": int(len(self.scores) - len(scores)),
@@ -166,7 +156,6 @@ class BagFlights:
 
 
 def _custom_data(path: Path) -> dict[str, str]:
-    import yaml
 
     info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     return dict(info.get("custom_data") or {})
@@ -215,7 +204,7 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             current += 1
             starts.append((current, msg))
             per_flight[current] = {"modes": [], "scores": [], "plans": []}
-        elif topic == topics.TASK_STATUS and msg.message in Outcome.TERMINAL:
+        elif topic == topics.TASK_STATUS and Outcome.ends_flight(msg.message):
             values = diagnostic_values(msg)
             ends.setdefault(int(values.get("flight", current)), (msg.message, values))
         elif topic == topics.ODOM:
@@ -235,7 +224,7 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             result.cloud = cloud_to_points(msg)
     result.topic_counts = counts
     params = QuadrotorParams()
-    dt_ns = int(round(params.dt * 1e9))
+    dt_ns = seconds_to_ns(params.dt)
     configured_timeout_s = _configured_command_timeout_s()
     for number, goal_msg in starts:
         start_ns = _stamp(goal_msg.header)
@@ -252,14 +241,14 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
         state_stamps = state_stamps[:recorded]
         timeout_s = float(values.get("command_timeout_s", configured_timeout_s))
         states = np.array([odom[s] for s in state_stamps])
-        applied, held = _applied_commands(commands, state_stamps[:-1], states, params, int(round(timeout_s * 1e9)))
+        applied, held = _applied_commands(commands, state_stamps[:-1], states, params, seconds_to_ns(timeout_s))
         bounds = (params.u_min, params.u_max)
         info = per_flight[number]
         result.flights.append(Flight(
             index=number,
             goal=pose_to_goal(goal_msg),
             outcome=outcome,
-            times=(np.array(state_stamps, dtype=np.int64) - start_ns) * 1e-9,
+            times=ns_to_seconds(np.array(state_stamps, dtype=np.int64) - start_ns),
             states=states,
             controls=np.clip(applied, *bounds),
             modes=info["modes"][: len(applied)],

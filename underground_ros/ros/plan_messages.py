@@ -34,6 +34,7 @@ from underground_ros.ros.conversions import (
     MAP_FRAME,
     ROTOR_NAMES,
     odometry_to_state,
+    seconds_to_ns,
     state_to_odometry,
 )
 
@@ -92,7 +93,7 @@ def plan_to_trajectory(states: ArrayLike, controls: ArrayLike, dt: float, hover:
     msg.header.stamp = stamp
     msg.header.frame_id = MAP_FRAME
     msg.joint_names = list(TRAJECTORY_JOINTS)
-    dt_ns = int(round(dt * 1e9))
+    dt_ns = seconds_to_ns(dt)
     padded = np.vstack([controls, np.full((1, 4), hover)])
     points = []
     for index, (state, control) in enumerate(zip(states, padded, strict=True)):

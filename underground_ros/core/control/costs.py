@@ -52,7 +52,8 @@ import dataclasses
 
 import torch
 
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import QuadrotorParams, check_numbers
 from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["CostParams", "TrajectoryCost", "GOAL_TERMS"]
@@ -104,16 +105,11 @@ class CostParams:
     """w_u: cost of the squared deviation from hover, per rotor and step [-]."""
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if not isinstance(value, str) and value < 0:
-                raise ValueError(f"cost parameter {field.name} must be non-negative")
-        if self.stop_radius <= 0 or self.barrier_margin <= 0 or self.brake_acceleration <= 0:
-            raise ValueError("stop_radius, barrier_margin and brake_acceleration must be positive")
+        numeric = tuple(field.name for field in dataclasses.fields(self) if not isinstance(getattr(self, field.name), str))
+        check_numbers(self, positive=("stop_radius", "barrier_margin", "brake_acceleration", "geodesic_stride"),
+                      non_negative=numeric)
         if self.goal_term not in GOAL_TERMS:
-            raise ValueError(f"goal_term must be one of {', '.join(GOAL_TERMS)}, got {self.goal_term!r}")
-        if self.geodesic_stride < 1:
-            raise ValueError("geodesic_stride must be at least 1")
+            raise InputError(f"CostParams.goal_term must be one of {', '.join(GOAL_TERMS)}, got {self.goal_term!r}")
 
     @property
     def geodesic(self) -> bool:

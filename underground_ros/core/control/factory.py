@@ -23,12 +23,15 @@ see :mod:`underground_ros.core.control.learned`)."""
 
 
 def build_safety_controller(sdf: SignedDistanceField, quadrotor: QuadrotorParams):
-    """The safety controller (A*, corridor, SCP, AL-iLQR) with ``config/planner.yaml`` and ``tracker.yaml``."""
-    from underground_ros.core.control.safety import SafetyController
+    """The safety controller (A*, corridor, SCP, AL-iLQR) with ``config/planner.yaml`` and ``tracker.yaml``,
+    planning in-process."""
+    from underground_ros.core.control.safety import SafetyController, SafetySettings
+    from underground_ros.core.planning.planner import SafetyPlanner
 
     scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
     tracker = load_params(TrackerParams, "tracker")
-    return SafetyController(sdf, quadrotor, scp, tracker)
+    replanning = load_params(SafetySettings, "replanning", CONFIG_DIR / "tracker.yaml")
+    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp))
 
 
 def build_controller(

@@ -21,14 +21,15 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core import dynamics
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.params import QuadrotorParams, check_numbers
 
 __all__ = ["FailsafeParams", "HoverHold"]
 
 
 @dataclasses.dataclass(frozen=True)
 class FailsafeParams:
-    """LQR weights of the hold (state cost per step; control cost per rotor and step)."""
+    """LQR weights of the hold (state cost per step; control cost per rotor and step;
+    ``config/failsafe.yaml``, section ``failsafe``)."""
 
     position_weight: float = 1.0
     """Q on x, y, z [1/m^2]."""
@@ -41,6 +42,10 @@ class FailsafeParams:
     control_weight: float = 20.0
     """R on each rotor command's deviation from hover [-]: large, so the hold is gentle."""
 
+    def __post_init__(self) -> None:
+        check_numbers(self, non_negative=("position_weight", "attitude_weight", "velocity_weight", "rate_weight"),
+                      positive=("control_weight",))
+
 
 class HoverHold:
     """Attitude- and position-holding hover about a hold point; see the module docstring.
@@ -50,7 +55,7 @@ class HoverHold:
         weights: the LQR weights.
     """
 
-    def __init__(self, params: QuadrotorParams, weights: FailsafeParams = FailsafeParams()) -> None:
+    def __init__(self, params: QuadrotorParams, weights: FailsafeParams) -> None:
         self.params = params
         self.weights = weights
         self.reference = dynamics.hover_state()

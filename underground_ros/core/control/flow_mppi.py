@@ -52,10 +52,11 @@ from numpy.typing import NDArray
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.mppi import SampledSequenceController
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
+from underground_ros.core.errors import InputError
 from underground_ros.core.learning.flows import DenseFlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.params import QuadrotorParams, check_numbers
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.sdf_torch import TorchSdf
 
@@ -94,16 +95,11 @@ class FlowMppiParams:
     """``auto``, ``float32`` or ``bfloat16``: precision of the flow's matrix products only (the
     samples, rollouts, costs and weights stay float32/float64). ``auto`` picks bfloat16 on CPUs
     with AMX-BF16 tiles, where it is several times faster, and float32 elsewhere."""
-    seed: int = 0
-    """Seed of the controller's own generator when none is given."""
-
     def __post_init__(self) -> None:
-        if self.samples < 1 or self.temperature <= 0 or self.warm_std <= 0:
-            raise ValueError("samples must be at least 1, temperature and warm_std positive")
-        if not 0.0 <= self.proposal_fraction <= 1.0:
-            raise ValueError("proposal_fraction must lie in [0, 1]")
+        check_numbers(self, positive=("samples", "temperature", "warm_std"), unit_interval=("proposal_fraction",))
         if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
-            raise ValueError(f"sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}")
+            raise InputError(f"FlowMppiParams.sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}, "
+                             f"got {self.sampling_dtype!r}")
 
 
 class FlowMppiController(SampledSequenceController):
@@ -115,7 +111,7 @@ class FlowMppiController(SampledSequenceController):
         params: K, lambda, warm start.
         cost_params: weights of :class:`TrajectoryCost` (the ones the flow was trained with).
         models: the trained VAE and control flow.
-        generator: source of the base noise; ``None`` makes one seeded with ``params.seed``.
+        generator: source of the base noise (the run's seed, as for MPPI).
     """
 
     mode = "flowmppi"
@@ -127,7 +123,7 @@ class FlowMppiController(SampledSequenceController):
         params: FlowMppiParams,
         cost_params: CostParams,
         models: LearnedModels,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator,
     ) -> None:
         self.dtype = torch.float32
         self.sdf = TorchSdf.of(sdf, self.dtype)
@@ -142,7 +138,7 @@ class FlowMppiController(SampledSequenceController):
         """The flow's sampling pass in that precision."""
         self.horizon = self.flow.params.horizon
         self.rollout_cost = FusedRolloutCost(self.sdf.field, quad_params, cost_params)
-        self.generator = generator if generator is not None else torch.Generator().manual_seed(params.seed)
+        self.generator = generator
         self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
         self._warm_y = torch.zeros(self.flow.features, dtype=self.dtype)
         """Warm start (H*4,) in flow coordinates: the last weighted sequence shifted (0 = hover)."""

@@ -32,7 +32,7 @@ from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiP
 from underground_ros.core.errors import InputError
 from underground_ros.core.learning.models import ModelError, default_model_dir, load_models
 from underground_ros.core.learning.ood import OodMonitor
-from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.params import QuadrotorParams, check_numbers, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.supervisor import Mode, Supervisor, SupervisorParams
@@ -41,19 +41,31 @@ __all__ = ["CombinedSettings", "CombinedController", "build_learned_controller",
 
 LEARNED_CONTROLLERS = ("flowmppi", "combined", "combined-calibrated", "combined-checked")
 
+VARIANT_FALSE_ALARM_RATE = 0.01
+"""The held-out false-alarm rate the two variants calibrate their threshold to."""
+
 
 @dataclasses.dataclass(frozen=True)
 class CombinedSettings:
-    """The variants' extra settings (not in the paper)."""
+    """The variants' extra settings (not in the paper; ``config/supervisor.yaml``, section ``combined``).
 
-    false_alarm_rate: float | None = None
-    """Calibrate the threshold to this held-out in-distribution false-alarm rate (None: fixed threshold)."""
+    The file holds the plain combined controller's; the variants set ``false_alarm_rate`` and
+    ``predictive_check`` by name (:func:`build_learned_controller`).
+    """
+
+    false_alarm_rate: float = 0.0
+    """Calibrate the threshold to this held-out in-distribution false-alarm rate (0: the fixed threshold)."""
     predictive_check: bool = False
     """Reject learned commands whose short rollout enters the obstacle margin."""
     check_steps: int = 20
     """Steps of the predictive check's rollout (0.5 s)."""
     check_margin_m: float = 0.1
     """Clearance beyond the vehicle radius the rollout must keep [m]."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("check_steps",), non_negative=("check_margin_m",))
+        if not 0.0 <= self.false_alarm_rate < 1.0:
+            raise InputError(f"CombinedSettings.false_alarm_rate must lie in [0, 1), got {self.false_alarm_rate}")
 
 
 class CombinedController:
@@ -183,15 +195,13 @@ def build_learned_controller(
         return learned
     from underground_ros.core.control.factory import build_safety_controller
 
-    settings = {
-        "combined": CombinedSettings(),
-        "combined-calibrated": CombinedSettings(false_alarm_rate=0.01),
-        "combined-checked": CombinedSettings(false_alarm_rate=0.01, predictive_check=True),
-    }[name]
-    supervisor_params = load_params(SupervisorParams, "supervisor", CONFIG_DIR / "supervisor.yaml") \
-        if (CONFIG_DIR / "supervisor.yaml").is_file() else SupervisorParams()
+    settings = load_params(CombinedSettings, "combined", CONFIG_DIR / "supervisor.yaml")
+    if name != "combined":  # the variants: a calibrated threshold, then also the predictive check
+        settings = dataclasses.replace(settings, false_alarm_rate=VARIANT_FALSE_ALARM_RATE,
+                                       predictive_check=name == "combined-checked")
+    supervisor_params = load_params(SupervisorParams, "supervisor", CONFIG_DIR / "supervisor.yaml")
     threshold = None
-    if settings.false_alarm_rate is not None:
+    if settings.false_alarm_rate > 0:
         threshold = calibrated_threshold(models.manifest, settings.false_alarm_rate)
         supervisor_params = dataclasses.replace(supervisor_params, threshold=threshold)
     monitor = OodMonitor(models, learned.sdf, threshold=supervisor_params.threshold)

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.params import QuadrotorParams, check_numbers
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.core.sdf_torch import TorchSdf
 
@@ -73,14 +73,8 @@ class MppiParams:
     """lambda: weights are softmax(-(C - min C) / lambda) [same units as the cost]."""
     variance_fraction: float = 0.25
     """Per-command proposal variance as a fraction of (u_max - u_min) (the paper's one quarter)."""
-    seed: int = 0
-    """Seed of the controller's own generator when none is given (not in the paper)."""
-
     def __post_init__(self) -> None:
-        if self.samples < 1 or self.horizon < 1:
-            raise ValueError("samples and horizon must be at least 1")
-        if self.temperature <= 0 or self.variance_fraction <= 0:
-            raise ValueError("temperature and variance_fraction must be positive")
+        check_numbers(self, positive=("samples", "horizon", "temperature", "variance_fraction"))
 
 
 class SampledSequenceController:
@@ -138,8 +132,8 @@ class MppiController(SampledSequenceController):
         quad_params: the true model's parameters (rollouts use the same model).
         mppi_params: K, H, lambda and the proposal variance.
         cost_params: weights of :class:`TrajectoryCost`.
-        generator: source of the proposal noise; ``None`` makes one seeded with
-            ``mppi_params.seed``. Same generator state and inputs give the same commands.
+        generator: source of the proposal noise (the run's seed: ``fly.py --seed``, the node's
+            ``seed`` parameter). Same generator state and inputs give the same commands.
     """
 
     mode = "mppi"
@@ -150,7 +144,7 @@ class MppiController(SampledSequenceController):
         quad_params: QuadrotorParams,
         mppi_params: MppiParams,
         cost_params: CostParams,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator,
     ) -> None:
         self.dtype = torch.float32
         self.field = sdf.field if isinstance(sdf, TorchSdf) else sdf
@@ -158,8 +152,6 @@ class MppiController(SampledSequenceController):
         self.params = mppi_params
         self.temperature = mppi_params.temperature
         self.rollout_cost = FusedRolloutCost(self.field, quad_params, cost_params)
-        if generator is None:
-            generator = torch.Generator().manual_seed(mppi_params.seed)
         self.generator = generator
         self.sigma = float(np.sqrt(mppi_params.variance_fraction * (quad_params.u_max - quad_params.u_min)))
         """Proposal standard deviation per command [-]."""

@@ -16,12 +16,20 @@ solution shifted by one step, and applies ``u = u_nom + K (s - s_nom) + d`` clip
 bounds. Engineering choice: the control term penalises the deviation from the plan's controls,
 ``(u - u_plan)^T R (u - u_plan)``, rather than ``u^T R u``: with ``u^T R u`` the optimum sits
 below hover thrust and the vehicle sags (measured: a steady 0.14 m).
+
+Plans come from a :class:`PlanSource` given to the constructor: a local
+:class:`~underground_ros.core.planning.planner.SafetyPlanner` in-process, or, in the node graph,
+a client of the planner node that answers "pending" (``None``) until the node's plan is in. A
+pending plan is an explicit state of the controller (:attr:`SafetyController.pending_plan`):
+:meth:`SafetyController.command` returns ``None`` for the step, and the same step asked again
+once the plan has arrived flies exactly what the in-process controller flies.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,18 +37,17 @@ from numpy.typing import NDArray
 from underground_ros.core import dynamics
 from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
 from underground_ros.core.errors import InputError
-from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams
-from underground_ros.core.planning.planner import SafetyPlan, SafetyPlanner
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.params import QuadrotorParams, TrackerParams, check_numbers
+from underground_ros.core.planning.planner import SafetyPlan, plan_rejection
 
-__all__ = ["SafetyController", "SafetySettings"]
+__all__ = ["PlanSource", "SafetyController", "SafetySettings"]
 
 LOG = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
 class SafetySettings:
-    """When to re-plan (not in the paper)."""
+    """When to re-plan (not in the paper; ``config/tracker.yaml``, section ``replanning``)."""
 
     replan_error_m: float = 1.0
     """Re-plan when the position is this far from the reference [m]."""
@@ -51,42 +58,52 @@ class SafetySettings:
     hover_retry_max_interval_s: float = 16.0
     """The wait doubles after each failed retry up to this [s]."""
 
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("replan_error_m", "hover_retry_interval_s", "hover_retry_max_interval_s"),
+                      non_negative=("min_replan_interval_s",))
+
+
+class PlanSource(Protocol):
+    """Where the safety controller's plans come from."""
+
+    def plan(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> SafetyPlan | None:
+        """The plan from ``state`` (12,) to hover at ``goal`` (3,) [m; core NED], or ``None``
+        while it is being made elsewhere (ask again once it is in).
+
+        Raises:
+            InputError: no plan can be made (start or goal invalid, no path).
+        """
+
 
 class SafetyController:
     """Plans and tracks; implements the episode runner's controller interface.
 
     Args:
-        sdf: the map.
-        model: vehicle parameters.
-        scp: SCP hyperparameters.
-        tracker: AL-iLQR hyperparameters.
-        settings: re-planning rules.
+        quadrotor: vehicle parameters.
+        tracker: AL-iLQR hyperparameters (``config/tracker.yaml``, section ``tracker``).
+        settings: re-planning rules (section ``replanning``).
+        planner: where plans come from.
     """
 
     mode = "safety"
 
-    def __init__(
-        self,
-        sdf: SignedDistanceField,
-        model: QuadrotorParams,
-        scp: ScpParams,
-        tracker: TrackerParams,
-        settings: SafetySettings = SafetySettings(),
-    ):
-        self.sdf = sdf
-        self.model = model
+    def __init__(self, quadrotor: QuadrotorParams, tracker: TrackerParams, settings: SafetySettings,
+                 planner: PlanSource):
+        self.quadrotor = quadrotor
         self.tracker_params = tracker
         self.settings = settings
-        self.planner = SafetyPlanner(sdf, model, scp)
+        self.planner = planner
         model_dynamics = DiscreteDynamics(
-            step=lambda s, u: dynamics.step(s, u, model),
-            jacobians_batch=lambda s, u: dynamics.step_jacobians_batch(s, u, model),
+            step=lambda s, u: dynamics.step(s, u, quadrotor),
+            jacobians_batch=lambda s, u: dynamics.step_jacobians_batch(s, u, quadrotor),
         )
-        self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, model.u_min), np.full(4, model.u_max))
-        self._hover = dynamics.hover_control(model)
-        self._replan_interval_steps = int(round(settings.min_replan_interval_s / model.dt))
-        self._first_retry_steps = max(1, int(round(settings.hover_retry_interval_s / model.dt)))
-        self._max_retry_steps = max(self._first_retry_steps, int(round(settings.hover_retry_max_interval_s / model.dt)))
+        self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, quadrotor.u_min),
+                                        np.full(4, quadrotor.u_max))
+        self._hover = dynamics.hover_control(quadrotor)
+        self._replan_interval_steps = int(round(settings.min_replan_interval_s / quadrotor.dt))
+        self._first_retry_steps = max(1, int(round(settings.hover_retry_interval_s / quadrotor.dt)))
+        self._max_retry_steps = max(self._first_retry_steps,
+                                    int(round(settings.hover_retry_max_interval_s / quadrotor.dt)))
         self._failed_plans = 0  # in a row; sets the back-off of the next retry
         self.goal = np.zeros(3)
         self.plan: SafetyPlan | None = None
@@ -99,16 +116,20 @@ class SafetyController:
         self._last_replan_step = -10**9
         self._replan_requested = False
         self._previous: IlqrResult | None = None
+        self.pending_plan: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        """(state (12,), goal (3,)) of the plan asked of the planner and not yet in; ``None`` when
+        no plan is pending. While one is, :meth:`command` returns ``None``."""
 
     # -- planning ---------------------------------------------------------------------------
 
     def reset(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
-        """Plan a new flight from ``state`` (12,) to ``goal`` (3,) [m; core NED].
+        """Plan a new flight from ``state`` (12,) to ``goal`` (3,) [m; core NED] (or ask for the plan).
 
         Raises:
             InputError: start or goal invalid, or no path (nothing is flown).
         """
         self.goal = np.asarray(goal, dtype=np.float64).copy()
+        self.pending_plan = None
         self.plans = []
         self._step = 0
         self.status = "idle"
@@ -138,22 +159,27 @@ class SafetyController:
         LOG.log(level, "safety controller hovers: %s", reason)
 
     def _replan(self, state: NDArray[np.float64], raise_errors: bool) -> None:
+        """Plan from ``state`` and fly the plan if it is usable, else hold a hover here."""
         self._replan_requested = False
         self._last_replan_step = self._step
         try:
             plan = self.planner.plan(state, self.goal)
         except InputError as error:
+            self.pending_plan = None
             if raise_errors:
                 raise
             self._hold_here(state, str(error))
             return
+        if plan is None:
+            self.pending_plan = (state.copy(), self.goal.copy())
+            self.status = "plan pending"
+            return
+        self.pending_plan = None
         self.plan = plan
         self.plans.append(plan)
-        if not plan.converged:
-            self._hold_here(state, f"SCP did not converge ({plan.scp.status})")
-            return
-        if plan.min_clearance_m < self.model.radius:
-            self._hold_here(state, f"plan clearance {plan.min_clearance_m:.3f} m is below the vehicle radius")
+        rejection = plan_rejection(plan, self.quadrotor.radius)
+        if rejection:
+            self._hold_here(state, rejection)
             return
         self._reference_states = plan.states
         self._reference_controls = plan.controls
@@ -181,9 +207,14 @@ class SafetyController:
         controls[inside] = self._reference_controls[control_index[inside]]
         return states, controls
 
-    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``."""
+    def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``; ``None``
+        while the plan this step needs is pending (ask again for the same step when it is in)."""
         state = np.asarray(state, dtype=np.float64)
+        if self.pending_plan is not None:  # the plan this step asked for: in by now?
+            self._replan(self.pending_plan[0], raise_errors=False)
+            if self.pending_plan is not None:
+                return None
         offset = self._step - self._plan_step
         reference_index = min(offset, len(self._reference_states) - 1)
         error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))
@@ -195,6 +226,8 @@ class SafetyController:
             or (not tracking and since_replan >= self._retry_interval_steps())
         ):
             self._replan(state, raise_errors=False)
+            if self.pending_plan is not None:
+                return None
             offset = 0
         s_ref, u_ref = self._window(offset)
         turns = dynamics.yaw_turns(state[3], s_ref[0, 3])
@@ -205,7 +238,7 @@ class SafetyController:
             u_init = shift_sequence(self._previous.controls, 1)
         else:
             u_init = u_ref
-        result = self._ilqr.solve(state, s_ref, u_init, u_ref=u_ref, max_iterations=3, max_outer_iterations=2)
+        result = self._ilqr.solve(state, s_ref, u_init, u_ref=u_ref)
         self._previous = result
         self._step += 1
-        return np.clip(result.policy(0, state), self.model.u_min, self.model.u_max)
+        return np.clip(result.policy(0, state), self.quadrotor.u_min, self.quadrotor.u_max)

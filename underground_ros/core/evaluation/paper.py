@@ -4,7 +4,9 @@ Transcribed from the paper's LaTeX source (``tab:oodenvsresults``). Each method 
 tuned on the in-distribution world of its pair (Block for Block and Pillars, Tunnels for Tunnels
 and Chamber) and tested on N = 100 stored tasks per world. The paper gives no intervals. Its
 last column is the "average total control effort" in N; we report the mean rotor thrust ``k*u``
-[N], which is the same quantity under the paper's model (k = 1 N per unit command).
+[N] per rotor. These are not the same quantity: a mean per-rotor thrust below hover, as some of
+the paper's figures are, cannot hold the vehicle up for a flight, so the paper's figure must be
+something else (docs/RESULTS.md discusses it); the two columns sit side by side, not as equals.
 """
 
 from __future__ import annotations

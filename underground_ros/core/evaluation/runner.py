@@ -97,7 +97,7 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
         episode raised (crash). Errors are returned, not raised, so every backend handles them
         the same way.
     """
-    from underground_ros.core.episode import EpisodeRules, fly_episode
+    from underground_ros.core.episode import configured_rules, fly_episode
 
     record: dict[str, Any] = {"spec": spec.as_dict()}
     try:
@@ -109,7 +109,7 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
         task = tasks[spec.task]
         controller = _build(spec.controller, world, spec.seed, spec.model_dir)
         result = fly_episode(controller, task.start, task.goal, world.sdf, _quadrotor(),
-                             EpisodeRules(time_limit_s=spec.time_limit_s))
+                             configured_rules(spec.time_limit_s))
     except InputError as error:
         return {**record, "error": str(error), "error_kind": "input"}
     except ImportError as error:  # a controller whose module has not landed yet

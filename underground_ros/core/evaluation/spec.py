@@ -13,8 +13,10 @@ import hashlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from underground_ros.core.episode import EpisodeRules
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.methods import Suite, get_method
+from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
 __all__ = ["EpisodeSpec", "RunSettings", "episode_seed", "plan_episodes"]
 
@@ -37,14 +39,14 @@ class RunSettings:
 
     Attributes:
         time_limit_s: sim-time limit of an episode [s]; a timed-out episode is a failure.
-        resolution: map voxel edge [m] (the stored tasks were drawn at 0.2 m).
+        resolution: map voxel edge [m] (the stored tasks were drawn at ``DEFAULT_RESOLUTION_M``).
         threads: torch intra-op threads while flying. Fixed because the sampling controllers'
             reductions, and so their commands, change in the last bits with the thread count.
         base_seed: the run's seed, from which every episode's seed is derived.
     """
 
-    time_limit_s: float = 300.0
-    resolution: float = 0.2
+    time_limit_s: float = EpisodeRules.time_limit_s
+    resolution: float = DEFAULT_RESOLUTION_M
     threads: int = 1
     base_seed: int = 0
 

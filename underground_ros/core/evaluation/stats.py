@@ -16,6 +16,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import special
 
+from underground_ros.core.episode import Outcome
+
 __all__ = ["wilson_interval", "bootstrap_mean_interval", "CellStats", "summarize_cell"]
 
 
@@ -158,7 +160,7 @@ def summarize_cell(
         episodes=count,
         successes=successes,
         collisions=sum(bool(item.get("collision")) for item in metrics),
-        timeouts=sum(item.get("outcome") == "timed_out" for item in metrics),
+        timeouts=sum(item.get("outcome") == Outcome.TIMED_OUT for item in metrics),
         sr=100.0 * successes / count,
         sr_ci=(100.0 * sr_low, 100.0 * sr_high),
         t_done_s=t_done,

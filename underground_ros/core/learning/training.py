@@ -71,7 +71,8 @@ from underground_ros.core import dynamics
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-from underground_ros.core.episode import EpisodeRules, TaskJudge
+from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge
+from underground_ros.core.errors import InputError
 from underground_ros.core.learning.flows import (
     ControlFlow,
     ControlFlowParams,
@@ -166,15 +167,15 @@ class TrainingConfig:
 
     def __post_init__(self) -> None:
         if not 0 < self.holdout_fraction < 1:
-            raise ValueError("holdout_fraction must be in (0, 1)")
+            raise InputError(f"TrainingConfig.holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if self.rounds < 1 or self.episodes < 0:
-            raise ValueError("rounds must be at least 1 and episodes non-negative")
+            raise InputError("TrainingConfig.rounds must be at least 1 and episodes non-negative")
         if not 0 < self.hop_min_m < self.hop_max_m:
-            raise ValueError("need 0 < hop_min_m < hop_max_m")
+            raise InputError("TrainingConfig needs 0 < hop_min_m < hop_max_m")
         if not 0 < self.target_elites <= self.target_samples or not 0 < self.target_step <= 1:
-            raise ValueError("need 0 < target_elites <= target_samples and 0 < target_step <= 1")
+            raise InputError("TrainingConfig needs 0 < target_elites <= target_samples and 0 < target_step <= 1")
         if not 0 < self.target_std <= 1:
-            raise ValueError("need 0 < target_std <= 1")
+            raise InputError(f"TrainingConfig.target_std must be in (0, 1], got {self.target_std}")
 
 
 QUICK_OVERRIDES: dict[str, Any] = {
@@ -572,7 +573,7 @@ def train_models(
                                                                           config.episode_steps)
             flow_weight += episode_flow_weight
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
-            succeeded += outcome == "succeeded"
+            succeeded += outcome == Outcome.SUCCEEDED
             kept = torch.as_tensor(visited[:: config.context_stride], dtype=torch.float32)
             kept = kept[_trainable_states(kept, sdf, quadrotor.radius)]
             if len(kept):

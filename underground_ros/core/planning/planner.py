@@ -21,7 +21,7 @@ from underground_ros.core.planning.corridor import Corridor, sphere_corridor
 from underground_ros.core.planning.scp import ScpPlanner, ScpResult, to_control_rate
 from underground_ros.core.sdf import SignedDistanceField
 
-__all__ = ["SafetyPlan", "SafetyPlanner"]
+__all__ = ["SafetyPlan", "SafetyPlanner", "plan_rejection"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -143,3 +143,14 @@ class SafetyPlanner:
         scp_s = time.perf_counter() - started
         clearance = float(self.sdf.query(states[:, :3]).min())
         return SafetyPlan(path, corridor, result, states, controls, self.model.dt, astar_s, corridor_s, scp_s, margin, clearance)
+
+
+def plan_rejection(plan: SafetyPlan, radius: float) -> str:
+    """Why ``plan`` must not be flown, or ``''`` when it may: it must have converged and keep
+    the vehicle radius ``radius`` [m] from rock. The one rule of the safety controller and the
+    planner node (which sends only plans that pass it)."""
+    if not plan.converged:
+        return f"SCP did not converge ({plan.scp.status})"
+    if plan.min_clearance_m < radius:
+        return f"plan clearance {plan.min_clearance_m:.3f} m is below the vehicle radius"
+    return ""

@@ -74,7 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.voxels import VoxelGrid, map_frame_axes
+from underground_ros.core.voxels import MAX_VOXELS, VoxelGrid, map_frame_axes
 
 __all__ = [
     "MESH_SUFFIXES",
@@ -739,7 +739,7 @@ def load_scan(
     resolution: float,
     free_point: Sequence[float] | None = None,
     up_axis: str = "z",
-    max_voxels: int = 400_000_000,
+    max_voxels: int = MAX_VOXELS,
 ) -> ScanWorld:
     """Load a mesh or point cloud as an enclosed voxel world (the algorithm: module docstring).
 
@@ -810,7 +810,7 @@ def load_scan_world(
     resolution: float,
     free_point: Sequence[float] | None = None,
     up_axis: str = "z",
-    max_voxels: int = 400_000_000,
+    max_voxels: int = MAX_VOXELS,
 ) -> VoxelGrid:
     """Load a mesh or point cloud as an enclosed occupancy grid [core NED frame].
 

@@ -20,7 +20,6 @@ import rclpy
 import rclpy.executors
 import rclpy.signals
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -31,6 +30,8 @@ from underground_ros.core.processes import die_with_parent
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import message_to_sdf, stamp_ns
+from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import NodeSettings
 
 __all__ = ["GraphNode", "run_node", "stamp_ns", "PARENT_PID_ENV", "EXIT_BAD_INPUT", "OK", "WARN", "ERROR"]
 
@@ -60,25 +61,13 @@ class GraphNode(Node):
         self._message = "starting"
         self._diagnostics = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
                                                   topics.subscriber_qos(topics.DIAGNOSTICS))
-        period = self.declare_value("diagnostics_period_s", 1.0, "Period of the /diagnostics report [s, wall clock].")
-        self.run_id = self.declare_value(
-            "run_id", "", "This graph's run token: rotor commands are taken only with header.frame_id equal to it ('' = any).")
+        self.node_settings = declare_dataclass(self, "", NodeSettings)
+        """What every node has (``config/nodes.yaml``)."""
+        self.run_id = self.node_settings.run_id
         self.foreign_commands = 0
         """Commands refused because they did not carry this graph's run token."""
-        self.create_timer(period, self.publish_diagnostics, clock=self.steady_clock)
+        self.create_timer(self.node_settings.diagnostics_period_s, self.publish_diagnostics, clock=self.steady_clock)
         self._map_subscription = None
-
-    # -- parameters --------------------------------------------------------------------------
-
-    def declare_value(self, name: str, default: Any, description: str, read_only: bool = True) -> Any:
-        """Declare one parameter with a description and return its value (file, ``-p`` or default)."""
-        descriptor = ParameterDescriptor(name=name, description=description, read_only=read_only)
-        if isinstance(default, float):
-            override = getattr(self, "_parameter_overrides", {}).get(name)
-            if override is not None and override.type_ == override.Type.INTEGER:  # `x: 1` for a float
-                return float(self.declare_parameter(name, float(override.value), descriptor,
-                                                    ignore_override=True).value)
-        return self.declare_parameter(name, default, descriptor).value
 
     # -- diagnostics -------------------------------------------------------------------------
 

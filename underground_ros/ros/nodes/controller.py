@@ -29,6 +29,7 @@ from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     ROTOR_NAMES,
     controls_to_joint_state,
+    ns_to_seconds,
     odometry_to_state,
     pose_to_goal,
 )
@@ -124,7 +125,7 @@ class ControllerNode(GraphNode):
 
     def time_in_flight(self, msg: Odometry) -> float:
         """Time since the flight started [s] (what the episode runner passes to ``command``)."""
-        return (stamp_ns(msg.header.stamp) - self.flight_start_ns) * 1e-9
+        return ns_to_seconds(stamp_ns(msg.header.stamp) - self.flight_start_ns)
 
     def answer(self, msg: Odometry, state: NDArray[np.float64]) -> None:
         """Compute and publish the command for ``msg``'s step (override to defer)."""

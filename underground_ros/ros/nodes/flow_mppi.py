@@ -17,6 +17,7 @@ from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros.nodes.base import run_node
 from underground_ros.ros.nodes.learned import SamplingControllerNode
 from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import FlowMppiNodeSettings
 
 __all__ = ["FlowMppiNode", "main", "model_directory"]
 
@@ -35,11 +36,10 @@ class FlowMppiNode(SamplingControllerNode):
 
     def __init__(self, **kwargs):
         super().__init__("flow_mppi", "learned", **kwargs)
-        self.world = self.declare_value("world", "", "World name: picks the shipped model when model_dir is empty.")
-        self.model_dir = self.declare_value("model_dir", "", "Trained model directory ('' = the world's shipped model).")
+        self.settings = declare_dataclass(self, "", FlowMppiNodeSettings)
         self.params = declare_dataclass(self, "flow_mppi", FlowMppiParams)
         self.cost = declare_dataclass(self, "cost", CostParams)
-        self.models = load_models(model_directory(self.model_dir, self.world), self.quadrotor)
+        self.models = load_models(model_directory(self.settings.model_dir, self.settings.world), self.quadrotor)
 
     def build(self, sdf: SignedDistanceField) -> FlowMppiController:
         return FlowMppiController(sdf, self.quadrotor, self.params, self.cost, self.models, self.generator())

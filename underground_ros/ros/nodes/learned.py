@@ -12,8 +12,11 @@ import torch
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 
+from underground_ros.ros.conversions import seconds_to_ns
 from underground_ros.ros.nodes.base import stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
+from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import SamplingControllerSettings
 
 __all__ = ["SamplingControllerNode"]
 
@@ -23,16 +26,16 @@ class SamplingControllerNode(ControllerNode):
 
     def __init__(self, name: str, namespace: str, **kwargs):
         super().__init__(name, namespace, **kwargs)
-        self.seed = self.declare_value("seed", 0, "Seed of the controller's sampling generator (as fly.py --seed).")
-        threads = self.declare_value("torch_threads", 0, "Torch intra-op threads (0 = torch's default, as fly.py).")
-        if threads > 0:
-            torch.set_num_threads(threads)
-        self.dt_ns = int(round(self.quadrotor.dt * 1e9))
+        self.sampling = declare_dataclass(self, "", SamplingControllerSettings)
+        """The run's seed and thread count (``config/mppi.yaml``, read by both sampling nodes)."""
+        if self.sampling.torch_threads > 0:
+            torch.set_num_threads(self.sampling.torch_threads)
+        self.dt_ns = seconds_to_ns(self.quadrotor.dt)
         self.warm_starts = 0
 
     def generator(self) -> torch.Generator:
         """The sampling generator, seeded as the controller factory seeds it."""
-        return torch.Generator().manual_seed(self.seed)
+        return torch.Generator().manual_seed(self.sampling.seed)
 
     def answer(self, msg: Odometry, state: NDArray) -> None:
         stamp = stamp_ns(msg.header.stamp)

@@ -19,6 +19,8 @@ from underground_ros.ros import topics
 from underground_ros.ros.conversions import sdf_to_message
 from underground_ros.ros.map_messages import points_to_cloud, surface_points
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node
+from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import MapServerSettings
 
 __all__ = ["MapServerNode", "main", "parse_free_point"]
 
@@ -45,19 +47,16 @@ class MapServerNode(GraphNode):
 
     def __init__(self, **kwargs):
         super().__init__("map_server", **kwargs)
-        world_name = self.declare_value("world", "chamber", "World: block, pillars, tunnels, chamber, or a mesh/point-cloud path.")
-        resolution = self.declare_value("resolution", 0.2, "Voxel edge [m].")
-        free_point = self.declare_value("free_point", "", "For scans: 'X Y Z', a point in free space in the file's own frame; '' = automatic.")
-        up_axis = self.declare_value("up_axis", "z", "For scans: the file's up axis (z, or y for Blender/OBJ exports).")
-        use_cache = self.declare_value("use_cache", True, "Read and write the on-disk map cache.")
-        self.cloud_stride = self.declare_value("cloud_stride", 1, "Publish every n-th surface point on /map/cloud (1 = all).")
+        self.settings = declare_dataclass(self, "", MapServerSettings)
+        settings = self.settings
         started = time.perf_counter()
-        self.world: World = load_world(world_name, resolution=resolution, free_point=parse_free_point(free_point),
-                                       up_axis=up_axis, use_cache=use_cache)
+        self.world: World = load_world(settings.world, resolution=settings.resolution,
+                                       free_point=parse_free_point(settings.free_point), up_axis=settings.up_axis,
+                                       use_cache=settings.use_cache)
         self.load_s = time.perf_counter() - started
         self._sdf_publisher = self.create_publisher(Float32MultiArray, topics.MAP_SDF, topics.publisher_qos(topics.MAP_SDF))
         self._cloud_publisher = self.create_publisher(PointCloud2, topics.MAP_CLOUD, topics.publisher_qos(topics.MAP_CLOUD))
-        self.points = surface_points(self.world.grid, self.cloud_stride)
+        self.points = surface_points(self.world.grid, self.settings.cloud_stride)
         stamp = self.get_clock().now().to_msg()
         self._sdf_publisher.publish(sdf_to_message(self.world.sdf))
         self._cloud_publisher.publish(points_to_cloud(self.points, stamp))

@@ -18,9 +18,10 @@ from visualization_msgs.msg import MarkerArray
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, ScpParams
-from underground_ros.core.planning.planner import SafetyPlan, SafetyPlanner
+from underground_ros.core.planning.planner import SafetyPlanner, plan_rejection
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
+from underground_ros.ros.conversions import ns_to_seconds
 from underground_ros.ros.nodes.base import OK, WARN, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.plan_messages import (
@@ -29,17 +30,9 @@ from underground_ros.ros.plan_messages import (
     plan_to_trajectory,
     request_from_message,
 )
+from underground_ros.ros.settings import PlannerSettings
 
-__all__ = ["PlannerNode", "main", "usable"]
-
-
-def usable(plan: SafetyPlan, radius: float) -> str:
-    """Why a plan must not be flown ('' when it may): the safety controller's own rule."""
-    if not plan.converged:
-        return f"SCP did not converge ({plan.scp.status})"
-    if plan.min_clearance_m < radius:
-        return f"plan clearance {plan.min_clearance_m:.3f} m is below the vehicle radius"
-    return ""
+__all__ = ["PlannerNode", "main"]
 
 
 class PlannerNode(GraphNode):
@@ -49,7 +42,7 @@ class PlannerNode(GraphNode):
         super().__init__("planner", **kwargs)
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
         self.scp = declare_dataclass(self, "scp", ScpParams)
-        self.path_stride = self.declare_value("path_stride", 4, "Publish every n-th plan step on /planner/path.")
+        self.settings = declare_dataclass(self, "", PlannerSettings)
         self.planner: SafetyPlanner | None = None
         self.plans = 0
         self.failures = 0
@@ -96,12 +89,12 @@ class PlannerNode(GraphNode):
             return self._failed(empty, str(error))
         self.plans += 1
         self.last_plan_s = plan.plan_s
-        self._path.publish(path_message(plan.states, stamp, self.path_stride))
+        self._path.publish(path_message(plan.states, stamp, self.settings.path_stride))
         self._corridor.publish(corridor_markers(plan.corridor.centers, plan.corridor.radii, stamp))
-        reason = usable(plan, self.quadrotor.radius)
+        reason = plan_rejection(plan, self.quadrotor.radius)
         if reason:
             return self._failed(empty, reason)
-        self.get_logger().info(f"plan {self.plans} for step {stamp_ns(stamp) * 1e-9:.3f} s: "
+        self.get_logger().info(f"plan {self.plans} for step {ns_to_seconds(stamp_ns(stamp)):.3f} s: "
                                f"{len(plan.states)} steps, {plan.plan_s:.2f} s to plan")
         self.last_reason = ""
         self.set_status(OK, "ready")

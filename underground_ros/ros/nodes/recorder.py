@@ -26,6 +26,8 @@ from underground_ros.core.errors import InputError
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter, message_class
 from underground_ros.ros.nodes.base import ERROR, OK, GraphNode, run_node
+from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import RecorderSettings
 
 __all__ = ["RecorderNode", "main", "GRAPH_TYPES"]
 
@@ -62,20 +64,16 @@ class RecorderNode(GraphNode):
 
     def __init__(self, **kwargs):
         super().__init__("recorder", **kwargs)
-        path = self.declare_value("path", "", "Bag folder to create (must not exist).")
-        split_mb = self.declare_value("split_mb", 512.0, "Start a new MCAP file past this size [MB] (0 = never).")
-        compression = self.declare_value("compression", "zstd", "MCAP chunk compression: zstd, lz4 or none.")
-        self.exclude = set(self.declare_value("exclude", [""], "Topics not to record ('' entries are ignored)."))
-        discovery_s = self.declare_value("discovery_period_s", 0.5, "How often to look for new topics [s, wall].")
-        flush_s = self.declare_value("flush_period_s", 1.0, "How often the bag is made durable: a crash loses at most this much [s, wall].")
-        custom = {key: self.declare_value(key, "", f"Stored in metadata.yaml custom_data: {key}.")
-                  for key in ("world", "controller", "task")}
+        settings = declare_dataclass(self, "", RecorderSettings)
+        path = settings.path
+        self.exclude = set(settings.exclude)
+        custom = {"world": settings.world, "controller": settings.controller, "task": settings.task}
         if not path:
             raise InputError("recorder needs parameter path (the bag folder to create)")
         if Path(path).exists():
             raise InputError(f"bag folder {path} exists already")
         self.bag_path = Path(path)
-        self.writer = BagWriter(self.bag_path, split_bytes=int(split_mb * 1e6), compression=compression,
+        self.writer = BagWriter(self.bag_path, split_bytes=int(settings.split_mb * 1e6), compression=settings.compression,
                                 custom_data={key: value for key, value in custom.items() if value})
         self.subscribed: set[str] = set()
         self.closed = False
@@ -85,8 +83,8 @@ class RecorderNode(GraphNode):
         for name, msgtype in GRAPH_TYPES.items():
             profile = topics.GRAPH_QOS[name]
             self._subscribe(name, msgtype, _recording_qos(profile.durability, profile.reliability), [profile])
-        self.create_timer(discovery_s, self._discover, clock=self.steady_clock)
-        self.create_timer(flush_s, self._flush, clock=self.steady_clock)
+        self.create_timer(settings.discovery_period_s, self._discover, clock=self.steady_clock)
+        self.create_timer(settings.flush_period_s, self._flush, clock=self.steady_clock)
         self.started = time.monotonic()
         self.set_status(OK, "ready")
 

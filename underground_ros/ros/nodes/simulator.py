@@ -15,7 +15,7 @@ the current state (the start, or where the last flight ended; after a collision 
 put back at the start): the simulator latches it on ``/task/goal`` stamped with the flight's
 first step, then publishes that step's odometry. Collisions and success follow the paper's
 rules (``core.episode.TaskJudge``); the final ``/task/status`` carries the flight's figures
-(``core.episode.flight_metrics`` on the simulator's exact states). Between flights sim time
+(``core.episode.flight_figures`` on the simulator's exact states). Between flights sim time
 stands still in lock-step.
 
 Ordering: ``/task/goal`` and ``/task/status`` are acknowledged by every subscriber before the
@@ -38,8 +38,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from underground_ros.core import dynamics
-from underground_ros.core.control.failsafe import HoverHold
-from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge, flight_metrics
+from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
+from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge, flight_figures
 from underground_ros.core.errors import InputError
 from underground_ros.core.frames import core_to_map_points, map_to_core_points
 from underground_ros.core.params import QuadrotorParams
@@ -48,11 +48,15 @@ from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     goal_to_pose,
     joint_state_to_controls,
+    ns_to_seconds,
+    ns_to_stamp,
     pose_to_goal,
+    seconds_to_ns,
     state_to_odometry,
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import SimulatorSettings
 
 __all__ = ["SimulatorNode", "check_goal", "status_values", "main", "IDLE", "REJECTED"]
 
@@ -106,15 +110,10 @@ class SimulatorNode(GraphNode):
         super().__init__("simulator", **kwargs)
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
         self.rules = declare_dataclass(self, "rules", EpisodeRules)
-        start = self.declare_value("start", [math.nan, math.nan, math.nan],
-                                   "Start position [m; map frame, z up]; NaN = the world's default start (its task 0).")
-        self.world_name = self.declare_value("world", "", "World name, for the default start.")
-        self.realtime = self.declare_value("realtime", False, "Step on the wall clock with the latest command instead of lock-step.")
-        self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: re-publish the step's odometry when no command came for this long [s, wall].")
-        self.command_timeout_s = self.declare_value("command_timeout_s", 0.5, "Realtime: hover when the latest command is older than this [s, sim].")
-        self.start = self._start_position(start)
-        self.dt_ns = int(round(self.quadrotor.dt * 1e9))
-        self.failsafe = HoverHold(self.quadrotor)
+        self.settings = declare_dataclass(self, "", SimulatorSettings)
+        self.start = self._start_position(self.settings.start)
+        self.dt_ns = seconds_to_ns(self.quadrotor.dt)
+        self.failsafe = HoverHold(self.quadrotor, declare_dataclass(self, "failsafe", FailsafeParams))
         """Realtime: what flies when no command came for ``command_timeout_s`` (core/control/failsafe.py)."""
 
         self.sdf: SignedDistanceField | None = None
@@ -146,23 +145,22 @@ class SimulatorNode(GraphNode):
     def _start_position(self, start: list[float]) -> NDArray[np.float64]:
         if len(start) == 3 and all(math.isfinite(v) for v in start):
             return map_to_core_points(start)
-        if not self.world_name:
+        if not self.settings.world:
             raise InputError("simulator needs a start position (parameter start) or a world with stored tasks")
         from underground_ros.core.tasks import load_tasks
 
-        return load_tasks(self.world_name)[0].start.copy()
+        return load_tasks(self.settings.world)[0].start.copy()
 
     # -- time and publishing --------------------------------------------------------------------
 
     def stamp(self) -> Time:
         """Stamp of the current step."""
-        nanoseconds = self.step_index * self.dt_ns
-        return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+        return ns_to_stamp(self.step_index * self.dt_ns)
 
     @property
     def time_s(self) -> float:
         """Sim time of the current step [s]."""
-        return self.step_index * self.dt_ns * 1e-9
+        return ns_to_seconds(self.step_index * self.dt_ns)
 
     def _publish_state(self) -> None:
         stamp = self.stamp()
@@ -189,7 +187,7 @@ class SimulatorNode(GraphNode):
         self.sdf = sdf
         self.create_subscription(PoseStamped, topics.GOAL_POSE, self._on_goal, topics.subscriber_qos(topics.GOAL_POSE))
         self.create_subscription(JointState, topics.CMD, self._on_command, topics.subscriber_qos(topics.CMD))
-        if self.realtime:
+        if self.settings.realtime:
             self.create_timer(self.quadrotor.dt, self._realtime_tick, clock=self.steady_clock)
         else:
             self.create_timer(0.25, self._watchdog, clock=self.steady_clock)
@@ -248,7 +246,7 @@ class SimulatorNode(GraphNode):
         except ValueError as error:
             self.get_logger().warning(f"ignored rotor command: {error}")
             return
-        if self.realtime:
+        if self.settings.realtime:
             self.latest_command = (command, stamp_ns(msg.header.stamp))
             return
         if self.status != Outcome.FLYING or stamp_ns(msg.header.stamp) != self.step_index * self.dt_ns:
@@ -282,28 +280,26 @@ class SimulatorNode(GraphNode):
         states = np.array(self.flight_states)
         controls = np.array(self.flight_controls).reshape(-1, 4)
         times = np.arange(len(states)) * self.quadrotor.dt
-        figures = flight_metrics(times, states, controls, self.quadrotor)
-        success = outcome == Outcome.SUCCEEDED
+        figures = flight_figures(outcome, times, states, controls, self.quadrotor)
+        del figures["outcome"]  # the status's message
+        duration_s = round(float(times[-1]), 4) if len(times) else 0.0
         # The status first (readers take it before the state: nothing asks a command for a step
         # that will not be flown), then the final state that closes the flight's odometry, and
         # only then the wait for the readers: a graph stopped on the status still gets the state.
-        self._publish_status(outcome, wait=False, success=success, collision=self.collided,
-                             t_done_s=figures["duration_s"] if success else None,
-                             duration_s=figures["duration_s"], mean_speed=figures["mean_speed"],
-                             path_length_m=figures["path_length_m"], mean_thrust_n=figures["mean_thrust_n"],
-                             steps=len(controls), stale_steps=self.stale_steps, failsafe_steps=self.failsafe_steps,
+        self._publish_status(outcome, wait=False, **figures, duration_s=duration_s,
+                             stale_steps=self.stale_steps, failsafe_steps=self.failsafe_steps,
                              foreign_commands=self.foreign_commands,
-                             command_timeout_s=self.command_timeout_s)
+                             command_timeout_s=self.settings.command_timeout_s)
         if publish_final_state:
             self._publish_state()
         self._status.wait_for_all_acked(_ACK_TIMEOUT)
-        self.get_logger().info(f"flight {self.flights}: {outcome} after {figures['duration_s']:.2f} s")
+        self.get_logger().info(f"flight {self.flights}: {outcome} after {duration_s:.2f} s")
 
     def _watchdog(self) -> None:
         if self.status != Outcome.FLYING:
             return
-        waited = (self.steady_clock.now().nanoseconds - self.last_publish_ns) * 1e-9
-        if waited >= self.resend_after_s:
+        waited = ns_to_seconds(self.steady_clock.now().nanoseconds - self.last_publish_ns)
+        if waited >= self.settings.resend_after_s:
             self.get_logger().warning(f"no command for step {self.step_index} after {waited:.1f} s: re-publishing it")
             self._publish_state()
 
@@ -315,7 +311,7 @@ class SimulatorNode(GraphNode):
             if self.latest_command is not None:
                 latest, stamp = self.latest_command
                 fresh = stamp == step_stamp
-                if step_stamp - stamp <= self.command_timeout_s * 1e9:
+                if step_stamp - stamp <= seconds_to_ns(self.settings.command_timeout_s):
                     command = latest
             if not fresh:
                 self.stale_steps += 1
@@ -333,7 +329,7 @@ class SimulatorNode(GraphNode):
 
     def diagnostic_values(self) -> dict[str, str]:
         return {"status": self.status, "t_s": f"{self.time_s:.3f}", "step": str(self.step_index),
-                "flights": str(self.flights), "mode": "realtime" if self.realtime else "lock-step",
+                "flights": str(self.flights), "mode": "realtime" if self.settings.realtime else "lock-step",
                 "stale_steps": str(self.stale_steps)}
 
 

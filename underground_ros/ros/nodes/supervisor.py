@@ -37,8 +37,8 @@ from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
-from underground_ros.core.control.failsafe import HoverHold
-from underground_ros.core.episode import Outcome
+from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
+from underground_ros.core.episode import Outcome, mode_fractions
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.sdf import SignedDistanceField
@@ -48,10 +48,14 @@ from underground_ros.ros.conversions import (
     controls_to_joint_state,
     diagnostic_values,
     joint_state_to_controls,
+    ns_to_seconds,
+    ns_to_stamp,
     odometry_to_state,
+    seconds_to_ns,
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.settings import SupervisorNodeSettings
 
 __all__ = ["SupervisorNode", "ControllerLink", "main"]
 
@@ -104,7 +108,7 @@ class ControllerLink:
         """Do not use this controller until ``stamp + retry_after_ns``."""
         self.dropped_until_ns = stamp + retry_after_ns
         self.drops += 1
-        self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {stamp * 1e-9:.3f} s: {why}")
+        self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {ns_to_seconds(stamp):.3f} s: {why}")
 
     def request(self, msg: Odometry, replan: bool = False) -> None:
         """Ask for the command of ``msg``'s step (``replan``: re-plan from it first)."""
@@ -133,7 +137,7 @@ class ControllerLink:
         """Wall time since the request for ``stamp`` went out [s] (0 if none)."""
         if stamp not in self.requested:
             return 0.0
-        return (self.node.steady_clock.now().nanoseconds - self.requested[stamp][2]) * 1e-9
+        return ns_to_seconds(self.node.steady_clock.now().nanoseconds - self.requested[stamp][2])
 
     def _received(self, msg: JointState) -> None:
         if not self.node.accepts_command(msg):
@@ -153,31 +157,20 @@ class SupervisorNode(GraphNode):
 
     def __init__(self, **kwargs):
         super().__init__("supervisor", **kwargs)
-        self.policy = self.declare_value("policy", "combined", "Who may fly: combined, flowmppi, mppi or safety.")
+        self.settings = declare_dataclass(self, "", SupervisorNodeSettings)
+        self.policy = self.settings.policy
         if self.policy not in POLICIES:
             raise InputError(f"unknown policy '{self.policy}': use one of {', '.join(POLICIES)}")
         self.params = declare_dataclass(self, "supervisor", SupervisorParams)
-        self.world = self.declare_value("world", "", "World name: picks the OOD monitor's shipped model when model_dir is empty.")
-        self.model_dir = self.declare_value("model_dir", "", "Trained model directory ('' = the world's shipped model).")
-        self.score_all_modes = self.declare_value(
-            "score_all_modes", True, "Publish the OOD score in every policy when a model is available (combined needs one).")
-        self.realtime = self.declare_value("realtime", False, "The simulator steps on the wall clock (else lock-step).")
-        self.torch_threads = self.declare_value(
-            "torch_threads", 1, "Torch threads of the OOD monitor (one: the controllers need the cores).")
-        self.answer_timeout_s = self.declare_value("answer_timeout_s", 60.0, "Lock-step: drop a controller that has not answered in this long [s, wall].")
-        self.heartbeat_timeout_s = self.declare_value(
-            "heartbeat_timeout_s", 10.0, "Drop a controller whose node has sent no /diagnostics for this long (dead, or hung longer than any step) [s, wall].")
         self.heartbeats: dict[str, int] = {}
         """Node name -> wall time [ns] of its last /diagnostics (controllers only)."""
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics,
                                  topics.subscriber_qos(topics.DIAGNOSTICS))
-        self.resend_after_s = self.declare_value("resend_after_s", 2.0, "Lock-step: ask again after this long without an answer [s, wall].")
-        retry_after_s = self.declare_value("retry_after_s", 1.0, "A dropped controller is tried again after this long [s, sim].")
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
-        self.failsafe = HoverHold(self.quadrotor)
+        self.failsafe = HoverHold(self.quadrotor, declare_dataclass(self, "failsafe", FailsafeParams))
         """Hover mode's commands: attitude and position held about where it began (core/control/failsafe.py)."""
-        self.dt_ns = int(round(self.quadrotor.dt * 1e9))
-        self.retry_after_ns = int(round(retry_after_s * 1e9))
+        self.dt_ns = seconds_to_ns(self.quadrotor.dt)
+        self.retry_after_ns = seconds_to_ns(self.settings.retry_after_s)
         self.supervisor = Supervisor(self.params, self.policy)
         self.monitor = None
         self.flying = False
@@ -207,18 +200,18 @@ class SupervisorNode(GraphNode):
         from underground_ros.ros.nodes.flow_mppi import model_directory
 
         try:
-            models = load_models(model_directory(self.model_dir, self.world), self.quadrotor)
+            models = load_models(model_directory(self.settings.model_dir, self.settings.world), self.quadrotor)
         except InputError as error:
             if self.policy == "combined":
                 raise
             self.get_logger().info(f"no OOD score in this run: {error}")
             return None
-        if self.torch_threads > 0:
-            torch.set_num_threads(self.torch_threads)
+        if self.settings.torch_threads > 0:
+            torch.set_num_threads(self.settings.torch_threads)
         return OodMonitor(models, sdf, threshold=self.params.threshold)
 
     def _on_map(self, sdf: SignedDistanceField) -> None:
-        if self.policy == "combined" or self.score_all_modes:
+        if self.policy == "combined" or self.settings.score_all_modes:
             self.monitor = self._load_monitor(sdf)
         # Goal and status before odometry: a waiting goal or status is always taken first.
         self.create_subscription(PoseStamped, topics.TASK_GOAL, self._on_goal, topics.subscriber_qos(topics.TASK_GOAL))
@@ -252,7 +245,7 @@ class SupervisorNode(GraphNode):
         if msg.message == Outcome.FLYING:
             self.flight_number = flight
             self.flying = True
-        elif msg.message in Outcome.TERMINAL and flight >= self.flight_number:
+        elif Outcome.ends_flight(msg.message) and flight >= self.flight_number:
             self.flight_number = flight
             self.flying = False
             self.waiting = None
@@ -286,7 +279,7 @@ class SupervisorNode(GraphNode):
     def _decide(self) -> None:
         stamp, msg = self.step_stamp, self.odom
         learned_ok = self.learned is not None and self.learned.ok(stamp)
-        decision = self.supervisor.update(stamp * 1e-9, self.score, learned_ok, self.safety.ok(stamp))
+        decision = self.supervisor.update(ns_to_seconds(stamp), self.score, learned_ok, self.safety.ok(stamp))
         link = self._link(decision.mode)
         if link is None:
             self._forward(decision.mode, self.failsafe.command(odometry_to_state(msg)))
@@ -294,8 +287,8 @@ class SupervisorNode(GraphNode):
         self.failsafe.release()
         link.request(msg, replan=decision.handover)
         self.waiting = link
-        if self.realtime:
-            if link.stale(stamp, int(self.params.stale_after_s * 1e9)):
+        if self.settings.realtime:
+            if link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
                 link.drop(stamp, self.retry_after_ns, f"no fresh command for {self.params.stale_after_s} s")
                 self._decide()
             return
@@ -303,7 +296,7 @@ class SupervisorNode(GraphNode):
             self._on_answer(link, stamp)
 
     def _on_answer(self, link: ControllerLink, stamp: int) -> None:
-        if self.realtime:
+        if self.settings.realtime:
             self._on_answer_realtime(link, stamp)
             return
         if link is not self.waiting or stamp != self.step_stamp or self.forwarded is not None:
@@ -322,17 +315,17 @@ class SupervisorNode(GraphNode):
         if command is None:
             link.drop(self.step_stamp, self.retry_after_ns, "its command is not finite")
             self._decide()
-        elif self.step_stamp - stamp <= self.params.stale_after_s * 1e9:
+        elif self.step_stamp - stamp <= seconds_to_ns(self.params.stale_after_s):
             self._forward(self.supervisor.mode, command, stamp)
 
     def _forward(self, mode: str, command: NDArray[np.float64], stamp: int | None = None) -> None:
         stamp = self.step_stamp if stamp is None else stamp
-        self.waiting = None if not self.realtime else self.waiting
+        self.waiting = None if not self.settings.realtime else self.waiting
         self.mode_counts[mode] = self.mode_counts.get(mode, 0) + 1
         self.steps += 1
         self._mode.publish(String(data=mode))
         self.forwarded = controls_to_joint_state(command, self.odom.header.stamp if stamp == self.step_stamp
-                                                 else _time(stamp))
+                                                 else ns_to_stamp(stamp))
         self.forwarded.header.frame_id = self.run_id  # the simulator takes only this graph's commands
         self._cmd.publish(self.forwarded)
 
@@ -345,43 +338,38 @@ class SupervisorNode(GraphNode):
     def heartbeat_ok(self, name: str) -> bool:
         """Whether the node ``name`` is alive: no heartbeat seen yet (it may not report), or one recent enough."""
         last = self.heartbeats.get(name)
-        return last is None or self.steady_clock.now().nanoseconds - last <= self.heartbeat_timeout_s * 1e9
+        return last is None or self.steady_clock.now().nanoseconds - last <= seconds_to_ns(self.settings.heartbeat_timeout_s)
 
     def _watchdog(self) -> None:
         link, stamp = self.waiting, self.step_stamp
         if link is None or stamp is None or not self.flying:
             return
-        if self.realtime:
+        if self.settings.realtime:
             return  # staleness is judged on the next odometry (sim time)
         if link.node.count_subscribers(link.request_topic) == 0:
             link.drop(stamp, self.retry_after_ns, "its node is gone")
             self._decide()
             return
         if not self.heartbeat_ok(link.node_name):
-            link.drop(stamp, self.retry_after_ns, f"no heartbeat from {link.node_name} in {self.heartbeat_timeout_s} s")
+            link.drop(stamp, self.retry_after_ns, f"no heartbeat from {link.node_name} in {self.settings.heartbeat_timeout_s} s")
             self._decide()
             return
         waited = link.waited_s(stamp)
-        if waited >= self.answer_timeout_s:
+        if waited >= self.settings.answer_timeout_s:
             link.drop(stamp, self.retry_after_ns, f"no answer in {waited:.0f} s")
             self._decide()
-        elif waited >= self.resend_after_s and int(waited / self.resend_after_s) > int((waited - 0.1) / self.resend_after_s):
+        elif waited >= self.settings.resend_after_s and int(waited / self.settings.resend_after_s) > int((waited - 0.1) / self.settings.resend_after_s):
             link.resend(stamp)
 
     def diagnostic_values(self) -> dict[str, str]:
-        total = max(sum(self.mode_counts.values()), 1)
         values = {"policy": self.policy, "mode": self.supervisor.mode, "switches": str(self.supervisor.switches),
                   "monitor": "on" if self.monitor is not None else "off"}
-        values.update({f"fraction_{mode}": f"{count / total:.3f}" for mode, count in sorted(self.mode_counts.items())})
+        values.update({f"fraction_{mode}": f"{share:.3f}" for mode, share in mode_fractions(self.mode_counts).items()})
         if self.score is not None and math.isfinite(self.score):
             values["ood_score"] = f"{self.score:.3f}"
         return values
 
 
-def _time(stamp: int):
-    from builtin_interfaces.msg import Time
-
-    return Time(sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000)
 
 
 def main(args=None) -> None:

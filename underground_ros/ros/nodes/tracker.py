@@ -1,19 +1,23 @@
 """Tracker: the safety controller's AL-iLQR tracking, with its plans made by the planner node.
 
-The node runs the core :class:`~underground_ros.core.control.safety.SafetyController` unchanged
-except for where its plans come from: its planner is a :class:`RemotePlanner`, which returns the
-plan the planner node sent for exactly that start state and goal, or raises
-:class:`PlanPending`. The node then sends ``/planner/request`` and answers the step once
-``/planner/trajectory`` (stamped like the request) is in, by asking the controller to re-plan
-from the same state again. So the controller decides when to re-plan (new goal, handover, large
-tracking error) exactly as in-process, and a lock-step run flies the same commands as
-``fly.py --controller safety``.
+The node runs the core :class:`~underground_ros.core.control.safety.SafetyController` with a
+:class:`RemotePlanner` as its plan source: the plan the planner node sent for exactly that start
+state and goal, or "pending" (``None``). A step whose plan is pending gets no command yet
+(``command`` returns ``None``, and the controller holds the request in ``pending_plan``): the
+node sends ``/planner/request`` and answers the step once ``/planner/trajectory`` (stamped like
+the request) is in, by asking the controller for the same step again. So the controller decides
+when to re-plan (new goal, handover, large tracking error) exactly as in-process, and a
+lock-step run flies the same commands as ``fly.py --controller safety``.
+
+Retries are the supervisor's: when it asks again for a step that waits for its plan, the node
+sends the plan request again (the planner answers a repeated request from its cache), so a lost
+request or trajectory costs one resend period, not the flight.
 
 Topics: ``/task/goal`` (a new flight: plan at once from its first state, taken from
 ``/quadrotor/odom``), ``/controller/safety/request`` (answer a step), ``/controller/safety/replan``
 (the supervisor's handover: re-plan from this state, then answer it), ``/planner/trajectory``;
-answers on ``/controller/safety/cmd``. Parameters: ``config/tracker.yaml`` (section ``tracker``),
-``config/planner.yaml`` (``scp``, for the controller's own checks) and ``config/quadrotor.yaml``.
+answers on ``/controller/safety/cmd``. Parameters: ``config/tracker.yaml`` (sections ``tracker``
+and ``replanning``, and the node's ``realtime``) and ``config/quadrotor.yaml``.
 """
 
 from __future__ import annotations
@@ -23,36 +27,24 @@ import struct
 import types
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from underground_ros.core.control.safety import SafetyController
+from underground_ros.core.control.safety import SafetyController, SafetySettings
 from underground_ros.core.errors import InputError
-from underground_ros.core.params import ScpParams, TrackerParams
+from underground_ros.core.params import TrackerParams
 from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.nodes.base import run_node, stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.plan_messages import request_message, trajectory_to_plan
+from underground_ros.ros.settings import TrackerSettings
 
-__all__ = ["TrackerNode", "RemotePlanner", "PlanPending", "ReceivedPlan", "main"]
-
-
-class PlanPending(Exception):  # noqa: N818 - a signal, not an error
-    """The controller asked for a plan the planner node has not sent yet.
-
-    Attributes:
-        state: (12,) start state [core frame].
-        goal: (3,) goal [m; core NED].
-    """
-
-    def __init__(self, state: NDArray[np.float64], goal: NDArray[np.float64]):
-        super().__init__("plan pending")
-        self.state = state
-        self.goal = goal
+__all__ = ["TrackerNode", "RemotePlanner", "ReceivedPlan", "main"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -72,12 +64,12 @@ class ReceivedPlan:
     scp: object = dataclasses.field(default_factory=lambda: types.SimpleNamespace(status="converged"))
 
 
-def _key(state: NDArray[np.float64], goal: NDArray[np.float64]) -> bytes:
-    return np.asarray(state, dtype=np.float64).tobytes() + np.asarray(goal, dtype=np.float64).tobytes()
+def _bytes(values: NDArray[np.float64]) -> bytes:
+    return np.asarray(values, dtype=np.float64).tobytes()
 
 
 class RemotePlanner:
-    """Stands in for ``SafetyPlanner`` inside the controller: plans come from the planner node.
+    """The controller's plan source in the graph: plans the planner node sent (a :class:`PlanSource`).
 
     Args:
         exact: a plan is used only from exactly the state it was asked for (lock-step). In
@@ -87,28 +79,26 @@ class RemotePlanner:
 
     def __init__(self, exact: bool = True) -> None:
         self.exact = exact
-        self._results: dict[bytes, ReceivedPlan | InputError] = {}
-        self._latest: dict[bytes, ReceivedPlan | InputError] = {}
+        self._delivered: tuple[bytes, bytes, ReceivedPlan | InputError] | None = None
+        """(start state bytes, goal bytes, the answer) of the planner node's last answer."""
 
     def deliver(self, state: NDArray[np.float64], goal: NDArray[np.float64], result: ReceivedPlan | InputError) -> None:
-        """Store the planner node's answer for a start state and goal (only the latest few are kept)."""
-        self._results[_key(state, goal)] = result
-        self._latest = {np.asarray(goal, dtype=np.float64).tobytes(): result}
-        while len(self._results) > 4:
-            self._results.pop(next(iter(self._results)))
+        """Keep the planner node's answer for a start state (12,) and goal (3,)."""
+        self._delivered = (_bytes(state), _bytes(goal), result)
 
-    def plan(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> ReceivedPlan:
-        """The delivered plan from exactly ``state`` to ``goal``.
+    def plan(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> ReceivedPlan | None:
+        """The delivered plan from ``state`` to ``goal`` (any state, in realtime), or ``None`` (pending).
 
         Raises:
-            PlanPending: none was delivered yet.
             InputError: the planner found no usable plan.
         """
-        result = self._results.get(_key(state, goal))
-        if result is None and not self.exact:
-            result = self._latest.pop(np.asarray(goal, dtype=np.float64).tobytes(), None)
-        if result is None:
-            raise PlanPending(np.array(state, dtype=np.float64), np.array(goal, dtype=np.float64))
+        if self._delivered is None or self._delivered[1] != _bytes(goal):
+            return None
+        if self.exact and self._delivered[0] != _bytes(state):
+            return None
+        result = self._delivered[2]
+        if not self.exact:  # in realtime a plan is flown once; the next re-plan asks afresh
+            self._delivered = None
         if isinstance(result, InputError):
             raise result
         return result
@@ -119,21 +109,20 @@ class TrackerNode(ControllerNode):
 
     def __init__(self, **kwargs):
         super().__init__("tracker", "safety", **kwargs)
-        self.scp = declare_dataclass(self, "scp", ScpParams)
         self.tracker = declare_dataclass(self, "tracker", TrackerParams)
-        realtime = self.declare_value("realtime", False, "The simulator steps on the wall clock: fly the latest plan from where the vehicle is.")
-        self.remote = RemotePlanner(exact=not realtime)
-        self.plan_missing = False
-        self.waiting: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None  # stamp, state, goal
-        self.pending: Odometry | None = None
+        self.replanning = declare_dataclass(self, "replanning", SafetySettings)
+        self.settings = declare_dataclass(self, "", TrackerSettings)
+        self.remote = RemotePlanner(exact=not self.settings.realtime)
+        self.asked: tuple[Time, NDArray[np.float64], NDArray[np.float64]] | None = None
+        """(stamp, state, goal) of the plan request the planner node has not answered yet."""
+        self.deferred: Odometry | None = None
+        """The step that waits for that answer."""
         self.plans_received = 0
         self._request = self.create_publisher(MultiDOFJointTrajectory, topics.PLANNER_REQUEST,
                                               topics.publisher_qos(topics.PLANNER_REQUEST))
 
     def build(self, sdf: SignedDistanceField) -> SafetyController:
-        controller = SafetyController(sdf, self.quadrotor, self.scp, self.tracker)
-        controller.planner = self.remote
-        return controller
+        return SafetyController(self.quadrotor, self.tracker, self.replanning, self.remote)
 
     def subscribe_requests(self) -> None:
         super().subscribe_requests()
@@ -145,27 +134,26 @@ class TrackerNode(ControllerNode):
 
     # -- planning ---------------------------------------------------------------------------------
 
-    def _ask_planner(self, pending: PlanPending, msg: Odometry) -> None:
-        self.plan_missing = True
-        stamp = stamp_ns(msg.header.stamp)
-        if self.waiting is not None and _key(self.waiting[1], self.waiting[2]) == _key(pending.state, pending.goal):
-            return  # already asked for this one
-        self.waiting = (stamp, pending.state, pending.goal)
-        self._request.publish(request_message(pending.state, pending.goal, msg.header.stamp))
+    def _ask_planner(self, msg: Odometry) -> None:
+        """Send the controller's pending plan request, stamped with ``msg``'s step."""
+        state, goal = self.controller.pending_plan
+        self.asked = (msg.header.stamp, state, goal)
+        self._request.publish(request_message(state, goal, msg.header.stamp))
 
     def reset_controller(self, state: NDArray[np.float64], goal: NDArray[np.float64], msg: Odometry | None = None) -> None:
         try:
             self.controller.reset(state, goal)
-        except PlanPending as pending:
-            self._ask_planner(pending, msg)
-        except InputError as error:  # a delivered failure for this very state: the next answer holds
-            self.plan_missing = True
+        except InputError as error:  # an answer already in for this very state: the first step holds
+            self.controller.request_replan()
             self.get_logger().warning(f"no plan: {error}")
+            return
+        if self.controller.pending_plan is not None:
+            self._ask_planner(msg)
 
     def on_goal(self, msg) -> None:
         super().on_goal(msg)
-        self.pending = None
-        self.waiting = None
+        self.deferred = None
+        self.asked = None
 
     def on_odom_raw(self, data: bytes) -> None:
         """Plan at once when a flight starts (the planner plans on each new goal)."""
@@ -183,11 +171,11 @@ class TrackerNode(ControllerNode):
         self.reset_controller(odometry_to_state(msg), self.goal, msg)
 
     def on_trajectory(self, msg: MultiDOFJointTrajectory) -> None:
-        """The planner's answer to our request: hand it to the controller, answer a waiting step."""
-        if self.waiting is None or stamp_ns(msg.header.stamp) != self.waiting[0]:
+        """The planner's answer to our request: hand it to the controller, answer the waiting step."""
+        if self.asked is None or stamp_ns(msg.header.stamp) != stamp_ns(self.asked[0]):
             return
-        _, state, goal = self.waiting
-        self.waiting = None
+        _, state, goal = self.asked
+        self.asked = None
         if msg.points:
             try:
                 states, controls = trajectory_to_plan(msg)
@@ -200,15 +188,18 @@ class TrackerNode(ControllerNode):
         else:
             result = InputError("the planner found no usable plan")
         self.remote.deliver(state, goal, result)
-        if self.pending is not None:
-            pending, self.pending = self.pending, None
-            self.on_request(pending)
+        if self.deferred is not None:
+            deferred, self.deferred = self.deferred, None
+            self.on_request(deferred)
 
     # -- answers ----------------------------------------------------------------------------------
 
     def on_request(self, msg: Odometry) -> None:
-        if self.pending is not None and stamp_ns(self.pending.header.stamp) == stamp_ns(msg.header.stamp):
-            return  # still waiting for this step's plan
+        if self.deferred is not None and stamp_ns(self.deferred.header.stamp) == stamp_ns(msg.header.stamp):
+            if self.asked is not None:  # asked again: the request or its answer may be lost, so resend it
+                stamp, state, goal = self.asked
+                self._request.publish(request_message(state, goal, stamp))
+            return
         super().on_request(msg)
 
     def on_replan(self, msg: Odometry) -> None:
@@ -223,18 +214,14 @@ class TrackerNode(ControllerNode):
     def answer(self, msg: Odometry, state: NDArray[np.float64]) -> None:
         if self.needs_reset:
             self._reset_from(msg)
-        if self.waiting is not None:
-            self.pending = msg
+        if self.asked is not None:  # the planner has not answered: this step waits for it
+            self.deferred = msg
             return
-        if self.plan_missing:
-            self.controller.request_replan()
-        try:
-            command = self.controller.command(self.time_in_flight(msg), state)
-        except PlanPending as pending:
-            self._ask_planner(pending, msg)
-            self.pending = msg
+        command = self.controller.command(self.time_in_flight(msg), state)
+        if command is None:  # this step needs a plan: ask for it, answer when it is in
+            self._ask_planner(msg)
+            self.deferred = msg
             return
-        self.plan_missing = False
         self.publish_command(msg, command)
 
     def diagnostic_values(self) -> dict[str, str]:

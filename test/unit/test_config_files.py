@@ -1,0 +1,178 @@
+"""Every config file against its dataclasses: no unknown key, no missing or unused field, one value.
+
+Each ``config/*.yaml`` holds sections (``quadrotor: {...}``), each one a core dataclass, and
+bare values, which are the node's own settings class (``underground_ros/ros/settings.py``). The
+file's values are the settings every entry point flies; the dataclass defaults mirror them for
+code that builds a dataclass directly, and this test holds the two equal. A field that no code
+reads is a setting that does nothing, and fails here too. A bad value in any file is one line
+naming the file, the section and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from underground_ros.core.control.costs import CostParams
+from underground_ros.core.control.failsafe import FailsafeParams
+from underground_ros.core.control.flow_mppi import FlowMppiParams
+from underground_ros.core.control.learned import CombinedSettings
+from underground_ros.core.control.mppi import MppiParams
+from underground_ros.core.control.safety import SafetySettings
+from underground_ros.core.episode import EpisodeRules
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import (
+    ROS_BUILT_IN_PARAMETERS,
+    QuadrotorParams,
+    ScpParams,
+    TaskSetParams,
+    TrackerParams,
+    from_mapping,
+    load_params,
+)
+from underground_ros.core.paths import CONFIG_DIR, REPO_ROOT
+from underground_ros.core.supervisor import SupervisorParams
+from underground_ros.core.worlds import _RECIPES
+from underground_ros.ros.settings import (
+    FlowMppiNodeSettings,
+    MapServerSettings,
+    NodeSettings,
+    PlannerSettings,
+    RecorderSettings,
+    SamplingControllerSettings,
+    SimulatorSettings,
+    SupervisorNodeSettings,
+    TrackerSettings,
+)
+
+SECTIONS: dict[str, dict[str, type]] = {
+    "quadrotor.yaml": {"quadrotor": QuadrotorParams},
+    "failsafe.yaml": {"failsafe": FailsafeParams},
+    "nodes.yaml": {"": NodeSettings},
+    "map_server.yaml": {"": MapServerSettings},
+    "simulator.yaml": {"": SimulatorSettings, "rules": EpisodeRules},
+    "planner.yaml": {"": PlannerSettings, "scp": ScpParams},
+    "tracker.yaml": {"": TrackerSettings, "tracker": TrackerParams, "replanning": SafetySettings},
+    "mppi.yaml": {"": SamplingControllerSettings, "mppi": MppiParams, "cost": CostParams},
+    "flow_mppi.yaml": {"": FlowMppiNodeSettings, "flow_mppi": FlowMppiParams},
+    "supervisor.yaml": {"": SupervisorNodeSettings, "supervisor": SupervisorParams, "combined": CombinedSettings},
+    "recorder.yaml": {"": RecorderSettings},
+    "tasks.yaml": {"tasks": TaskSetParams},
+}
+"""File -> section ("" = the bare values) -> the dataclass it fills. worlds.yaml: WORLD_RECIPES."""
+
+CASES = [(file, section, cls) for file, sections in SECTIONS.items() for section, cls in sections.items()]
+PACKAGE_SOURCE = "\n".join(path.read_text() for path in sorted((REPO_ROOT / "underground_ros").rglob("*.py")))
+
+
+def _parameters(file: str) -> dict:
+    return yaml.safe_load((CONFIG_DIR / file).read_text())["/**"]["ros__parameters"]
+
+
+def _read(cls: type, name: str) -> bool:
+    """Whether the package reads field ``name`` of ``cls`` (an attribute access, or ``replace(..., name=``)."""
+    return re.search(rf"\.{name}\b", PACKAGE_SOURCE) is not None
+
+
+def test_every_config_file_is_mapped():
+    files = {path.name for path in CONFIG_DIR.glob("*.yaml")}
+    assert files == set(SECTIONS) | {"worlds.yaml"}
+    for file, sections in SECTIONS.items():
+        document = _parameters(file)
+        named = {key for key, value in document.items() if isinstance(value, dict)}
+        assert named == set(sections) - {""}, file
+        bare = {key for key, value in document.items() if not isinstance(value, dict)} - set(ROS_BUILT_IN_PARAMETERS)
+        assert bool(bare) == ("" in sections), file
+
+
+@pytest.mark.parametrize(("file", "section", "cls"), CASES, ids=[f"{f}:{s or 'top'}" for f, s, _ in CASES])
+def test_file_keys_are_the_dataclass_fields_and_its_values_the_defaults(file, section, cls):
+    document = _parameters(file)
+    values = ({key: value for key, value in document.items()
+               if not isinstance(value, dict) and key not in ROS_BUILT_IN_PARAMETERS}
+              if section == "" else document[section])
+    fields = {field.name for field in dataclasses.fields(cls)}
+    assert set(values) == fields, f"{file} [{section}]: unknown {set(values) - fields}, missing {fields - set(values)}"
+    loaded, defaults = from_mapping(cls, values), cls()
+    for name in sorted(fields):
+        expected, got = getattr(defaults, name), getattr(loaded, name)
+        same = got == expected or (isinstance(got, tuple) and len(got) == len(expected)
+                                   and all(a == b or (a != a and b != b) for a, b in zip(got, expected, strict=True)))
+        assert same, f"{file} [{section}] {name}: file {got!r}, dataclass default {expected!r}"
+    unused = sorted(name for name in fields if not _read(cls, name))
+    assert not unused, f"{cls.__name__} fields no code reads: {unused}"
+
+
+@pytest.mark.parametrize("world", sorted(_RECIPES))
+def test_world_recipes_match_their_dataclasses(world):
+    recipe_class = _RECIPES[world]
+    values = _parameters("worlds.yaml")["worlds"][world]
+    fields = {field.name for field in dataclasses.fields(recipe_class)}
+    assert set(values) <= fields, f"unknown keys {set(values) - fields}"
+    assert from_mapping(recipe_class, values) is not None
+    unused = sorted(name for name in fields if not _read(recipe_class, name))
+    assert not unused, f"{recipe_class.__name__} fields no code reads: {unused}"
+
+
+def _first_number(values: dict) -> str:
+    return next(key for key, value in values.items() if isinstance(value, (int, float)) and not isinstance(value, bool))
+
+
+@pytest.mark.parametrize(("file", "section", "cls"), CASES, ids=[f"{f}:{s or 'top'}" for f, s, _ in CASES])
+def test_a_bad_value_is_one_line_naming_file_section_and_field(tmp_path, file, section, cls):
+    document = yaml.safe_load((CONFIG_DIR / file).read_text())
+    values = document["/**"]["ros__parameters"]
+    target = values if section == "" else values[section]
+    numeric = [key for key, value in target.items() if isinstance(value, (int, float)) and not isinstance(value, bool)]
+    key = numeric[0] if numeric else next(iter(target))
+    target[key] = "not a number" if numeric else 12.5
+    bad = tmp_path / file
+    bad.write_text(yaml.safe_dump(document))
+    with pytest.raises(InputError) as raised:
+        load_params(cls, section, bad)
+    message = str(raised.value)
+    assert "\n" not in message and file in message and key in message
+
+
+def test_impossible_values_are_refused_in_every_section():
+    """A negative or non-finite number: each component's own checks, not only the types."""
+    for cls, field in ((MppiParams, "samples"), (FlowMppiParams, "temperature"), (CostParams, "goal_weight"),
+                       (ScpParams, "max_iterations"), (TrackerParams, "horizon_steps"), (EpisodeRules, "time_limit_s"),
+                       (SupervisorNodeSettings, "resend_after_s"), (RecorderSettings, "flush_period_s"),
+                       (FailsafeParams, "control_weight"), (SafetySettings, "replan_error_m")):
+        with pytest.raises(InputError, match=field):
+            from_mapping(cls, {field: -1})
+        with pytest.raises(InputError, match=field):
+            from_mapping(cls, {field: float("nan")})
+
+
+def _config_copy(tmp_path: Path, file: str, section: str, key: str, value) -> Path:
+    copy = tmp_path / "config"
+    shutil.copytree(CONFIG_DIR, copy)
+    document = yaml.safe_load((copy / file).read_text())
+    values = document["/**"]["ros__parameters"]
+    (values if section == "" else values[section])[key] = value
+    (copy / file).write_text(yaml.safe_dump(document))
+    return copy
+
+
+def test_a_script_with_a_bad_config_file_exits_2_with_one_error_line(tmp_path):
+    """fly.py with a broken config/mppi.yaml: ``error: ...`` and exit code 2, no traceback, nothing flown."""
+    copy = _config_copy(tmp_path, "mppi.yaml", "mppi", "samples", 0)
+    finished = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "scripts" / "fly.py"), "--world", "block", "--task", "0",
+         "--controller", "mppi", "--json"],
+        capture_output=True, text=True, timeout=300,
+        env={**__import__("os").environ, "UNDERGROUND_ROS_CONFIG_DIR": str(copy)},
+    )
+    assert finished.returncode == 2, finished.stderr
+    errors = [line for line in finished.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "mppi.yaml" in errors[0] and "samples" in errors[0], finished.stderr
+    assert "Traceback" not in finished.stderr and finished.stdout == ""

@@ -1,0 +1,194 @@
+"""The nodes' own settings: one frozen dataclass per node, declared as bare ROS parameters.
+
+The core components' settings (``QuadrotorParams``, ``ScpParams``, ``MppiParams``, ...) are
+sections of the ``config/*.yaml`` files (``quadrotor.mass``); what only a node needs (its
+timers, its world, the run's seed) sits at the top level of the node's file (``resend_after_s``)
+and is one of the dataclasses below, declared with ``declare_dataclass(node, "", cls)``. Each
+field's default is the value in its YAML file (a unit test holds every file to its classes, key
+by key), and its attribute docstring is the parameter's description.
+
+Plain dataclasses, no ROS: the configuration tests read them without rclpy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from underground_ros.core.errors import InputError
+from underground_ros.core.params import DEFAULT_RESOLUTION_M, check_numbers
+
+__all__ = [
+    "NodeSettings",
+    "MapServerSettings",
+    "SimulatorSettings",
+    "PlannerSettings",
+    "TrackerSettings",
+    "SamplingControllerSettings",
+    "FlowMppiNodeSettings",
+    "SupervisorNodeSettings",
+    "RecorderSettings",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeSettings:
+    """What every node of the graph has (``config/nodes.yaml``)."""
+
+    diagnostics_period_s: float = 1.0
+    """Period of the /diagnostics report [s, wall clock]."""
+    run_id: str = ""
+    """This graph's run token: rotor commands are taken only with header.frame_id equal to it
+    ('' = any). bringup sets a fresh one per run."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("diagnostics_period_s",))
+
+
+@dataclasses.dataclass(frozen=True)
+class MapServerSettings:
+    """Which world the map server loads (``config/map_server.yaml``)."""
+
+    world: str = "chamber"
+    """World: block, pillars, tunnels, chamber, or a mesh/point-cloud path."""
+    resolution: float = DEFAULT_RESOLUTION_M
+    """Voxel edge [m]."""
+    free_point: str = ""
+    """For scans: 'X Y Z', a point in free space in the file's own frame; '' = automatic."""
+    up_axis: str = "z"
+    """For scans: the file's up axis (z, or y for Blender/OBJ exports)."""
+    use_cache: bool = True
+    """Read and write the on-disk map cache."""
+    cloud_stride: int = 1
+    """Publish every n-th surface point on /map/cloud (1 = all)."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("resolution", "cloud_stride"))
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulatorSettings:
+    """How the simulator steps (``config/simulator.yaml``; the task rules are its ``rules`` section)."""
+
+    start: tuple[float, ...] = (math.nan, math.nan, math.nan)
+    """Start position [m; map frame, z up]; NaN = the world's default start (its task 0)."""
+    world: str = ""
+    """World name, for the default start."""
+    realtime: bool = False
+    """Step on the wall clock with the latest command instead of lock-step."""
+    resend_after_s: float = 2.0
+    """Lock-step: re-publish the step's odometry when no command came for this long [s, wall]."""
+    command_timeout_s: float = 0.5
+    """Realtime: hover when the latest command is older than this [s, sim]."""
+
+    def __post_init__(self) -> None:
+        if len(self.start) != 3:
+            raise InputError(f"SimulatorSettings.start needs three numbers, got {len(self.start)}")
+        check_numbers(self, positive=("resend_after_s", "command_timeout_s"))
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings:
+    """What the planner node shows (``config/planner.yaml``; SCP is its ``scp`` section)."""
+
+    path_stride: int = 4
+    """Publish every n-th plan step on /planner/path."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("path_stride",))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerSettings:
+    """How the tracker uses the planner's plans (``config/tracker.yaml``)."""
+
+    realtime: bool = False
+    """The simulator steps on the wall clock: fly the latest plan from where the vehicle is."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingControllerSettings:
+    """The MPPI and FlowMPPI nodes' run settings (``config/mppi.yaml``, which both nodes read)."""
+
+    seed: int = 0
+    """Seed of the controller's sampling generator (as fly.py --seed)."""
+    torch_threads: int = 0
+    """Torch intra-op threads (0 = torch's default, as fly.py)."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, non_negative=("torch_threads",))
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowMppiNodeSettings:
+    """Which trained model the FlowMPPI node loads (``config/flow_mppi.yaml``)."""
+
+    world: str = ""
+    """World name: picks the shipped model when model_dir is empty."""
+    model_dir: str = ""
+    """Trained model directory ('' = the world's shipped model)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SupervisorNodeSettings:
+    """Who flies, and how the supervisor waits for answers (``config/supervisor.yaml``).
+
+    The supervisor is the one layer that retries a controller: it re-asks after
+    ``resend_after_s`` (a controller answers a repeated request with the same command, and the
+    tracker re-sends its plan request), drops a controller after ``answer_timeout_s`` or
+    ``heartbeat_timeout_s``, and tries a dropped one again after ``retry_after_s``.
+    """
+
+    policy: str = "combined"
+    """Who may fly: combined, flowmppi, mppi or safety."""
+    world: str = ""
+    """World name: picks the OOD monitor's shipped model when model_dir is empty."""
+    model_dir: str = ""
+    """Trained model directory ('' = the world's shipped model)."""
+    score_all_modes: bool = True
+    """Publish the OOD score in every policy when a model is available (combined needs one)."""
+    realtime: bool = False
+    """The simulator steps on the wall clock (else lock-step)."""
+    torch_threads: int = 1
+    """Torch threads of the OOD monitor (one: the controllers need the cores)."""
+    answer_timeout_s: float = 60.0
+    """Lock-step: drop a controller that has not answered in this long [s, wall] (plans take seconds)."""
+    heartbeat_timeout_s: float = 10.0
+    """Drop a controller whose node has sent no /diagnostics for this long: dead, or hung longer
+    than any step [s, wall]. A busy step blocks its node's heartbeat too (3 s dropped MPPI in an
+    end-to-end flight)."""
+    resend_after_s: float = 2.0
+    """Lock-step: ask again after this long without an answer [s, wall]."""
+    retry_after_s: float = 1.0
+    """A dropped controller is tried again after this long [s, sim]."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("answer_timeout_s", "heartbeat_timeout_s", "resend_after_s", "retry_after_s"),
+                      non_negative=("torch_threads",))
+
+
+@dataclasses.dataclass(frozen=True)
+class RecorderSettings:
+    """Where and how the recorder writes the bag (``config/recorder.yaml``)."""
+
+    path: str = ""
+    """Bag folder to create (must not exist); bringup passes --record's."""
+    split_mb: float = 512.0
+    """Start a new MCAP file past this size [MB] (0 = never)."""
+    compression: str = "zstd"
+    """MCAP chunk compression: zstd, lz4 or none."""
+    exclude: tuple[str, ...] = ("",)
+    """Topics not to record ('' entries are ignored: ROS parameters cannot be empty lists)."""
+    discovery_period_s: float = 0.5
+    """How often to look for new topics [s, wall]."""
+    flush_period_s: float = 1.0
+    """How often the bag is made durable: a crash loses at most this much [s, wall]."""
+    world: str = ""
+    """Stored in metadata.yaml custom_data (bringup passes the run's)."""
+    controller: str = ""
+    """Stored in metadata.yaml custom_data (bringup passes the run's)."""
+    task: str = ""
+    """Stored in metadata.yaml custom_data (bringup passes the run's)."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("discovery_period_s", "flush_period_s"), non_negative=("split_mb",))
