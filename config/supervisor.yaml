@@ -1,5 +1,5 @@
 # Supervisor node (underground_ros/ros/nodes/supervisor.py). Section `supervisor` is
-# core.supervisor.SupervisorParams (also read by the in-process combined controller).
+# core.control.supervisor.SupervisorParams (also read by the in-process combined controller).
 /**:
   ros__parameters:
     use_sim_time: true

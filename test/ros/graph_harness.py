@@ -11,8 +11,8 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import sdf_to_message
 

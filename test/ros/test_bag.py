@@ -8,7 +8,7 @@ import yaml
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64
 
-from underground_ros.core import dynamics
+from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter, bag_topics, read_messages
 from underground_ros.ros.conversions import seconds_to_stamp, state_to_odometry

@@ -10,7 +10,7 @@ import pytest
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.ros import conversions as cv
 
 STAMP = cv.seconds_to_stamp(12.345)

@@ -8,9 +8,9 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.serialization import serialize_message
 from rosbags.typesys import Stores, get_typestore
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
 from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter
 from underground_ros.ros.conversions import goal_to_pose, seconds_to_stamp, state_to_odometry

@@ -14,9 +14,9 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
-from underground_ros.core import dynamics
-from underground_ros.core.frames import core_to_map_points
+from underground_ros.core.mapping.frames import core_to_map_points
 from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     controls_to_joint_state,
@@ -76,7 +76,7 @@ def test_map_server_latches_the_sdf_for_a_late_subscriber(graph):
     maps = graph.listen(topics.MAP_SDF, Float32MultiArray)  # subscribes after the map went out
     assert graph.spin_until(lambda: maps)
     field = message_to_sdf(maps[0])
-    from underground_ros.core.world import load_world
+    from underground_ros.core.mapping.world import load_world
 
     world = load_world("block")
     assert field.shape == world.sdf.shape and field.resolution == 0.2

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from underground_ros.core import dynamics
-from underground_ros.core.frames import core_to_map_points
+from underground_ros.core.mapping.frames import core_to_map_points
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import plan_messages as pm
 from underground_ros.ros.conversions import seconds_to_stamp
 from underground_ros.ros.map_messages import cloud_to_points, points_to_cloud, surface_points

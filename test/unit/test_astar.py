@@ -8,9 +8,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.planning.astar import AstarPlanner, NoPathError, plan_astar
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.voxels import VoxelGrid
 
 RES = 0.1
 RADIUS = 0.12  # blocks rock plus a one-voxel margin at 0.1 m

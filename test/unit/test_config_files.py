@@ -26,8 +26,9 @@ from underground_ros.core.control.flow_mppi import FlowMppiParams
 from underground_ros.core.control.learned import CombinedSettings
 from underground_ros.core.control.mppi import MppiParams
 from underground_ros.core.control.safety import SafetySettings
-from underground_ros.core.episode import EpisodeRules
+from underground_ros.core.control.supervisor import SupervisorParams
 from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.episode import EpisodeRules
 from underground_ros.core.params import (
     ROS_BUILT_IN_PARAMETERS,
     QuadrotorParams,
@@ -38,7 +39,6 @@ from underground_ros.core.params import (
     load_params,
 )
 from underground_ros.core.paths import CONFIG_DIR, REPO_ROOT
-from underground_ros.core.supervisor import SupervisorParams
 from underground_ros.core.worlds import _RECIPES
 from underground_ros.ros.settings import (
     FlowMppiNodeSettings,

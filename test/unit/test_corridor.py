@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.planning.astar import plan_astar
 from underground_ros.core.planning.corridor import Corridor, CorridorError, sphere_corridor
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.voxels import VoxelGrid
 
 RES = 0.1
 RADIUS = 0.12

@@ -1,4 +1,4 @@
-"""Properties of the Appendix quadrotor model (underground_ros.core.dynamics)."""
+"""Properties of the Appendix quadrotor model (underground_ros.core.vehicle.dynamics)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from underground_ros.core import dynamics
-from underground_ros.core.dynamics import (
+from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.vehicle import dynamics
+from underground_ros.core.vehicle.dynamics import (
     hover_control,
     hover_state,
     rollout,
@@ -16,8 +17,7 @@ from underground_ros.core.dynamics import (
     step_jacobians,
     step_jacobians_batch,
 )
-from underground_ros.core.dynamics_torch import QuadrotorTorch, rollout_torch, step_torch
-from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.vehicle.dynamics_torch import QuadrotorTorch, rollout_torch, step_torch
 
 
 @pytest.fixture(scope="module")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from underground_ros.core import dynamics
-from underground_ros.core.episode import EpisodeRules, Outcome, flight_metrics, fly_episode
+from underground_ros.core.evaluation.episode import EpisodeRules, Outcome, flight_metrics, fly_episode
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.vehicle import dynamics
 
 PARAMS = QuadrotorParams()
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
 from underground_ros.core.params import QuadrotorParams, load_params
+from underground_ros.core.vehicle import dynamics
 
 QUAD = QuadrotorParams()
 FAILSAFE = load_params(FailsafeParams, "failsafe")

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.control.learned import CombinedController, CombinedSettings
-from underground_ros.core.episode import EpisodeRules, fly_episode
+from underground_ros.core.control.supervisor import Supervisor, SupervisorParams
+from underground_ros.core.evaluation.episode import EpisodeRules, fly_episode
 from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
 from underground_ros.core.learning.models import (
     LearnedModels,
@@ -22,11 +22,11 @@ from underground_ros.core.learning.models import (
 )
 from underground_ros.core.learning.ood import OodMonitor
 from underground_ros.core.learning.vae import VaeParams
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.supervisor import Supervisor, SupervisorParams
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.vehicle import dynamics
 
 QUAD = QuadrotorParams()
 COST = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")

@@ -13,10 +13,10 @@ from scipy.sparse.csgraph import dijkstra
 
 from underground_ros.core.control.costs import CostParams, TrajectoryCost
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField, signed_distance_transform
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import GoalDetourCache, geodesic_distances, goal_detour_field
-from underground_ros.core.sdf import SignedDistanceField, signed_distance_transform
-from underground_ros.core.sdf_torch import TorchSdf
 
 QUAD = QuadrotorParams()
 RADIUS = QUAD.radius

@@ -10,8 +10,8 @@ import pytest
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.frames import map_to_core_points
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.frames import map_to_core_points
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.worlds.mesh import (
     closing_radii,
     file_to_map_frame,

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.costs import CostParams, TrajectoryCost
 from underground_ros.core.control.mppi import MppiController, MppiParams
-from underground_ros.core.episode import EpisodeRules, fly_episode
+from underground_ros.core.evaluation.episode import EpisodeRules, fly_episode
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf_torch import TorchSdf
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.sdf_torch import TorchSdf
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.vehicle import dynamics
 
 QUAD = QuadrotorParams()
 CONFIG = CONFIG_DIR / "mppi.yaml"

@@ -9,9 +9,9 @@ import torch
 from underground_ros.core.learning.ood import auroc
 from underground_ros.core.learning.patches import PATCH_FEATURES, patch_features, sample_free_positions
 from underground_ros.core.learning.vae import SdfVae, VaeParams
-from underground_ros.core.sdf import SignedDistanceField, patch_offsets
-from underground_ros.core.sdf_torch import TorchSdf
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.sdf import SignedDistanceField, patch_offsets
+from underground_ros.core.mapping.sdf_torch import TorchSdf
+from underground_ros.core.mapping.voxels import VoxelGrid
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,12 @@ import torch
 
 from underground_ros.core.control.costs import CostParams, TrajectoryCost
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-from underground_ros.core.dynamics import hover_state
-from underground_ros.core.dynamics_torch import QuadrotorTorch
+from underground_ros.core.mapping.sdf import SignedDistanceField, signed_distance_transform
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import goal_detour_field
-from underground_ros.core.sdf import SignedDistanceField, signed_distance_transform
-from underground_ros.core.sdf_torch import TorchSdf
+from underground_ros.core.vehicle.dynamics import hover_state
+from underground_ros.core.vehicle.dynamics_torch import QuadrotorTorch
 
 QUAD = QuadrotorParams()
 

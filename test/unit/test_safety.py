@@ -11,16 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.safety import SafetyController, SafetySettings
-from underground_ros.core.episode import EpisodeRules, fly_episode
 from underground_ros.core.errors import InputError
-from underground_ros.core.frames import map_to_core_points
+from underground_ros.core.evaluation.episode import EpisodeRules, fly_episode
+from underground_ros.core.mapping.frames import map_to_core_points
+from underground_ros.core.mapping.world import load_world
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.planning.astar import NoPathError
 from underground_ros.core.planning.planner import SafetyPlanner
-from underground_ros.core.world import load_world
+from underground_ros.core.vehicle import dynamics
 
 ROOT = Path(__file__).resolve().parents[2]
 QUAD = QuadrotorParams()

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from underground_ros.core.dynamics import hover_control, hover_state, rollout, step, step_jacobians
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.corridor import sphere_signed_distance
@@ -24,6 +23,7 @@ from underground_ros.core.planning.scp import (
     resample_path,
     to_control_rate,
 )
+from underground_ros.core.vehicle.dynamics import hover_control, hover_state, rollout, step, step_jacobians
 
 MODEL = QuadrotorParams()
 SCP = ScpParams()

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from underground_ros.core.sdf import SignedDistanceField, patch_offsets
-from underground_ros.core.sdf_torch import TorchSdf
-from underground_ros.core.voxels import VoxelGrid, map_frame_axes
+from underground_ros.core.mapping.sdf import SignedDistanceField, patch_offsets
+from underground_ros.core.mapping.sdf_torch import TorchSdf
+from underground_ros.core.mapping.voxels import VoxelGrid, map_frame_axes
 
 RES = 0.1
 
@@ -132,7 +132,7 @@ def test_dilated_occupancy_grows_rock_by_the_radius(pillar_field):
 def test_transform_matches_scipy_reference(open_border):
     from scipy import ndimage
 
-    from underground_ros.core.sdf import signed_distance_transform
+    from underground_ros.core.mapping.sdf import signed_distance_transform
 
     occupied = np.random.default_rng(7).random((30, 40, 20)) < 0.3
     for axis in range(3):

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
+from underground_ros.core.control.supervisor import POLICIES, Decision, Mode, Supervisor, SupervisorParams
 from underground_ros.core.errors import InputError
-from underground_ros.core.supervisor import POLICIES, Decision, Mode, Supervisor, SupervisorParams
 
 DT = 0.025
 PARAMS = SupervisorParams(threshold=3.12, hysteresis=0.5, min_safety_s=1.0)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.tasks import generate_tasks, load_tasks, reachable_mask, save_tasks
+from underground_ros.core.mapping.world import load_world
 from underground_ros.core.params import QuadrotorParams, TaskSetParams, load_params
-from underground_ros.core.tasks import generate_tasks, load_tasks, reachable_mask, save_tasks
-from underground_ros.core.world import load_world
 from underground_ros.core.worlds import WORLD_NAMES
 
 QUAD = QuadrotorParams()

@@ -18,8 +18,8 @@ from underground_ros.core.learning.training import (
     synthetic_contexts,
     target_likelihood_loss,
 )
+from underground_ros.core.mapping.sdf import SignedDistanceField, signed_distance_transform
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField, signed_distance_transform
 
 QUAD = QuadrotorParams()
 

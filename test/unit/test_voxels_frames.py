@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from underground_ros.core.frames import core_to_map_points, map_to_core_points
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.mapping.voxels import VoxelGrid
 
 
 def test_frame_flip_is_its_own_inverse_and_turns_z_up_into_z_down():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.world import load_world
+from underground_ros.core.mapping.world import load_world
 
 
 def test_second_load_comes_from_the_cache_and_is_identical(fresh_cache):

@@ -12,9 +12,9 @@ import yaml
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.frames import map_to_core_points
-from underground_ros.core.render import render_world
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.frames import map_to_core_points
+from underground_ros.core.mapping.render import render_world
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.worlds import (
     WORLD_NAMES,
     WORLDS_CONFIG,

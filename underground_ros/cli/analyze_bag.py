@@ -1,7 +1,7 @@
 """``analyze_bag.py BAG [--flight N] [--plots DIR] --json``: a recorded flight's metrics and pictures.
 
 Metrics: fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
-mean_thrust_n, steps, mode_fractions) from ``core.episode.flight_metrics``, plus the mode
+mean_thrust_n, steps, mode_fractions) from ``core.evaluation.episode.flight_figures``, plus the mode
 switches, OOD score statistics and the bag's topics with message counts. Pictures (``--plots``):
 ``trajectory.png`` (top and side views over the map slice at the flight's median height and
 width, with the planned paths), ``ood.png`` (the score against the threshold over time, the
@@ -28,8 +28,8 @@ _MODE_COLOURS = {"learned": "tab:green", "safety": "tab:orange", "hover": "tab:r
 
 def analyze(path: Path, flight: int | None = None, with_map: bool = False):
     """Metrics (a dict) and the chosen flight of the bag at ``path`` (default: the last flight)."""
+    from underground_ros.core.control.supervisor import SupervisorParams
     from underground_ros.core.params import QuadrotorParams, load_params
-    from underground_ros.core.supervisor import SupervisorParams
     from underground_ros.ros.bag import bag_topics
     from underground_ros.ros.flight_log import read_flights
 
@@ -92,7 +92,7 @@ def plot_flight(flight, bag, directory: Path, threshold: float, dt: float) -> li
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from underground_ros.core.frames import core_to_map_points
+    from underground_ros.core.mapping.frames import core_to_map_points
 
     directory.mkdir(parents=True, exist_ok=True)
     files = []
@@ -167,8 +167,8 @@ def plot_flight(flight, bag, directory: Path, threshold: float, dt: float) -> li
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the flight's metrics; draw its pictures with --plots."""
+    from underground_ros.core.control.supervisor import SupervisorParams
     from underground_ros.core.params import QuadrotorParams, load_params
-    from underground_ros.core.supervisor import SupervisorParams
 
     parser = argparse.ArgumentParser(prog="analyze_bag.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

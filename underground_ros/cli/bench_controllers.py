@@ -38,12 +38,11 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     import zuko
     from pytorch_mppi import MPPI as PytorchMppi
 
-    from underground_ros.core import dynamics
     from underground_ros.core.control.costs import CostParams, TrajectoryCost
     from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
     from underground_ros.core.control.mppi import MppiController, MppiParams
     from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-    from underground_ros.core.dynamics_torch import QuadrotorTorch
+    from underground_ros.core.evaluation.tasks import load_tasks
     from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
     from underground_ros.core.learning.models import (
         LearnedModels,
@@ -55,11 +54,12 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         load_models,
     )
     from underground_ros.core.learning.vae import VaeParams
+    from underground_ros.core.mapping.sdf_torch import TorchSdf
+    from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
-    from underground_ros.core.sdf_torch import TorchSdf
-    from underground_ros.core.tasks import load_tasks
-    from underground_ros.core.world import load_world
+    from underground_ros.core.vehicle import dynamics
+    from underground_ros.core.vehicle.dynamics_torch import QuadrotorTorch
 
     samples, horizon = args.samples, args.horizon
     quadrotor = load_params(QuadrotorParams, "quadrotor")

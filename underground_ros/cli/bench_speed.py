@@ -46,8 +46,8 @@ def bench_esdf(args: argparse.Namespace) -> dict[str, Any]:
     """ESDF build for chamber against one raw edt transform of the same grid; cached load."""
     import edt
 
-    from underground_ros.core.sdf import signed_distance_transform
-    from underground_ros.core.world import load_world
+    from underground_ros.core.mapping.sdf import signed_distance_transform
+    from underground_ros.core.mapping.world import load_world
     from underground_ros.core.worlds import generate_world
 
     resolution = args.esdf_resolution
@@ -78,8 +78,8 @@ def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
     """Signed-distance queries of K x H points (one MPPI step's rollout), numpy and torch."""
     import torch
 
-    from underground_ros.core.sdf_torch import TorchSdf
-    from underground_ros.core.world import load_world
+    from underground_ros.core.mapping.sdf_torch import TorchSdf
+    from underground_ros.core.mapping.world import load_world
 
     world = load_world("chamber")
     count = args.samples * args.horizon
@@ -103,11 +103,11 @@ def bench_sdf_query(args: argparse.Namespace) -> dict[str, Any]:
 
 def bench_safety(args: argparse.Namespace) -> dict[str, Any]:
     """Safety stack on stored tasks: A*, corridor, SCP (compile and per-iteration solve), tracker step."""
-    from underground_ros.core import dynamics
     from underground_ros.core.control.factory import build_safety_controller
+    from underground_ros.core.evaluation.tasks import load_tasks
+    from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, load_params
-    from underground_ros.core.tasks import load_tasks
-    from underground_ros.core.world import load_world
+    from underground_ros.core.vehicle import dynamics
 
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     report: dict[str, Any] = {}

@@ -53,9 +53,9 @@ def resolve_flight(args: argparse.Namespace) -> tuple[list[float], list[float] |
     Raises:
         InputError: unknown world or task, non-finite coordinates, or no start for a world without tasks.
     """
-    from underground_ros.core.frames import core_to_map_points
-    from underground_ros.core.tasks import load_tasks
-    from underground_ros.core.world import check_world_spec
+    from underground_ros.core.evaluation.tasks import load_tasks
+    from underground_ros.core.mapping.frames import core_to_map_points
+    from underground_ros.core.mapping.world import check_world_spec
 
     check_world_spec(args.world)
     for name in ("start", "goal"):
@@ -391,7 +391,7 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
-    from underground_ros.core.episode import Outcome
+    from underground_ros.core.evaluation.episode import Outcome
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values
     from underground_ros.ros.discovery import wait_for_subscribers

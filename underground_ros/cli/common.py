@@ -74,7 +74,7 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_time_limit_argument(parser: argparse.ArgumentParser) -> None:
     """--time-limit, defaulting to ``config/simulator.yaml``'s ``rules.time_limit_s``."""
-    from underground_ros.core.episode import configured_rules
+    from underground_ros.core.evaluation.episode import configured_rules
 
     limit = configured_rules().time_limit_s
     parser.add_argument("--time-limit", type=float, default=limit,
@@ -83,7 +83,7 @@ def add_time_limit_argument(parser: argparse.ArgumentParser) -> None:
 
 def load_world_from_args(args: argparse.Namespace):
     """The world named by :func:`add_world_arguments`'s options."""
-    from underground_ros.core.world import load_world
+    from underground_ros.core.mapping.world import load_world
 
     return load_world(args.world, resolution=args.resolution, free_point=args.free_point,
                       up_axis=args.up_axis, use_cache=not args.no_cache)

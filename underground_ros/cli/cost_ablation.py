@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from underground_ros.cli.fly import task_by_index
     from underground_ros.core.control.costs import CostParams
     from underground_ros.core.control.mppi import MppiController, MppiParams
-    from underground_ros.core.episode import configured_rules, fly_episode
+    from underground_ros.core.evaluation.episode import configured_rules, fly_episode
     from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
 

@@ -41,8 +41,8 @@ def task_from_args(args: argparse.Namespace, world_name: str):
     """The task the options name: a stored one, or --start/--goal (converted to the core frame)."""
     import math
 
-    from underground_ros.core.frames import map_to_core_points
-    from underground_ros.core.tasks import Task
+    from underground_ros.core.evaluation.tasks import Task
+    from underground_ros.core.mapping.frames import map_to_core_points
 
     if args.task is not None:
         return task_by_index(world_name, args.task)
@@ -55,7 +55,7 @@ def task_from_args(args: argparse.Namespace, world_name: str):
 
 def task_by_index(world_name: str, index: int):
     """Task ``index`` of the world's stored set."""
-    from underground_ros.core.tasks import load_tasks
+    from underground_ros.core.evaluation.tasks import load_tasks
 
     tasks = load_tasks(world_name)
     if not 0 <= index < len(tasks):
@@ -65,7 +65,7 @@ def task_by_index(world_name: str, index: int):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Fly a task with the true model in the loop; exit 1 when it fails (collision or timeout)."""
-    from underground_ros.core.episode import configured_rules, fly_episode
+    from underground_ros.core.evaluation.episode import configured_rules, fly_episode
     from underground_ros.core.params import QuadrotorParams, load_params
 
     parser = argparse.ArgumentParser(prog="fly.py", description=__doc__)

@@ -14,9 +14,9 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Regenerate each world's tasks from the fixed seed; with --check, compare with the stored file."""
+    from underground_ros.core.evaluation.tasks import generate_tasks, load_tasks, save_tasks, task_file
+    from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, TaskSetParams, load_params
-    from underground_ros.core.tasks import generate_tasks, load_tasks, save_tasks, task_file
-    from underground_ros.core.world import load_world
     from underground_ros.core.worlds import WORLD_NAMES
 
     parser = argparse.ArgumentParser(prog="make_tasks.py", description=__doc__)

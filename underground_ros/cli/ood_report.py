@@ -60,8 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from underground_ros.core.learning.models import default_model_dir, load_models
     from underground_ros.core.learning.ood import OodMonitor, auroc
     from underground_ros.core.learning.patches import sample_free_positions
+    from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, load_params
-    from underground_ros.core.world import load_world
 
     parser = argparse.ArgumentParser(prog="ood_report.py", description=__doc__)
     parser.add_argument("--train-world", required=True, help="the in-distribution world the model was trained on")

@@ -16,10 +16,10 @@ __all__ = ["main"]
 def main(argv: Sequence[str] | None = None) -> int:
     """Plan and print the plan's figures; exit 1 when SCP did not converge."""
     from underground_ros.cli.fly import add_task_arguments, task_from_args
-    from underground_ros.core import dynamics
     from underground_ros.core.params import QuadrotorParams, ScpParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
     from underground_ros.core.planning.planner import SafetyPlanner
+    from underground_ros.core.vehicle import dynamics
 
     parser = argparse.ArgumentParser(prog="plan.py", description=__doc__)
     add_world_arguments(parser)

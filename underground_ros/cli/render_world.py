@@ -18,8 +18,8 @@ LOG = logging.getLogger(__name__)
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Render a world to PNG, marking its stored tasks' starts (green) and goals (red)."""
-    from underground_ros.core.render import render_world
-    from underground_ros.core.tasks import load_tasks
+    from underground_ros.core.evaluation.tasks import load_tasks
+    from underground_ros.core.mapping.render import render_world
 
     parser = argparse.ArgumentParser(prog="render_world.py", description=__doc__)
     add_world_arguments(parser)

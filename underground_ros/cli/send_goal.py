@@ -31,7 +31,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -
     from diagnostic_msgs.msg import DiagnosticStatus
     from geometry_msgs.msg import PoseStamped
 
-    from underground_ros.core.episode import Outcome
+    from underground_ros.core.evaluation.episode import Outcome
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import diagnostic_values, ns_to_stamp
     from underground_ros.ros.discovery import wait_for_subscribers

@@ -34,8 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
-from underground_ros.core.frames import FLIP, core_to_map_points, map_to_core_points
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.mapping.frames import FLIP, core_to_map_points, map_to_core_points
+from underground_ros.core.mapping.sdf import SignedDistanceField
 
 __all__ = [
     "stamp_ns",

@@ -6,7 +6,7 @@ simulator's terminal ``/task/status`` of the same flight number. Its states are 
 re-sent counts once), its commands the ``/quadrotor/cmd`` messages of the steps in between
 (clamped to the rotor bounds, as the simulator applies them), its modes and scores the
 ``/supervisor/mode`` and ``/ood/score`` messages the supervisor published for its steps (one
-each per step, in order). Metrics come from ``core.episode.flight_metrics``, the function
+each per step, in order). Metrics come from ``core.evaluation.episode.flight_figures``, the function
 ``fly.py`` uses, so a lock-step graph run and ``fly.py`` report the same numbers.
 """
 
@@ -22,8 +22,8 @@ import yaml
 from numpy.typing import NDArray
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
-from underground_ros.core.episode import Outcome, flight_figures, mode_fractions
 from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.episode import Outcome, flight_figures, mode_fractions
 from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros import topics
@@ -128,7 +128,7 @@ class Flight:
         scores = self.scores[np.isfinite(self.scores)]
         if not len(self.scores):
             return None
-        from underground_ros.core.supervisor import SupervisorParams
+        from underground_ros.core.control.supervisor import SupervisorParams
 
         threshold = load_params(SupervisorParams, "supervisor").threshold if threshold is None else threshold
         return {

@@ -13,8 +13,8 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from sensor_msgs.msg import PointCloud2, PointField
 
-from underground_ros.core.frames import core_to_map_points
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.frames import core_to_map_points
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.ros.conversions import MAP_FRAME
 
 __all__ = ["surface_points", "points_to_cloud", "cloud_to_points"]

@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
 
-from underground_ros.core.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.mapping.frames import core_to_map_points, map_to_core_points
 from underground_ros.ros.conversions import (
     BODY_FRAME,
     MAP_FRAME,

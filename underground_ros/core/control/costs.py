@@ -53,8 +53,8 @@ import dataclasses
 import torch
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
-from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["CostParams", "TrajectoryCost", "GOAL_TERMS"]
 
@@ -122,7 +122,7 @@ class TrajectoryCost:
 
     Args:
         sdf: the map's torch field (its dtype is the cost's dtype).
-        quad_params: vehicle radius r and hover command.
+        quadrotor: vehicle radius r and hover command.
         params: the weights.
 
     Example:
@@ -130,12 +130,12 @@ class TrajectoryCost:
         >>> total = cost(states, controls, goal)     # (K, H, 12), (K, H, 4), (3,) -> (K,)
     """
 
-    def __init__(self, sdf: TorchSdf, quad_params: QuadrotorParams, params: CostParams):
+    def __init__(self, sdf: TorchSdf, quadrotor: QuadrotorParams, params: CostParams):
         self.sdf = sdf
-        self.quad_params = quad_params
+        self.quadrotor = quadrotor
         self.params = params
-        self._radius = float(quad_params.radius)
-        self._hover = float(quad_params.hover_command)
+        self._radius = float(quadrotor.radius)
+        self._hover = float(quadrotor.hover_command)
 
     def running(self, states: torch.Tensor, controls: torch.Tensor, goal: torch.Tensor,
                 detour: TorchSdf | None = None) -> torch.Tensor:

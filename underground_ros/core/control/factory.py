@@ -11,9 +11,9 @@ from pathlib import Path
 import torch
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.sdf import SignedDistanceField
 
 __all__ = ["CONTROLLERS", "build_controller", "build_safety_controller"]
 

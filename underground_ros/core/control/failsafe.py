@@ -20,8 +20,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core import dynamics
 from underground_ros.core.params import QuadrotorParams, check_numbers
+from underground_ros.core.vehicle import dynamics
 
 __all__ = ["FailsafeParams", "HoverHold"]
 

@@ -56,9 +56,9 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.learning.flows import DenseFlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["FlowMppiParams", "FlowMppiController", "resolve_sampling_dtype"]
 
@@ -107,7 +107,7 @@ class FlowMppiController(SampledSequenceController):
 
     Args:
         sdf: the map (numpy field or float32 :class:`TorchSdf`).
-        quad_params: the true model's parameters.
+        quadrotor: the true model's parameters.
         params: K, lambda, warm start.
         cost_params: weights of :class:`TrajectoryCost` (the ones the flow was trained with).
         models: the trained VAE and control flow.
@@ -119,7 +119,7 @@ class FlowMppiController(SampledSequenceController):
     def __init__(
         self,
         sdf: SignedDistanceField | TorchSdf,
-        quad_params: QuadrotorParams,
+        quadrotor: QuadrotorParams,
         params: FlowMppiParams,
         cost_params: CostParams,
         models: LearnedModels,
@@ -127,7 +127,7 @@ class FlowMppiController(SampledSequenceController):
     ) -> None:
         self.dtype = torch.float32
         self.sdf = TorchSdf.of(sdf, self.dtype)
-        self.quad_params = quad_params
+        self.quadrotor = quadrotor
         self.params = params
         self.temperature = params.temperature
         self.models = models
@@ -137,9 +137,9 @@ class FlowMppiController(SampledSequenceController):
         self.sampler = DenseFlowSampler(self.flow.flow, self.sampling_dtype)
         """The flow's sampling pass in that precision."""
         self.horizon = self.flow.params.horizon
-        self.rollout_cost = FusedRolloutCost(self.sdf.field, quad_params, cost_params)
+        self.rollout_cost = FusedRolloutCost(self.sdf.field, quadrotor, cost_params)
         self.generator = generator
-        self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
+        self._hover = torch.full((4,), quadrotor.hover_command, dtype=self.dtype)
         self._warm_y = torch.zeros(self.flow.features, dtype=self.dtype)
         """Warm start (H*4,) in flow coordinates: the last weighted sequence shifted (0 = hover)."""
         self._goal_numpy = np.zeros(3)

@@ -29,13 +29,13 @@ from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
+from underground_ros.core.control.supervisor import Mode, Supervisor, SupervisorParams
 from underground_ros.core.errors import InputError
 from underground_ros.core.learning.models import ModelError, default_model_dir, load_models
 from underground_ros.core.learning.ood import OodMonitor
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, check_numbers, load_params
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.supervisor import Mode, Supervisor, SupervisorParams
 
 __all__ = ["CombinedSettings", "CombinedController", "build_learned_controller", "LEARNED_CONTROLLERS"]
 
@@ -86,7 +86,7 @@ class CombinedController:
         self.monitor = monitor
         self.supervisor = supervisor
         self.settings = settings
-        self.quad_params = learned.quad_params
+        self.quadrotor = learned.quadrotor
         self._shared_encoder = monitor.models.vae is learned.models.vae and monitor.sdf.field is learned.sdf.field
         self._goal = np.zeros(3)
         self._safety_ready = False

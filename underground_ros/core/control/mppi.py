@@ -38,9 +38,9 @@ from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.sdf_torch import TorchSdf
 
 __all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights"]
 
@@ -80,12 +80,12 @@ class MppiParams:
 class SampledSequenceController:
     """What MPPI and FlowMPPI share: one :meth:`optimize` per control step, then apply its first command.
 
-    Subclasses set ``dtype``, ``quad_params``, ``rollout_cost``, ``temperature`` and implement
+    Subclasses set ``dtype``, ``quadrotor``, ``rollout_cost``, ``temperature`` and implement
     ``optimize(state) -> (H, 4)``.
     """
 
     dtype: torch.dtype
-    quad_params: QuadrotorParams
+    quadrotor: QuadrotorParams
     rollout_cost: FusedRolloutCost
     temperature: float
     last_sequence: NDArray[np.float64]
@@ -121,7 +121,7 @@ class SampledSequenceController:
         with torch.inference_mode():
             sequence = self.optimize(np.asarray(state, dtype=np.float64), **inputs)
         self.last_sequence = sequence.numpy().astype(np.float64)
-        return np.clip(self.last_sequence[0], self.quad_params.u_min, self.quad_params.u_max)
+        return np.clip(self.last_sequence[0], self.quadrotor.u_min, self.quadrotor.u_max)
 
 
 class MppiController(SampledSequenceController):
@@ -129,7 +129,7 @@ class MppiController(SampledSequenceController):
 
     Args:
         sdf: the map (numpy field or its :class:`TorchSdf`; float32 is used).
-        quad_params: the true model's parameters (rollouts use the same model).
+        quadrotor: the true model's parameters (rollouts use the same model).
         mppi_params: K, H, lambda and the proposal variance.
         cost_params: weights of :class:`TrajectoryCost`.
         generator: source of the proposal noise (the run's seed: ``fly.py --seed``, the node's
@@ -141,21 +141,21 @@ class MppiController(SampledSequenceController):
     def __init__(
         self,
         sdf: SignedDistanceField | TorchSdf,
-        quad_params: QuadrotorParams,
+        quadrotor: QuadrotorParams,
         mppi_params: MppiParams,
         cost_params: CostParams,
         generator: torch.Generator,
     ) -> None:
         self.dtype = torch.float32
         self.field = sdf.field if isinstance(sdf, TorchSdf) else sdf
-        self.quad_params = quad_params
+        self.quadrotor = quadrotor
         self.params = mppi_params
         self.temperature = mppi_params.temperature
-        self.rollout_cost = FusedRolloutCost(self.field, quad_params, cost_params)
+        self.rollout_cost = FusedRolloutCost(self.field, quadrotor, cost_params)
         self.generator = generator
-        self.sigma = float(np.sqrt(mppi_params.variance_fraction * (quad_params.u_max - quad_params.u_min)))
+        self.sigma = float(np.sqrt(mppi_params.variance_fraction * (quadrotor.u_max - quadrotor.u_min)))
         """Proposal standard deviation per command [-]."""
-        self._hover = torch.full((4,), quad_params.hover_command, dtype=self.dtype)
+        self._hover = torch.full((4,), quadrotor.hover_command, dtype=self.dtype)
         self._mean = self._hover.expand(mppi_params.horizon, 4).clone()
         self._goal_numpy = np.zeros(3)
         self.last_min_cost = float("nan")
@@ -177,7 +177,7 @@ class MppiController(SampledSequenceController):
         Updates the warm start (shifted result) and the diagnostics.
         """
         samples_count, horizon = self.params.samples, self.params.horizon
-        u_min, u_max = self.quad_params.u_min, self.quad_params.u_max
+        u_min, u_max = self.quadrotor.u_min, self.quadrotor.u_max
         noise = torch.randn((samples_count, horizon, 4), generator=self.generator, dtype=self.dtype)
         # The element-wise work runs in numpy on the noise's own memory: torch's thread pool
         # would wake for each of these small operations and compete with the kernel's threads.

@@ -6,7 +6,7 @@ all need, for N control sequences U^n (N, H, 4), the total cost
     C^n = sum_{h=1}^{H} c(s^n_h, U^n_h),    s^n_h = F(s^n_{h-1}, U^n_h),    s^n_0 = s_0[n mod S]
 
 of :class:`underground_ros.core.control.costs.TrajectoryCost` (the math is in that module's
-docstring) under the Appendix model F (explicit Euler, :func:`underground_ros.core.dynamics.derivative_into`),
+docstring) under the Appendix model F (explicit Euler, :func:`underground_ros.core.vehicle.dynamics.derivative_into`),
 and none of them needs its gradient. Eager torch spends most of such a step on per-operation
 overhead (about 20 small kernels per model step, 50 steps); here each sequence is one
 sequential loop over its H steps in registers, the N sequences run in parallel (numba
@@ -34,10 +34,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.control.costs import CostParams
-from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
+from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at
-from underground_ros.core.sdf import SignedDistanceField, distance_and_gradient_at
+from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
 
 __all__ = ["FusedRolloutCost", "cost_weights_vector"]
 
@@ -51,13 +51,13 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "safe"
 
 
-def cost_weights_vector(params: CostParams, quad_params: QuadrotorParams) -> NDArray[np.float64]:
+def cost_weights_vector(params: CostParams, quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """The cost's weights, r and the hover command, then the braking term's: (19,) in the kernel's order."""
     return np.array([
         params.goal_weight, params.goal_smoothing, params.stop_radius, params.velocity_weight,
         params.attitude_weight, params.angular_rate_weight, params.yaw_rate_weight, params.yaw_rate_free,
         params.max_speed, params.speed_weight, params.collision_cost, params.barrier_margin,
-        params.barrier_weight, params.control_weight, quad_params.radius, quad_params.hover_command,
+        params.barrier_weight, params.control_weight, quadrotor.radius, quadrotor.hover_command,
         params.brake_weight, params.reaction_time, 1.0 / (2.0 * params.brake_acceleration),
     ], dtype=np.float64)
 
@@ -147,7 +147,7 @@ class FusedRolloutCost:
 
     Args:
         field: the map (its float32 values are read in place).
-        quad_params: the model's constants, the vehicle radius r and the hover command.
+        quadrotor: the model's constants, the vehicle radius r and the hover command.
         cost_params: the weights of the cost (the same as :class:`TrajectoryCost`'s).
         detour_capacity: goals whose detour fields are kept (one call may use this many).
 
@@ -156,20 +156,20 @@ class FusedRolloutCost:
         >>> costs = fused(state, sequences, goal)         # (12,), (K, H, 4), (3,) -> (K,)
     """
 
-    def __init__(self, field: SignedDistanceField, quad_params: QuadrotorParams, cost_params: CostParams,
+    def __init__(self, field: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams,
                  detour_capacity: int = 4):
         self.field = field
-        self.quad_params = quad_params
+        self.quadrotor = quadrotor
         self.cost_params = cost_params
         self._values = np.ascontiguousarray(field.values, dtype=np.float32)
         self._origin = np.asarray(field.origin, dtype=np.float64)
         self._inverse_resolution = 1.0 / float(field.resolution)
-        self._model = np.array(kernel_constants(quad_params))
-        self._weights = cost_weights_vector(cost_params, quad_params)
+        self._model = np.array(kernel_constants(quadrotor))
+        self._weights = cost_weights_vector(cost_params, quadrotor)
         self.detours: GoalDetourCache | None = None
         """The goals' detour fields (``goal_term: geodesic``), computed on first use of a goal."""
         if cost_params.geodesic:
-            self.detours = GoalDetourCache(field, quad_params.radius, cost_params.geodesic_stride, detour_capacity)
+            self.detours = GoalDetourCache(field, quadrotor.radius, cost_params.geodesic_stride, detour_capacity)
         self._no_detour = np.zeros((1, 2, 2, 2), dtype=np.float32)
 
     def costs_and_clearances(
@@ -204,7 +204,7 @@ class FusedRolloutCost:
         else:
             detours, rows = self._no_detour, np.full(len(goals), -1, dtype=np.int64)
             detour_origin, detour_inverse_resolution = self._origin, 1.0
-        _rollout_costs(starts, goals, controls, float(self.quad_params.dt), self._model, self._weights,
+        _rollout_costs(starts, goals, controls, float(self.quadrotor.dt), self._model, self._weights,
                        self._values, self._origin, self._inverse_resolution,
                        detours, detour_origin, detour_inverse_resolution, rows, costs, clearances)
         return costs, clearances

@@ -34,11 +34,11 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, TrackerParams, check_numbers
 from underground_ros.core.planning.planner import SafetyPlan, plan_rejection
+from underground_ros.core.vehicle import dynamics
 
 __all__ = ["PlanSource", "SafetyController", "SafetySettings"]
 

@@ -31,7 +31,7 @@ METRIC_KEYS = ("success", "collision", "outcome", "t_done_s", "mean_speed", "pat
 @functools.lru_cache(maxsize=4)
 def _world(name: str, resolution: float):
     """The world, built (or read from the disk cache) once per process."""
-    from underground_ros.core.world import load_world
+    from underground_ros.core.mapping.world import load_world
 
     return load_world(name, resolution=resolution)
 
@@ -45,7 +45,7 @@ def _quadrotor():
 
 @functools.lru_cache(maxsize=8)
 def _tasks(world: str):
-    from underground_ros.core.tasks import load_tasks
+    from underground_ros.core.evaluation.tasks import load_tasks
 
     return tuple(load_tasks(world))
 
@@ -97,7 +97,7 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
         episode raised (crash). Errors are returned, not raised, so every backend handles them
         the same way.
     """
-    from underground_ros.core.episode import configured_rules, fly_episode
+    from underground_ros.core.evaluation.episode import configured_rules, fly_episode
 
     record: dict[str, Any] = {"spec": spec.as_dict()}
     try:

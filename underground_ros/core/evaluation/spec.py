@@ -13,8 +13,8 @@ import hashlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from underground_ros.core.episode import EpisodeRules
 from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.episode import EpisodeRules
 from underground_ros.core.evaluation.methods import Suite, get_method
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 

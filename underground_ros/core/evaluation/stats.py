@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import special
 
-from underground_ros.core.episode import Outcome
+from underground_ros.core.evaluation.episode import Outcome
 
 __all__ = ["wilson_interval", "bootstrap_mean_interval", "CellStats", "summarize_cell"]
 

@@ -22,8 +22,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.learning.models import LearnedModels, OodNormalization
 from underground_ros.core.learning.patches import patch_features
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.sdf_torch import TorchSdf
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 
 __all__ = ["OodMonitor", "normalized_scores", "auroc"]
 

@@ -2,7 +2,7 @@
 
 Table II fixes the neighbourhood (6 x 6 x 6 m^3) and the input size (864). We sample the
 field on a 6 x 6 x 6 lattice of cell centres 1 m apart (offsets -2.5, -1.5, ..., 2.5 m on each
-core axis, :func:`underground_ros.core.sdf.patch_offsets`) and keep four channels at each
+core axis, :func:`underground_ros.core.mapping.sdf.patch_offsets`) and keep four channels at each
 point: the signed distance and its three gradient components, 4 x 216 = 864 features. The
 distance field is smooth, so a 1 m lattice loses little: each sample already says how far the
 nearest rock is, and the gradient says in which direction. Channels:
@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from underground_ros.core.sdf import SignedDistanceField, patch_offsets
-from underground_ros.core.sdf_torch import TorchSdf
+from underground_ros.core.mapping.sdf import SignedDistanceField, patch_offsets
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 
 __all__ = [
     "PATCH_SIZE_M",

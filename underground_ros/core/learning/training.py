@@ -67,12 +67,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge
 from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.episode import EpisodeRules, Outcome, TaskJudge
 from underground_ros.core.learning.flows import (
     ControlFlow,
     ControlFlowParams,
@@ -83,10 +82,11 @@ from underground_ros.core.learning.flows import (
 from underground_ros.core.learning.models import LearnedModels, OodNormalization, architecture_of
 from underground_ros.core.learning.patches import patch_features, sample_free_positions
 from underground_ros.core.learning.vae import SdfVae, VaeParams
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import GoalDetourCache
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.sdf_torch import TorchSdf
+from underground_ros.core.vehicle import dynamics
 
 __all__ = [
     "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingResult", "flow_evaluation", "hop_tasks",

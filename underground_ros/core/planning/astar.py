@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.errors import InputError, format_point
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf import SignedDistanceField
 
 __all__ = ["AstarPlanner", "AstarResult", "NoPathError", "plan_astar"]
 

@@ -33,8 +33,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError, format_point
+from underground_ros.core.mapping.sdf import SignedDistanceField, trilinear_at
 from underground_ros.core.planning.astar import _heap_pop, _heap_push, _octile, neighbour_steps
-from underground_ros.core.sdf import SignedDistanceField, trilinear_at
 
 __all__ = ["GoalDetourCache", "GoalDetourField", "goal_detour_field", "geodesic_distances", "detour_at"]
 
@@ -82,7 +82,7 @@ def detour_at(values: NDArray[np.float32], origin: NDArray[np.float64], inverse_
               x: float, y: float, z: float) -> float:  # pragma: no cover - compiled
     """Trilinear value of a node grid at (x, y, z) [m], the point clamped to the grid's box.
 
-    The same cell arithmetic as :func:`underground_ros.core.sdf.distance_at`, without its
+    The same cell arithmetic as :func:`underground_ros.core.mapping.sdf.distance_at`, without its
     outside-the-grid term (a detour is not a distance to rock).
     """
     return trilinear_at(values, origin, inverse_resolution, x, y, z)[0]

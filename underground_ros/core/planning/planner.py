@@ -14,12 +14,12 @@ import time
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core import dynamics
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.astar import AstarPlanner, AstarResult, NoPathError
 from underground_ros.core.planning.corridor import Corridor, sphere_corridor
 from underground_ros.core.planning.scp import ScpPlanner, ScpResult, to_control_rate
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.vehicle import dynamics
 
 __all__ = ["SafetyPlan", "SafetyPlanner", "plan_rejection"]
 
@@ -91,17 +91,17 @@ class SafetyPlanner:
 
     Args:
         sdf: the map's signed distance field.
-        model: vehicle parameters (radius, dynamics, bounds).
+        quadrotor: vehicle parameters (radius, dynamics, bounds).
         scp: SCP hyperparameters.
     """
 
-    def __init__(self, sdf: SignedDistanceField, model: QuadrotorParams, scp: ScpParams):
+    def __init__(self, sdf: SignedDistanceField, quadrotor: QuadrotorParams, scp: ScpParams):
         self.sdf = sdf
-        self.model = model
+        self.quadrotor = quadrotor
         self.scp_params = scp
-        self._astar = AstarPlanner(sdf, model.radius)
-        self._astar_with_margin = AstarPlanner(sdf, model.radius + scp.astar_margin) if scp.astar_margin > 0 else None
-        self._scp = ScpPlanner(scp, model, dynamics_tolerance=scp.dynamics_tolerance)
+        self._astar = AstarPlanner(sdf, quadrotor.radius)
+        self._astar_with_margin = AstarPlanner(sdf, quadrotor.radius + scp.astar_margin) if scp.astar_margin > 0 else None
+        self._scp = ScpPlanner(scp, quadrotor, dynamics_tolerance=scp.dynamics_tolerance)
 
     def _search(self, start: NDArray[np.float64], goal: NDArray[np.float64]) -> tuple[AstarResult, float]:
         """A* with the extra margin where the map allows it, else on the plain dilated map."""
@@ -125,7 +125,7 @@ class SafetyPlanner:
         path, margin = self._search(state[:3], goal)
         astar_s = time.perf_counter() - started
         started = time.perf_counter()
-        corridor = sphere_corridor(self.sdf, path.positions, self.model.radius + self.scp_params.corridor_buffer)
+        corridor = sphere_corridor(self.sdf, path.positions, self.quadrotor.radius + self.scp_params.corridor_buffer)
         corridor_s = time.perf_counter() - started
         started = time.perf_counter()
         knots = self._scp.horizon(path.length_m)
@@ -138,11 +138,11 @@ class SafetyPlanner:
         local = state.copy()
         local[3] -= turns
         result = self._scp.plan(local, goal, path.positions, corridor.centers, corridor.radii, sdf=self.sdf, horizon=knots)
-        states, controls = to_control_rate(result, self.model)  # each interval from its own knot
+        states, controls = to_control_rate(result, self.quadrotor)  # each interval from its own knot
         states[:, 3] += turns
         scp_s = time.perf_counter() - started
         clearance = float(self.sdf.query(states[:, :3]).min())
-        return SafetyPlan(path, corridor, result, states, controls, self.model.dt, astar_s, corridor_s, scp_s, margin, clearance)
+        return SafetyPlan(path, corridor, result, states, controls, self.quadrotor.dt, astar_s, corridor_s, scp_s, margin, clearance)
 
 
 def plan_rejection(plan: SafetyPlan, radius: float) -> str:

@@ -18,9 +18,9 @@ from types import ModuleType
 from typing import Any
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.voxels import VoxelGrid
 from underground_ros.core.params import from_mapping, load_section
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.voxels import VoxelGrid
 from underground_ros.core.worlds import block, chamber, pillars, tunnels
 
 __all__ = ["WORLD_NAMES", "WORLDS_CONFIG", "generate_world", "world_recipe", "world_module"]

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.voxels import VoxelGrid, map_frame_axes
+from underground_ros.core.mapping.voxels import VoxelGrid, map_frame_axes
 from underground_ros.core.worlds.noise import sample_in_slabs
 
 __all__ = ["BlockRecipe", "build"]

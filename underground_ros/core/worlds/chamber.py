@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.voxels import VoxelGrid, map_frame_axes
+from underground_ros.core.mapping.voxels import VoxelGrid, map_frame_axes
 from underground_ros.core.worlds.noise import (
     NoiseField,
     enclose,

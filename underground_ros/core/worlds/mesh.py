@@ -74,7 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.voxels import MAX_VOXELS, VoxelGrid, map_frame_axes
+from underground_ros.core.mapping.voxels import MAX_VOXELS, VoxelGrid, checked_resolution, map_frame_axes
 
 __all__ = [
     "MESH_SUFFIXES",
@@ -476,21 +476,6 @@ class _Closed:
     component: int
 
 
-def _checked_resolution(resolution: float) -> float:
-    """The resolution [m] as a float.
-
-    Raises:
-        InputError: not a number, not finite, or not positive.
-    """
-    try:
-        resolution = float(resolution)
-    except (TypeError, ValueError):
-        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
-    if not math.isfinite(resolution) or resolution <= 0.0:
-        raise InputError(f"resolution must be positive and finite, got {resolution} m")
-    return resolution
-
-
 def _checked_free_point(free_point: Sequence[float] | None) -> NDArray[np.float64] | None:
     """The free point (3,) [m; the file's own frame] as a float array, or None when not given.
 
@@ -760,7 +745,7 @@ def load_scan(
             free space when no free point is given.
     """
     started = time.perf_counter()
-    resolution = _checked_resolution(resolution)
+    resolution = checked_resolution(resolution)
     axis = _up_axis(up_axis)
     seed_file = _checked_free_point(free_point)
     path = Path(path)

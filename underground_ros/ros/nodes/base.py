@@ -26,8 +26,8 @@ from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.processes import die_with_parent
-from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import message_to_sdf, stamp_ns
 from underground_ros.ros.params import declare_dataclass

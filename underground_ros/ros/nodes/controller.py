@@ -23,8 +23,8 @@ from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     ROTOR_NAMES,

@@ -13,7 +13,7 @@ from pathlib import Path
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.learning.models import default_model_dir, load_models
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.ros.nodes.base import run_node
 from underground_ros.ros.nodes.learned import SamplingControllerNode
 from underground_ros.ros.params import declare_dataclass

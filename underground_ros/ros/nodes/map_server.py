@@ -14,7 +14,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float32MultiArray
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.world import World, load_world
+from underground_ros.core.mapping.world import World, load_world
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import sdf_to_message
 from underground_ros.ros.map_messages import points_to_cloud, surface_points

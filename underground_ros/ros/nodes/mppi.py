@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.mppi import MppiController, MppiParams
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.ros.nodes.base import run_node
 from underground_ros.ros.nodes.learned import SamplingControllerNode
 from underground_ros.ros.params import declare_dataclass

@@ -17,9 +17,9 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from visualization_msgs.msg import MarkerArray
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.planner import SafetyPlanner, plan_rejection
-from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import ns_to_seconds
 from underground_ros.ros.nodes.base import OK, WARN, GraphNode, run_node, stamp_ns

@@ -14,8 +14,8 @@ with the reason, and the vehicle keeps doing what it did. An accepted goal start
 the current state (the start, or where the last flight ended; after a collision the vehicle is
 put back at the start): the simulator latches it on ``/task/goal`` stamped with the flight's
 first step, then publishes that step's odometry. Collisions and success follow the paper's
-rules (``core.episode.TaskJudge``); the final ``/task/status`` carries the flight's figures
-(``core.episode.flight_figures`` on the simulator's exact states). Between flights sim time
+rules (``core.evaluation.episode.TaskJudge``); the final ``/task/status`` carries the flight's figures
+(``core.evaluation.episode.flight_figures`` on the simulator's exact states). Between flights sim time
 stands still in lock-step.
 
 Ordering: ``/task/goal`` and ``/task/status`` are acknowledged by every subscriber before the
@@ -37,13 +37,13 @@ from rclpy.duration import Duration
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from underground_ros.core import dynamics
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
-from underground_ros.core.episode import EpisodeRules, Outcome, TaskJudge, flight_figures
 from underground_ros.core.errors import InputError
-from underground_ros.core.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.evaluation.episode import EpisodeRules, Outcome, TaskJudge, flight_figures
+from underground_ros.core.mapping.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     goal_to_pose,
@@ -147,7 +147,7 @@ class SimulatorNode(GraphNode):
             return map_to_core_points(start)
         if not self.settings.world:
             raise InputError("simulator needs a start position (parameter start) or a world with stored tasks")
-        from underground_ros.core.tasks import load_tasks
+        from underground_ros.core.evaluation.tasks import load_tasks
 
         return load_tasks(self.settings.world)[0].start.copy()
 

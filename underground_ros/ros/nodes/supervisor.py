@@ -4,7 +4,7 @@ Each step (``/quadrotor/odom``, stamp k) the supervisor
 
 1. computes the OOD score of the local map at the vehicle's position (``core.learning.ood``),
    publishes it on ``/ood/score``;
-2. decides who flies with :class:`~underground_ros.core.supervisor.Supervisor` (policy
+2. decides who flies with :class:`~underground_ros.core.control.supervisor.Supervisor` (policy
    combined, flowmppi, mppi or safety; threshold, hysteresis and dwell from
    ``config/supervisor.yaml``);
 3. asks that controller for step k's command by sending it the odometry
@@ -38,11 +38,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
-from underground_ros.core.episode import Outcome, mode_fractions
+from underground_ros.core.control.supervisor import POLICIES, Mode, Supervisor, SupervisorParams
 from underground_ros.core.errors import InputError
+from underground_ros.core.evaluation.episode import Outcome, mode_fractions
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.supervisor import POLICIES, Mode, Supervisor, SupervisorParams
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     controls_to_joint_state,

@@ -35,8 +35,8 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from underground_ros.core.control.safety import SafetyController, SafetySettings
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import TrackerParams
-from underground_ros.core.sdf import SignedDistanceField
 from underground_ros.ros import topics
 from underground_ros.ros.nodes.base import run_node, stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode

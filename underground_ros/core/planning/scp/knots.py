@@ -27,9 +27,15 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM, hover_control, step, step_jacobians_batch
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, ScpParams
+from underground_ros.core.vehicle.dynamics import (
+    CONTROL_DIM,
+    STATE_DIM,
+    hover_control,
+    step,
+    step_jacobians_batch,
+)
 
 __all__ = [
     "knot_step",
@@ -44,13 +50,13 @@ __all__ = [
 Array = NDArray[np.float64]
 
 
-def knot_step(states: ArrayLike, controls: ArrayLike, params: QuadrotorParams, substeps: int) -> Array:
+def knot_step(states: ArrayLike, controls: ArrayLike, quadrotor: QuadrotorParams, substeps: int) -> Array:
     """``F(s, u)``: ``substeps`` explicit-Euler model steps with the control held.
 
     Args:
         states: (..., 12) states [core frame].
         controls: (..., 4) rotor commands [-], held for all sub-steps. Not clamped.
-        params: model constants.
+        quadrotor: model constants.
         substeps: ``K`` >= 1.
 
     Returns:
@@ -58,19 +64,19 @@ def knot_step(states: ArrayLike, controls: ArrayLike, params: QuadrotorParams, s
     """
     current = np.asarray(states, dtype=np.float64)
     for _ in range(int(substeps)):
-        current = step(current, controls, params)
+        current = step(current, controls, quadrotor)
     return current
 
 
 def knot_jacobians(
-    states: ArrayLike, controls: ArrayLike, params: QuadrotorParams, substeps: int
+    states: ArrayLike, controls: ArrayLike, quadrotor: QuadrotorParams, substeps: int
 ) -> tuple[Array, Array, Array]:
     """``F(s, u)`` and its Jacobians by the chain rule over the sub-steps, vectorised over knots.
 
     Args:
         states: (T, 12) states [core frame] (any leading dimensions).
         controls: (T, 4) rotor commands [-], ``controls[t]`` held from ``states[t]``.
-        params: model constants.
+        quadrotor: model constants.
         substeps: ``K`` >= 1.
 
     Returns:
@@ -84,29 +90,29 @@ def knot_jacobians(
     state_jacobian = np.broadcast_to(np.eye(STATE_DIM), batch + (STATE_DIM, STATE_DIM)).copy()
     control_jacobian = np.zeros(batch + (STATE_DIM, CONTROL_DIM))
     for _ in range(int(substeps)):
-        a_step, b_step = step_jacobians_batch(current, control, params)
+        a_step, b_step = step_jacobians_batch(current, control, quadrotor)
         state_jacobian = a_step @ state_jacobian
         control_jacobian = a_step @ control_jacobian + b_step
-        current = step(current, control, params)
+        current = step(current, control, quadrotor)
     return current, state_jacobian, control_jacobian
 
 
-def max_knot_defect(states: Array, controls: Array, model: QuadrotorParams, substeps: int) -> float:
+def max_knot_defect(states: Array, controls: Array, quadrotor: QuadrotorParams, substeps: int) -> float:
     """The true knot defect ``max |F(s_t, u_t) - s_{t+1}|`` over knots and entries.
 
     Args:
         states: (T, 12) knot states [core frame].
         controls: (T-1, 4) rotor commands [-].
-        model: model constants.
+        quadrotor: model constants.
         substeps: ``K`` >= 1.
 
     Returns:
         The largest one-knot model error (state units).
     """
-    return float(np.max(np.abs(knot_step(states[:-1], controls, model, substeps) - states[1:])))
+    return float(np.max(np.abs(knot_step(states[:-1], controls, quadrotor, substeps) - states[1:])))
 
 
-def jacobian_sparsity(params: QuadrotorParams, substeps: int, samples: int = 32) -> NDArray[np.bool_]:
+def jacobian_sparsity(quadrotor: QuadrotorParams, substeps: int, samples: int = 32) -> NDArray[np.bool_]:
     """Structural nonzeros (12, 16) of the knot Jacobian ``[A B]``.
 
     The union of the nonzeros at ``samples`` generic points (positions within 10 m, angles
@@ -118,15 +124,15 @@ def jacobian_sparsity(params: QuadrotorParams, substeps: int, samples: int = 32)
     scale = np.r_[np.full(3, 10.0), np.ones(3), np.full(6, 3.0)]
     states = generator.uniform(-1.0, 1.0, size=(samples, STATE_DIM)) * scale
     controls = generator.uniform(0.5, 3.5, size=(samples, CONTROL_DIM))
-    _, a_matrices, b_matrices = knot_jacobians(states, controls, params, substeps)
+    _, a_matrices, b_matrices = knot_jacobians(states, controls, quadrotor, substeps)
     return np.any(np.concatenate([a_matrices, b_matrices], axis=2) != 0.0, axis=0)
 
 
-def knot_count(path_length_m: float, scp: ScpParams, model: QuadrotorParams) -> int:
+def knot_count(path_length_m: float, scp: ScpParams, quadrotor: QuadrotorParams) -> int:
     """Horizon ``T = clip(ceil(L / cruise_speed / (K dt)) + 1, min_knots, max_knots)`` [knots]."""
     if not math.isfinite(path_length_m) or path_length_m < 0:
         raise InputError(f"path length must be a finite number of metres >= 0, got {path_length_m}")
-    interval = scp.knot_substeps * model.dt
+    interval = scp.knot_substeps * quadrotor.dt
     knots = math.ceil(path_length_m / scp.cruise_speed / interval - 1e-9) + 1
     return int(min(max(knots, scp.min_knots), scp.max_knots))
 
@@ -154,7 +160,7 @@ def resample_path(positions: ArrayLike, count: int) -> Array:
 
 
 def initial_guess(
-    path: ArrayLike, start_state: ArrayLike, goal_state: ArrayLike, horizon: int, model: QuadrotorParams
+    path: ArrayLike, start_state: ArrayLike, goal_state: ArrayLike, horizon: int, quadrotor: QuadrotorParams
 ) -> tuple[Array, Array]:
     """The paper's initialisation: the resampled A* path with zero other states, hover controls.
 
@@ -163,7 +169,7 @@ def initial_guess(
         start_state: (12,) ``s_init``; becomes row 0.
         goal_state: (12,) ``s_goal``; becomes the last row.
         horizon: ``T`` knots, >= 2.
-        model: model constants (hover command).
+        quadrotor: model constants (hover command).
 
     Returns:
         ``(states (T, 12), controls (T-1, 4))``.
@@ -172,5 +178,5 @@ def initial_guess(
     states[:, :3] = resample_path(path, horizon)
     states[0] = np.asarray(start_state, dtype=np.float64).reshape(STATE_DIM)
     states[-1] = np.asarray(goal_state, dtype=np.float64).reshape(STATE_DIM)
-    controls = np.tile(hover_control(model), (horizon - 1, 1))
+    controls = np.tile(hover_control(quadrotor), (horizon - 1, 1))
     return states, controls

@@ -34,7 +34,6 @@ import cvxpy as cp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM, hover_state
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.scp.knots import (
@@ -47,6 +46,7 @@ from underground_ros.core.planning.scp.knots import (
 from underground_ros.core.planning.scp.navigation import navigation_slots, slack_floor_depth
 from underground_ros.core.planning.scp.result import DistanceField, ScpResult, trajectory_figures
 from underground_ros.core.planning.scp.subproblem import ConvexSubproblem, SubproblemValues
+from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM, hover_state
 
 __all__ = ["ScpPlanner"]
 
@@ -166,23 +166,23 @@ class ScpPlanner:
 
     Args:
         scp: SCP hyperparameters (Table II, iteration cap, knot and horizon settings).
-        model: quadrotor constants (dynamics, dt, control bounds).
+        quadrotor: quadrotor constants (dynamics, dt, control bounds).
         local_spheres: ``V_local``, sphere slots per knot.
         proximal_weight: ``rho`` of the proximal term (0: the paper's subproblem).
         dynamics_tolerance: largest true knot defect a converged plan may have (state units).
         solver_options: extra keyword arguments for ``problem.solve`` (Clarabel settings).
 
     Example:
-        >>> planner = ScpPlanner(scp_params, quad_params)
+        >>> planner = ScpPlanner(scp_params, quadrotor)
         >>> result = planner.plan(start_state, goal_position, astar.positions,
         ...                       corridor.centers, corridor.radii, sdf=sdf)
-        >>> states, controls = to_control_rate(result, quad_params)
+        >>> states, controls = to_control_rate(result, quadrotor)
     """
 
     def __init__(
         self,
         scp: ScpParams,
-        model: QuadrotorParams,
+        quadrotor: QuadrotorParams,
         *,
         local_spheres: int = 4,
         proximal_weight: float = 0.1,
@@ -202,12 +202,12 @@ class ScpPlanner:
         if not dynamics_tolerance > 0:
             raise InputError(f"dynamics_tolerance must be > 0, got {dynamics_tolerance}")
         self.scp = scp
-        self.model = model
+        self.quadrotor = quadrotor
         self.local_spheres = int(local_spheres)
         self.proximal_weight = float(proximal_weight)
         self.dynamics_tolerance = float(dynamics_tolerance)
         self.solver_options = dict(solver_options or {})
-        self.jacobian_pattern = jacobian_sparsity(model, scp.knot_substeps)
+        self.jacobian_pattern = jacobian_sparsity(quadrotor, scp.knot_substeps)
         """(12, 16) structural nonzeros of the knot Jacobians (:func:`jacobian_sparsity`)."""
         self.floor_depth = slack_floor_depth(scp)
         """``L`` of the navigation slack floor [m] (:mod:`~underground_ros.core.planning.scp.navigation`)."""
@@ -216,11 +216,11 @@ class ScpPlanner:
     @property
     def knot_dt(self) -> float:
         """Time between knots ``K dt`` [s]."""
-        return self.scp.knot_substeps * self.model.dt
+        return self.scp.knot_substeps * self.quadrotor.dt
 
     def horizon(self, path_length_m: float) -> int:
         """Knots ``T`` for an A* path of ``path_length_m`` metres (:func:`knot_count`)."""
-        return knot_count(path_length_m, self.scp, self.model)
+        return knot_count(path_length_m, self.scp, self.quadrotor)
 
     def cached_horizons(self) -> list[int]:
         """Horizons with a compiled subproblem in the cache."""
@@ -283,7 +283,7 @@ class ScpPlanner:
         knots = self.horizon(length) if horizon is None else int(horizon)
         if knots < 2:
             raise InputError(f"SCP needs at least 2 knots, got {knots}")
-        states, controls = initial_guess(points, start, hover_state(goal), knots, self.model)
+        states, controls = initial_guess(points, start, hover_state(goal), knots, self.quadrotor)
         return self.optimize(states, controls, centers, radii, sdf=sdf)
 
     def optimize(
@@ -351,7 +351,7 @@ class ScpPlanner:
             (``log.status`` says how).
         """
         began = time.perf_counter()
-        controls = np.clip(controls, self.model.u_min, self.model.u_max)
+        controls = np.clip(controls, self.quadrotor.u_min, self.quadrotor.u_max)
         subproblem.set_parameters(self._subproblem_values(states, controls, iteration, frame))
         log.linearize_s.append(time.perf_counter() - began)
         solver_status = self._solve(subproblem, log)
@@ -364,7 +364,7 @@ class ScpPlanner:
         self, states: Array, controls: Array, iteration: int, frame: _SolverFrame
     ) -> SubproblemValues:
         """The subproblem's data about ``(states, controls)`` [solver frame] at iteration ``k``."""
-        model = self.model
+        quadrotor = self.quadrotor
         a_matrices, b_matrices, offsets = self._linearize(states, controls)
         navigation = navigation_slots(
             states[:, :3],
@@ -384,8 +384,8 @@ class ScpPlanner:
             initial_state=frame.initial_state,
             goal_state=frame.goal_state,
             state_radius=state_radius,
-            control_lower=np.maximum(controls - control_radius, model.u_min),
-            control_upper=np.minimum(controls + control_radius, model.u_max),
+            control_lower=np.maximum(controls - control_radius, quadrotor.u_min),
+            control_upper=np.minimum(controls + control_radius, quadrotor.u_max),
             slack_bound=slack_bound,
             navigation=navigation,
         )
@@ -397,7 +397,7 @@ class ScpPlanner:
             ``(A (T-1, 12, 12), B (T-1, 12, 4), C (T-1, 12))``.
         """
         predicted, a_matrices, b_matrices = knot_jacobians(
-            states[:-1], controls, self.model, self.scp.knot_substeps
+            states[:-1], controls, self.quadrotor, self.scp.knot_substeps
         )
         offsets = (
             predicted
@@ -439,10 +439,10 @@ class ScpPlanner:
         Returns:
             The solution ``(states (T, 12) [solver frame], controls (T-1, 4))``.
         """
-        scp, model = self.scp, self.model
+        scp, quadrotor = self.scp, self.quadrotor
         states = np.array(subproblem.states.value)
         # The solver's round-off (within its tolerance) can leave a bound by ~1e-9.
-        controls = np.clip(np.array(subproblem.controls.value), model.u_min, model.u_max)
+        controls = np.clip(np.array(subproblem.controls.value), quadrotor.u_min, quadrotor.u_max)
         slack = float(np.max(np.abs(subproblem.dynamics_slack.value)))
         objective = float(
             scp.weight_distance * np.sum((states - frame.goal_state) ** 2)
@@ -451,7 +451,7 @@ class ScpPlanner:
             + scp.weight_dynamics * slack
         )
         excess = max(float(subproblem.slack_excess.value), 0.0)
-        defect = max_knot_defect(states, controls, model, scp.knot_substeps)
+        defect = max_knot_defect(states, controls, quadrotor, scp.knot_substeps)
         world_states = states.copy()
         world_states[:, :3] += frame.origin
         merit = objective - scp.weight_dynamics * slack + _MERIT_DEFECT_WEIGHT * defect
@@ -477,10 +477,10 @@ class ScpPlanner:
             return log.iterates[-1]
         if log.iterates:
             return min(log.iterates, key=lambda item: item.merit)
-        model = self.model
+        quadrotor = self.quadrotor
         initial = np.array(initial_states, dtype=np.float64)
         return _Iterate(
-            initial, np.clip(initial_controls, model.u_min, model.u_max), float("nan"), float("nan")
+            initial, np.clip(initial_controls, quadrotor.u_min, quadrotor.u_max), float("nan"), float("nan")
         )
 
     def _result(
@@ -495,7 +495,7 @@ class ScpPlanner:
         """The result for ``chosen``, with its figures; ``began`` is the call's start [perf_counter s]."""
         substeps = self.scp.knot_substeps
         figures = trajectory_figures(
-            chosen.states, chosen.controls, centers, radii, sdf, self.model, substeps
+            chosen.states, chosen.controls, centers, radii, sdf, self.quadrotor, substeps
         )
         return ScpResult(
             states=chosen.states,

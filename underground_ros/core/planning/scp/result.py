@@ -8,10 +8,10 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.dynamics import STATE_DIM, rollout
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.corridor import sphere_signed_distance
 from underground_ros.core.planning.scp.knots import max_knot_defect
+from underground_ros.core.vehicle.dynamics import STATE_DIM, rollout
 
 __all__ = ["DistanceField", "ScpResult", "to_control_rate", "trajectory_figures"]
 
@@ -104,13 +104,13 @@ class ScpResult:
 
 
 def to_control_rate(
-    result: ScpResult, params: QuadrotorParams, *, from_knots: bool = True
+    result: ScpResult, quadrotor: QuadrotorParams, *, from_knots: bool = True
 ) -> tuple[Array, Array]:
     """The plan at the model rate ``dt``: controls repeated K times, states rolled out.
 
     Args:
         result: an SCP result.
-        params: model constants (the ``dt`` the plan was made with).
+        quadrotor: model constants (the ``dt`` the plan was made with).
         from_knots: roll each knot interval out from its planned knot state (default), so the
             states stay within one knot defect of the plan; False rolls the whole plan out from
             ``s_init`` in one open-loop run (exact model states for these controls, but an
@@ -123,8 +123,8 @@ def to_control_rate(
     substeps = result.knot_substeps
     controls = np.repeat(result.controls, substeps, axis=0)
     if not from_knots:
-        return rollout(result.states[0], controls, params), controls
-    pieces = rollout(result.states[:-1], result.controls[:, None, :].repeat(substeps, axis=1), params)
+        return rollout(result.states[0], controls, quadrotor), controls
+    pieces = rollout(result.states[:-1], result.controls[:, None, :].repeat(substeps, axis=1), quadrotor)
     states = np.concatenate([pieces[:, :substeps].reshape(-1, STATE_DIM), result.states[-1:]], axis=0)
     return states, controls
 
@@ -135,7 +135,7 @@ def trajectory_figures(
     centers: Array,
     radii: Array,
     sdf: DistanceField | None,
-    model: QuadrotorParams,
+    quadrotor: QuadrotorParams,
     substeps: int,
 ) -> dict[str, object]:
     """Residuals, knot defect, corridor violation and clearances of a knot trajectory.
@@ -146,7 +146,7 @@ def trajectory_figures(
         centers: (V, 3) corridor sphere centres [m; core NED].
         radii: (V,) corridor sphere radii [m].
         sdf: field for the clearances (None: those figures are None).
-        model: model constants.
+        quadrotor: model constants.
         substeps: ``K`` model steps per knot.
 
     Returns:
@@ -154,19 +154,19 @@ def trajectory_figures(
         ``max_knot_defect``, ``corridor_violation_m``, ``min_clearance_m`` and
         ``min_rollout_clearance_m``.
     """
-    open_loop = rollout(states[0], np.repeat(controls, substeps, axis=0), model)[::substeps]
+    open_loop = rollout(states[0], np.repeat(controls, substeps, axis=0), quadrotor)[::substeps]
     error = np.abs(open_loop - states)
     inside = sphere_signed_distance(states[:, :3], centers, radii).max(axis=1)
     figures: dict[str, object] = {
         "max_dynamics_residual": float(error.max()),
         "max_position_residual": float(error[:, :3].max()),
-        "max_knot_defect": max_knot_defect(states, controls, model, substeps),
+        "max_knot_defect": max_knot_defect(states, controls, quadrotor, substeps),
         "corridor_violation_m": float(max(0.0, -inside.min())),
         "min_clearance_m": None,
         "min_rollout_clearance_m": None,
     }
     if sdf is not None:
-        pieces = rollout(states[:-1], controls[:, None, :].repeat(substeps, axis=1), model)
+        pieces = rollout(states[:-1], controls[:, None, :].repeat(substeps, axis=1), quadrotor)
         figures["min_clearance_m"] = float(np.min(sdf.query(states[:, :3])))
         figures["min_rollout_clearance_m"] = float(np.min(sdf.query(pieces[..., :3])))
     return figures

@@ -80,11 +80,11 @@ import numpy as np
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import ScpParams
 from underground_ros.core.planning.scp.navigation import NavigationSlots
 from underground_ros.core.planning.scp.solver import ScpClarabel
+from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM
 
 __all__ = ["SubproblemValues", "ConvexSubproblem"]
 

@@ -20,10 +20,10 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from underground_ros.core import dynamics
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, check_numbers, load_params
 from underground_ros.core.paths import CONFIG_DIR
-from underground_ros.core.sdf import SignedDistanceField
+from underground_ros.core.vehicle import dynamics
 
 __all__ = ["Controller", "EpisodeRules", "configured_rules", "flight_figures", "mode_fractions", "EpisodeResult", "Outcome", "fly_episode", "flight_metrics", "TaskJudge"]
 

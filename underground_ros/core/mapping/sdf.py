@@ -4,7 +4,7 @@ Sign convention: positive in free space, negative inside rock, zero on the surfa
 taken to lie half a voxel from the centre of each boundary voxel. Distances are metres in the
 core (NED) frame. Points outside the grid are treated as rock: the field there is the value at
 the nearest grid point minus the distance to the grid, so it keeps falling away from the map.
-The same field as a torch tensor is :class:`underground_ros.core.sdf_torch.TorchSdf` (this
+The same field as a torch tensor is :class:`underground_ros.core.mapping.sdf_torch.TorchSdf` (this
 module does not import torch).
 """
 
@@ -19,7 +19,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.voxels import VoxelGrid
+from underground_ros.core.mapping.voxels import VoxelGrid
 
 __all__ = ["SignedDistanceField", "signed_distance_transform", "patch_offsets", "distance_at"]
 

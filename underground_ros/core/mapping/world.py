@@ -22,17 +22,17 @@ from pathlib import Path
 import numpy as np
 
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.mapping.voxels import MAX_VOXELS, VoxelGrid, checked_resolution
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 from underground_ros.core.paths import CONFIG_DIR, cache_dir
-from underground_ros.core.sdf import SignedDistanceField
-from underground_ros.core.voxels import MAX_VOXELS, VoxelGrid
 
 __all__ = ["World", "load_world", "check_world_spec", "SCAN_SUFFIXES", "CACHE_FORMAT"]
 
 LOG = logging.getLogger(__name__)
 SCAN_SUFFIXES = (".obj", ".stl", ".ply", ".pcd")
 CACHE_FORMAT = 1
-_CORE_DIR = Path(__file__).resolve().parent
+_CORE_DIR = Path(__file__).resolve().parents[1]
 _BYTES_PER_VOXEL = 1 + 4 + 4 + 4  # occupancy, distance field, and two edt work arrays
 
 
@@ -67,7 +67,8 @@ class World:
 def _source_digest() -> str:
     """Hash of the code that builds maps, so the cache follows code changes."""
     digest = hashlib.sha256()
-    files = sorted((_CORE_DIR / "worlds").glob("*.py")) + [_CORE_DIR / "voxels.py", _CORE_DIR / "sdf.py"]
+    files = sorted((_CORE_DIR / "worlds").glob("*.py")) + [_CORE_DIR / "mapping" / "voxels.py",
+                                                           _CORE_DIR / "mapping" / "sdf.py"]
     for path in files:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
@@ -80,16 +81,6 @@ def _file_digest(path: Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def _check_resolution(resolution: float) -> float:
-    try:
-        resolution = float(resolution)
-    except (TypeError, ValueError):
-        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
-    if not math.isfinite(resolution) or resolution <= 0:
-        raise InputError(f"resolution must be a positive number of metres, got {resolution}")
-    return resolution
 
 
 def _cache_path(key: str) -> Path:
@@ -198,7 +189,7 @@ def load_world(
     Raises:
         InputError: unknown world, unreadable scan, bad free point or resolution.
     """
-    resolution = _check_resolution(resolution)
+    resolution = checked_resolution(resolution)
     started = time.perf_counter()
     spec_text = os.fspath(spec)
     is_scan = check_world_spec(spec_text)

@@ -3,7 +3,7 @@
 A task (docs/DESIGN.md, "Task and metrics") is a start and a goal in free space, more than 25 m apart, each with clearance
 of at least 2r, both in the part of free space a vehicle of radius r can actually reach from
 the other; the vehicle starts at rest and level
-(:func:`underground_ros.core.dynamics.hover_state`). One hundred tasks per world are drawn from a
+(:func:`underground_ros.core.vehicle.dynamics.hover_state`). One hundred tasks per world are drawn from a
 fixed seed and stored in ``maps/tasks/<world>.json`` (positions in the map frame, z up, so the
 file reads like the scene in a viewer); :func:`load_tasks` returns them in the core frame.
 """
@@ -20,10 +20,10 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.mapping.frames import core_to_map_points, map_to_core_points
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, TaskSetParams
 from underground_ros.core.paths import TASKS_DIR
-from underground_ros.core.sdf import SignedDistanceField
 
 __all__ = ["Task", "reachable_mask", "generate_tasks", "save_tasks", "load_tasks", "task_file"]
 

@@ -1,4 +1,4 @@
-"""The signed distance field of :mod:`underground_ros.core.sdf` as a torch tensor, for batched, differentiable queries.
+"""The signed distance field of :mod:`underground_ros.core.mapping.sdf` as a torch tensor, for batched, differentiable queries.
 
 The same trilinear interpolant as :meth:`SignedDistanceField.query` (outside the grid is rock),
 for the learned parts: the VAE's patches and the differentiable trajectory cost.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from underground_ros.core.sdf import SignedDistanceField, patch_offsets
+from underground_ros.core.mapping.sdf import SignedDistanceField, patch_offsets
 
 __all__ = ["TorchSdf"]
 

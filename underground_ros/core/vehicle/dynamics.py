@@ -35,7 +35,7 @@ against it.
 
 numpy functions take float64 (anything array-like is converted) and accept extra leading
 batch dimensions. The batched, differentiable torch model is in
-:mod:`underground_ros.core.dynamics_torch` (this module does not import torch, so the nodes
+:mod:`underground_ros.core.vehicle.dynamics_torch` (this module does not import torch, so the nodes
 that need no network stay light).
 """
 
@@ -147,22 +147,22 @@ def _derivative_kernel(states: NDArray[np.float64], controls: NDArray[np.float64
 
 
 @functools.lru_cache(maxsize=32)
-def kernel_constants(params: QuadrotorParams) -> NDArray[np.float64]:
+def kernel_constants(quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """(m, k, g, I_x, I_y, I_z, k r, b) (8,): the model constants as :func:`derivative_into` reads them (read-only)."""
-    constants = np.array([params.mass, params.thrust_coefficient, params.gravity, params.inertia_x, params.inertia_y,
-                     params.inertia_z, params.thrust_coefficient * params.radius, params.yaw_drag])
+    constants = np.array([quadrotor.mass, quadrotor.thrust_coefficient, quadrotor.gravity, quadrotor.inertia_x, quadrotor.inertia_y,
+                     quadrotor.inertia_z, quadrotor.thrust_coefficient * quadrotor.radius, quadrotor.yaw_drag])
     constants.flags.writeable = False  # shared by every caller through the cache
     return constants
 
 
-def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
+def state_derivative(state: ArrayLike, control: ArrayLike, quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """Continuous-time state derivative f(s, u) of the Appendix equation.
 
     Args:
         state: (12,) state [core frame; see module docstring]; extra leading dimensions
             (..., 12) are allowed and broadcast against ``control``.
         control: (4,) rotor commands [-], or (..., 4). Not clamped.
-        params: model constants.
+        quadrotor: model constants.
 
     Returns:
         (..., 12) float64 time derivative of the state (units of the state per second).
@@ -176,33 +176,33 @@ def state_derivative(state: ArrayLike, control: ArrayLike, params: QuadrotorPara
     flat_s = np.ascontiguousarray(s.reshape(-1, STATE_DIM))
     flat_u = np.ascontiguousarray(u.reshape(-1, CONTROL_DIM))
     out = np.empty_like(flat_s)
-    _derivative_kernel(flat_s, flat_u, kernel_constants(params), out)
+    _derivative_kernel(flat_s, flat_u, kernel_constants(quadrotor), out)
     return out.reshape(batch + (STATE_DIM,))
 
 
-def step(state: ArrayLike, control: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
+def step(state: ArrayLike, control: ArrayLike, quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """One explicit-Euler step s + dt f(s, u) of length ``params.dt``.
 
     Args:
         state: (12,) state [core frame], or (..., 12).
         control: (4,) rotor commands [-], or (..., 4), held for the step. Not clamped.
-        params: model constants.
+        quadrotor: model constants.
 
     Returns:
         (..., 12) float64 next state.
     """
     s = np.asarray(state, dtype=np.float64)
-    return s + params.dt * state_derivative(s, control, params)
+    return s + quadrotor.dt * state_derivative(s, control, quadrotor)
 
 
-def rollout(state: ArrayLike, controls: ArrayLike, params: QuadrotorParams) -> NDArray[np.float64]:
+def rollout(state: ArrayLike, controls: ArrayLike, quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """Apply a control sequence from ``state``.
 
     Args:
         state: (12,) initial state [core frame], or (..., 12).
         controls: (N, 4) rotor commands [-], ``controls[t]`` applied from step t to t + 1,
             or (..., N, 4). Not clamped.
-        params: model constants.
+        quadrotor: model constants.
 
     Returns:
         (N + 1, 12) float64 states (or (..., N + 1, 12)); ``states[0]`` is ``state``.
@@ -216,22 +216,22 @@ def rollout(state: ArrayLike, controls: ArrayLike, params: QuadrotorParams) -> N
     current = np.broadcast_to(s, batch + (STATE_DIM,)).copy()
     states = [current]
     for t in range(u.shape[-2]):
-        current = step(current, u[..., t, :], params)
+        current = step(current, u[..., t, :], quadrotor)
         states.append(current)
     return np.stack(states, axis=-2)
 
 
 def _derivative_jacobians(
-    s: NDArray[np.float64], u: NDArray[np.float64], params: QuadrotorParams
+    s: NDArray[np.float64], u: NDArray[np.float64], quadrotor: QuadrotorParams
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """df/ds (..., 12, 12) and df/du (..., 12, 4), vectorised over leading dimensions."""
     batch = np.broadcast_shapes(s.shape[:-1], u.shape[:-1])
     s = np.broadcast_to(s, batch + (STATE_DIM,))
     u = np.broadcast_to(u, batch + (CONTROL_DIM,))
     _, _, _, rz, ry, rx, _, _, _, wx, wy, wz = np.moveaxis(s, -1, 0)
-    m, k = params.mass, params.thrust_coefficient
-    ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
-    kr, b = k * params.radius, params.yaw_drag
+    m, k = quadrotor.mass, quadrotor.thrust_coefficient
+    ix, iy, iz = quadrotor.inertia_x, quadrotor.inertia_y, quadrotor.inertia_z
+    kr, b = k * quadrotor.radius, quadrotor.yaw_drag
     sz, cz, sy, cy, sx, cx = np.sin(rz), np.cos(rz), np.sin(ry), np.cos(ry), np.sin(rx), np.cos(rx)
     ty = sy / cy
     thrust = k * u.sum(axis=-1) / m
@@ -288,7 +288,7 @@ def _derivative_jacobians(
 
 
 def step_jacobians(
-    state: ArrayLike, control: ArrayLike, params: QuadrotorParams
+    state: ArrayLike, control: ArrayLike, quadrotor: QuadrotorParams
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Analytic Jacobians of the discrete step at (s, u).
 
@@ -298,37 +298,37 @@ def step_jacobians(
     Args:
         state: (12,) state [core frame].
         control: (4,) rotor commands [-] (not clamped).
-        params: model constants.
+        quadrotor: model constants.
 
     Returns:
         ``(A, B)``: float64 arrays of shape (12, 12) and (12, 4). Leading batch dimensions
         of the inputs, if any, are kept (see :func:`step_jacobians_batch`).
     """
     s, u = _as_arrays(state, control)
-    fs, fu = _derivative_jacobians(s, u, params)
-    return np.eye(STATE_DIM) + params.dt * fs, params.dt * fu
+    fs, fu = _derivative_jacobians(s, u, quadrotor)
+    return np.eye(STATE_DIM) + quadrotor.dt * fs, quadrotor.dt * fu
 
 
 def step_jacobians_batch(
-    states: ArrayLike, controls: ArrayLike, params: QuadrotorParams
+    states: ArrayLike, controls: ArrayLike, quadrotor: QuadrotorParams
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Analytic discrete-step Jacobians along a trajectory, vectorised (no loop over T).
 
     Args:
         states: (T, 12) states [core frame] (any leading dimensions (..., 12) work).
         controls: (T, 4) rotor commands [-], ``controls[t]`` paired with ``states[t]``.
-        params: model constants.
+        quadrotor: model constants.
 
     Returns:
         ``(A, B)`` of shapes (T, 12, 12) and (T, 12, 4): ``A[t] = I + dt df/ds(s_t, u_t)``,
         ``B[t] = dt df/du(s_t, u_t)``.
     """
-    return step_jacobians(states, controls, params)  # step_jacobians is vectorised already
+    return step_jacobians(states, controls, quadrotor)  # step_jacobians is vectorised already
 
 
-def hover_control(params: QuadrotorParams) -> NDArray[np.float64]:
+def hover_control(quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """(4,) rotor commands [-] that hold a level vehicle at rest: m g / (4 k) on each rotor."""
-    return np.full(CONTROL_DIM, params.hover_command)
+    return np.full(CONTROL_DIM, quadrotor.hover_command)
 
 
 def hover_state(position: ArrayLike = (0.0, 0.0, 0.0), yaw: float = 0.0) -> NDArray[np.float64]:

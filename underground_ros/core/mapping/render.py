@@ -21,8 +21,8 @@ from matplotlib import colors  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
-from underground_ros.core.frames import core_to_map_points  # noqa: E402
-from underground_ros.core.voxels import VoxelGrid  # noqa: E402
+from underground_ros.core.mapping.frames import core_to_map_points  # noqa: E402
+from underground_ros.core.mapping.voxels import VoxelGrid  # noqa: E402
 
 __all__ = ["render_world"]
 

@@ -9,16 +9,33 @@ occupancy array over a map-frame grid and convert it once with :meth:`VoxelGrid.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.frames import FLIP
+from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.frames import FLIP
 
-__all__ = ["MAX_VOXELS", "VoxelGrid", "map_frame_axes"]
+__all__ = ["MAX_VOXELS", "VoxelGrid", "checked_resolution", "map_frame_axes"]
 
 MAX_VOXELS = 400_000_000
 """Worlds and scans refuse grids larger than this (about 2 GB of float32 distances)."""
+
+
+def checked_resolution(resolution: float) -> float:
+    """A voxel edge [m] as a float.
+
+    Raises:
+        InputError: not a number, not finite, or not positive.
+    """
+    try:
+        resolution = float(resolution)
+    except (TypeError, ValueError):
+        raise InputError(f"resolution must be a number of metres, got {resolution!r}") from None
+    if not math.isfinite(resolution) or resolution <= 0:
+        raise InputError(f"resolution must be a positive number of metres, got {resolution}")
+    return resolution
 
 
 def map_frame_axes(

@@ -1,4 +1,4 @@
-"""The Appendix model of :mod:`underground_ros.core.dynamics` as batched, differentiable torch.
+"""The Appendix model of :mod:`underground_ros.core.vehicle.dynamics` as batched, differentiable torch.
 
 Torch functions keep the dtype and device of their inputs and are differentiable with autograd.
 The control step's rollouts do not use this model (they run in the fused kernel,
@@ -13,8 +13,8 @@ import functools
 import numpy as np
 import torch
 
-from underground_ros.core.dynamics import CONTROL_DIM, STATE_DIM
 from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM
 
 __all__ = ["QuadrotorTorch", "step_torch", "rollout_torch"]
 
@@ -33,25 +33,25 @@ class QuadrotorTorch:
     one ``torch.stack``.
 
     Example:
-        >>> model = QuadrotorTorch(params, torch.float32)
+        >>> model = QuadrotorTorch(quadrotor, torch.float32)
         >>> next_states = model.step(states, controls)          # (K, 12), (K, 4) -> (K, 12)
         >>> trajectories = model.rollout(state, sequences)      # (12,), (K, H, 4) -> (K, H+1, 12)
     """
 
     def __init__(
         self,
-        params: QuadrotorParams,
+        quadrotor: QuadrotorParams,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str = "cpu",
     ) -> None:
-        self.params = params
-        self._dt = float(params.dt)
-        ix, iy, iz = params.inertia_x, params.inertia_y, params.inertia_z
+        self.quadrotor = quadrotor
+        self._dt = float(quadrotor.dt)
+        ix, iy, iz = quadrotor.inertia_x, quadrotor.inertia_y, quadrotor.inertia_z
         self._gyro = ((iy - iz) / ix, (iz - ix) / iy, (ix - iy) / iz)
-        kr = params.thrust_coefficient * params.radius
-        b = params.yaw_drag
+        kr = quadrotor.thrust_coefficient * quadrotor.radius
+        b = quadrotor.yaw_drag
         # -k/m per rotor: sum(u) -> minus the specific thrust [m/s^2].
-        self._negative_thrust_numpy = np.full(CONTROL_DIM, -params.thrust_coefficient / params.mass)
+        self._negative_thrust_numpy = np.full(CONTROL_DIM, -quadrotor.thrust_coefficient / quadrotor.mass)
         # Rows u1^2..u4^2; columns their contributions to w_x', w_y', w_z' [rad/s^2].
         self._torque_map_numpy = np.array(
             [
@@ -71,7 +71,7 @@ class QuadrotorTorch:
             cached = (
                 torch.as_tensor(self._negative_thrust_numpy, dtype=dtype, device=device),
                 torch.as_tensor(self._torque_map_numpy, dtype=dtype, device=device),
-                torch.tensor(self.params.gravity, dtype=dtype, device=device),
+                torch.tensor(self.quadrotor.gravity, dtype=dtype, device=device),
             )
             self._constants[key] = cached
         return cached
@@ -153,27 +153,27 @@ class QuadrotorTorch:
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_model(params: QuadrotorParams) -> QuadrotorTorch:
-    return QuadrotorTorch(params)
+def _cached_model(quadrotor: QuadrotorParams) -> QuadrotorTorch:
+    return QuadrotorTorch(quadrotor)
 
 
-def step_torch(states: torch.Tensor, controls: torch.Tensor, params: QuadrotorParams) -> torch.Tensor:
+def step_torch(states: torch.Tensor, controls: torch.Tensor, quadrotor: QuadrotorParams) -> torch.Tensor:
     """Batched, differentiable explicit-Euler step (see :class:`QuadrotorTorch`).
 
     Args:
         states: (..., 12) states [core frame], float32 or float64, any device.
         controls: (..., 4) rotor commands [-], same dtype and device; not clamped.
-        params: model constants (the torch model built from them is cached).
+        quadrotor: model constants (the torch model built from them is cached).
 
     Returns:
         (..., 12) next states, dtype and device of the inputs.
     """
-    return _cached_model(params).step(states, controls)
+    return _cached_model(quadrotor).step(states, controls)
 
 
-def rollout_torch(state: torch.Tensor, controls: torch.Tensor, params: QuadrotorParams) -> torch.Tensor:
+def rollout_torch(state: torch.Tensor, controls: torch.Tensor, quadrotor: QuadrotorParams) -> torch.Tensor:
     """Batched rollout: state (..., 12), controls (..., N, 4) -> states (..., N + 1, 12).
 
     See :meth:`QuadrotorTorch.rollout`.
     """
-    return _cached_model(params).rollout(state, controls)
+    return _cached_model(quadrotor).rollout(state, controls)

@@ -94,19 +94,12 @@ class Supervisor:
             raise InputError(f"unknown supervisor policy '{policy}': use one of {', '.join(POLICIES)}")
         self.params = params
         self.policy = policy
-        self.switches = 0
-        """Number of mode changes since :meth:`reset` (the first decision is not a change)."""
-        self._mode = Mode.HOVER
-        self._started = False
-        self._score_says_learned = True
-        self._ood_since = -math.inf
-        self._safety_since = -math.inf
-        self._last_flown = Mode.HOVER
         self.reset()
 
     def reset(self) -> None:
         """Forget the history (a new flight)."""
         self.switches = 0
+        """Number of mode changes since :meth:`reset` (the first decision is not a change)."""
         self._mode = Mode.HOVER
         self._started = False
         self._score_says_learned = True

@@ -1,0 +1,1 @@
+"""The quadrotor: the Appendix model (numpy single-state and batched torch) and its Jacobians."""
