@@ -11,6 +11,7 @@ naming the file, the section and the field.
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import shutil
 import subprocess
@@ -153,26 +154,45 @@ def test_impossible_values_are_refused_in_every_section():
             from_mapping(cls, {field: float("nan")})
 
 
-def _config_copy(tmp_path: Path, file: str, section: str, key: str, value) -> Path:
+SCRIPT_READERS = {
+    "quadrotor.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "mppi"),
+    "mppi.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "mppi"),
+    "flow_mppi.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "flowmppi"),
+    "simulator.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "mppi"),
+    "supervisor.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "combined"),
+    "tracker.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "safety"),
+    "planner.yaml": ("plan.py", "--world", "block", "--task", "0"),
+    "worlds.yaml": ("world_info.py", "--world", "block", "--no-cache"),
+    "tasks.yaml": ("make_tasks.py", "--world", "block", "--check"),
+}
+"""A script that reads each file the scripts read (the nodes' own files: test/ros/test_config_errors.py)."""
+
+
+def _config_copy(tmp_path: Path, file: str) -> tuple[Path, str]:
+    """A copy of config/ whose ``file`` has its first number in its first section replaced by text."""
     copy = tmp_path / "config"
     shutil.copytree(CONFIG_DIR, copy)
     document = yaml.safe_load((copy / file).read_text())
     values = document["/**"]["ros__parameters"]
-    (values if section == "" else values[section])[key] = value
+    section = next(value for value in values.values() if isinstance(value, dict))
+    if file == "worlds.yaml":
+        section = section["block"]
+    key = _first_number(section)
+    section[key] = "not a number"
     (copy / file).write_text(yaml.safe_dump(document))
-    return copy
+    return copy, key
 
 
-def test_a_script_with_a_bad_config_file_exits_2_with_one_error_line(tmp_path):
-    """fly.py with a broken config/mppi.yaml: ``error: ...`` and exit code 2, no traceback, nothing flown."""
-    copy = _config_copy(tmp_path, "mppi.yaml", "mppi", "samples", 0)
+@pytest.mark.parametrize("file", sorted(SCRIPT_READERS))
+def test_a_script_with_a_bad_config_file_exits_2_with_one_error_line(tmp_path, file):
+    """``error: ...`` naming the file and the field, exit code 2, no traceback, nothing flown or written."""
+    copy, key = _config_copy(tmp_path, file)
+    script, *arguments = SCRIPT_READERS[file]
     finished = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "scripts" / "fly.py"), "--world", "block", "--task", "0",
-         "--controller", "mppi", "--json"],
-        capture_output=True, text=True, timeout=300,
-        env={**__import__("os").environ, "UNDERGROUND_ROS_CONFIG_DIR": str(copy)},
+        [sys.executable, str(REPO_ROOT / "scripts" / script), *arguments, "--json"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "UNDERGROUND_ROS_CONFIG_DIR": str(copy)},
     )
-    assert finished.returncode == 2, finished.stderr
+    assert finished.returncode == 2, finished.stderr[-2000:]
     errors = [line for line in finished.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and "mppi.yaml" in errors[0] and "samples" in errors[0], finished.stderr
+    assert len(errors) == 1 and file in errors[0] and key in errors[0], finished.stderr[-2000:]
     assert "Traceback" not in finished.stderr and finished.stdout == ""

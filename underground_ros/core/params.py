@@ -290,20 +290,21 @@ def _converted(cls: type, name: str, value: Any) -> Any:
         InputError: the value is not of that kind (``true`` for a number, ``1.5`` for an integer).
     """
     default = getattr(cls, name, None)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if isinstance(default, bool):
-        accepted = isinstance(value, bool)
+        accepted, kind = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
-        accepted = isinstance(value, (int, float)) and not isinstance(value, bool) and float(value).is_integer()
+        accepted, kind = number and float(value).is_integer(), "an integer"
     elif isinstance(default, float):
-        accepted = isinstance(value, (int, float)) and not isinstance(value, bool)
+        accepted, kind = number, "a number"
     elif isinstance(default, tuple):
-        accepted = isinstance(value, (list, tuple))
+        accepted, kind = isinstance(value, (list, tuple)), "a list"
     elif isinstance(default, str):
-        accepted = isinstance(value, str)
+        accepted, kind = isinstance(value, str), "a string"
     else:
         return value
     if not accepted:
-        raise InputError(f"{cls.__name__}.{name} must be a {type(default).__name__}, got {value!r}")
+        raise InputError(f"{cls.__name__}.{name} must be {kind}, got {value!r}")
     return type(default)(value)
 
 

@@ -20,8 +20,10 @@ import textwrap
 from typing import Any, TypeVar
 
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 
+from underground_ros.core.errors import InputError
 from underground_ros.core.params import from_mapping
 
 __all__ = ["field_docstrings", "parameter_type", "declare_dataclass"]
@@ -129,8 +131,8 @@ def declare_dataclass(
 
     Raises:
         TypeError: ``cls`` is not a dataclass or a default has no ROS parameter type.
-        rclpy.exceptions.InvalidParameterTypeException: an override has the wrong type.
-        underground_ros.core.errors.InputError: the values fail the dataclass's validation.
+        underground_ros.core.errors.InputError: an override has the wrong type, or the values fail
+            the dataclass's validation (one line naming the parameter).
     """
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls!r} is not a dataclass")
@@ -154,6 +156,10 @@ def declare_dataclass(
             and override.type_ == override.Type.INTEGER
         ):
             value, ignore_override = float(override.value), True
-        parameter = node.declare_parameter(name, value, descriptor, ignore_override=ignore_override)
+        try:
+            parameter = node.declare_parameter(name, value, descriptor, ignore_override=ignore_override)
+        except InvalidParameterTypeException:  # a params file or -p gave another type: one line, exit 2
+            given = overrides[name].value if name in overrides else None
+            raise InputError(f"parameter {name} must be of the type of {default!r}, got {given!r}") from None
         values[field.name] = parameter.value
     return from_mapping(cls, values)

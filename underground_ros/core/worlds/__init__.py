@@ -71,9 +71,7 @@ def world_recipe(
     try:
         return from_mapping(_RECIPES[name], values)
     except (TypeError, ValueError) as error:
-        if isinstance(error, InputError):
-            raise
-        raise InputError(f"bad {name} recipe: {error}") from None
+        raise InputError(f"{config_path or WORLDS_CONFIG} [worlds.{name}]: {error}") from None
 
 
 def generate_world(name: str, resolution: float, recipe_overrides: dict[str, Any] | None = None) -> VoxelGrid:

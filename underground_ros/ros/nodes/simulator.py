@@ -111,9 +111,10 @@ class SimulatorNode(GraphNode):
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
         self.rules = declare_dataclass(self, "rules", EpisodeRules)
         self.settings = declare_dataclass(self, "", SimulatorSettings)
+        failsafe = declare_dataclass(self, "failsafe", FailsafeParams)
         self.start = self._start_position(self.settings.start)
         self.dt_ns = seconds_to_ns(self.quadrotor.dt)
-        self.failsafe = HoverHold(self.quadrotor, declare_dataclass(self, "failsafe", FailsafeParams))
+        self.failsafe = HoverHold(self.quadrotor, failsafe)
         """Realtime: what flies when no command came for ``command_timeout_s`` (core/control/failsafe.py)."""
 
         self.sdf: SignedDistanceField | None = None
