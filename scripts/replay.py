@@ -6,8 +6,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from underground_ros.cli.common import run_main  # noqa: E402
-from underground_ros.cli.replay import main  # noqa: E402
+from underground_ros.cli.replay import run  # noqa: E402
 
 if __name__ == "__main__":
-    run_main(main)
+    run()

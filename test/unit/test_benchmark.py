@@ -76,7 +76,7 @@ def test_through_ros_flies_bringup_with_the_episode_seed_and_compares(tmp_path, 
     (tmp_path / "metrics.json").write_text(json.dumps(graph))
     script = tmp_path / "bringup.py"
     script.write_text(FAKE_BRINGUP)
-    monkeypatch.setattr(benchmark, "bringup_script", lambda: script)
+    monkeypatch.setattr(benchmark, "bringup_command", lambda: [sys.executable, str(script)])
     monkeypatch.setenv("FAKE_BRINGUP_METRICS", str(tmp_path / "metrics.json"))
     monkeypatch.setenv("FAKE_BRINGUP_LOG", str(tmp_path / "calls.log"))
 
@@ -109,12 +109,6 @@ def test_a_learned_method_without_its_model_is_reported_not_flown(tmp_path, caps
                                  "--no-plots"])
     assert code == 1 and result["rows"] == [] and result["flown"] == 0
     assert "does not exist" in result["errors"]["flowmppi"]
-
-
-def test_through_ros_without_bringup_is_a_one_line_error(tmp_path, monkeypatch):
-    monkeypatch.setattr(benchmark, "bringup_script", lambda: tmp_path / "no_bringup.py")
-    with pytest.raises(InputError, match="bringup.py, which is not available"):
-        benchmark.main([*TINY, "--out", str(tmp_path), "--through-ros", "1"])
 
 
 @pytest.mark.parametrize("args, message", [

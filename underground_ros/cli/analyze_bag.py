@@ -183,3 +183,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         metrics["plots"] = plot_flight(flight, bag, args.plots, load_params(SupervisorParams, "supervisor").threshold, dt)
     emit(metrics, args.json)
     return EXIT_OK if metrics["success"] else EXIT_FAILED
+
+
+def run() -> None:
+    """``scripts/analyze_bag.py``, ``python -m underground_ros.cli.analyze_bag`` and the installed
+    ``underground_ros_analyze_bag``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

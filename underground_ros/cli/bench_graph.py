@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from typing import Any
 
 from underground_ros.cli.common import EXIT_OK, emit
-from underground_ros.core.paths import REPO_ROOT
 
 __all__ = ["bench_graph", "add_graph_arguments", "main", "MODES"]
 
@@ -42,14 +41,14 @@ def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
     flight = ["--task", str(args.graph_task)] if args.graph_task is not None else ["--goal", *map(str, args.graph_goal)]
-    command = [sys.executable, str(REPO_ROOT / "scripts" / "bringup.py"), "--world", args.graph_world,
+    command = [sys.executable, "-m", "underground_ros.cli.bringup", "--world", args.graph_world,
                "--controller", mode, *flight, "--exit-on-done", "--timeout", str(args.graph_timeout),
                "--domain-id", str(domain_id)]
     if args.graph_realtime:
         command.append("--realtime")
     if args.graph_model and mode in ("flowmppi", "combined"):
         command += ["--model", args.graph_model]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=args.graph_timeout + 120, cwd=REPO_ROOT)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=args.graph_timeout + 120)
     if result.returncode == 2:
         error = result.stderr.strip().splitlines()[-1] if result.stderr.strip() else "bad input"
         return {"available": False, "reason": error.removeprefix("error: ")}

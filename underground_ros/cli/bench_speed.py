@@ -178,3 +178,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         result[name] = SECTIONS[name](args)
     emit(result, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/bench_speed.py``, ``python -m underground_ros.cli.bench_speed`` and the installed
+    ``underground_ros_bench_speed``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -28,16 +28,14 @@ from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUIT
 from underground_ros.core.evaluation.spec import EpisodeSpec
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
-__all__ = ["main", "bringup_script"]
+__all__ = ["main", "bringup_command"]
 
 LOG = logging.getLogger("benchmark")
 
 
-def bringup_script() -> Path:
-    """Where ``--through-ros`` expects the graph's launcher."""
-    from underground_ros.core.paths import REPO_ROOT
-
-    return REPO_ROOT / "scripts" / "bringup.py"
+def bringup_command() -> list[str]:
+    """How ``--through-ros`` starts the graph's launcher (the package's own, installed or not)."""
+    return [sys.executable, "-m", "underground_ros.cli.bringup"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -93,8 +91,6 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InputError(f"--through-ros must be at least 0, got {args.through_ros}")
     if not args.through_ros_tolerance >= 0:
         raise InputError(f"--through-ros-tolerance must be at least 0, got {args.through_ros_tolerance}")
-    if args.through_ros and not bringup_script().is_file():
-        raise InputError("--through-ros needs scripts/bringup.py, which is not available in this checkout yet")
     if args.ray is not None:
         from underground_ros.core.evaluation.runner import check_ray_address
 
@@ -151,7 +147,7 @@ def _fly(specs: list[EpisodeSpec], store, total: int, args: argparse.Namespace) 
 
 def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any]:
     """Fly ``spec`` through bringup in lock-step; its one JSON line, or ``{"error": ...}``."""
-    command = [sys.executable, str(bringup_script()), "--world", spec.world, "--controller", spec.controller,
+    command = [*bringup_command(), "--world", spec.world, "--controller", spec.controller,
                "--task", str(spec.task), "--seed", str(spec.seed), "--exit-on-done", "--json"]
     command += ["--time-limit", str(spec.time_limit_s)]
     if spec.model_dir is not None:
@@ -279,3 +275,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                                            "wall_s")}, False)
     failed = method_errors or episode_errors or (through_ros is not None and through_ros["matched"] < through_ros["checked"])
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def run() -> None:
+    """``scripts/benchmark.py``, ``python -m underground_ros.cli.benchmark`` and the installed
+    ``underground_ros_benchmark``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -489,3 +489,15 @@ def _keep_running(monitor, group, stop) -> int:
                   file=sys.stderr)
         monitor.modes.clear()
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/bringup.py``, ``python -m underground_ros.cli.bringup`` and the installed
+    ``underground_ros_bringup``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -109,3 +109,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                for variant in args.variants}
     emit({"world": world.name, "tasks": args.tasks, "variants": summary}, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/cost_ablation.py``, ``python -m underground_ros.cli.cost_ablation`` and the installed
+    ``underground_ros_cost_ablation``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -100,3 +100,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         metrics["out"] = str(args.out)
     emit(metrics, args.json)
     return EXIT_OK if result.success else EXIT_FAILED
+
+
+def run() -> None:
+    """``scripts/fly.py``, ``python -m underground_ros.cli.fly`` and the installed
+    ``underground_ros_fly``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -47,3 +47,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                             "min_distance_m": round(min(distances), 2), "mean_distance_m": round(float(np.mean(distances)), 2)}
     emit(result, args.json)
     return EXIT_OK if all_match else EXIT_FAILED
+
+
+def run() -> None:
+    """``scripts/make_tasks.py``, ``python -m underground_ros.cli.make_tasks`` and the installed
+    ``underground_ros_make_tasks``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -119,3 +119,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["plot"] = str(path)
     emit(result, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/ood_report.py``, ``python -m underground_ros.cli.ood_report`` and the installed
+    ``underground_ros_ood_report``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -41,3 +41,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         figures["out"] = str(args.out)
     emit(figures, args.json)
     return EXIT_OK if plan.converged else EXIT_FAILED
+
+
+def run() -> None:
+    """``scripts/plan.py``, ``python -m underground_ros.cli.plan`` and the installed
+    ``underground_ros_plan``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -33,3 +33,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(f"{args.bag} is not a folder")
     emit({"bag": str(args.bag), **recover_bag(args.bag)}, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/recover_bag.py``, ``python -m underground_ros.cli.recover_bag`` and the installed
+    ``underground_ros_recover_bag``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

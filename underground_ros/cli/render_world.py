@@ -41,3 +41,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                  starts_core=starts, goals_core=goals)
     emit({"world": world.name, "out": str(args.out), "tasks": 0 if starts is None else len(starts)}, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/render_world.py``, ``python -m underground_ros.cli.render_world`` and the installed
+    ``underground_ros_render_world``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

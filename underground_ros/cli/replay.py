@@ -102,3 +102,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     emit(replay(args.bag, args.rate, set(args.exclude)), args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/replay.py``, ``python -m underground_ros.cli.replay`` and the installed
+    ``underground_ros_replay``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

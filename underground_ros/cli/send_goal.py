@@ -112,3 +112,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: goal rejected: {report.get('reason')}", file=sys.stderr)
     emit(report, args.json)
     return code
+
+
+def run() -> None:
+    """``scripts/send_goal.py``, ``python -m underground_ros.cli.send_goal`` and the installed
+    ``underground_ros_send_goal``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -133,3 +133,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     log_handler.close()
     emit({"world": world.name, "out": str(args.out), "seed": config.seed, "quick": args.quick, **result.metrics}, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/train.py``, ``python -m underground_ros.cli.train`` and the installed
+    ``underground_ros_train``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -32,3 +32,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     emit(result, args.json)
     return EXIT_OK
+
+
+def run() -> None:
+    """``scripts/world_info.py``, ``python -m underground_ros.cli.world_info`` and the installed
+    ``underground_ros_world_info``: :func:`main` under the command-line contract (exit codes, one-line errors)."""
+    from underground_ros.cli.common import run_main
+
+    run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -7,10 +7,25 @@ from pathlib import Path
 
 __all__ = ["REPO_ROOT", "CONFIG_DIR", "MAPS_DIR", "MODELS_DIR", "TASKS_DIR", "cache_dir"]
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+def _data_root() -> Path:
+    """Where ``config/``, ``maps/`` and ``models/`` are: the source tree this package runs from,
+    or, installed (``pip install .``, colcon), the ``share/underground_ros`` of its prefix."""
+    here = Path(__file__).resolve()
+    source = here.parents[2]
+    if (source / "config").is_dir() and (source / "underground_ros").is_dir():
+        return source
+    for prefix in here.parents:
+        share = prefix / "share" / "underground_ros"
+        if (share / "config").is_dir():
+            return share
+    return source  # neither: the missing files are reported where they are read
+
+
+REPO_ROOT = _data_root()
+"""The source tree, or the installed package's share directory (its data files only)."""
 CONFIG_DIR = Path(os.environ.get("UNDERGROUND_ROS_CONFIG_DIR") or REPO_ROOT / "config")
-"""The parameter files: ``config/`` of the repository, or ``UNDERGROUND_ROS_CONFIG_DIR`` (a whole
-copy of it, e.g. to try other settings without editing the repository's)."""
+"""The parameter files: ``config/`` of the package, or ``UNDERGROUND_ROS_CONFIG_DIR`` (a whole
+copy of it, e.g. to try other settings without editing the package's)."""
 MAPS_DIR = REPO_ROOT / "maps"
 MODELS_DIR = REPO_ROOT / "models"
 TASKS_DIR = MAPS_DIR / "tasks"
