@@ -46,6 +46,7 @@ from underground_ros.ros.settings import (
     MapServerSettings,
     NodeSettings,
     PlannerSettings,
+    PluginControllerSettings,
     RecorderSettings,
     SamplingControllerSettings,
     SimulatorSettings,
@@ -65,6 +66,7 @@ SECTIONS: dict[str, dict[str, type]] = {
     "flow_mppi.yaml": {"": FlowMppiNodeSettings, "flow_mppi": FlowMppiParams},
     "supervisor.yaml": {"": SupervisorNodeSettings, "supervisor": SupervisorParams, "combined": CombinedSettings},
     "recorder.yaml": {"": RecorderSettings},
+    "plugin_controller.yaml": {"": PluginControllerSettings},
     "tasks.yaml": {"tasks": TaskSetParams},
 }
 """File -> section ("" = the bare values) -> the dataclass it fills. worlds.yaml: WORLD_RECIPES."""

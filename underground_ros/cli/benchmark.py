@@ -44,7 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--suite", required=True, choices=(*SUITES, "all"),
                         help="small: block and pillars (trained on block); large: tunnels and chamber (trained on tunnels)")
     parser.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), metavar="METHOD",
-                        help=f"methods to fly, of {', '.join(METHODS)} (default: the paper's four)")
+                        help=f"methods to fly, of {', '.join(METHODS)} or an installed controller plugin "
+                             "(default: the paper's four)")
     parser.add_argument("--episodes", type=int, default=100, help="tasks per world: the first N stored ones (default 100)")
     parser.add_argument("--workers", type=int, default=1, help="local worker processes (default 1: this process)")
     parser.add_argument("--ray", metavar="ADDRESS",

@@ -37,9 +37,16 @@ from underground_ros.cli.common import (
 )
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "CONTROLLERS"]
+__all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "graph_controllers"]
 
-CONTROLLERS = ("combined", "flowmppi", "mppi", "safety")
+
+def graph_controllers() -> tuple[str, ...]:
+    """What ``--controller`` may name: the supervisor's policies, then the installed plugins."""
+    from underground_ros.core.control.plugins import controller_plugins
+    from underground_ros.core.control.supervisor import POLICIES
+
+    return (*POLICIES, *controller_plugins())
+
 _DISCOVERY_S = 2.0
 """How long bringup listens for another graph on its domain before starting its own [s]; one
 found later, while its own nodes come up, still ends the run (discovery can be slower than this
@@ -127,6 +134,9 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
     if args.controller in ("flowmppi", "combined"):
         specs.append(NodeSpec("flow_mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml", "flow_mppi.yaml"),
                               (seed, ("world", string_value(_world_key(world))), *model)))
+    if args.controller not in ("mppi", "flowmppi", "combined", "safety"):  # a plugin's controller
+        specs.append(NodeSpec("plugin_controller", ("nodes.yaml", "quadrotor.yaml", "plugin_controller.yaml"),
+                              (seed, ("controller", string_value(args.controller)))))
     specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "failsafe.yaml", "supervisor.yaml"),
                           (("policy", string_value(args.controller)), ("world", string_value(_world_key(world))), *model, ("realtime", realtime))))
     if run_id:  # every node of this graph takes rotor commands only with this token
@@ -271,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bringup.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_world_arguments(parser)
-    parser.add_argument("--controller", choices=CONTROLLERS, default="combined")
+    parser.add_argument("--controller", choices=graph_controllers(), default="combined")
     parser.add_argument("--task", type=int, help="fly task I of the world's stored set")
     parser.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal [m; map frame, z up]")
     parser.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -316,8 +326,10 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
             os.environ[key] = env[key]
     stop = _Stop()
     group = ProcessGroup(specs, env)
+    from underground_ros.core.control.supervisor import learned_mode_name
+
     # Mode fractions read like fly.py's: its combined controller says learned / safety / hover.
-    learned_name = {"mppi": "mppi", "flowmppi": "flowmppi"}.get(args.controller, "learned")
+    learned_name = learned_mode_name(args.controller)
     report: dict[str, Any] = {"world": str(args.world), "controller": args.controller, "task": task,
                               "start": start, "goal": goal}
     code = EXIT_OK

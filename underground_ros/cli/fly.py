@@ -18,10 +18,10 @@ from underground_ros.cli.common import (
     emit,
     load_world_from_args,
 )
-from underground_ros.core.control.factory import CONTROLLERS
+from underground_ros.core.control.factory import controller_names
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "CONTROLLERS"]
+__all__ = ["main"]
 
 def build_controller(name: str, world, quadrotor, model_dir: Path | None = None, seed: int = 0):
     """The controller called ``name`` for ``world`` (see :func:`core.control.factory.build_controller`)."""
@@ -71,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="fly.py", description=__doc__)
     add_world_arguments(parser)
     add_task_arguments(parser)
-    parser.add_argument("--controller", choices=CONTROLLERS, default="safety")
+    parser.add_argument("--controller", choices=controller_names(), default="safety")
     parser.add_argument("--model", type=Path, help="trained model directory (default: the shipped model of the world's pair)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampling controllers' generator")
     parser.add_argument("--samples", type=int, help="K of MPPI or FlowMPPI (also the combined controller's), "

@@ -22,6 +22,7 @@ import yaml
 from numpy.typing import NDArray
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
+from underground_ros.core.control.supervisor import learned_mode_name
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.episode import Outcome, flight_figures, mode_fractions
 from underground_ros.core.params import QuadrotorParams, load_params
@@ -31,11 +32,7 @@ from underground_ros.ros.bag import read_messages
 from underground_ros.ros.conversions import diagnostic_values, ns_to_seconds, seconds_to_ns, stamp_ns
 from underground_ros.ros.settings import SimulatorSettings
 
-__all__ = ["Flight", "BagFlights", "read_flights", "MODE_NAMES"]
-
-MODE_NAMES = {"mppi": {"learned": "mppi"}, "flowmppi": {"learned": "flowmppi"}}
-"""Supervisor mode -> controller name per policy, so mode fractions read like fly.py's (whose
-combined controller reports learned / safety / hover, like the supervisor)."""
+__all__ = ["Flight", "BagFlights", "read_flights"]
 
 
 def _stamp(header) -> int:
@@ -113,10 +110,10 @@ class Flight:
     def metrics(self, params: QuadrotorParams, policy: str = "") -> dict[str, Any]:
         """fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
         mean_thrust_n, steps, mode_fractions) plus switches and OOD score statistics."""
-        names = MODE_NAMES.get(policy, {})
+        learned = learned_mode_name(policy)
         return {
             **flight_figures(self.outcome, self.times, self.states, self.controls, params),
-            "mode_fractions": mode_fractions(Counter(names.get(mode, mode) for mode in self.modes)),
+            "mode_fractions": mode_fractions(Counter(learned if mode == "learned" else mode for mode in self.modes)),
             "switches": sum(1 for a, b in zip(self.modes, self.modes[1:], strict=False) if a != b),
             "ood_score": self.score_figures(),
             "steps_without_command": self.steps_without_command,

@@ -28,6 +28,7 @@ __all__ = [
     "FlowMppiNodeSettings",
     "SupervisorNodeSettings",
     "RecorderSettings",
+    "PluginControllerSettings",
 ]
 
 
@@ -192,3 +193,18 @@ class RecorderSettings:
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("discovery_period_s", "flush_period_s"), non_negative=("split_mb",))
+
+
+@dataclasses.dataclass(frozen=True)
+class PluginControllerSettings:
+    """Which plugin controller the generic controller node runs (``config/plugin_controller.yaml``)."""
+
+    controller: str = ""
+    """The plugin's name (its entry point in ``underground_ros.controllers``); bringup passes --controller's."""
+    seed: int = 0
+    """The run's seed, passed to the plugin's build (as fly.py --seed)."""
+    torch_threads: int = 0
+    """Torch intra-op threads (0 = torch's default)."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, non_negative=("torch_threads",))

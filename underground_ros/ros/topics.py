@@ -24,7 +24,7 @@ __all__ = [
     "CLOCK", "ODOM", "CMD", "GOAL_POSE", "TASK_GOAL", "TASK_STATUS", "MAP_SDF", "MAP_CLOUD",
     "PLANNER_REQUEST", "PLANNER_TRAJECTORY", "PLANNER_PATH", "PLANNER_CORRIDOR", "OOD_SCORE",
     "SUPERVISOR_MODE", "DIAGNOSTICS", "controller_cmd", "controller_request", "SAFETY_REPLAN",
-    "LEARNED_CONTROLLERS", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
+    "LEARNED_CONTROLLERS", "learned_namespace", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
 ]
 
 CLOCK = "/clock"
@@ -44,8 +44,15 @@ SUPERVISOR_MODE = "/supervisor/mode"
 DIAGNOSTICS = "/diagnostics"
 SAFETY_REPLAN = "/controller/safety/replan"
 
-LEARNED_CONTROLLERS = {"flowmppi": "learned", "mppi": "mppi"}
-"""Controller policy -> the topic namespace of its learned controller (``/controller/<ns>/...``)."""
+LEARNED_CONTROLLERS = {"combined": "learned", "flowmppi": "learned", "mppi": "mppi"}
+"""Controller policy -> the topic namespace of its learned controller (``/controller/<ns>/...``);
+a plugin controller's namespace is its name (:func:`learned_namespace`)."""
+
+
+def learned_namespace(policy: str) -> str:
+    """The topic namespace of ``policy``'s learned controller (``learned``, ``mppi``, a plugin's name)."""
+    return LEARNED_CONTROLLERS.get(policy, policy)
+
 
 _PUBLISHER_DEPTH = 100
 RECORDER_DEPTH = 1000
@@ -72,14 +79,22 @@ GRAPH_QOS: dict[str, QoSProfile] = {
 """Profile of every topic of the graph (subscriber side)."""
 
 
+def _profile(topic: str) -> QoSProfile:
+    """``topic``'s profile; a plugin controller's ``/controller/<name>/...`` has the built-in ones'."""
+    if topic not in GRAPH_QOS and topic.startswith("/controller/"):
+        kind = topic.rsplit("/", 1)[-1]
+        return GRAPH_QOS[controller_cmd("mppi") if kind == "cmd" else controller_request("mppi")]
+    return GRAPH_QOS[topic]
+
+
 def subscriber_qos(topic: str) -> QoSProfile:
     """The profile a node subscribes ``topic`` with."""
-    return GRAPH_QOS[topic]
+    return _profile(topic)
 
 
 def publisher_qos(topic: str) -> QoSProfile:
     """The profile a node publishes ``topic`` with: the topic's, with a deeper history when volatile."""
-    profile = GRAPH_QOS[topic]
+    profile = _profile(topic)
     if profile.durability == DurabilityPolicy.TRANSIENT_LOCAL or profile.depth >= _PUBLISHER_DEPTH:
         return profile
     return QoSProfile(reliability=profile.reliability, durability=profile.durability,

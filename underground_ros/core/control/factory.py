@@ -15,11 +15,19 @@ from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 
-__all__ = ["CONTROLLERS", "build_controller", "build_safety_controller"]
+__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller"]
 
 CONTROLLERS = ("safety", "mppi", "flowmppi", "combined", "combined-calibrated", "combined-checked")
 """Controller names (``safety`` is the paper's AL-iLQR method; the last two go beyond the paper,
 see :mod:`underground_ros.core.control.learned`)."""
+
+
+def controller_names() -> tuple[str, ...]:
+    """Every controller name: the built-in :data:`CONTROLLERS`, then the installed plugins'
+    (:mod:`underground_ros.core.control.plugins`)."""
+    from underground_ros.core.control.plugins import controller_plugins
+
+    return (*CONTROLLERS, *controller_plugins())
 
 
 def build_safety_controller(sdf: SignedDistanceField, quadrotor: QuadrotorParams):
@@ -46,7 +54,7 @@ def build_controller(
     """The controller called ``name`` for the map ``sdf`` with default parameters from config/.
 
     Args:
-        name: one of :data:`CONTROLLERS`.
+        name: one of :func:`controller_names` (a plugin's is built by its ``build``).
         sdf: the world's distance field.
         quadrotor: the vehicle's parameters.
         world_name: the world's name; picks the default shipped model for the learned
@@ -70,4 +78,9 @@ def build_controller(
         from underground_ros.core.control.learned import build_learned_controller
 
         return build_learned_controller(name, sdf, quadrotor, world_name=world_name, model_dir=model_dir, seed=seed)
-    raise InputError(f"unknown controller '{name}': use one of {', '.join(CONTROLLERS)}")
+    from underground_ros.core.control.plugins import controller_plugins
+
+    plugin = controller_plugins().get(name)
+    if plugin is None:
+        raise InputError(f"unknown controller '{name}': use one of {', '.join(controller_names())}")
+    return plugin.build(sdf, quadrotor, seed)

@@ -27,7 +27,7 @@ import math
 
 from underground_ros.core.errors import InputError
 
-__all__ = ["SupervisorParams", "Mode", "POLICIES", "Decision", "Supervisor"]
+__all__ = ["SupervisorParams", "Mode", "POLICIES", "Decision", "Supervisor", "learned_mode_name"]
 
 POLICIES = ("combined", "flowmppi", "mppi", "safety")
 """Supervisor policies; ``flowmppi`` and ``mppi`` differ only in which controller is 'learned'."""
@@ -90,8 +90,11 @@ class Supervisor:
     """
 
     def __init__(self, params: SupervisorParams, policy: str = "combined"):
-        if policy not in POLICIES:
-            raise InputError(f"unknown supervisor policy '{policy}': use one of {', '.join(POLICIES)}")
+        from underground_ros.core.control.plugins import controller_plugins
+
+        if policy not in POLICIES and policy not in controller_plugins():
+            choices = (*POLICIES, *controller_plugins())
+            raise InputError(f"unknown supervisor policy '{policy}': use one of {', '.join(choices)}")
         self.params = params
         self.policy = policy
         self.reset()
@@ -128,7 +131,7 @@ class Supervisor:
     def _choose(self, time_s: float, score: float | None, learned_ok: bool, safety_ok: bool) -> str:
         if self.policy == "safety":
             return Mode.SAFETY if safety_ok else Mode.HOVER
-        if self.policy in ("flowmppi", "mppi"):
+        if self.policy != "combined":  # flowmppi, mppi or a plugin: it flies, safety only catches it
             if learned_ok:
                 return Mode.LEARNED
             return Mode.SAFETY if safety_ok else Mode.HOVER
@@ -164,3 +167,10 @@ class Supervisor:
         if new_mode != Mode.HOVER:
             self._last_flown = new_mode
         return Decision(mode=new_mode, handover=handover)
+
+
+def learned_mode_name(policy: str) -> str:
+    """What the ``learned`` mode of ``policy`` is called in a flight's mode fractions: the
+    controller's own name (``mppi``, ``flowmppi``, a plugin's), or ``learned`` for the combined
+    controller, as the in-process controllers report it."""
+    return "learned" if policy in ("", "combined", "safety") else policy

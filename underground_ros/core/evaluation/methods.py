@@ -15,6 +15,7 @@ __all__ = [
     "Method",
     "Suite",
     "METHODS",
+    "all_methods",
     "PAPER_METHODS",
     "SUITES",
     "get_method",
@@ -87,16 +88,25 @@ SUITES: dict[str, Suite] = {
 """The paper's two pairs of worlds."""
 
 
+def all_methods() -> dict[str, Method]:
+    """:data:`METHODS`, then one method per installed controller plugin (its name, its label)."""
+    from underground_ros.core.control.plugins import controller_plugins
+
+    plugins = {name: Method(name, name, plugin.label or name, False) for name, plugin in controller_plugins().items()}
+    return {**METHODS, **plugins}
+
+
 def get_method(name: str) -> Method:
-    """The method called ``name``.
+    """The method called ``name`` (a built-in one or a controller plugin's).
 
     Raises:
         InputError: unknown name.
     """
+    methods = all_methods()
     try:
-        return METHODS[name]
+        return methods[name]
     except KeyError:
-        raise InputError(f"unknown method '{name}': use one of {', '.join(METHODS)}") from None
+        raise InputError(f"unknown method '{name}': use one of {', '.join(methods)}") from None
 
 
 def get_suite(name: str) -> list[Suite]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from underground_ros.core.evaluation.methods import METHODS, get_method
+from underground_ros.core.evaluation.methods import all_methods, get_method
 from underground_ros.core.evaluation.paper import paper_figures
 from underground_ros.core.evaluation.tables import Cell
 
@@ -27,7 +27,7 @@ def _pyplot():
 
 def _colours() -> dict[str, str]:
     palette = [f"C{index}" for index in range(10)]
-    return {name: palette[index % len(palette)] for index, name in enumerate(METHODS)}
+    return {name: palette[index % len(palette)] for index, name in enumerate(all_methods())}
 
 
 def _worlds(cells: Sequence[Cell]) -> list[str]:

@@ -59,12 +59,13 @@ class ControllerNode(GraphNode):
 
     Args:
         name: node name.
-        namespace: ``safety``, ``learned`` or ``mppi`` (the topics ``/controller/<ns>/...``).
+        namespace: ``safety``, ``learned`` or ``mppi`` (the topics ``/controller/<ns>/...``);
+            ``None``: :meth:`topic_namespace` says, once the node's parameters can be read.
     """
 
-    def __init__(self, name: str, namespace: str, **kwargs):
+    def __init__(self, name: str, namespace: str | None, **kwargs):
         super().__init__(name, **kwargs)
-        self.namespace = namespace
+        self.namespace = namespace if namespace is not None else self.topic_namespace()
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
         self.controller = None
         self.goal: NDArray[np.float64] | None = None
@@ -72,12 +73,16 @@ class ControllerNode(GraphNode):
         self.needs_reset = False
         self.last_answer: tuple[int, JointState] | None = None
         self.answers = 0
-        self._cmd = self.create_publisher(JointState, topics.controller_cmd(namespace),
-                                          topics.publisher_qos(topics.controller_cmd(namespace)))
+        self._cmd = self.create_publisher(JointState, topics.controller_cmd(self.namespace),
+                                          topics.publisher_qos(topics.controller_cmd(self.namespace)))
         self.wait_for_map(self._on_map)
 
     def build(self, sdf: SignedDistanceField):
         """The core controller for ``sdf`` (override)."""
+        raise NotImplementedError
+
+    def topic_namespace(self) -> str:
+        """The topic namespace, from the node's parameters (override when ``namespace`` is ``None``)."""
         raise NotImplementedError
 
     def subscribe_requests(self) -> None:

@@ -38,7 +38,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
-from underground_ros.core.control.supervisor import POLICIES, Mode, Supervisor, SupervisorParams
+from underground_ros.core.control.supervisor import Mode, Supervisor, SupervisorParams
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.episode import Outcome, mode_fractions
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -60,7 +60,9 @@ from underground_ros.ros.settings import SupervisorNodeSettings
 __all__ = ["SupervisorNode", "ControllerLink", "main"]
 
 CONTROLLER_NODES = {"safety": "tracker", "learned": "flow_mppi", "mppi": "mppi"}
-"""Controller namespace -> the node that answers it (bringup's node names)."""
+"""Controller namespace -> the node that answers it (bringup's node names); any other namespace
+is a plugin's, answered by the ``plugin_controller`` node."""
+PLUGIN_NODE = "plugin_controller"
 
 
 class ControllerLink:
@@ -75,7 +77,7 @@ class ControllerLink:
     def __init__(self, node: SupervisorNode, namespace: str, on_answer):
         self.node = node
         self.namespace = namespace
-        self.node_name = CONTROLLER_NODES[namespace]
+        self.node_name = CONTROLLER_NODES.get(namespace, PLUGIN_NODE)
         """The node that answers on this link: its /diagnostics are the heartbeat."""
         self.request_topic = topics.controller_request(namespace)
         self._request = node.create_publisher(Odometry, self.request_topic, topics.publisher_qos(self.request_topic))
@@ -159,8 +161,6 @@ class SupervisorNode(GraphNode):
         super().__init__("supervisor", **kwargs)
         self.settings = declare_dataclass(self, "", SupervisorNodeSettings)
         self.policy = self.settings.policy
-        if self.policy not in POLICIES:
-            raise InputError(f"unknown policy '{self.policy}': use one of {', '.join(POLICIES)}")
         self.params = declare_dataclass(self, "supervisor", SupervisorParams)
         self.heartbeats: dict[str, int] = {}
         """Node name -> wall time [ns] of its last /diagnostics (controllers only)."""
@@ -218,8 +218,8 @@ class SupervisorNode(GraphNode):
         self.create_subscription(DiagnosticStatus, topics.TASK_STATUS, self._on_status,
                                  topics.subscriber_qos(topics.TASK_STATUS))
         self.create_subscription(Odometry, topics.ODOM, self._on_odom, topics.subscriber_qos(topics.ODOM))
-        learned_ns = topics.LEARNED_CONTROLLERS["mppi" if self.policy == "mppi" else "flowmppi"]
-        self.learned = None if self.policy == "safety" else ControllerLink(self, learned_ns, self._on_answer)
+        self.learned = (None if self.policy == "safety"
+                        else ControllerLink(self, topics.learned_namespace(self.policy), self._on_answer))
         self.safety = ControllerLink(self, "safety", self._on_answer)
         self.create_timer(0.1, self._watchdog, clock=self.steady_clock)
         self.set_status(OK, "ready")
@@ -332,7 +332,7 @@ class SupervisorNode(GraphNode):
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         now = self.steady_clock.now().nanoseconds
         for status in msg.status:
-            if status.name in CONTROLLER_NODES.values():
+            if status.name in CONTROLLER_NODES.values() or status.name == PLUGIN_NODE:
                 self.heartbeats[status.name] = now
 
     def heartbeat_ok(self, name: str) -> bool:
