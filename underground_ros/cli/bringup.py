@@ -139,10 +139,47 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
                               (seed, ("controller", string_value(args.controller)))))
     specs.append(NodeSpec("supervisor", ("nodes.yaml", "quadrotor.yaml", "failsafe.yaml", "supervisor.yaml"),
                           (("policy", string_value(args.controller)), ("world", string_value(_world_key(world))), *model, ("realtime", realtime))))
+    # The user's own files and -p values come last, so they win over config/ and bringup's own.
+    extra_files = tuple(str(Path(path).resolve()) for path in args.params_file)
+    extra_values = tuple(_parameter_override(text) for text in args.param)
+    if extra_files or extra_values:
+        specs = [dataclasses.replace(spec, params_files=(*spec.params_files, *extra_files),
+                                     parameters=(*spec.parameters, *extra_values)) for spec in specs]
     if run_id:  # every node of this graph takes rotor commands only with this token
         specs = [dataclasses.replace(spec, parameters=(*spec.parameters, ("run_id", string_value(run_id))))
                  for spec in specs]
     return specs
+
+
+def _check_params_file(path: Path) -> None:
+    """A readable ROS 2 params file (``/**: ros__parameters: ...`` or per-node sections).
+
+    Raises:
+        InputError: missing, not YAML, or not a mapping of node names to ``ros__parameters``.
+    """
+    import yaml
+
+    try:
+        document = yaml.safe_load(path.read_text())
+    except OSError:
+        raise InputError(f"--params-file {path}: not found or unreadable") from None
+    except yaml.YAMLError as error:
+        raise InputError(f"--params-file {path} is not valid YAML: {str(error).splitlines()[0]}") from None
+    if not isinstance(document, dict) or not all(isinstance(v, dict) and "ros__parameters" in v
+                                                 for v in document.values()):
+        raise InputError(f"--params-file {path}: expected NODE: {{ros__parameters: {{...}}}} sections")
+
+
+def _parameter_override(text: str) -> tuple[str, str]:
+    """``NAME:=VALUE`` (as ``ros2 run ... -p``) as a (name, value) pair.
+
+    Raises:
+        InputError: not of that form.
+    """
+    name, separator, value = text.partition(":=")
+    if not separator or not name or not value:
+        raise InputError(f"-p takes NAME:=VALUE (as ros2 run does), got {text!r}")
+    return name, value
 
 
 class GraphMonitor:
@@ -296,6 +333,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--startup-timeout", type=float, default=300.0, help="wall seconds for the graph to come up")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
     parser.add_argument("--json", action="store_true", help="accepted for symmetry: the report is always JSON")
+    parser.add_argument("--params-file", action="append", default=[], metavar="FILE",
+                        help="a ROS 2 params file given to every node after config/'s (its values win); repeatable")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="a parameter for every node that has it (supervisor.threshold:=4.0), after every file; "
+                             "repeatable")
     args = parser.parse_args(argv)
     if args.domain_id is not None and not 0 <= args.domain_id <= 101:
         raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
@@ -305,6 +347,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(f"--time-limit must be positive, got {args.time_limit}")
     if args.record is not None and args.record.exists():
         raise InputError(f"--record {args.record} exists already: give a new folder")
+    for path in args.params_file:
+        _check_params_file(Path(path))
+    for text in args.param:
+        _parameter_override(text)
     start, goal, task = resolve_flight(args)
     _check_models(args.controller, args.world, args.model)
     return _run(args, start, goal, task)

@@ -17,16 +17,17 @@ import dataclasses
 import functools
 import inspect
 import textwrap
+from collections.abc import Callable, Collection
 from typing import Any, TypeVar
 
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import from_mapping
 
-__all__ = ["field_docstrings", "parameter_type", "declare_dataclass"]
+__all__ = ["field_docstrings", "parameter_type", "declare_dataclass", "watch_dataclass"]
 
 T = TypeVar("T")
 
@@ -108,7 +109,8 @@ def _ros_value(value: Any, kind: int) -> Any:
 
 
 def declare_dataclass(
-    node: Node, prefix: str, cls: type[T], defaults_instance: T | None = None, *, read_only: bool = True
+    node: Node, prefix: str, cls: type[T], defaults_instance: T | None = None, *, read_only: bool = True,
+    writable: Collection[str] = (),
 ) -> T:
     """Declare every field of dataclass ``cls`` as parameter ``prefix.field`` and read them back.
 
@@ -125,6 +127,7 @@ def declare_dataclass(
         cls: a dataclass type whose fields all have defaults (or pass ``defaults_instance``).
         defaults_instance: default values; ``None`` uses the dataclass defaults.
         read_only: declare the parameters read-only.
+        writable: fields declared writable all the same (see :func:`watch_dataclass`).
 
     Returns:
         A ``cls`` built with ``from_mapping`` from the declared values.
@@ -146,7 +149,8 @@ def declare_dataclass(
         default = _default_value(field, defaults_instance)
         kind = parameter_type(default)
         description = docs.get(field.name) or f"{cls.__name__}.{field.name} ({type(default).__name__})"
-        descriptor = ParameterDescriptor(name=name, type=kind, description=description, read_only=read_only)
+        descriptor = ParameterDescriptor(name=name, type=kind, description=description,
+                                         read_only=read_only and field.name not in writable)
         value = _ros_value(default, kind)
         ignore_override = False
         override = overrides.get(name)
@@ -163,3 +167,30 @@ def declare_dataclass(
             raise InputError(f"parameter {name} must be of the type of {default!r}, got {given!r}") from None
         values[field.name] = parameter.value
     return from_mapping(cls, values)
+
+
+def watch_dataclass(node: Node, prefix: str, current: Callable[[], T], apply: Callable[[T], None]) -> None:
+    """Take changes of the writable parameters ``prefix.*`` while the node runs (``ros2 param set``).
+
+    A change is validated as a whole new ``T`` (``dataclasses.replace`` of ``current()`` through
+    :func:`~underground_ros.core.params.from_mapping`, so the dataclass's own checks hold); a
+    refused value leaves everything as it was and the setter gets the one-line reason. An
+    accepted one is handed to ``apply``, which puts it into effect (from the next step on).
+    Which fields are writable is :func:`declare_dataclass`'s ``writable``; rclpy refuses the rest.
+    """
+
+    def on_set(parameters) -> SetParametersResult:
+        changes = {parameter.name[len(prefix) + 1:]: parameter.value for parameter in parameters
+                   if parameter.name.startswith(prefix + ".")}
+        if not changes:
+            return SetParametersResult(successful=True)
+        settings = current()
+        values = {field.name: getattr(settings, field.name) for field in dataclasses.fields(settings)}
+        try:
+            updated = from_mapping(type(settings), {**values, **changes})
+        except InputError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        apply(updated)
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(on_set)

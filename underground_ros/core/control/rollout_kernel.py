@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.control.costs import CostParams
+from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at
@@ -171,6 +172,19 @@ class FusedRolloutCost:
         if cost_params.geodesic:
             self.detours = GoalDetourCache(field, quadrotor.radius, cost_params.geodesic_stride, detour_capacity)
         self._no_detour = np.zeros((1, 2, 2, 2), dtype=np.float32)
+
+    def set_weights(self, cost_params: CostParams) -> None:
+        """Fly with other weights from the next call (a running node's ``cost.*`` changed).
+
+        Raises:
+            InputError: ``goal_term`` or ``geodesic_stride`` differ (they shape the detour fields,
+                which are built once).
+        """
+        structure = ("goal_term", "geodesic_stride")
+        if any(getattr(cost_params, name) != getattr(self.cost_params, name) for name in structure):
+            raise InputError("goal_term and geodesic_stride are fixed once the cost is built")
+        self.cost_params = cost_params
+        self._weights = cost_weights_vector(cost_params, self.quadrotor)
 
     def costs_and_clearances(
         self, starts: ArrayLike, controls: NDArray, goals: ArrayLike

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.learning.models import default_model_dir, load_models
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -38,7 +37,6 @@ class FlowMppiNode(SamplingControllerNode):
         super().__init__("flow_mppi", "learned", **kwargs)
         self.settings = declare_dataclass(self, "", FlowMppiNodeSettings)
         self.params = declare_dataclass(self, "flow_mppi", FlowMppiParams)
-        self.cost = declare_dataclass(self, "cost", CostParams)
         self.models = load_models(model_directory(self.settings.model_dir, self.settings.world), self.quadrotor)
 
     def build(self, sdf: SignedDistanceField) -> FlowMppiController:

@@ -8,17 +8,24 @@ state, as the in-process combined controller does.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 
+from underground_ros.core.control.costs import CostParams
 from underground_ros.ros.conversions import seconds_to_ns
 from underground_ros.ros.nodes.base import stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
-from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.params import declare_dataclass, watch_dataclass
 from underground_ros.ros.settings import SamplingControllerSettings
 
-__all__ = ["SamplingControllerNode"]
+__all__ = ["SamplingControllerNode", "WRITABLE_COST"]
+
+WRITABLE_COST = tuple(field.name for field in dataclasses.fields(CostParams)
+                      if field.name not in ("goal_term", "geodesic_stride"))
+"""Every cost weight but the two that shape the goal's detour field, built once per map."""
 
 
 class SamplingControllerNode(ControllerNode):
@@ -32,6 +39,17 @@ class SamplingControllerNode(ControllerNode):
             torch.set_num_threads(self.sampling.torch_threads)
         self.dt_ns = seconds_to_ns(self.quadrotor.dt)
         self.warm_starts = 0
+        self.cost = declare_dataclass(self, "cost", CostParams, writable=WRITABLE_COST)
+        """The trajectory cost's weights (``config/mppi.yaml``, section ``cost``); the numeric ones
+        may change while flying (``ros2 param set /mppi cost.goal_weight 5.0``)."""
+        watch_dataclass(self, "cost", lambda: self.cost, self._set_cost)
+
+    def _set_cost(self, cost: CostParams) -> None:
+        """New cost weights, flown from the next step."""
+        self.cost = cost
+        if self.controller is not None:
+            self.controller.rollout_cost.set_weights(cost)
+        self.get_logger().info("cost weights changed")
 
     def generator(self) -> torch.Generator:
         """The sampling generator, seeded as the controller factory seeds it."""

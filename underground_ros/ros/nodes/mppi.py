@@ -7,7 +7,6 @@ lock-step run flies the commands of ``fly.py --controller mppi`` with the same s
 
 from __future__ import annotations
 
-from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.mppi import MppiController, MppiParams
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.ros.nodes.base import run_node
@@ -23,7 +22,6 @@ class MppiNode(SamplingControllerNode):
     def __init__(self, **kwargs):
         super().__init__("mppi", "mppi", **kwargs)
         self.mppi = declare_dataclass(self, "mppi", MppiParams)
-        self.cost = declare_dataclass(self, "cost", CostParams)
 
     def build(self, sdf: SignedDistanceField) -> MppiController:
         return MppiController(sdf, self.quadrotor, self.mppi, self.cost, self.generator())

@@ -54,7 +54,7 @@ from underground_ros.ros.conversions import (
     seconds_to_ns,
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
-from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.params import declare_dataclass, watch_dataclass
 from underground_ros.ros.settings import SupervisorNodeSettings
 
 __all__ = ["SupervisorNode", "ControllerLink", "main"]
@@ -63,6 +63,9 @@ CONTROLLER_NODES = {"safety": "tracker", "learned": "flow_mppi", "mppi": "mppi"}
 """Controller namespace -> the node that answers it (bringup's node names); any other namespace
 is a plugin's, answered by the ``plugin_controller`` node."""
 PLUGIN_NODE = "plugin_controller"
+WRITABLE_SUPERVISOR = ("threshold", "hysteresis", "min_safety_s")
+"""The switching rule's parameters that may change while flying (``ros2 param set /supervisor
+supervisor.threshold 4.0``): they take effect from the next step."""
 
 
 class ControllerLink:
@@ -161,7 +164,8 @@ class SupervisorNode(GraphNode):
         super().__init__("supervisor", **kwargs)
         self.settings = declare_dataclass(self, "", SupervisorNodeSettings)
         self.policy = self.settings.policy
-        self.params = declare_dataclass(self, "supervisor", SupervisorParams)
+        self.params = declare_dataclass(self, "supervisor", SupervisorParams, writable=WRITABLE_SUPERVISOR)
+        watch_dataclass(self, "supervisor", lambda: self.params, self._set_rule)
         self.heartbeats: dict[str, int] = {}
         """Node name -> wall time [ns] of its last /diagnostics (controllers only)."""
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics,
@@ -328,6 +332,15 @@ class SupervisorNode(GraphNode):
                                                  else ns_to_stamp(stamp))
         self.forwarded.header.frame_id = self.run_id  # the simulator takes only this graph's commands
         self._cmd.publish(self.forwarded)
+
+    def _set_rule(self, params: SupervisorParams) -> None:
+        """A changed switching rule, in effect from the next step (the monitor's threshold too)."""
+        self.params = params
+        self.supervisor.params = params
+        if self.monitor is not None:
+            self.monitor.threshold = params.threshold
+        self.get_logger().info(f"switching rule now: threshold {params.threshold}, hysteresis {params.hysteresis}, "
+                               f"min_safety_s {params.min_safety_s}")
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         now = self.steady_clock.now().nanoseconds
