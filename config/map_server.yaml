@@ -8,3 +8,4 @@
     up_axis: z            # scans only: z, or y for Blender/OBJ exports
     use_cache: true
     cloud_stride: 1       # every n-th surface point on /map/cloud
+    cloud_topic: ""       # build the map from the first PointCloud2 on this topic (map frame) instead of `world`

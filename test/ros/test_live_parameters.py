@@ -52,3 +52,4 @@ def test_cost_weights_change_in_the_running_mppi_controller(graph):
     assert not refused.successful and "barrier_margin" in refused.reason
     assert not _set(node, "cost.goal_term", "euclidean").successful  # shapes the detour fields: fixed
     assert node.controller.rollout_cost.cost_params.goal_term == "geodesic"
+

@@ -56,17 +56,23 @@ def points_to_cloud(points: NDArray[np.floating], stamp: Time, frame_id: str = M
 
 
 def cloud_to_points(msg) -> NDArray[np.float32]:
-    """x, y, z (N, 3) of a cloud written by :func:`points_to_cloud` (also a rosbags message).
+    """x, y, z (N, 3) of a ``PointCloud2`` (also a rosbags message) with float32 x, y, z fields at
+    any offsets, either byte order, other fields ignored; points with a non-finite coordinate
+    (a sensor's "no return") are dropped.
 
     Raises:
-        ValueError: the fields are not float32 x, y, z at offsets 0, 4, 8.
+        ValueError: no float32 x, y and z fields, or data shorter than the header says.
     """
-    layout = [(field.name, int(field.offset), int(field.datatype)) for field in msg.fields[:3]]
-    expected = [(name, 4 * i, PointField.FLOAT32) for i, name in enumerate(_FIELDS)]
-    if layout != expected:
-        raise ValueError(f"cloud fields must be float32 x, y, z at offsets 0, 4, 8, got {layout}")
-    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    fields = {field.name: field for field in msg.fields}
+    if any(name not in fields or int(fields[name].datatype) != PointField.FLOAT32 for name in _FIELDS):
+        raise ValueError(f"cloud needs float32 fields x, y, z, got {[(f.name, int(f.datatype)) for f in msg.fields]}")
     step = int(msg.point_step)
     count = int(msg.width) * int(msg.height)
+    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    if step <= 0 or len(data) < count * step or any(int(fields[name].offset) + 4 > step for name in _FIELDS):
+        raise ValueError(f"cloud data of {len(data)} bytes is short of {count} points of {step} bytes")
     rows = data[: count * step].reshape(count, step)
-    return np.ascontiguousarray(rows[:, :12]).view("<f4").reshape(count, 3)
+    dtype = ">f4" if msg.is_bigendian else "<f4"
+    points = np.stack([np.ascontiguousarray(rows[:, int(fields[name].offset):int(fields[name].offset) + 4])
+                       .view(dtype).reshape(count) for name in _FIELDS], axis=1).astype(np.float32)
+    return points[np.all(np.isfinite(points), axis=1)]

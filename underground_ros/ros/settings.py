@@ -62,6 +62,9 @@ class MapServerSettings:
     """Read and write the on-disk map cache."""
     cloud_stride: int = 1
     """Publish every n-th surface point on /map/cloud (1 = all)."""
+    cloud_topic: str = ""
+    """Build the map from the first PointCloud2 on this topic (a scan, in the map frame, of the
+    cave's surface) instead of loading ``world``; '' = load ``world``."""
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("resolution", "cloud_stride"))

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -27,7 +28,7 @@ from underground_ros.core.mapping.voxels import MAX_VOXELS, VoxelGrid, checked_r
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 from underground_ros.core.paths import CONFIG_DIR, cache_dir
 
-__all__ = ["World", "load_world", "check_world_spec", "SCAN_SUFFIXES", "CACHE_FORMAT"]
+__all__ = ["World", "load_world", "world_from_points", "check_world_spec", "SCAN_SUFFIXES", "CACHE_FORMAT"]
 
 LOG = logging.getLogger(__name__)
 SCAN_SUFFIXES = (".obj", ".stl", ".ply", ".pcd")
@@ -238,3 +239,32 @@ def load_world(
         except OSError as error:
             LOG.warning("could not write map cache %s (%s)", cache_file, error)
     return World(name, grid, sdf, "procedural" if not is_scan else spec_text, time.perf_counter() - started, False, key)
+
+
+def world_from_points(
+    points: NDArray[np.floating],
+    name: str,
+    resolution: float = DEFAULT_RESOLUTION_M,
+    free_point: Sequence[float] | None = None,
+    max_voxels: int = MAX_VOXELS,
+) -> World:
+    """A world from a point cloud already in memory (a PointCloud2 topic), sealed as scans are.
+
+    Args:
+        points: (N, 3) points on the cave's surface [m; map frame, z up].
+        name: the world's name (the topic, say).
+        resolution: voxel edge [m].
+        free_point: a point in free space [m; map frame]; None to pick one automatically.
+        max_voxels: refuse grids larger than this.
+
+    Raises:
+        InputError: no or non-finite points, a bad free point, or no enclosed free space.
+    """
+    from underground_ros.core.worlds.mesh import Scan, build_scan
+
+    started = time.perf_counter()
+    cloud = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    scan = Scan(points=cloud, triangles=np.zeros((0, 3), dtype=np.int64))
+    grid = build_scan(scan, name, resolution, free_point=free_point, max_voxels=max_voxels, started=started).grid
+    return World(name, grid, SignedDistanceField.from_grid(grid), "point cloud", time.perf_counter() - started,
+                 False, "")

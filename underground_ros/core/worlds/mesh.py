@@ -77,6 +77,7 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.voxels import MAX_VOXELS, VoxelGrid, checked_resolution, map_frame_axes
 
 __all__ = [
+    "build_scan",
     "MESH_SUFFIXES",
     "CLOUD_SUFFIXES",
     "SCAN_SUFFIXES",
@@ -747,9 +748,41 @@ def load_scan(
     started = time.perf_counter()
     resolution = checked_resolution(resolution)
     axis = _up_axis(up_axis)
-    seed_file = _checked_free_point(free_point)
+    _checked_free_point(free_point)
     path = Path(path)
-    scan = read_scan(path, axis)
+    return build_scan(read_scan(path, axis), path.name, resolution, free_point, axis, max_voxels, started)
+
+
+def build_scan(
+    scan: Scan,
+    name: str,
+    resolution: float,
+    free_point: Sequence[float] | None = None,
+    up_axis: str = "z",
+    max_voxels: int = MAX_VOXELS,
+    started: float | None = None,
+) -> ScanWorld:
+    """The enclosed voxel world of geometry already read (a file's, or a PointCloud2's).
+
+    Args:
+        scan: the geometry [m; map frame].
+        name: what messages call it (a file name, a topic).
+        resolution: voxel edge [m], > 0.
+        free_point: (3,) a point in free space [m; the source's own frame], or None (automatic).
+        up_axis: the source's up axis ("z": the source is in the map frame).
+        max_voxels: the most voxels the padded working grid may have.
+        started: ``time.perf_counter()`` when the work began (for ``build_s``; default now).
+
+    Raises:
+        InputError: as :func:`load_scan`.
+    """
+    started = time.perf_counter() if started is None else started
+    resolution = checked_resolution(resolution)
+    axis = _up_axis(up_axis)
+    seed_file = _checked_free_point(free_point)
+    if len(scan.points) == 0 or not np.all(np.isfinite(scan.points)):
+        raise InputError(f"{name}: no points, or points that are not finite")
+    path = Path(name)
     radii = closing_radii(resolution)
     grid = _working_grid(scan, resolution, radii[-1] + 2, path.name, max_voxels)
     seed = seed_map = None
