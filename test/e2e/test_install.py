@@ -41,7 +41,8 @@ def installed(tmp_path_factory) -> tuple[Path, dict[str, str]]:
     root = tmp_path_factory.mktemp("install")
     source = _source_copy(root / "source")
     prefix = root / "prefix"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+    # --ignore-installed: without it pip would first uninstall this checkout's own (editable) install.
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--ignore-installed",
                     "--prefix", str(prefix), str(source)], check=True, capture_output=True, timeout=600)
     site = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
     environment = {**os.environ, "PYTHONPATH": str(site), "UNDERGROUND_ROS_CACHE": str(root / "cache")}
