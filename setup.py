@@ -11,7 +11,8 @@ from setuptools import find_packages, setup
 
 PACKAGE = "underground_ros"
 SCRIPTS = sorted(path.stem for path in Path("scripts").glob("*.py"))
-NODES = ("simulator", "map_server", "planner", "tracker", "flow_mppi", "mppi", "supervisor", "recorder")
+NODES = sorted(path.stem for path in Path("underground_ros/ros/nodes").glob("*.py")
+               if path.stem not in ("__init__", "base", "controller", "learned"))
 
 
 def _share(*folders: str) -> list[tuple[str, list[str]]]:

@@ -16,7 +16,7 @@
       predictive_check: false # reject learned commands whose short rollout comes near rock
       check_steps: 20         # the check's rollout [steps] (0.5 s)
       check_margin_m: 0.1     # clearance beyond r that rollout must keep [m]
-    policy: combined        # combined, flowmppi, mppi or safety
+    policy: combined        # combined, flowmppi, mppi, safety, or a controller plugin's name
     world: ""               # picks the OOD monitor's shipped model when model_dir is empty
     model_dir: ""
     score_all_modes: true   # publish /ood/score in every policy when a model is available

@@ -2,6 +2,7 @@
 /**:
   ros__parameters:
     realtime: false                   # the tracker node: fly the latest plan from where the vehicle is (bringup sets it)
+    resend_after_s: 2.0               # realtime: ask the planner again after this long without an answer [s, wall]
     tracker:
       position_weight: 5.0            # Q diagonal, states 1..3
       other_state_weight: 1.0         # Q diagonal, states 4..12

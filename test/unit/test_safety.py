@@ -256,3 +256,18 @@ def test_a_pending_plan_gives_no_command_then_the_in_process_one(short_plan, blo
     reference.reset(state, goal)
     np.testing.assert_array_equal(controller.command(0.0, state), reference.command(0.0, state))
     assert controller.pending_plan is None and controller.status == "tracking"
+
+
+def test_a_plan_that_arrives_for_an_earlier_step_is_not_flown_from_a_later_one(short_plan, block):
+    """The supervisor moved on while the plan was made: the controller plans again from where it is."""
+    planner, _, start, goal = short_plan
+    source = _PendingFirst(planner)
+    controller = _controller(block.sdf, planner=source)
+    asked_from = dynamics.hover_state(start)
+    controller.reset(asked_from, goal)
+    later = dynamics.hover_state(start + np.array([0.3, 0.0, 0.0]))
+    source.ready = True
+    command = controller.command(1.0, later)
+    assert command is not None and controller.status == "tracking"
+    assert len(controller.plans) == 2
+    np.testing.assert_allclose(controller.plans[-1].states[0, :3], later[:3], atol=1e-9)

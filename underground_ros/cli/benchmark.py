@@ -61,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
                         help=f"map voxel edge [m] (default {DEFAULT_RESOLUTION_M}, as the stored tasks)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per episode (default 1)")
     parser.add_argument("--through-ros", type=int, default=0, metavar="K",
-                        help="also fly K of the episodes through scripts/bringup.py and compare their metrics")
+                        help="also fly K of the episodes through the node graph (bringup) and compare their metrics")
     parser.add_argument("--through-ros-tolerance", type=float, default=1e-3, metavar="REL",
                         help="relative tolerance of the --through-ros comparison (default 1e-3)")
     parser.add_argument("--ros-domain-id", type=int, help="ROS domain for --through-ros (default: the environment's)")

@@ -1,5 +1,6 @@
-"""``bringup.py --world W [--controller combined|flowmppi|mppi|safety] [--goal X Y Z | --task I]
-[--record DIR] [--realtime] [--exit-on-done] [--timeout S] [--domain-id N]``: the whole graph.
+"""``bringup.py --world W [--controller combined|flowmppi|mppi|safety|PLUGIN] [--goal X Y Z | --task I]
+[--start X Y Z] [--model DIR] [--record DIR] [--realtime] [--exit-on-done] [--timeout S]
+[--domain-id N] [--params-file FILE]... [-p NAME:=VALUE]...``: the whole graph.
 
 Starts every node as its own process (``ros/launch.py``), waits until each reports ready on
 /diagnostics, then flies the goal: ``--task I`` flies task I of the world's stored set (its start
@@ -286,14 +287,9 @@ class GraphMonitor:
 
     def mode_figures(self, steps: int) -> dict[str, Any]:
         """Mode fractions (controller names) and switches over the flight's steps."""
-        modes = self.modes[:steps] if steps else self.modes
-        names = {"learned": self.learned_name, "safety": "safety", "hover": "hover"}
-        counts: dict[str, int] = {}
-        for mode in modes:
-            counts[names.get(mode, mode)] = counts.get(names.get(mode, mode), 0) + 1
-        total = max(len(modes), 1)
-        switches = sum(1 for a, b in zip(modes, modes[1:], strict=False) if a != b)
-        return {"mode_fractions": {k: round(v / total, 4) for k, v in sorted(counts.items())}, "switches": switches}
+        from underground_ros.core.evaluation.episode import supervised_mode_figures
+
+        return supervised_mode_figures(self.modes[:steps] if steps else self.modes, self.learned_name)
 
 
 
@@ -334,7 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
     parser.add_argument("--json", action="store_true", help="accepted for symmetry: the report is always JSON")
     parser.add_argument("--params-file", action="append", default=[], metavar="FILE",
-                        help="a ROS 2 params file given to every node after config/'s (its values win); repeatable")
+                        help="a ROS 2 params file given to every node after config/'s (its values win over "
+                             "config/'s; bringup's own options, passed as -p, win over it); repeatable")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="a parameter for every node that has it (supervisor.threshold:=4.0), after every file; "
                              "repeatable")
@@ -405,7 +402,7 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
         if recorder is not None and recorder.process is not None and monitor is not None \
                 and recorder.poll() in ("exited", "failed"):
             monitor.recorder_failure = (f"the recorder died mid-run (exit code {recorder.exit_code}): "
-                                        f"scripts/recover_bag.py makes the bag readable")
+                                        f"scripts/recover_bag.py (underground_ros_recover_bag) makes the bag readable")
         # The simulator first (nothing moves any more), then the rest, the recorder last (it drains).
         others = [spec.name for spec in specs if spec.name not in ("simulator", "recorder")]
         group.stop([["simulator"], others, ["recorder"]])
@@ -487,7 +484,7 @@ def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: flo
             if values.get("goal_stamp_ns") != goal_stamp:
                 continue
             answered = True
-            if status.message == "flying" and flight_started is None:
+            if status.message == Outcome.FLYING and flight_started is None:
                 flight_started = time.monotonic()
             if Outcome.ends_flight(status.message):
                 return _finish(monitor, group, status, values, report, flight_started, memory, args)

@@ -12,7 +12,7 @@ def _data_root() -> Path:
     or, installed (``pip install .``, colcon), the ``share/underground_ros`` of its prefix."""
     here = Path(__file__).resolve()
     source = here.parents[2]
-    if (source / "config").is_dir() and (source / "underground_ros").is_dir():
+    if (source / "config").is_dir() and (source / "package.xml").is_file():
         return source
     for prefix in here.parents:
         share = prefix / "share" / "underground_ros"

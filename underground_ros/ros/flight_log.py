@@ -13,7 +13,6 @@ each per step, in order). Metrics come from ``core.evaluation.episode.flight_fig
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ from numpy.typing import NDArray
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
 from underground_ros.core.control.supervisor import learned_mode_name
 from underground_ros.core.errors import InputError
-from underground_ros.core.evaluation.episode import Outcome, flight_figures, mode_fractions
+from underground_ros.core.evaluation.episode import Outcome, flight_figures, supervised_mode_figures
 from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros import topics
@@ -110,11 +109,9 @@ class Flight:
     def metrics(self, params: QuadrotorParams, policy: str = "") -> dict[str, Any]:
         """fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
         mean_thrust_n, steps, mode_fractions) plus switches and OOD score statistics."""
-        learned = learned_mode_name(policy)
         return {
             **flight_figures(self.outcome, self.times, self.states, self.controls, params),
-            "mode_fractions": mode_fractions(Counter(learned if mode == "learned" else mode for mode in self.modes)),
-            "switches": sum(1 for a, b in zip(self.modes, self.modes[1:], strict=False) if a != b),
+            **supervised_mode_figures(self.modes, learned_mode_name(policy)),
             "ood_score": self.score_figures(),
             "steps_without_command": self.steps_without_command,
             "missing_odometry": self.missing_odometry,
@@ -220,12 +217,12 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
         elif topic == topics.MAP_CLOUD:
             result.cloud = cloud_to_points(msg)
     result.topic_counts = counts
-    params = QuadrotorParams()
+    params = load_params(QuadrotorParams, "quadrotor")
     dt_ns = seconds_to_ns(params.dt)
     configured_timeout_s = _configured_command_timeout_s()
     for number, goal_msg in starts:
         start_ns = _stamp(goal_msg.header)
-        outcome, values = ends.get(number, ("flying", {}))
+        outcome, values = ends.get(number, (Outcome.FLYING, {}))
         steps = values.get("steps")
         if steps is None:  # the bag ends mid-flight: take the odometry there is
             stamps = sorted(s for s in odom if s >= start_ns)

@@ -108,6 +108,12 @@ class TrackerSettings:
 
     realtime: bool = False
     """The simulator steps on the wall clock: fly the latest plan from where the vehicle is."""
+    resend_after_s: float = 2.0
+    """Realtime: send a plan request again when it has had no answer this long [s, wall] (in
+    lock-step the supervisor's repeated request does it)."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("resend_after_s",))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +150,7 @@ class SupervisorNodeSettings:
     """
 
     policy: str = "combined"
-    """Who may fly: combined, flowmppi, mppi or safety."""
+    """Who may fly: combined, flowmppi, mppi, safety, or a controller plugin's name."""
     world: str = ""
     """World name: picks the OOD monitor's shipped model when model_dir is empty."""
     model_dir: str = ""

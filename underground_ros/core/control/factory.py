@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from underground_ros.core.control.plugins import CONTROLLERS
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
@@ -17,9 +18,6 @@ from underground_ros.core.paths import CONFIG_DIR
 
 __all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller"]
 
-CONTROLLERS = ("safety", "mppi", "flowmppi", "combined", "combined-calibrated", "combined-checked")
-"""Controller names (``safety`` is the paper's AL-iLQR method; the last two go beyond the paper,
-see :mod:`underground_ros.core.control.learned`)."""
 
 
 def controller_names() -> tuple[str, ...]:

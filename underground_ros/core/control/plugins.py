@@ -32,8 +32,15 @@ from typing import Any
 
 from underground_ros.core.errors import InputError
 
-__all__ = ["ENTRY_POINT_GROUP", "ControllerPlugin", "controller_plugins"]
+__all__ = ["CONTROLLERS", "ENTRY_POINT_GROUP", "RESERVED_NAMES", "ControllerPlugin", "controller_plugins"]
 
+CONTROLLERS = ("safety", "mppi", "flowmppi", "combined", "combined-calibrated", "combined-checked")
+"""The built-in controllers' names (``safety`` is the paper's AL-iLQR method; the last two go
+beyond the paper, see :mod:`underground_ros.core.control.learned`). Kept here, in a module that
+imports no torch, so the supervisor and bringup can check names without loading it."""
+RESERVED_NAMES = (*CONTROLLERS, "learned", "hover")
+"""Names a plugin cannot take: the built-in controllers, and the graph's own topic namespaces
+and modes (``/controller/learned/...``, the supervisor's ``hover``)."""
 ENTRY_POINT_GROUP = "underground_ros.controllers"
 LOG = logging.getLogger(__name__)
 _NAME = re.compile(r"[a-z][a-z0-9_]*\Z")
@@ -70,8 +77,6 @@ def controller_plugins() -> dict[str, ControllerPlugin]:
     A plugin that fails to load, or whose name clashes with a built-in controller or another
     plugin, is left out with a warning: one broken package must not take the others down.
     """
-    from underground_ros.core.control.factory import CONTROLLERS
-
     found: dict[str, ControllerPlugin] = {}
     for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         try:
@@ -82,8 +87,8 @@ def controller_plugins() -> dict[str, ControllerPlugin]:
         if not isinstance(plugin, ControllerPlugin) or plugin.name != entry.name:
             LOG.warning("controller plugin %s (%s) is not a ControllerPlugin named %s", entry.name, entry.value, entry.name)
             continue
-        if plugin.name in CONTROLLERS or plugin.name in found:
-            LOG.warning("controller plugin %s (%s) clashes with a controller of that name", entry.name, entry.value)
+        if plugin.name in RESERVED_NAMES or plugin.name in found:
+            LOG.warning("controller plugin %s (%s) takes a name already in use", entry.name, entry.value)
             continue
         found[plugin.name] = plugin
     return found

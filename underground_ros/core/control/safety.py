@@ -212,9 +212,13 @@ class SafetyController:
         while the plan this step needs is pending (ask again for the same step when it is in)."""
         state = np.asarray(state, dtype=np.float64)
         if self.pending_plan is not None:  # the plan this step asked for: in by now?
-            self._replan(self.pending_plan[0], raise_errors=False)
+            asked_from, requested = self.pending_plan[0], self._replan_requested
+            self._replan(asked_from, raise_errors=False)
             if self.pending_plan is not None:
                 return None
+            # A re-plan asked for while waiting, or a later step than the one that asked (the
+            # supervisor moved on meanwhile), plans again from here rather than fly a stale start.
+            self._replan_requested = requested or not np.array_equal(asked_from, state)
         offset = self._step - self._plan_step
         reference_index = min(offset, len(self._reference_states) - 1)
         error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))

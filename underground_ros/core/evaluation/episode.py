@@ -14,7 +14,7 @@ import dataclasses
 import enum
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -25,7 +25,7 @@ from underground_ros.core.params import QuadrotorParams, check_numbers, load_par
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.core.vehicle import dynamics
 
-__all__ = ["Controller", "EpisodeRules", "configured_rules", "flight_figures", "mode_fractions", "EpisodeResult", "Outcome", "fly_episode", "flight_metrics", "TaskJudge"]
+__all__ = ["Controller", "EpisodeRules", "configured_rules", "flight_figures", "mode_fractions", "supervised_mode_figures", "EpisodeResult", "Outcome", "fly_episode", "flight_metrics", "TaskJudge"]
 
 
 class Controller(Protocol):
@@ -174,6 +174,15 @@ def flight_figures(outcome: str, times: NDArray[np.float64], states: NDArray[np.
         **{key: value for key, value in figures.items() if key != "duration_s"},
         "steps": len(controls),
     }
+
+
+def supervised_mode_figures(modes: Sequence[str], learned_name: str) -> dict[str, object]:
+    """Mode fractions and switches of a flight the supervisor flew (its modes per step: learned,
+    safety, hover), with ``learned`` called ``learned_name`` (the controller's own name, as
+    :func:`~underground_ros.core.control.supervisor.learned_mode_name` gives it)."""
+    named = [learned_name if mode == "learned" else mode for mode in modes]
+    return {"mode_fractions": mode_fractions(Counter(named)),
+            "switches": sum(1 for a, b in zip(modes, modes[1:], strict=False) if a != b)}
 
 
 def mode_fractions(counts: Mapping[str, int]) -> dict[str, float]:

@@ -475,7 +475,7 @@ def _fly_training_episode(
     judge = TaskJudge(sdf, goal, quadrotor, EpisodeRules(time_limit_s=steps * quadrotor.dt))
     controller.reset(state, goal)
     visited = [state]
-    outcome = "flying"
+    outcome = Outcome.FLYING
     flow_weight = 0.0
     for index in range(steps):
         command = controller.command(index * quadrotor.dt, state)
@@ -483,7 +483,7 @@ def _fly_training_episode(
         state = dynamics.step(state, np.clip(command, quadrotor.u_min, quadrotor.u_max), quadrotor)
         visited.append(state)
         outcome = judge.judge(index + 1, state)
-        if outcome != "flying":
+        if outcome != Outcome.FLYING:
             break
     return np.array(visited), outcome, flow_weight / (len(visited) - 1)
 

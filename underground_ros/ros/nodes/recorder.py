@@ -142,7 +142,7 @@ class RecorderNode(GraphNode):
         """Stop recording for good: say so on /diagnostics (ERROR), keep what is on disk, let the flight go on."""
         self.failure = f"recording stopped: {error.strerror or error}"
         self.get_logger().error(f"bag {self.bag_path}: {self.failure}; the bag holds what was flushed before "
-                                f"(scripts/recover_bag.py {self.bag_path} makes it readable)")
+                                f"(scripts/recover_bag.py {self.bag_path}, or underground_ros_recover_bag, makes it readable)")
         self.set_status(ERROR, self.failure)
 
     def close(self) -> None:

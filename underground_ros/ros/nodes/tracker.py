@@ -38,6 +38,7 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import TrackerParams
 from underground_ros.ros import topics
+from underground_ros.ros.conversions import seconds_to_ns
 from underground_ros.ros.nodes.base import run_node, stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
 from underground_ros.ros.params import declare_dataclass
@@ -115,6 +116,8 @@ class TrackerNode(ControllerNode):
         self.remote = RemotePlanner(exact=not self.settings.realtime)
         self.asked: tuple[Time, NDArray[np.float64], NDArray[np.float64]] | None = None
         """(stamp, state, goal) of the plan request the planner node has not answered yet."""
+        self.asked_at_ns = 0
+        """When it was last sent [ns, steady clock]."""
         self.deferred: Odometry | None = None
         """The step that waits for that answer."""
         self.plans_received = 0
@@ -138,7 +141,13 @@ class TrackerNode(ControllerNode):
         """Send the controller's pending plan request, stamped with ``msg``'s step."""
         state, goal = self.controller.pending_plan
         self.asked = (msg.header.stamp, state, goal)
-        self._request.publish(request_message(state, goal, msg.header.stamp))
+        self._send_request()
+
+    def _send_request(self) -> None:
+        """(Re)send the outstanding plan request (the planner answers a repeat from its cache)."""
+        stamp, state, goal = self.asked
+        self.asked_at_ns = self.steady_clock.now().nanoseconds
+        self._request.publish(request_message(state, goal, stamp))
 
     def reset_controller(self, state: NDArray[np.float64], goal: NDArray[np.float64], msg: Odometry | None = None) -> None:
         try:
@@ -197,8 +206,7 @@ class TrackerNode(ControllerNode):
     def on_request(self, msg: Odometry) -> None:
         if self.deferred is not None and stamp_ns(self.deferred.header.stamp) == stamp_ns(msg.header.stamp):
             if self.asked is not None:  # asked again: the request or its answer may be lost, so resend it
-                stamp, state, goal = self.asked
-                self._request.publish(request_message(state, goal, stamp))
+                self._send_request()
             return
         super().on_request(msg)
 
@@ -216,6 +224,9 @@ class TrackerNode(ControllerNode):
             self._reset_from(msg)
         if self.asked is not None:  # the planner has not answered: this step waits for it
             self.deferred = msg
+            waited = self.steady_clock.now().nanoseconds - self.asked_at_ns
+            if waited >= seconds_to_ns(self.settings.resend_after_s):  # realtime: no repeated request comes
+                self._send_request()
             return
         command = self.controller.command(self.time_in_flight(msg), state)
         if command is None:  # this step needs a plan: ask for it, answer when it is in
