@@ -10,12 +10,13 @@
       stale_after_s: 0.1    # realtime: a command older than this is stale [s, sim]
     # The in-process combined controller and its variants (core/control/learned.py; not in the
     # paper). The file holds the plain combined controller's; combined-calibrated sets
-    # false_alarm_rate to 0.01, combined-checked also turns on the predictive check.
+    # false_alarm_rate to variant_false_alarm_rate, combined-checked also turns on the predictive check.
     combined:
       false_alarm_rate: 0.0   # calibrate the threshold to this held-out false-alarm rate (0 = the fixed threshold)
       predictive_check: false # reject learned commands whose short rollout comes near rock
       check_steps: 20         # the check's rollout [steps] (0.5 s)
       check_margin_m: 0.1     # clearance beyond r that rollout must keep [m]
+      variant_false_alarm_rate: 0.01  # what combined-calibrated and combined-checked calibrate to
     policy: combined        # combined, flowmppi, mppi, safety, or a controller plugin's name
     world: ""               # picks the OOD monitor's shipped model when model_dir is empty
     model_dir: ""

@@ -7,7 +7,6 @@
   ros__parameters:
     worlds:
       block:                        # Fig. 2a: 14 m cube suspended in an enclosed 30 m cube
-        seed: 0                     # unused (no random part)
         size_m: 30.0                # free cube spans [0, 30]^3
         obstacle_m: 14.0            # free volume 27000 - 2744 = 24256 m^3
         margin_m: 1.0               # solid rock around the free cube

@@ -80,7 +80,8 @@ def _parameters(file: str) -> dict:
 
 
 def _read(cls: type, name: str) -> bool:
-    """Whether the package reads field ``name`` of ``cls`` (an attribute access, or ``replace(..., name=``)."""
+    """Whether the package reads field ``name`` of ``cls``: a static search for ``.name`` anywhere in
+    the package, so it catches a setting no code touches, not one read only for another object."""
     return re.search(rf"\.{name}\b", PACKAGE_SOURCE) is not None
 
 

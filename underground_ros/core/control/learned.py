@@ -41,8 +41,6 @@ __all__ = ["CombinedSettings", "CombinedController", "build_learned_controller",
 
 LEARNED_CONTROLLERS = ("flowmppi", "combined", "combined-calibrated", "combined-checked")
 
-VARIANT_FALSE_ALARM_RATE = 0.01
-"""The held-out false-alarm rate the two variants calibrate their threshold to."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,11 +59,14 @@ class CombinedSettings:
     """Steps of the predictive check's rollout (0.5 s)."""
     check_margin_m: float = 0.1
     """Clearance beyond the vehicle radius the rollout must keep [m]."""
+    variant_false_alarm_rate: float = 0.01
+    """The held-out false-alarm rate the two variants calibrate their threshold to."""
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("check_steps",), non_negative=("check_margin_m",))
-        if not 0.0 <= self.false_alarm_rate < 1.0:
-            raise InputError(f"CombinedSettings.false_alarm_rate must lie in [0, 1), got {self.false_alarm_rate}")
+        for name in ("false_alarm_rate", "variant_false_alarm_rate"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise InputError(f"CombinedSettings.{name} must lie in [0, 1), got {getattr(self, name)}")
 
 
 class CombinedController:
@@ -197,7 +198,7 @@ def build_learned_controller(
 
     settings = load_params(CombinedSettings, "combined", CONFIG_DIR / "supervisor.yaml")
     if name != "combined":  # the variants: a calibrated threshold, then also the predictive check
-        settings = dataclasses.replace(settings, false_alarm_rate=VARIANT_FALSE_ALARM_RATE,
+        settings = dataclasses.replace(settings, false_alarm_rate=settings.variant_false_alarm_rate,
                                        predictive_check=name == "combined-checked")
     supervisor_params = load_params(SupervisorParams, "supervisor", CONFIG_DIR / "supervisor.yaml")
     threshold = None

@@ -23,8 +23,6 @@ __all__ = ["BlockRecipe", "build"]
 class BlockRecipe:
     """How to build the block world (map frame, metres)."""
 
-    seed: int = 0
-    """Unused: the block world has no random part (kept so every recipe has a seed)."""
     size_m: float = 30.0
     """Edge of the enclosed free cube [m]; it spans [0, size_m] along x, y and z."""
     obstacle_m: float = 14.0
