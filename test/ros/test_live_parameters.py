@@ -3,19 +3,10 @@
 from __future__ import annotations
 
 import pytest
-from graph_harness import Harness, box_field
+from graph_harness import box_field
 from rclpy.parameter import Parameter
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture
-def graph():
-    harness = Harness()
-    try:
-        yield harness
-    finally:
-        harness.close()
 
 
 def _set(node, name: str, value):

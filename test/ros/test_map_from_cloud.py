@@ -3,18 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from graph_harness import Harness
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture
-def graph():
-    harness = Harness()
-    try:
-        yield harness
-    finally:
-        harness.close()
 
 
 def _room_surface(size=(8.0, 6.0, 4.0), spacing: float = 0.05):

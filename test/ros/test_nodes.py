@@ -35,15 +35,6 @@ GOAL = np.array([4.0, 2.5, 4.0])
 PARAMS = QuadrotorParams()
 
 
-@pytest.fixture
-def graph():
-    harness = Harness()
-    try:
-        yield harness
-    finally:
-        harness.close()
-
-
 def stamp_of(step: int):
     return seconds_to_stamp(step * PARAMS.dt)
 
