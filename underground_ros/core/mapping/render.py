@@ -67,6 +67,13 @@ def _sight(free: NDArray[np.bool_], axis: int) -> tuple[NDArray[np.float64], NDA
     return fraction, count == 0
 
 
+def _show_sight(axes, sight: NDArray[np.float64], solid: NDArray[np.bool_], extent: tuple[float, ...]) -> None:
+    """Draw a side view: free line-of-sight depth (rows, columns as ``extent`` says) shaded, solid columns as rock."""
+    rgb = plt.get_cmap(_SIGHT_CMAP)(0.3 + 0.7 * np.sqrt(sight))[..., :3]
+    rgb[solid] = _ROCK_RGB
+    axes.imshow(rgb, origin="lower", extent=extent, interpolation="nearest", aspect="equal")
+
+
 def render_world(
     grid: VoxelGrid,
     out_png: Path,
@@ -121,28 +128,11 @@ def render_world(
     top_axes.set_title("top: free height per column, shaded by floor relief", fontsize=8)
     top_axes.tick_params(labelbottom=False)
 
-    sight_cmap = plt.get_cmap(_SIGHT_CMAP)
-    front_rgb = sight_cmap(0.3 + 0.7 * np.sqrt(front.T))[..., :3]
-    front_rgb[front_solid.T] = _ROCK_RGB
-    front_axes.imshow(
-        front_rgb,
-        origin="lower",
-        extent=(lower[0], upper[0], lower[2], upper[2]),
-        interpolation="nearest",
-        aspect="equal",
-    )
+    _show_sight(front_axes, front.T, front_solid.T, (lower[0], upper[0], lower[2], upper[2]))
     front_axes.set_xlabel("x [m]")
     front_axes.set_ylabel("z [m]")
 
-    side_rgb = sight_cmap(0.3 + 0.7 * np.sqrt(side))[..., :3]  # rows = y, cols = z
-    side_rgb[side_solid] = _ROCK_RGB
-    side_axes.imshow(
-        side_rgb,
-        origin="lower",
-        extent=(lower[2], upper[2], lower[1], upper[1]),
-        interpolation="nearest",
-        aspect="equal",
-    )
+    _show_sight(side_axes, side, side_solid, (lower[2], upper[2], lower[1], upper[1]))  # rows = y, cols = z
     side_axes.set_xlabel("z [m]")
     side_axes.tick_params(labelleft=False)
     side_axes.set_title("side: free depth", fontsize=8)
