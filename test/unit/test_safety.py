@@ -234,7 +234,7 @@ def test_the_tracker_runs_the_configured_iteration_limits(short_plan, block, lim
 
 
 class _PendingFirst:
-    """A plan source that answers "pending" until ``deliver``, as the planner node's client does."""
+    """A plan source that answers "pending" until ``ready`` is set, as the planner node's client does before its answer."""
 
     def __init__(self, planner: SafetyPlanner):
         self.planner, self.ready = planner, False
