@@ -1,0 +1,34 @@
+# The upstream tf2_msgs package (ros2/geometry2, branch jazzy, 0.36.4), built here because the
+# package index has no tf2_msgs wheel. Changes from upstream: no linter tests, no ros1_bridge
+# mapping rule, and the include-path fix for the wheels. The .msg/.srv/.action files are
+# upstream's, byte for byte, so the type hashes are upstream's.
+cmake_minimum_required(VERSION 3.5)
+project(tf2_msgs)
+
+# Default to C++17
+if(NOT CMAKE_CXX_STANDARD)
+  set(CMAKE_CXX_STANDARD 17)
+  set(CMAKE_CXX_STANDARD_REQUIRED ON)
+endif()
+if(CMAKE_COMPILER_IS_GNUCXX OR CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+  add_compile_options(-Wall -Wextra -Wpedantic -Wnon-virtual-dtor -Woverloaded-virtual)
+endif()
+
+find_package(ament_cmake)
+find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
+find_package(geometry_msgs REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/TF2Error.msg"
+  "msg/TFMessage.msg"
+  "srv/FrameGraph.srv"
+  "action/LookupTransform.action"
+  DEPENDENCIES builtin_interfaces geometry_msgs
+)
+
+
+include(${CMAKE_CURRENT_SOURCE_DIR}/../cmake/wheel_include_paths.cmake)
+fix_wheel_include_paths()
+
+ament_package()
