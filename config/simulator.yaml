@@ -12,3 +12,4 @@
     realtime: false               # lock-step by default (deterministic whatever the CPU)
     resend_after_s: 2.0           # lock-step: re-publish a step's odometry after this long without a command [s, wall]
     command_timeout_s: 0.5        # realtime: hover when the latest command is older than this [s, sim]
+    feedback_period_s: 0.25       # sim time between two feedback messages of the fly-to-goal action [s, sim]

@@ -95,19 +95,43 @@ def read_with_mcap(bag: Path):
                 yield channel.topic, message.log_time, decoded
 
 
-def check_bag(bag: Path, steps: int, request_topic: str | None) -> dict[str, int]:
+def _pose(position, orientation) -> tuple[float, ...]:
+    return (position.x, position.y, position.z, orientation.x, orientation.y, orientation.z, orientation.w)
+
+
+def check_tf(poses: dict[int, tuple], transforms: dict[int, tuple], statics: list) -> None:
+    """/tf's odom -> base_link equals the odometry's pose at every stamp; /tf_static is map -> odom."""
+    assert transforms.keys() == poses.keys(), "one /tf per odometry stamp"
+    for stamp, pose in poses.items():
+        assert transforms[stamp] == pose, f"/tf differs from the odometry at {stamp} ns"
+    assert statics and all(edges == [("map", "odom", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))] for edges in statics)
+
+
+def check_bag(bag: Path, steps: int, request_topic: str | None, goal_topic: str = "/goal_pose") -> dict[str, int]:
     """Topics, counts and stamps of a one-flight bag, read with mcap + mcap-ros2-support."""
     counts: dict[str, int] = {}
     log_times: list[int] = []
     odom_stamps: list[int] = []
     cmd_stamps: set[int] = set()
+    poses: dict[int, tuple] = {}
+    transforms: dict[int, tuple] = {}
+    statics: list = []
     for topic, log_time, msg in read_with_mcap(bag):
         counts[topic] = counts.get(topic, 0) + 1
         log_times.append(log_time)
         if topic == "/quadrotor/odom":
             odom_stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+            poses[odom_stamps[-1]] = _pose(msg.pose.pose.position, msg.pose.pose.orientation)
         elif topic == "/quadrotor/cmd":
             cmd_stamps.add(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        elif topic == "/tf":
+            for edge in msg.transforms:
+                assert (edge.header.frame_id, edge.child_frame_id) == ("odom", "base_link")
+                transforms[edge.header.stamp.sec * 10**9 + edge.header.stamp.nanosec] = _pose(
+                    edge.transform.translation, edge.transform.rotation)
+        elif topic == "/tf_static":
+            statics.append([(e.header.frame_id, e.child_frame_id, _pose(e.transform.translation, e.transform.rotation))
+                            for e in msg.transforms])
     assert log_times == sorted(log_times), "log times go backwards"
     distinct = sorted(set(odom_stamps))
     assert odom_stamps == sorted(odom_stamps), "odometry stamps go backwards"
@@ -117,8 +141,9 @@ def check_bag(bag: Path, steps: int, request_topic: str | None) -> dict[str, int
     # A request is re-sent when its answer is slow to come (the first steps warm up), never skipped.
     assert request_topic is None or counts.get(request_topic, 0) >= steps
     for topic in ("/clock", "/map/sdf", "/map/cloud", "/task/goal", "/task/status", "/planner/trajectory",
-                  "/planner/path", "/planner/corridor", "/diagnostics", "/goal_pose"):
+                  "/planner/path", "/planner/corridor", "/diagnostics", goal_topic):
         assert counts.get(topic, 0) >= 1, topic
+    check_tf(poses, transforms, statics)
     assert (bag / "metadata.yaml").is_file()
     return counts
 
@@ -231,7 +256,60 @@ def test_goals_from_send_goal_rejection_and_sigterm_leave_a_complete_bag(tmp_pat
     assert not wait_gone(pids.values(), 5.0), "a node outlived bringup"
     from_bag = analyze(tmp_path / "bag")
     assert from_bag["success"] and from_bag["flights"] == 1
-    check_bag(tmp_path / "bag", from_bag["steps"], "/controller/safety/request")
+    check_bag(tmp_path / "bag", from_bag["steps"], "/controller/safety/request", goal_topic="/fly_to_goal/_action/status")
+
+
+def test_send_goal_follows_the_action_and_a_cancel_ends_the_flight(tmp_path):
+    """The fly-to-goal action: feedback while flying, a cancel ends the flight (the next one flies
+    on from where it stopped), and the action's topics, the map and tf are in the bag with schemas
+    the mcap reader decodes."""
+    graph = Graph("--world", "block", "--controller", "safety", "--record", str(tmp_path / "bag"))
+    far = [4.7, 23.3, 10.1]  # block's task 0 goal, 25 m away: still flying when the cancel comes
+    try:
+        graph.wait_for("[launch] running")
+        cancelled = run_script("send_goal.py", *map(str, far), "--wait", "--cancel-after", "3", "--json",
+                               "--timeout", "600", "--domain-id", str(graph.domain))
+        assert cancelled.returncode == 0, cancelled.stderr + graph.stderr[-2000:]
+        report = json.loads(cancelled.stdout)
+        assert report["outcome"] == "canceled" and report["cancel_requested"] and not report["success"]
+        assert report["feedback_messages"] >= 1 and "m to go" in cancelled.stderr
+        assert report["last_feedback"]["active_controller"] == "safety"
+        assert report["last_feedback"]["elapsed_s"] >= 3.0 and report["duration_s"] == pytest.approx(
+            report["last_feedback"]["elapsed_s"], abs=0.1)
+        assert 0.0 < report["last_feedback"]["distance_to_goal_m"] < 26.0
+        flown = graph.send_goal(GOAL)
+        assert flown.returncode == 0, flown.stderr + graph.stderr[-2000:]
+        assert json.loads(flown.stdout)["outcome"] == "succeeded"
+        graph.process.send_signal(signal.SIGTERM)
+        assert graph.process.wait(timeout=120) == 0
+    finally:
+        graph.kill()
+    from_bag = analyze(tmp_path / "bag")
+    assert from_bag["flights"] == 2 and from_bag["success"]
+    counts: dict[str, int] = {}
+    poses: dict[int, tuple] = {}
+    transforms: dict[int, tuple] = {}
+    statics: list = []
+    outcomes = []
+    for topic, _, msg in read_with_mcap(tmp_path / "bag"):
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == "/quadrotor/odom":
+            poses[msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec] = _pose(msg.pose.pose.position,
+                                                                                  msg.pose.pose.orientation)
+        elif topic == "/tf":
+            for edge in msg.transforms:
+                transforms[edge.header.stamp.sec * 10**9 + edge.header.stamp.nanosec] = _pose(
+                    edge.transform.translation, edge.transform.rotation)
+        elif topic == "/tf_static":
+            statics.append([(e.header.frame_id, e.child_frame_id, _pose(e.transform.translation, e.transform.rotation))
+                            for e in msg.transforms])
+        elif topic == "/task/status":
+            outcomes.append(msg.message)
+        elif topic == "/map/sdf":
+            assert msg.header.frame_id == "map" and len(msg.data) == msg.size_x * msg.size_y * msg.size_z
+    check_tf(poses, transforms, statics)
+    assert counts.get("/fly_to_goal/_action/status", 0) >= 1 and "/fly_to_goal/_action/feedback" not in counts
+    assert outcomes.count("canceled") == 1 and outcomes.count("succeeded") == 1
 
 
 def test_no_node_outlives_a_killed_bringup():

@@ -10,6 +10,7 @@ import pytest
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 
+from underground_ros.core.mapping.frames import map_to_core_points
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.ros import conversions as cv
 
@@ -180,13 +181,9 @@ def make_field() -> SignedDistanceField:
 def test_sdf_message_round_trip_is_exact():
     field = make_field()
     msg = cv.sdf_to_message(field)
-    assert [d.label for d in msg.layout.dim] == ["x", "y", "z"]
-    assert [d.size for d in msg.layout.dim] == [7, 5, 3]
-    assert [d.stride for d in msg.layout.dim] == [105, 15, 3]
-    assert msg.layout.data_offset == 4 and len(msg.data) == 4 + 105
+    assert msg.header.frame_id == "map"
+    assert (msg.size_x, msg.size_y, msg.size_z) == (7, 5, 3) and len(msg.data) == 105
     assert isinstance(msg.data, array.array) and msg.data.typecode == "f"
-    # grid stays in core index order: data[4 + i*15 + j*3 + k] == values[i, j, k]
-    assert msg.data[4 + 2 * 15 + 1 * 3 + 2] == field.values[2, 1, 2]
     back = cv.message_to_sdf(msg)
     np.testing.assert_array_equal(back.values, field.values)
     assert back.values.dtype == np.float32 and back.values.flags.writeable
@@ -194,24 +191,39 @@ def test_sdf_message_round_trip_is_exact():
     assert back.resolution == 0.2
 
 
+def test_sdf_message_is_the_grid_in_the_map_frame():
+    """Every voxel of the message sits where the core voxel of the same distance sits, in map."""
+    field = make_field()
+    msg = cv.sdf_to_message(field)
+    data = np.frombuffer(msg.data, dtype=np.float32)
+    origin_map = np.array([msg.origin.x, msg.origin.y, msg.origin.z])
+    for i, j, k in np.ndindex(msg.size_x, msg.size_y, msg.size_z):
+        centre_map = origin_map + msg.resolution * np.array([i, j, k])
+        core_index = np.round((map_to_core_points(centre_map) - field.origin) / field.resolution).astype(int)
+        assert data[i + msg.size_x * (j + msg.size_y * k)] == field.values[tuple(core_index)]
+    # z up: the map grid's first layer is the core grid's deepest (largest z) layer
+    assert msg.origin.z == pytest.approx(-(field.origin[2] + 2 * field.resolution))
+
+
 def test_sdf_message_survives_serialization():
     from rclpy.serialization import deserialize_message, serialize_message
-    from std_msgs.msg import Float32MultiArray
+    from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
     field = make_field()
-    msg = deserialize_message(serialize_message(cv.sdf_to_message(field)), Float32MultiArray)
-    np.testing.assert_array_equal(cv.message_to_sdf(msg).values, field.values)
+    msg = deserialize_message(serialize_message(cv.sdf_to_message(field)), SdfMessage)
+    back = cv.message_to_sdf(msg)
+    np.testing.assert_array_equal(back.values, field.values)
+    np.testing.assert_array_equal(back.origin, field.origin)
 
 
 def test_sdf_message_validation():
     field = make_field()
     for mutate, pattern in (
         (lambda m: setattr(m, "data", m.data[:-1]), "holds"),
-        (lambda m: setattr(m.layout, "data_offset", 0), "data_offset"),
-        (lambda m: setattr(m.layout.dim[0], "label", "i"), "labelled"),
-        (lambda m: setattr(m.layout.dim[1], "stride", 5), "strides"),
-        (lambda m: m.layout.dim.pop(), "labelled"),
-        (lambda m: m.data.__setitem__(3, -0.2), "resolution"),
+        (lambda m: setattr(m, "size_x", 0), "empty"),
+        (lambda m: setattr(m.header, "frame_id", "odom"), "frame"),
+        (lambda m: setattr(m, "resolution", -0.2), "resolution"),
+        (lambda m: setattr(m.origin, "x", math.nan), "origin"),
     ):
         msg = cv.sdf_to_message(field)
         mutate(msg)

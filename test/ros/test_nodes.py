@@ -12,7 +12,8 @@ from geometry_msgs.msg import PoseStamped
 from graph_harness import Harness, box_field
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray, String
+from std_msgs.msg import String
+from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.mapping.frames import core_to_map_points
 from underground_ros.core.params import QuadrotorParams
@@ -64,7 +65,7 @@ def test_map_server_latches_the_sdf_for_a_late_subscriber(graph):
 
     graph.add(MapServerNode, world="block")
     graph.spin_for(0.5)
-    maps = graph.listen(topics.MAP_SDF, Float32MultiArray)  # subscribes after the map went out
+    maps = graph.listen(topics.MAP_SDF, SdfMessage)  # subscribes after the map went out
     assert graph.spin_until(lambda: maps)
     field = message_to_sdf(maps[0])
     from underground_ros.core.mapping.world import load_world

@@ -1,12 +1,16 @@
-"""``send_goal.py X Y Z [--wait] [--timeout S] [--domain-id N] --json``: fly the graph to a goal.
+"""``send_goal.py X Y Z [--wait] [--cancel-after S] [--timeout S] [--domain-id N] --json``: fly the graph to a goal.
 
-Publishes a ``geometry_msgs/PoseStamped`` in frame ``map`` (z up) on /goal_pose, stamped with the
-wall clock so the simulator's /task/status can say which goal it answers. With ``--wait`` it
-reports the outcome: exit 0 when the flight succeeded, 1 when it collided, timed out or was
+Sends the goal (``geometry_msgs/PoseStamped`` in frame ``map``, z up, stamped with the wall
+clock) through the simulator's fly-to-goal action (``/fly_to_goal``). Feedback (the distance to
+go, the active controller, the OOD score) is printed to stderr about once a wall second.
+Without ``--wait`` it returns once the flight has started (its first feedback). With ``--wait``
+it reports the outcome: exit 0 when the flight succeeded, 1 when it collided, timed out or was
 preempted by a newer goal (or no answer came), 2 when the simulator rejected the goal (not
 finite, not in ``map``, no unit quaternion, outside the map or inside an obstacle; the vehicle
-keeps hovering), with the reason. The goal goes out once
-every subscriber of /goal_pose the graph knows (the recorder among them) is matched.
+keeps doing what it did), with the reason. ``--cancel-after S`` (S seconds of flight, sim time,
+as the feedback counts them) or Ctrl-C cancels the goal:
+the flight ends there with the outcome ``canceled`` and the vehicle waits where it is; a cancel
+this command asked for exits 0.
 """
 
 from __future__ import annotations
@@ -22,63 +26,107 @@ from typing import Any
 from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, emit
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "send_goal"]
+__all__ = ["main", "send_goal", "FEEDBACK_PRINT_PERIOD_S"]
+
+FEEDBACK_PRINT_PERIOD_S = 1.0
+"""Wall seconds between two feedback lines on stderr."""
+_CANCEL_WAIT_S = 30.0
 
 
-def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float) -> tuple[int, dict[str, Any]]:
-    """Publish the goal; with ``wait``, follow /task/status until its outcome. Returns (exit code, report)."""
+def _status_report(status) -> dict[str, Any]:
+    """The figures of a ``FlightStatus`` (the action's result) for the JSON report."""
+    report: dict[str, Any] = {"outcome": status.state, "flight": int(status.flight)}
+    if status.reason:
+        report["reason"] = status.reason
+    if status.state not in ("rejected",):
+        report.update(success=status.state == "succeeded", collision=status.state == "collided",
+                      t_done_s=None if math.isnan(status.t_done_s) else status.t_done_s,
+                      mean_speed=status.mean_speed, path_length_m=status.path_length_m,
+                      mean_thrust_n=status.mean_thrust_n, steps=int(status.steps), duration_s=status.duration_s,
+                      stale_steps=int(status.stale_steps), failsafe_steps=int(status.failsafe_steps))
+    return report
+
+
+def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float,
+              cancel_after_s: float | None = None) -> tuple[int, dict[str, Any]]:
+    """Send the goal through the action and follow it. Returns (exit code, report)."""
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticStatus
     from geometry_msgs.msg import PoseStamped
+    from rclpy.action import ActionClient
+    from underground_ros_interfaces.action import FlyToGoal
 
-    from underground_ros.core.evaluation.episode import Outcome
     from underground_ros.ros import topics
-    from underground_ros.ros.conversions import diagnostic_values, ns_to_stamp
-    from underground_ros.ros.discovery import wait_for_subscribers
+    from underground_ros.ros.conversions import ns_to_stamp
 
     rclpy.init(args=[])
     node = rclpy.create_node("send_goal")
-    statuses: list[DiagnosticStatus] = []
+    client = ActionClient(node, FlyToGoal, topics.FLY_TO_GOAL)
+    feedback: list[Any] = []
+    last_print = [0.0]
+
+    def on_feedback(message) -> None:
+        feedback.append(message.feedback)
+        now = time.monotonic()
+        if now - last_print[0] >= FEEDBACK_PRINT_PERIOD_S:
+            last_print[0] = now
+            f = message.feedback
+            print(f"[send_goal] t = {f.elapsed_s:7.2f} s  {f.distance_to_goal_m:7.2f} m to go  "
+                  f"controller {f.active_controller or '-'}  ood {f.ood_score:.2f}", file=sys.stderr, flush=True)
+
+    def spin_until(done, deadline: float) -> bool:
+        while not done():
+            if time.monotonic() >= deadline:
+                return False
+            rclpy.spin_once(node, timeout_sec=0.1)
+        return True
+
     try:
-        node.create_subscription(DiagnosticStatus, topics.TASK_STATUS, statuses.append,
-                                 topics.subscriber_qos(topics.TASK_STATUS))
-        publisher = node.create_publisher(PoseStamped, topics.GOAL_POSE, topics.publisher_qos(topics.GOAL_POSE))
-        if not wait_for_subscribers(node, publisher, topics.GOAL_POSE, "simulator", min(timeout_s, 30.0)):
-            return EXIT_FAILED, {"sent": False, "error": "no simulator subscribes to /goal_pose (is bringup running?)"}
+        deadline = time.monotonic() + timeout_s
+        if not client.wait_for_server(timeout_sec=min(timeout_s, 30.0)):
+            return EXIT_FAILED, {"sent": False, "error": f"no simulator offers {topics.FLY_TO_GOAL} (is bringup running?)"}
         stamp_ns = time.time_ns()
         msg = PoseStamped()
         msg.header.frame_id = frame
         msg.header.stamp = ns_to_stamp(stamp_ns)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal)
         msg.pose.orientation.w = 1.0
-        publisher.publish(msg)
         report: dict[str, Any] = {"sent": True, "goal": [float(v) for v in goal], "frame": frame, "stamp_ns": stamp_ns}
-        deadline = time.monotonic() + timeout_s
-        sent_at, answered = time.monotonic(), False
-        while time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.1)
-            if not answered and time.monotonic() - sent_at > 2.0:
-                # A just-matched simulator may miss the first copy; it ignores repeats.
-                publisher.publish(msg)
-                sent_at = time.monotonic()
-            while statuses:
-                status = statuses.pop(0)
-                values = diagnostic_values(status)
-                if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == stamp_ns:
-                    answered = True
-                    return EXIT_BAD_INPUT, {**report, "accepted": False, "outcome": "rejected", "reason": values.get("reason")}
-                if values.get("goal_stamp_ns") != stamp_ns:
-                    continue
-                answered = True
-                report["accepted"] = True
-                if not wait:
-                    return EXIT_OK, report
-                if Outcome.ends_flight(status.message):
-                    figures = {k: v for k, v in values.items() if k not in ("goal_stamp_ns", "goal")}
-                    report.update(outcome=status.message, **figures)
-                    return (EXIT_OK if status.message == Outcome.SUCCEEDED else EXIT_FAILED), report
+        sending = client.send_goal_async(FlyToGoal.Goal(goal=msg), feedback_callback=on_feedback)
+        if not spin_until(sending.done, deadline) or not sending.result().accepted:
+            return EXIT_FAILED, {**report, "accepted": False, "error": "the simulator did not take the goal"}
+        handle = sending.result()
+        result = handle.get_result_async()
+        if not wait and cancel_after_s is None:
+            spin_until(lambda: bool(feedback) or result.done(), deadline)
+        else:
+            try:
+                cancel_at = math.inf if cancel_after_s is None else cancel_after_s
+                spin_until(lambda: result.done() or (bool(feedback) and feedback[-1].elapsed_s >= cancel_at), deadline)
+            except KeyboardInterrupt:
+                pass
+            if not result.done() and time.monotonic() < deadline:
+                report["cancel_requested"] = True
+                print("[send_goal] cancelling the goal", file=sys.stderr, flush=True)
+                handle.cancel_goal_async()
+                spin_until(result.done, time.monotonic() + _CANCEL_WAIT_S)
+        report["feedback_messages"] = len(feedback)
+        if feedback:
+            last = feedback[-1]
+            report["last_feedback"] = {"distance_to_goal_m": last.distance_to_goal_m, "elapsed_s": last.elapsed_s,
+                                       "active_controller": last.active_controller, "ood_score": last.ood_score}
+        if result.done():
+            status = result.result().result.status
+            report.update(accepted=status.state != "rejected", **_status_report(status))
+            if status.state == "rejected":
+                return EXIT_BAD_INPUT, report
+            if status.state == "succeeded" or (status.state == "canceled" and report.get("cancel_requested")):
+                return EXIT_OK, report
+            return EXIT_FAILED, report
+        if feedback and not wait:
+            return EXIT_OK, {**report, "accepted": True}
         return EXIT_FAILED, {**report, "outcome": "no_answer", "error": f"no outcome within {timeout_s} s"}
     finally:
+        client.destroy()
         node.destroy_node()
         rclpy.try_shutdown()
 
@@ -93,6 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.add_argument(axis, type=float, metavar=axis.upper(), help=f"goal {axis} [m; map frame, z up]")
     parser.add_argument("--wait", action="store_true", help="wait for the flight's outcome")
     parser.add_argument("--timeout", type=float, default=900.0, help="wall seconds to wait for the outcome")
+    parser.add_argument("--cancel-after", type=float, metavar="S",
+                        help="cancel the goal after S seconds of flight [s, sim] (the vehicle then waits where it is)")
     parser.add_argument("--frame", default="map", help="frame_id of the pose (the simulator accepts only map)")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -102,12 +152,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(f"the goal must be three finite numbers, got {goal}")
     if not (math.isfinite(args.timeout) and args.timeout > 0):
         raise InputError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+    if args.cancel_after is not None and not (math.isfinite(args.cancel_after) and args.cancel_after >= 0):
+        raise InputError(f"--cancel-after must be a non-negative number of seconds, got {args.cancel_after}")
     if args.domain_id is not None:
         if not 0 <= args.domain_id <= 101:
             raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    code, report = send_goal(goal, args.frame, args.wait, args.timeout)
+    code, report = send_goal(goal, args.frame, args.wait, args.timeout, args.cancel_after)
     if code == EXIT_BAD_INPUT:
         print(f"error: goal rejected: {report.get('reason')}", file=sys.stderr)
     emit(report, args.json)

@@ -36,9 +36,14 @@ _VERSION = 9
 
 
 def _typestore():
+    """rosbags' Jazzy type store with the project's own interfaces (``ros/interfaces.py``) added."""
     from rosbags.typesys import Stores, get_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    from underground_ros.ros.interfaces import rosbags_types
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(rosbags_types())
+    return store
 
 
 def _duration(duration) -> dict[str, int]:

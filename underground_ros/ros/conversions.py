@@ -24,15 +24,14 @@ from __future__ import annotations
 
 import array
 import math
-from collections.abc import Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import ArrayLike, NDArray
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.mapping.frames import FLIP, core_to_map_points, map_to_core_points
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -45,7 +44,8 @@ __all__ = [
     "MAP_FRAME",
     "BODY_FRAME",
     "ROTOR_NAMES",
-    "SDF_DATA_OFFSET",
+    "ODOM_FRAME",
+    "SDF_ORIGIN_DECIMALS",
     "euler_zyx_to_matrix",
     "matrix_to_euler_zyx",
     "matrix_to_quaternion",
@@ -58,6 +58,8 @@ __all__ = [
     "goal_to_pose",
     "sdf_to_message",
     "message_to_sdf",
+    "state_to_transform",
+    "identity_transform",
     "stamp_to_seconds",
     "seconds_to_stamp",
     "diagnostic_values",
@@ -67,11 +69,10 @@ MAP_FRAME = "map"
 """World frame of every ROS message (z up)."""
 BODY_FRAME = "base_link"
 """Odometry child frame (FLU)."""
+ODOM_FRAME = "odom"
+"""REP-105's odometry frame: ``/tf`` has ``map -> odom`` (static identity) and ``odom -> base_link``."""
 ROTOR_NAMES = ("rotor_1", "rotor_2", "rotor_3", "rotor_4")
 """Joint names of ``sensor_msgs/JointState`` commands, in the core's control order."""
-SDF_DATA_OFFSET = 4
-"""``/map/sdf``: data[0:4] = origin x, y, z [m; core NED], resolution [m]; the grid follows."""
-_SDF_LABELS = ("x", "y", "z")
 _F = np.diag(FLIP)
 _NANOSECONDS = 1_000_000_000
 _GIMBAL_EPS = 1e-12
@@ -373,92 +374,110 @@ def goal_to_pose(goal: ArrayLike, stamp: Time) -> PoseStamped:
 # signed distance field
 
 
-def _float32_decimal(value: float) -> float:
-    """The shortest decimal that a float32 prints as, read back as float64 (0.2f -> 0.2)."""
-    return float(np.format_float_positional(np.float32(value), unique=True, trim="0"))
+SDF_ORIGIN_DECIMALS = 9
+"""The core origin read back from ``/map/sdf`` is rounded to 1 nm: the map-frame origin is the
+core one shifted by ``(n - 1) * resolution`` along the flipped axes, and the rounding undoes
+that float64 arithmetic, so a world's decimal origin (-63.6) comes back exactly."""
 
 
-def sdf_to_message(field: SignedDistanceField) -> Float32MultiArray:
-    """Signed distance field to the ``/map/sdf`` message (``std_msgs/Float32MultiArray``).
+def sdf_to_message(field: SignedDistanceField, stamp: Time | None = None) -> SdfMessage:
+    """Signed distance field [core NED] to the ``/map/sdf`` message [map, z up].
 
-    Layout: three dimensions labelled ``x``, ``y``, ``z`` with sizes ``(nx, ny, nz)`` and
-    row-major strides (``dim[0].stride = nx*ny*nz``, ``dim[1].stride = ny*nz``,
-    ``dim[2].stride = nz``); ``data_offset = 4``; ``data[0:4]`` = origin x, y, z [m; core NED]
-    and resolution [m]; ``data[4:]`` = ``values.ravel(order="C")`` [m].
-
-    The grid stays in the CORE frame and index order: index (i, j, k) is the voxel centre
-    ``origin + (i, j, k) * resolution`` in NED (z down), not a map-frame (z up) grid. Viewers
-    use ``/map/cloud``; this message is for the nodes, which work in the core frame.
-
-    Origin and resolution travel as float32; :func:`message_to_sdf` reads them back as the
-    shortest decimal of that float32, which recovers decimal inputs such as 0.2 or -63.6
-    exactly (other values are off by at most float32 rounding, |origin| * 6e-8).
+    The message (``underground_ros_interfaces/msg/SignedDistanceField``) holds the grid in the
+    map frame: the core grid's y and z axes are reversed (``p_map = F p_ned``), ``origin`` is
+    the centre of the map grid's voxel (0, 0, 0), ``data`` runs with x fastest
+    (``data[i + size_x * (j + size_y * k)]``).
 
     The data is handed to the message as an ``array.array('f')``, which the generated setter
-    stores without per-element checks: for the chamber at 0.2 m (5.5 M floats) this takes about
-    12 ms, against 0.3-0.4 s for assigning a numpy array or a list.
+    stores without per-element checks: for the chamber at 0.2 m (5.5 M floats) about 12 ms
+    against 0.3-0.4 s for a numpy array or a list.
     """
-    values = np.asarray(field.values)
+    values = np.asarray(field.values, dtype=np.float32)
     if values.ndim != 3:
         raise ValueError(f"SDF values must be 3-D, got shape {values.shape}")
     nx, ny, nz = (int(n) for n in values.shape)
-    flat = np.empty(SDF_DATA_OFFSET + values.size, dtype=np.float32)
-    flat[0:3] = np.asarray(field.origin, dtype=np.float64)
-    flat[3] = field.resolution
-    flat[SDF_DATA_OFFSET:] = values.reshape(-1)
+    resolution = float(field.resolution)
+    origin = np.asarray(field.origin, dtype=np.float64)
+    # The map-frame voxel (i, j, k) is the core voxel (i, ny-1-j, nz-1-k); x fastest is Fortran order.
+    in_map = values[:, ::-1, ::-1]
     data = array.array("f")
-    data.frombytes(memoryview(flat).cast("B"))
+    data.frombytes(np.asarray(in_map, order="F").tobytes(order="F"))
 
-    msg = Float32MultiArray()
-    msg.layout.dim = [
-        MultiArrayDimension(label=label, size=size, stride=stride)
-        for label, size, stride in zip(_SDF_LABELS, (nx, ny, nz), (nx * ny * nz, ny * nz, nz), strict=True)
-    ]
-    msg.layout.data_offset = SDF_DATA_OFFSET
+    msg = SdfMessage()
+    msg.header.frame_id = MAP_FRAME
+    if stamp is not None:
+        msg.header.stamp = stamp
+    corner = origin + np.array([0.0, ny - 1, nz - 1]) * resolution
+    msg.origin.x, msg.origin.y, msg.origin.z = (float(v) for v in (origin[0], -corner[1], -corner[2]))
+    msg.resolution = resolution
+    msg.size_x, msg.size_y, msg.size_z = nx, ny, nz
     msg.data = data
     return msg
 
 
-def message_to_sdf(msg: Float32MultiArray) -> SignedDistanceField:
-    """The ``/map/sdf`` message back to a :class:`SignedDistanceField` [core NED].
+def message_to_sdf(msg: SdfMessage) -> SignedDistanceField:
+    """The ``/map/sdf`` message [map] back to a :class:`SignedDistanceField` [core NED].
 
-    Inverse of :func:`sdf_to_message`; the values are copied out of the message.
+    Inverse of :func:`sdf_to_message` (the origin to :data:`SDF_ORIGIN_DECIMALS`); the values
+    are copied out of the message.
 
     Raises:
-        ValueError: the layout is not x, y, z with row-major strides, ``data_offset`` is not 4,
-            the data length is not ``4 + nx*ny*nz``, or origin/resolution are invalid.
+        ValueError: not in frame ``map``, an empty size, a data length that is not
+            ``size_x * size_y * size_z``, or an invalid origin or resolution.
     """
-    dims: Sequence[MultiArrayDimension] = msg.layout.dim
-    labels = tuple(dim.label for dim in dims)
-    if labels != _SDF_LABELS:
-        raise ValueError(f"SDF message dimensions must be labelled x, y, z, got {labels}")
-    shape = tuple(int(dim.size) for dim in dims)
+    if msg.header.frame_id != MAP_FRAME:
+        raise ValueError(f"SDF message must be in frame '{MAP_FRAME}', got '{msg.header.frame_id}'")
+    shape = (int(msg.size_x), int(msg.size_y), int(msg.size_z))
     if min(shape) < 1:
         raise ValueError(f"SDF message has an empty dimension: {shape}")
     nx, ny, nz = shape
-    expected_strides = (nx * ny * nz, ny * nz, nz)
-    strides = tuple(int(dim.stride) for dim in dims)
-    if strides != expected_strides:
-        raise ValueError(f"SDF message strides must be {expected_strides} (row-major), got {strides}")
-    if msg.layout.data_offset != SDF_DATA_OFFSET:
-        raise ValueError(f"SDF message data_offset must be {SDF_DATA_OFFSET}, got {msg.layout.data_offset}")
     data = (
         np.frombuffer(msg.data, dtype=np.float32)
         if isinstance(msg.data, array.array)
         else np.asarray(msg.data, dtype=np.float32)
     )
-    if data.size != SDF_DATA_OFFSET + nx * ny * nz:
-        raise ValueError(
-            f"SDF message holds {data.size} floats, expected {SDF_DATA_OFFSET + nx * ny * nz} "
-            f"for shape {shape}"
-        )
-    header = [_float32_decimal(v) for v in data[:SDF_DATA_OFFSET]]
-    origin = np.array(header[0:3])
-    resolution = header[3]
-    if not np.all(np.isfinite(origin)) or not (math.isfinite(resolution) and resolution > 0.0):
-        raise ValueError(f"SDF message origin {origin.tolist()} / resolution {resolution} are invalid")
-    values = data[SDF_DATA_OFFSET:].reshape(shape).copy()
+    if data.size != nx * ny * nz:
+        raise ValueError(f"SDF message holds {data.size} floats, expected {nx * ny * nz} for shape {shape}")
+    resolution = float(msg.resolution)
+    origin_map = np.array([msg.origin.x, msg.origin.y, msg.origin.z], dtype=np.float64)
+    if not np.all(np.isfinite(origin_map)) or not (math.isfinite(resolution) and resolution > 0.0):
+        raise ValueError(f"SDF message origin {origin_map.tolist()} / resolution {resolution} are invalid")
+    corner = np.array([origin_map[0], -origin_map[1], -origin_map[2]])
+    origin = np.round(corner - np.array([0.0, ny - 1, nz - 1]) * resolution, SDF_ORIGIN_DECIMALS) + 0.0
+    in_map = data.reshape(shape, order="F")
+    values = np.ascontiguousarray(in_map[:, ::-1, ::-1])
     return SignedDistanceField(values=values, origin=origin, resolution=resolution)
+
+
+def state_to_transform(state: ArrayLike, stamp: Time, parent: str = ODOM_FRAME,
+                       child: str = BODY_FRAME) -> TransformStamped:
+    """The vehicle's pose as the ``odom -> base_link`` transform (REP-105) of ``/tf``.
+
+    The translation and rotation are the pose of :func:`state_to_odometry` (the simulator's
+    ``map -> odom`` is the identity, so ``odom`` and ``map`` coincide).
+
+    Raises:
+        ValueError: ``state`` is not 12 finite numbers.
+    """
+    pose = state_to_odometry(state, stamp).pose.pose
+    msg = TransformStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = parent
+    msg.child_frame_id = child
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (
+        pose.position.x, pose.position.y, pose.position.z)
+    msg.transform.rotation = pose.orientation
+    return msg
+
+
+def identity_transform(stamp: Time, parent: str = MAP_FRAME, child: str = ODOM_FRAME) -> TransformStamped:
+    """The identity transform ``parent -> child`` (the static ``map -> odom`` of ``/tf_static``)."""
+    msg = TransformStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = parent
+    msg.child_frame_id = child
+    msg.transform.rotation.w = 1.0
+    return msg
 
 
 def diagnostic_values(status) -> dict:

@@ -71,5 +71,7 @@ TOPIC_QOS: dict[str, QoSProfile] = {
     "/supervisor/mode": LATCHED_QOS,
     "/task/status": STATUS_QOS,
     "/diagnostics": DEFAULT_QOS,
+    "/tf": STREAM_QOS,
+    "/tf_static": LATCHED_QOS,
 }
 """Profile of every topic in docs/NODES.md's table."""

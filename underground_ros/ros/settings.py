@@ -84,11 +84,13 @@ class SimulatorSettings:
     """Lock-step: re-publish the step's odometry when no command came for this long [s, wall]."""
     command_timeout_s: float = 0.5
     """Realtime: hover when the latest command is older than this [s, sim]."""
+    feedback_period_s: float = 0.25
+    """Sim time between two feedback messages of the fly-to-goal action [s, sim]."""
 
     def __post_init__(self) -> None:
         if len(self.start) != 3:
             raise InputError(f"SimulatorSettings.start needs three numbers, got {len(self.start)}")
-        check_numbers(self, positive=("resend_after_s", "command_timeout_s"))
+        check_numbers(self, positive=("resend_after_s", "command_timeout_s", "feedback_period_s"))
 
 
 @dataclasses.dataclass(frozen=True)

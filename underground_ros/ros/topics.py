@@ -8,6 +8,8 @@ The shared topics (``ros/qos.py``) plus the graph's internal ones:
   to re-plan from that state first (the handover).
 * ``/planner/request``: the tracker asks the planner for a plan (two-point trajectory: the state
   to plan from and the goal).
+* ``/controller/<name>/rollouts``: a few of a sampling controller's sampled rollouts (for viewers),
+  published only while something other than the recorder listens.
 
 Publishers of the volatile streams keep a deeper history than the table's depth 1 (depth is not
 part of QoS matching): a reliable writer with depth 1 discards a sample that a slow reader (the
@@ -23,7 +25,7 @@ from underground_ros.ros.qos import LATCHED_QOS, STREAM_QOS, TOPIC_QOS
 __all__ = [
     "CLOCK", "ODOM", "CMD", "GOAL_POSE", "TASK_GOAL", "TASK_STATUS", "MAP_SDF", "MAP_CLOUD",
     "PLANNER_REQUEST", "PLANNER_TRAJECTORY", "PLANNER_PATH", "PLANNER_CORRIDOR", "OOD_SCORE",
-    "SUPERVISOR_MODE", "DIAGNOSTICS", "controller_cmd", "controller_request", "SAFETY_REPLAN",
+    "SUPERVISOR_MODE", "DIAGNOSTICS", "TF", "TF_STATIC", "FLY_TO_GOAL", "FLY_TO_GOAL_STATUS", "controller_cmd", "controller_request", "controller_rollouts", "SAFETY_REPLAN",
     "LEARNED_CONTROLLERS", "learned_namespace", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
 ]
 
@@ -42,6 +44,13 @@ PLANNER_CORRIDOR = "/planner/corridor"
 OOD_SCORE = "/ood/score"
 SUPERVISOR_MODE = "/supervisor/mode"
 DIAGNOSTICS = "/diagnostics"
+TF = "/tf"
+TF_STATIC = "/tf_static"
+FLY_TO_GOAL = "/fly_to_goal"
+"""The simulator's fly-to-goal action (``underground_ros_interfaces/action/FlyToGoal``)."""
+FLY_TO_GOAL_STATUS = f"{FLY_TO_GOAL}/_action/status"
+"""The action's status topic (its goal, result and cancel travel as services, which bags do not hold; its
+feedback topic is left out of bags: see the recorder)."""
 SAFETY_REPLAN = "/controller/safety/replan"
 
 LEARNED_CONTROLLERS = {"combined": "learned", "flowmppi": "learned", "mppi": "mppi"}
@@ -69,12 +78,19 @@ def controller_request(namespace: str) -> str:
     return f"/controller/{namespace}/request"
 
 
+def controller_rollouts(namespace: str) -> str:
+    """``/controller/<namespace>/rollouts`` (visualization_msgs/MarkerArray: sampled rollouts, map frame)."""
+    return f"/controller/{namespace}/rollouts"
+
+
 GRAPH_QOS: dict[str, QoSProfile] = {
     **TOPIC_QOS,
     TASK_GOAL: LATCHED_QOS,
     PLANNER_REQUEST: LATCHED_QOS,  # a restarted planner still answers the pending request
     SAFETY_REPLAN: STREAM_QOS,
+    FLY_TO_GOAL_STATUS: LATCHED_QOS,  # rclpy's action status profile: reliable, transient local, depth 1
     **{controller_request(ns): STREAM_QOS for ns in ("safety", "learned", "mppi")},
+    **{controller_rollouts(ns): STREAM_QOS for ns in ("learned", "mppi")},
 }
 """Profile of every topic of the graph (subscriber side)."""
 

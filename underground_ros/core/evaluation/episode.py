@@ -76,11 +76,13 @@ class Outcome(enum.StrEnum):
     TIMED_OUT = "timed_out"
     PREEMPTED = "preempted"
     """The graph only: a new goal arrived during the flight, which ends there (the judge never says it)."""
+    CANCELED = "canceled"
+    """The graph only: the fly-to-goal action's goal was cancelled; the vehicle waits where it is."""
 
     @classmethod
     def ends_flight(cls, status: str) -> bool:
         """Whether ``status`` (an outcome or any /task/status text) is one that ends a flight."""
-        return status in (cls.SUCCEEDED, cls.COLLIDED, cls.TIMED_OUT, cls.PREEMPTED)
+        return status in (cls.SUCCEEDED, cls.COLLIDED, cls.TIMED_OUT, cls.PREEMPTED, cls.CANCELED)
 
 
 class TaskJudge:

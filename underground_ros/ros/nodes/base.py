@@ -23,7 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from std_msgs.msg import Float32MultiArray
+from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -105,7 +105,7 @@ class GraphNode(Node):
     def wait_for_map(self, on_map: Callable[[SignedDistanceField], None]) -> None:
         """Call ``on_map(sdf)`` once with the latched /map/sdf, then drop the subscription."""
 
-        def received(msg: Float32MultiArray) -> None:
+        def received(msg: SdfMessage) -> None:
             if self._map_subscription is None:
                 return
             self.destroy_subscription(self._map_subscription)
@@ -119,7 +119,7 @@ class GraphNode(Node):
 
         self.set_status(WARN, "waiting for /map/sdf")
         self._map_subscription = self.create_subscription(
-            Float32MultiArray, topics.MAP_SDF, received, topics.subscriber_qos(topics.MAP_SDF))
+            SdfMessage, topics.MAP_SDF, received, topics.subscriber_qos(topics.MAP_SDF))
 
     def accepts_command(self, msg: Any) -> bool:
         """Whether a rotor command (``JointState``) comes from this graph: it carries ``run_id`` in

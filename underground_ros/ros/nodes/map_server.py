@@ -1,7 +1,7 @@
 """Map server: builds (or loads from the cache) the world and publishes it once, latched.
 
-Publishes ``/map/sdf`` (``std_msgs/Float32MultiArray``, the signed distance field in the core
-frame, see ``conversions.sdf_to_message``) for the nodes that need distances and ``/map/cloud``
+Publishes ``/map/sdf`` (``underground_ros_interfaces/SignedDistanceField``, the signed distance
+field in ``map``, see ``conversions.sdf_to_message``) for the nodes that need distances and ``/map/cloud``
 (``sensor_msgs/PointCloud2``, the obstacle surface in ``map``) for viewers, both
 transient_local so late subscribers get them. With ``cloud_topic`` set, the map is instead built
 from the first PointCloud2 on that topic (the cave's surface, in ``map``), sealed as scans are
@@ -14,7 +14,7 @@ import time
 
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Float32MultiArray
+from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.world import World, load_world, world_from_points
@@ -56,7 +56,7 @@ class MapServerNode(GraphNode):
         self.world: World | None = None
         self.points = None
         self.load_s = 0.0
-        self._sdf_publisher = self.create_publisher(Float32MultiArray, topics.MAP_SDF, topics.publisher_qos(topics.MAP_SDF))
+        self._sdf_publisher = self.create_publisher(SdfMessage, topics.MAP_SDF, topics.publisher_qos(topics.MAP_SDF))
         self._cloud_publisher = self.create_publisher(PointCloud2, topics.MAP_CLOUD, topics.publisher_qos(topics.MAP_CLOUD))
         if settings.cloud_topic:
             if settings.cloud_topic == topics.MAP_CLOUD:
@@ -94,7 +94,7 @@ class MapServerNode(GraphNode):
         self.load_s = time.perf_counter() - started
         self.points = surface_points(world.grid, self.settings.cloud_stride)
         stamp = self.get_clock().now().to_msg()
-        self._sdf_publisher.publish(sdf_to_message(world.sdf))
+        self._sdf_publisher.publish(sdf_to_message(world.sdf, stamp))
         self._cloud_publisher.publish(points_to_cloud(self.points, stamp))
         self.get_logger().info(
             f"{world.name}: {world.sdf.shape} voxels at {world.resolution} m, "

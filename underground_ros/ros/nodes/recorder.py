@@ -38,7 +38,7 @@ GRAPH_TYPES = {
     topics.GOAL_POSE: "geometry_msgs/msg/PoseStamped",
     topics.TASK_GOAL: "geometry_msgs/msg/PoseStamped",
     topics.TASK_STATUS: "diagnostic_msgs/msg/DiagnosticStatus",
-    topics.MAP_SDF: "std_msgs/msg/Float32MultiArray",
+    topics.MAP_SDF: "underground_ros_interfaces/msg/SignedDistanceField",
     topics.MAP_CLOUD: "sensor_msgs/msg/PointCloud2",
     topics.PLANNER_REQUEST: "trajectory_msgs/msg/MultiDOFJointTrajectory",
     topics.PLANNER_TRAJECTORY: "trajectory_msgs/msg/MultiDOFJointTrajectory",
@@ -47,11 +47,15 @@ GRAPH_TYPES = {
     topics.OOD_SCORE: "std_msgs/msg/Float64",
     topics.SUPERVISOR_MODE: "std_msgs/msg/String",
     topics.DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    topics.TF: "tf2_msgs/msg/TFMessage",
+    topics.TF_STATIC: "tf2_msgs/msg/TFMessage",
+    topics.FLY_TO_GOAL_STATUS: "action_msgs/msg/GoalStatusArray",
     topics.SAFETY_REPLAN: "nav_msgs/msg/Odometry",
     **{topics.controller_cmd(ns): "sensor_msgs/msg/JointState" for ns in ("safety", "learned", "mppi")},
     **{topics.controller_request(ns): "nav_msgs/msg/Odometry" for ns in ("safety", "learned", "mppi")},
 }
 """Every topic of the graph and its type (subscribed from the start)."""
+_ACTION_FEEDBACK = "/_action/feedback"
 
 
 def _recording_qos(durability: DurabilityPolicy, reliability: ReliabilityPolicy) -> QoSProfile:
@@ -90,6 +94,11 @@ class RecorderNode(GraphNode):
 
     def _subscribe(self, name: str, msgtype: str, profile: QoSProfile, offered) -> None:
         if name in self.subscribed or name in self.exclude:
+            return
+        if name.endswith(_ACTION_FEEDBACK):
+            # An action's feedback type (pkg/action/Name_FeedbackMessage) has no valid ros2msg name:
+            # the mcap reader refuses its schema. The flight it reports on is in /task/status.
+            self.exclude.add(name)
             return
         try:
             cls = message_class(msgtype)

@@ -18,6 +18,18 @@ rules (``core.evaluation.episode.TaskJudge``); the final ``/task/status`` carrie
 (``core.evaluation.episode.flight_figures`` on the simulator's exact states). Between flights sim time
 stands still in lock-step.
 
+The fly-to-goal action (``/fly_to_goal``, ``underground_ros_interfaces/action/FlyToGoal``) is
+a second way in: its goal is checked and flown exactly as a ``/goal_pose`` goal (a rejected one
+is aborted with the reason in its result), its feedback (every ``feedback_period_s`` of sim time)
+says the distance to go, the supervisor's mode and the OOD score, and its result is the flight's
+terminal ``FlightStatus``. Cancelling ends the flight at once with the outcome ``canceled``; the
+vehicle then waits where it is, as after any flight (sim time stands still in lock-step). A
+flight ended by a newer goal aborts the action with ``preempted``.
+
+tf (REP-105): ``/tf_static`` holds ``map -> odom`` (the identity: the simulator's odometry is
+exact), ``/tf`` gets ``odom -> base_link`` with every odometry message, the same pose at the same
+stamp.
+
 Ordering: ``/task/goal`` and ``/task/status`` are acknowledged by every subscriber before the
 step's odometry goes out, and the consumers create those subscriptions before the odometry's,
 so a node always knows the flight an odometry message belongs to.
@@ -33,9 +45,16 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.action.server import ServerGoalHandle
 from rclpy.duration import Duration
+from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, String
+from tf2_msgs.msg import TFMessage
+from underground_ros_interfaces.action import FlyToGoal
+from underground_ros_interfaces.msg import FlightStatus
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
 from underground_ros.core.errors import InputError
@@ -47,24 +66,26 @@ from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     goal_to_pose,
+    identity_transform,
     joint_state_to_controls,
     ns_to_seconds,
     ns_to_stamp,
     pose_to_goal,
     seconds_to_ns,
     state_to_odometry,
+    state_to_transform,
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.settings import SimulatorSettings
 
-__all__ = ["SimulatorNode", "check_goal", "status_values", "main", "IDLE", "REJECTED"]
+__all__ = ["SimulatorNode", "check_goal", "status_values", "flight_status_message", "main", "IDLE", "REJECTED"]
 
 IDLE = "idle"
 REJECTED = "rejected"
 _LEVELS = {IDLE: DiagnosticStatus.OK, Outcome.FLYING: DiagnosticStatus.OK, Outcome.SUCCEEDED: DiagnosticStatus.OK,
            REJECTED: DiagnosticStatus.WARN, Outcome.TIMED_OUT: DiagnosticStatus.WARN,
-           Outcome.PREEMPTED: DiagnosticStatus.WARN,
+           Outcome.PREEMPTED: DiagnosticStatus.WARN, Outcome.CANCELED: DiagnosticStatus.WARN,
            Outcome.COLLIDED: DiagnosticStatus.ERROR}
 _ACK_TIMEOUT = Duration(seconds=2.0)
 
@@ -103,6 +124,28 @@ def status_values(values: dict[str, object]) -> list[KeyValue]:
     return out
 
 
+def flight_status_message(outcome: str, values: dict[str, object], stamp: Time) -> FlightStatus:
+    """The ``FlightStatus`` of a status's ``outcome`` and values (those of ``/task/status``)."""
+
+    def number(key: str, default: float = math.nan) -> float:
+        value = values.get(key)
+        return default if value is None else float(value)  # type: ignore[arg-type]
+
+    msg = FlightStatus(state=str(outcome), reason=str(values.get("reason") or ""), flight=int(values.get("flight", 0)))
+    msg.header.stamp = stamp
+    msg.header.frame_id = "map"
+    goal = values.get("goal")
+    if goal is not None:
+        msg.has_goal = True
+        msg.goal.x, msg.goal.y, msg.goal.z = (float(v) for v in str(goal).split())
+    msg.goal_stamp = ns_to_stamp(int(values.get("goal_stamp_ns", 0)))
+    for key in ("duration_s", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n", "command_timeout_s"):
+        setattr(msg, key, number(key, 0.0 if key != "t_done_s" else math.nan))
+    for key in ("steps", "stale_steps", "failsafe_steps", "foreign_commands"):
+        setattr(msg, key, int(values.get(key) or 0))
+    return msg
+
+
 class SimulatorNode(GraphNode):
     """The true model in the loop; see the module docstring for the protocol."""
 
@@ -136,11 +179,20 @@ class SimulatorNode(GraphNode):
         self.failsafe_steps = 0
         """Realtime steps of the current flight flown without the command stamped for them."""
         self._last_goal: tuple | None = None
+        self.action_goal: tuple[ServerGoalHandle, Future] | None = None
+        """The fly-to-goal action goal of the current flight, and the future its result goes into."""
+        self.pending_action: tuple[ServerGoalHandle, Future] | None = None
+        self.mode = ""
+        self.ood_score = math.nan
+        self.last_feedback_step = 0
 
         self._clock_pub = self.create_publisher(Clock, topics.CLOCK, topics.publisher_qos(topics.CLOCK))
         self._odom = self.create_publisher(Odometry, topics.ODOM, topics.publisher_qos(topics.ODOM))
         self._status = self.create_publisher(DiagnosticStatus, topics.TASK_STATUS, topics.publisher_qos(topics.TASK_STATUS))
         self._task_goal = self.create_publisher(PoseStamped, topics.TASK_GOAL, topics.publisher_qos(topics.TASK_GOAL))
+        self._tf = self.create_publisher(TFMessage, topics.TF, topics.publisher_qos(topics.TF))
+        self._tf_static = self.create_publisher(TFMessage, topics.TF_STATIC, topics.publisher_qos(topics.TF_STATIC))
+        self._tf_static.publish(TFMessage(transforms=[identity_transform(self.stamp())]))
         self.wait_for_map(self._on_map)
 
     def _start_position(self, start: list[float]) -> NDArray[np.float64]:
@@ -167,6 +219,7 @@ class SimulatorNode(GraphNode):
         stamp = self.stamp()
         self._clock_pub.publish(Clock(clock=stamp))
         self._odom.publish(state_to_odometry(self.state, stamp))
+        self._tf.publish(TFMessage(transforms=[state_to_transform(self.state, stamp)]))
         self.last_publish_ns = self.steady_clock.now().nanoseconds
 
     def _publish_status(self, outcome: str, wait: bool = True, **values: object) -> None:
@@ -177,6 +230,10 @@ class SimulatorNode(GraphNode):
                                    "flight": self.flights}
         status.values = status_values({**base, **values})
         self._status.publish(status)
+        if Outcome.ends_flight(outcome) and self.action_goal is not None:
+            _, result = self.action_goal
+            self.action_goal = None
+            result.set_result(flight_status_message(outcome, {**base, **values}, self.stamp()))
         if outcome != REJECTED:
             self.status = outcome
         if wait:
@@ -188,6 +245,10 @@ class SimulatorNode(GraphNode):
         self.sdf = sdf
         self.create_subscription(PoseStamped, topics.GOAL_POSE, self._on_goal, topics.subscriber_qos(topics.GOAL_POSE))
         self.create_subscription(JointState, topics.CMD, self._on_command, topics.subscriber_qos(topics.CMD))
+        self.create_subscription(String, topics.SUPERVISOR_MODE, self._on_mode, topics.subscriber_qos(topics.SUPERVISOR_MODE))
+        self.create_subscription(Float64, topics.OOD_SCORE, self._on_score, topics.subscriber_qos(topics.OOD_SCORE))
+        self._action = ActionServer(self, FlyToGoal, topics.FLY_TO_GOAL, self._execute_action,
+                                    goal_callback=self._on_action_goal, cancel_callback=self._on_action_cancel)
         if self.settings.realtime:
             self.create_timer(self.quadrotor.dt, self._realtime_tick, clock=self.steady_clock)
         else:
@@ -203,17 +264,82 @@ class SimulatorNode(GraphNode):
         if key == self._last_goal:
             return  # the same goal again (a sender re-sends until it is acknowledged)
         self._last_goal = key
+        self._accept_goal(msg)
+
+    def _accept_goal(self, msg: PoseStamped, action: tuple[ServerGoalHandle, Future] | None = None) -> str | None:
+        """Fly ``msg``'s goal (now, or at the next step boundary during a flight); the reason it
+        was rejected, or None. ``action``: the action goal whose result the flight will give."""
+        goal_stamp = stamp_ns(msg.header.stamp)
         try:
             goal = check_goal(msg, self.sdf, self.quadrotor.radius)
         except InputError as error:
             self.get_logger().warning(f"goal rejected: {error}")
             self._publish_status(REJECTED, reason=str(error), rejected_goal_stamp_ns=goal_stamp)
-            return
+            return str(error)
         if self.status == Outcome.FLYING:
+            if self.pending_action is not None:  # a goal that never flew: the newer one replaces it
+                self.pending_action[1].set_result(None)
             self.pending_goal = (goal, goal_stamp)  # takes effect at the next step boundary
+            self.pending_action = action
         else:
+            self.action_goal = action
             self._start_flight(goal, goal_stamp)
             self._publish_state()
+        return None
+
+    # -- the fly-to-goal action -----------------------------------------------------------------
+
+    def _on_mode(self, msg: String) -> None:
+        self.mode = msg.data
+
+    def _on_score(self, msg: Float64) -> None:
+        self.ood_score = msg.data
+
+    def _on_action_goal(self, request: FlyToGoal.Goal) -> GoalResponse:
+        return GoalResponse.ACCEPT  # checked in _execute_action, which can say why in the result
+
+    def _on_action_cancel(self, handle: ServerGoalHandle) -> CancelResponse:
+        """Cancel: the goal's flight ends now (``canceled``); a goal still waiting for the step
+        boundary is dropped."""
+        if self.action_goal is not None and self.action_goal[0] is handle and self.status == Outcome.FLYING:
+            self.get_logger().info(f"flight {self.flights}: cancelled by its action client")
+            self._end_flight(Outcome.CANCELED, publish_final_state=False)
+        elif self.pending_action is not None and self.pending_action[0] is handle:
+            self.pending_action[1].set_result(None)
+            self.pending_action = None
+            self.pending_goal = None
+        return CancelResponse.ACCEPT
+
+    async def _execute_action(self, handle: ServerGoalHandle) -> FlyToGoal.Result:
+        """Fly the action's goal; the result is the flight's terminal status."""
+        result = Future()
+        reason = self._accept_goal(handle.request.goal, (handle, result))
+        if reason is not None:
+            handle.abort()
+            return FlyToGoal.Result(status=flight_status_message(REJECTED, {"reason": reason}, self.stamp()))
+        status: FlightStatus | None = await result
+        if status is None:  # dropped before it flew (cancelled, or replaced by a newer goal)
+            status = flight_status_message(Outcome.CANCELED if handle.is_cancel_requested else Outcome.PREEMPTED,
+                                           {"reason": "the goal was replaced before it flew"}, self.stamp())
+        if status.state == Outcome.SUCCEEDED:
+            handle.succeed()
+        elif handle.is_cancel_requested:
+            handle.canceled()
+        else:
+            handle.abort()
+        return FlyToGoal.Result(status=status)
+
+    def _send_feedback(self) -> None:
+        """Feedback to the action client of the flight, every ``feedback_period_s`` of sim time."""
+        if self.action_goal is None or self.goal is None:
+            return
+        if (self.step_index - self.last_feedback_step) * self.quadrotor.dt < self.settings.feedback_period_s - 1e-9:
+            return
+        self.last_feedback_step = self.step_index
+        feedback = FlyToGoal.Feedback(
+            distance_to_goal_m=float(np.linalg.norm(self.state[0:3] - self.goal)), active_controller=self.mode,
+            ood_score=float(self.ood_score), elapsed_s=(self.step_index - self.flight_start) * self.quadrotor.dt)
+        self.action_goal[0].publish_feedback(feedback)
 
     def _start_flight(self, goal: NDArray[np.float64], goal_stamp: int) -> None:
         if self.collided:
@@ -222,7 +348,7 @@ class SimulatorNode(GraphNode):
         self.goal, self.goal_stamp_ns = goal, goal_stamp
         self.flights += 1
         self.judge = TaskJudge(self.sdf, goal, self.quadrotor, self.rules)
-        self.flight_start = self.step_index
+        self.flight_start = self.last_feedback_step = self.step_index
         self.flight_states = [self.state.copy()]
         self.flight_controls = []
         self.latest_command = None
@@ -272,9 +398,12 @@ class SimulatorNode(GraphNode):
         if self.pending_goal is not None:
             goal, goal_stamp = self.pending_goal
             self.pending_goal = None
+            self.action_goal, self.pending_action = self.pending_action, None
             self._start_flight(goal, goal_stamp)
             if self.status != Outcome.FLYING:
                 self._publish_state()
+        if self.status == Outcome.FLYING:
+            self._send_feedback()
 
     def _end_flight(self, outcome: str, publish_final_state: bool = True) -> None:
         self.collided = outcome == Outcome.COLLIDED
