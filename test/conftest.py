@@ -7,6 +7,8 @@ import tempfile
 
 import pytest
 
+import underground_ros  # noqa: F401 - first, so its MKL setting is in place before any test loads torch
+
 _CACHE = tempfile.mkdtemp(prefix="underground_ros_test_cache_")
 os.environ.setdefault("UNDERGROUND_ROS_CACHE", _CACHE)
 
