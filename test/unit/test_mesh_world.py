@@ -92,7 +92,7 @@ def straight():
 
 def test_straight_tile_is_one_enclosed_passage(straight):
     grid = straight.grid
-    # At 0.5 m the passage holds about 56 000 m^3 (58 600 m^3 at 0.2 m) and runs the tile's
+    # At 0.5 m the passage holds about 57 200 m^3 (59 200 m^3 at 0.2 m) and runs the tile's
     # whole 80.4 m length along x.
     assert 50_000 < grid.free_volume_m3 < 62_000
     extents = grid.free_extents_m()
@@ -101,7 +101,8 @@ def test_straight_tile_is_one_enclosed_passage(straight):
     assert free_components(grid) == 1
     assert free_is_enclosed(grid)
     assert not grid.is_occupied(to_core(STRAIGHT_FREE_POINT, "y"))
-    assert straight.closing_radius_voxels == 1
+    # The tile's winding number (its normals face the passage) settles it: no closing, no caps.
+    assert straight.method == "winding" and straight.closing_radius_voxels == 0 and straight.capped_voxels == 0
 
 
 def test_tile_surface_is_occupied(straight):
@@ -145,19 +146,30 @@ def test_closed_room_has_its_interior_volume(tmp_path):
     assert np.array_equal(automatic.occupied, grid.occupied)
 
 
-def test_open_face_is_capped_without_leaking(tmp_path):
+def test_open_face_is_spanned_without_leaking(tmp_path):
     mesh = room_mesh()
     top = ROOM_LOW[2] + ROOM_SIZE[2]
     path = write_mesh(tmp_path / "open_top.ply", without_triangles(mesh, np.isclose(centroids(mesh)[:, 2], top)))
     world = load_scan(path, RESOLUTION, free_point=ROOM_CENTRE)
-    assert world.capped_voxels > 0
+    # The winding number falls to one half across the missing face, where the face was: the
+    # free space is the closed room's, to the voxel.
+    assert world.method == "winding" and world.capped_voxels == 0
+    assert free_is_enclosed(world.grid) and free_components(world.grid) == 1
+    assert world.grid.free_volume_m3 == pytest.approx(room_interior_volume())
+
+
+def test_open_face_of_a_point_cloud_is_capped_without_leaking(tmp_path):
+    path = tmp_path / "open_top.pcd"
+    assert o3d.io.write_point_cloud(str(path), room_cloud(without_top=True))
+    world = load_scan(path, RESOLUTION, free_point=ROOM_CENTRE)
+    assert world.method == "closing" and world.capped_voxels > 0
     assert free_is_enclosed(world.grid) and free_components(world.grid) == 1
     assert abs(world.grid.free_volume_m3 - room_interior_volume()) <= RESOLUTION * ROOM_SIZE[0] * ROOM_SIZE[1]
 
 
 def test_hole_hidden_behind_a_plate_is_closed(tmp_path):
     # A 2 m x 2 m hole in the +x wall, shielded by a plate one free voxel outside it: no side of
-    # the bounding box sees through the hole, so only the closing can seal the 0.5 m slit.
+    # the bounding box sees through the hole. The winding number spans it where the wall was.
     mesh = room_mesh()
     middle = centroids(mesh)
     wall_x = ROOM_LOW[0] + ROOM_SIZE[0]
@@ -169,18 +181,16 @@ def test_hole_hidden_behind_a_plate_is_closed(tmp_path):
     path = write_mesh(tmp_path / "shielded.stl", room + plate)
     world = load_scan(path, RESOLUTION, free_point=ROOM_CENTRE)
     grid = world.grid
-    assert world.capped_voxels == 0 and world.closing_radius_voxels == 1
+    assert world.method == "winding" and world.capped_voxels == 0
     assert free_is_enclosed(grid) and free_components(grid) == 1
-    # The room, plus the hole and at most half the slit behind it (where the cave and the
-    # outside meet when the closing is undone).
-    interior = room_interior_volume()
-    assert interior <= grid.free_volume_m3 <= interior + 4.0 * 4.0 * 2 * RESOLUTION
+    # The room to the voxel: nothing of the slit behind the hole, nor of the hole itself (its
+    # voxels' centres lie beyond the wall's plane, where the winding number is below one half).
+    assert grid.free_volume_m3 == pytest.approx(room_interior_volume())
     assert not grid.is_occupied(to_core(ROOM_CENTRE))
 
 
-@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
-def test_point_cloud_of_the_room(tmp_path, suffix):
-    spacing = 0.1
+def room_cloud(without_top: bool = False, spacing: float = 0.1) -> o3d.geometry.PointCloud:
+    """Points on the room's faces, ``spacing`` [m] apart (without its top face if asked)."""
     faces = []
     for axis in range(3):
         others = [a for a in range(3) if a != axis]
@@ -188,14 +198,20 @@ def test_point_cloud_of_the_room(tmp_path, suffix):
         w = np.arange(0.0, ROOM_SIZE[others[1]] + 1e-9, spacing)
         uu, ww = np.meshgrid(u, w, indexing="ij")
         for level in (0.0, ROOM_SIZE[axis]):
+            if without_top and axis == 2 and level > 0.0:
+                continue
             face = np.zeros((uu.size, 3))
             face[:, others[0]], face[:, others[1]], face[:, axis] = uu.ravel(), ww.ravel(), level
             faces.append(face + ROOM_LOW)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(faces)))
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(faces)))
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_point_cloud_of_the_room(tmp_path, suffix):
     path = tmp_path / f"room{suffix}"
-    assert o3d.io.write_point_cloud(str(path), cloud)
+    assert o3d.io.write_point_cloud(str(path), room_cloud())
     world = load_scan(path, RESOLUTION, free_point=ROOM_CENTRE)
-    assert not world.is_mesh
+    assert not world.is_mesh and world.method == "closing" and world.winding_evaluations == 0
     assert world.grid.free_volume_m3 == pytest.approx(room_interior_volume())
     assert free_is_enclosed(world.grid)
 

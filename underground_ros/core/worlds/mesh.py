@@ -1,9 +1,10 @@
 """Real scans (triangle meshes and point clouds) as enclosed voxel worlds.
 
 A scan is a surface: the rock as seen from inside the cave. It is rarely watertight (holes
-where the scanner saw nothing, the open ends of a tile's passage), so the free space is found
-by voxelising the surface, sealing its openings and gaps, and flood-filling from a point known
-to lie in the cave. Everything the fill does not reach becomes rock, so the world is enclosed.
+where the scanner saw nothing, a mine's open portal, the open ends of a tile's passage), so the
+free space is found by voxelising the surface, telling the cave's side of it from the outside
+across its openings, and flood-filling from a point known to lie in the cave. Everything the
+fill does not reach becomes rock, so the world is enclosed.
 
 Frames: coordinates are read in the file's own frame. With ``up_axis="z"`` (the default) that
 frame is the map frame (z up). With ``up_axis="y"`` (the Blender/OBJ export convention, used by
@@ -16,45 +17,75 @@ Z-up to Y-up export, so a tile exported from Blender comes back as it was modell
 point is given in the file's frame and goes through the same rotation. The returned grid is in
 the core (NED) frame, built with :meth:`VoxelGrid.from_map_frame`.
 
-The algorithm, for closing radii ``r`` [voxels] tried in turn from :func:`closing_radii`
-(0.5 m up to 2 m, so the result does not depend on the resolution):
+The algorithm:
 
 1. Surface voxels: every voxel a triangle passes through, found by sampling each triangle on a
    barycentric lattice with spacing at most a quarter voxel (point clouds: the points' voxels),
-   in a grid that pads the scan's bounding box by ``max(r) + 2`` voxels on each side.
-2. Closing: the surface is dilated by a ball of radius ``r`` (a threshold on its Euclidean
-   distance transform), which seals holes and slits narrower than about ``2 r`` voxels.
-3. Opening caps: openings too large to close (the ends of a tile's passage) are capped where
-   they face a side of the scan's bounding box. For each of the six sides, layers are swept
-   from the side inwards while the projection of the dilated surface onto that side is
-   accumulated; a pixel that becomes enclosed by the projection (a hole not connected to the
-   image border) has no surface between the current layer and the side, i.e. free space there
-   looks out of the scan through an opening. It is capped (marked occupied) where it first
-   becomes enclosed, moved ``r`` layers inwards so the cap sits at the opening's rim rather
-   than at the rim's dilation. A cap only ever lands on a column with a surface-free line of
-   sight to a side of the bounding box, so it never cuts into a part of the cave that is
-   closed towards that side.
-4. Flood fill: free voxels (neither dilated surface nor cap) are labelled with face
-   (6-)connectivity, so the fill cannot slip diagonally between surface voxels. The free
-   point's component is taken (the nearest one if the point lies in the dilation); if it
-   touches the padded grid's outer border the fill leaked, and the next radius is tried. If
-   every radius leaks, :class:`InputError` is raised.
-5. Growing back: the dilation shrank the free space by ``r`` voxels along every wall. A
-   breadth-first search over the band (voxels neither original surface, nor cap, nor free after
-   the closing) grows the cave's component and all other free components at once, one face
-   step per round, each band voxel going to whichever reaches it first. So the cave regains its
-   true width up to the original surface voxels (a closed box comes back exactly), while at a
-   sealed hole the cave and the outside meet half way and the cave cannot leak out.
-6. Everything outside the grown component, or outside the scan's bounding box, is occupied;
+   in a grid that pads the scan's bounding box by the largest closing radius plus 2 voxels on
+   each side.
+
+A triangle mesh is told inside from outside by its generalized winding number ``w``
+(:mod:`underground_ros.core.worlds.inside`):
+
+W1. Inside: the voxels of the scan's bounding box whose centres have ``|w| > 0.5``, after each
+    connected patch of triangles is oriented consistently. ``w`` jumps by 1 across the surface
+    and falls smoothly across every hole and open end, so the inside is bounded by the surface
+    and, at an opening of any size, by a film spanning the opening's rim where the surface
+    would be. Nothing is dilated: a 3 m tunnel keeps its width past a 3 m gap in its roof, a
+    portal is closed in its own plane, and a closed box comes back exactly. ``w`` is evaluated
+    (libigl's Barnes-Hut fast winding number) only where the side is not known already: at
+    block corners, and where the two sides meet near the surface (about 2 % of the voxels of
+    the SubT tiles at 0.5 m, 0.6 % at 0.2 m).
+W2. Flood fill: the inside voxels (none holds surface) are labelled with face (6-)connectivity
+    and the free point's component is taken (the nearest one within a voxel); without a free
+    point, the largest. When the mesh encloses nothing, or the free point is not inside it (the
+    cave lies outside the mesh's volume, as in a model of solid rock with its tunnels cut out),
+    the closing below decides instead, as it does for a point cloud.
+
+A point cloud (it has no triangles, so no winding number) is sealed by a closing, for closing
+radii ``r`` [voxels] tried in turn from :func:`closing_radii` (0.5 m up to 2 m, so the result
+does not depend on the resolution):
+
+C1. Closing: the surface is dilated by a ball of radius ``r`` (a threshold on its Euclidean
+    distance transform), which seals holes and slits narrower than about ``2 r`` voxels.
+C2. Opening caps: openings too large to close (the ends of a tile's passage) are capped where
+    they face a side of the scan's bounding box. For each of the six sides, layers are swept
+    from the side inwards while the projection of the dilated surface onto that side is
+    accumulated; a pixel that becomes enclosed by the projection (a hole not connected to the
+    image border) has no surface between the current layer and the side, i.e. free space there
+    looks out of the scan through an opening. It is capped (marked occupied) where it first
+    becomes enclosed, moved ``r`` layers inwards so the cap sits at the opening's rim rather
+    than at the rim's dilation. A cap only ever lands on a column with a surface-free line of
+    sight to a side of the bounding box, so it never cuts into a part of the cave that is
+    closed towards that side.
+C3. Flood fill: free voxels (neither dilated surface nor cap) are labelled with face
+    (6-)connectivity, so the fill cannot slip diagonally between surface voxels. The free
+    point's component is taken (the nearest one if the point lies in the dilation); if it
+    touches the padded grid's outer border the fill leaked, and the next radius is tried. If
+    every radius leaks, :class:`InputError` is raised. An opening that no side of the bounding
+    box sees, wider than the tunnels, can only be sealed by a radius that seals the tunnels too:
+    that is why meshes use the winding number.
+C4. Growing back: the dilation shrank the free space by ``r`` voxels along every wall. A
+    breadth-first search over the band (voxels neither original surface, nor cap, nor free after
+    the closing) grows the cave's component and all other free components at once, one face
+    step per round, each band voxel going to whichever reaches it first. So the cave regains its
+    true width up to the original surface voxels (a closed box comes back exactly), while at a
+    sealed hole the cave and the outside meet half way and the cave cannot leak out.
+    Without a free point, the enclosed free components (those that do not touch the border) are
+    compared over the closing radii and the largest is used (the first that fills
+    :data:`AUTO_ACCEPT_FRACTION` of the bounding box ends the search early).
+
+2. Everything outside the cave's component, or outside the scan's bounding box, is occupied;
    the grid is cropped to the scan's bounding box plus :data:`MARGIN_VOXELS` on each side.
+   Without a free point, the free point reported is the cave's voxel farthest from its walls
+   (for the closing: from the dilated surface).
 
-Without a free point, the enclosed free components (those that do not touch the border) are
-compared over the closing radii and the largest is used (the first that fills
-:data:`AUTO_ACCEPT_FRACTION` of the bounding box ends the search early); the free point is its
-voxel farthest from the dilated surface.
-
-Cost: about 20 bytes of memory per voxel of the padded grid; the SubT tiles take about 0.3 s
-at 0.5 m and 5 s at 0.2 m on a 2-core machine.
+Cost of :func:`load_scan` on the SubT tiles (straight, corner), measured on a 2-core machine
+shared with other work (so to about +-30 %): at 0.5 m (2.2 and 2.4 million voxels of padded grid)
+1.5 s and 2.5 to 3 s, against 0.8 s and 1.0 s for the closing alone; at 0.25 m 5 s and 8 to 9 s
+(the closing: 6 to 9 s and 7 s); at 0.2 m (32 and 36 million voxels) 7 s and 13 s (the closing:
+10 s and 12 s). Memory: about 20 bytes per voxel of the padded grid either way (a peak of 0.6 GB
+for the corner tile at 0.2 m).
 """
 
 from __future__ import annotations
@@ -75,6 +106,7 @@ from scipy import ndimage
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.voxels import MAX_VOXELS, VoxelGrid, checked_resolution, map_frame_axes
+from underground_ros.core.worlds.inside import winding_inside
 
 __all__ = [
     "build_scan",
@@ -149,8 +181,13 @@ class ScanWorld:
         grid: enclosed occupancy [core NED frame].
         free_point_map: the free point used [m; map frame], the given one or the automatic one.
         free_point_file: the same point [m; the file's own frame].
-        closing_radius_voxels: closing radius that sealed the scan [voxels].
-        capped_voxels: voxels marked occupied to cap openings facing the bounding box.
+        method: how the cave was told from the outside: "winding" (a mesh's generalized
+            winding number) or "closing" (a point cloud, or a mesh whose winding number does not
+            enclose the free point).
+        closing_radius_voxels: closing radius that sealed the scan [voxels]; 0 for "winding".
+        capped_voxels: voxels marked occupied to cap openings facing the bounding box (0 for
+            "winding").
+        winding_evaluations: winding numbers evaluated (0 for a point cloud).
         is_mesh: whether the file was a triangle mesh (else a point cloud).
         build_s: wall time [s].
     """
@@ -158,14 +195,16 @@ class ScanWorld:
     grid: VoxelGrid
     free_point_map: NDArray[np.float64]
     free_point_file: NDArray[np.float64]
+    method: str
     closing_radius_voxels: int
     capped_voxels: int
+    winding_evaluations: int
     is_mesh: bool
     build_s: float
 
     @property
     def closing_radius_m(self) -> float:
-        """Closing radius that sealed the scan [m]."""
+        """Closing radius that sealed the scan [m] (0 for "winding")."""
         return self.closing_radius_voxels * self.grid.resolution
 
 
@@ -308,7 +347,7 @@ def _holes_2d(image: NDArray[np.bool_]) -> NDArray[np.bool_]:
 
 
 def _opening_caps(blocked: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
-    """Caps over openings that face a side of the grid (step 3 of the module docstring).
+    """Caps over openings that face a side of the grid (step C2 of the module docstring).
 
     Args:
         blocked: (nx, ny, nz) bool, the surface dilated by ``radius``.
@@ -394,7 +433,7 @@ def _deepest_voxel(component: NDArray[np.bool_]) -> NDArray[np.int64]:
 
 
 def _grow_back(labels: NDArray[np.int32], component: int, walls: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """Step 5 of the module docstring: undo the closing's erosion of the free component.
+    """Step C4 of the module docstring: undo the closing's erosion of the free component.
 
     A breadth-first search over the band (voxels neither free after the closing nor walls)
     grows the component and all other free components at once, one face step per round;
@@ -462,7 +501,7 @@ class _WorkingGrid:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _Closed:
-    """The closing :func:`load_scan` keeps (steps 2 to 4 of the module docstring).
+    """The closing :func:`load_scan` keeps (steps C1 to C3 of the module docstring).
 
     Attributes:
         radius: the closing radius [voxels].
@@ -475,6 +514,28 @@ class _Closed:
     labels: NDArray[np.int32]
     caps: NDArray[np.bool_]
     component: int
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Cave:
+    """The cave's free space in the working grid, and how it was found.
+
+    Attributes:
+        free: (nx, ny, nz) bool, the cave's free voxels, inside the scan's bounding box.
+        core: (nx, ny, nz) bool, where to put an automatic free point: the component before
+            growing back (closing), or ``free`` itself (winding).
+        method: "winding" or "closing".
+        radius: the closing radius [voxels] (0 for "winding").
+        capped: cap voxels (0 for "winding").
+        evaluations: winding numbers evaluated.
+    """
+
+    free: NDArray[np.bool_]
+    core: NDArray[np.bool_]
+    method: str
+    radius: int
+    capped: int
+    evaluations: int
 
 
 def _checked_free_point(free_point: Sequence[float] | None) -> NDArray[np.float64] | None:
@@ -557,7 +618,7 @@ def _seed_voxel(
 
 
 class _Closing:
-    """Closings of one surface at any radius (steps 2 to 4 of the module docstring).
+    """Closings of one surface at any radius (steps C1 to C3 of the module docstring).
 
     The surface's distance transform is made on first need and shared by every radius above 1.
 
@@ -687,7 +748,7 @@ def _close_largest_enclosed(closing: _Closing, radii: Sequence[int], grid: _Work
 
 
 def _cave_free_space(closed: _Closed, surface: NDArray[np.bool_], grid: _WorkingGrid) -> NDArray[np.bool_]:
-    """Steps 5 and 6: grow the cave's component back over the closing's band, inside the scan's box.
+    """Steps C4 and 2: grow the cave's component back over the closing's band, inside the scan's box.
 
     Args:
         closed: the chosen closing.
@@ -706,8 +767,93 @@ def _cave_free_space(closed: _Closed, surface: NDArray[np.bool_], grid: _Working
     return free
 
 
+def _winding_cave(
+    scan: Scan,
+    surface: NDArray[np.bool_],
+    grid: _WorkingGrid,
+    seed: NDArray[np.int64] | None,
+    seed_file: NDArray[np.float64] | None,
+    name: str,
+) -> tuple[_Cave | None, int]:
+    """Steps W1 and W2 of the module docstring: the cave as the mesh's winding number sees it.
+
+    Args:
+        scan: the mesh [m; map frame].
+        surface: (nx, ny, nz) bool, the surface voxels.
+        grid: the working grid.
+        seed: (3,) the free point's voxel, or None (the largest inside component is taken).
+        seed_file: (3,) the free point [m; the file's frame], for the messages.
+        name: the file's name, for the messages.
+
+    Returns:
+        The cave, or None when nothing is inside or the free point is not (then the closing
+        decides); and the winding numbers evaluated.
+    """
+    found = winding_inside(scan.points, scan.triangles, surface, grid.lower, grid.resolution, grid.box_low, grid.box_high)
+    if found.flipped:
+        LOG.info("scan %s: reversed %d triangles to orient the mesh's patches consistently", name, found.flipped)
+    labels, count = ndimage.label(found.inside, structure=_FACE_6)
+    if count == 0:
+        LOG.info("scan %s: the mesh's winding number encloses nothing; sealing it by closing instead", name)
+        return None, found.evaluations
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    if seed is None:
+        component = int(np.argmax(sizes))
+    else:
+        component = _seed_component(labels, seed, 0)
+        if component == 0:
+            LOG.info(
+                "scan %s: free point %s is not inside the mesh by its winding number; sealing it by closing instead",
+                name, seed_file.tolist(),
+            )
+            return None, found.evaluations
+        if sizes[component] < 0.1 * sizes.max():
+            LOG.warning(
+                "the free point's space in %s holds %.0f m^3, the largest enclosed space %.0f m^3: "
+                "is the point inside a rock?", name, sizes[component] * grid.resolution**3,
+                sizes.max() * grid.resolution**3,
+            )
+    free = labels == component
+    return _Cave(free=free, core=free, method="winding", radius=0, capped=0, evaluations=found.evaluations), found.evaluations
+
+
+def _closing_cave(
+    surface: NDArray[np.bool_],
+    grid: _WorkingGrid,
+    seed: NDArray[np.int64] | None,
+    seed_file: NDArray[np.float64] | None,
+    name: str,
+    evaluations: int,
+) -> _Cave:
+    """Steps C1 to C4 of the module docstring: the cave sealed by the closing.
+
+    Args:
+        surface: (nx, ny, nz) bool, the surface voxels.
+        grid: the working grid.
+        seed: (3,) the free point's voxel, or None (automatic).
+        seed_file: (3,) the free point [m; the file's frame], for the messages.
+        name: the file's name, for the messages.
+        evaluations: winding numbers evaluated before (a mesh the winding number did not settle).
+
+    Raises:
+        InputError: as :func:`_close_around_seed` and :func:`_close_largest_enclosed`.
+    """
+    radii = closing_radii(grid.resolution)
+    closing = _Closing(surface)
+    if seed is not None:
+        closed = _close_around_seed(closing, radii, seed, seed_file, grid.resolution, name)
+    else:
+        closed = _close_largest_enclosed(closing, radii, grid, name)
+    del closing  # frees the distance transform
+    core = closed.labels == closed.component
+    free = _cave_free_space(closed, surface, grid)
+    return _Cave(free=free, core=core, method="closing", radius=closed.radius, capped=int(closed.caps.sum()),
+                 evaluations=evaluations)
+
+
 def _cropped_occupancy(free: NDArray[np.bool_], grid: _WorkingGrid) -> VoxelGrid:
-    """Step 6's crop: occupancy of the scan's box plus :data:`MARGIN_VOXELS` a side [core NED frame].
+    """Step 2's crop: occupancy of the scan's box plus :data:`MARGIN_VOXELS` a side [core NED frame].
 
     Args:
         free: (nx, ny, nz) bool, the cave's free voxels in the working grid [map-frame axes].
@@ -793,32 +939,29 @@ def build_scan(
     surface = _surface_voxels(scan, grid.lower, resolution, grid.shape)
     if seed is not None and surface[tuple(seed)]:
         raise InputError(f"free point {seed_file.tolist()} lies in an obstacle: its voxel holds the scan's surface")
-    closing = _Closing(surface)
-    if seed is not None:
-        closed = _close_around_seed(closing, radii, seed, seed_file, resolution, path.name)
-    else:
-        closed = _close_largest_enclosed(closing, radii, grid, path.name)
-    del closing  # frees the distance transform
+    cave, evaluations = _winding_cave(scan, surface, grid, seed, seed_file, path.name) if scan.is_mesh else (None, 0)
+    if cave is None:
+        cave = _closing_cave(surface, grid, seed, seed_file, path.name, evaluations)
     if seed_map is None:
-        seed_map = grid.lower + (_deepest_voxel(closed.labels == closed.component) + 0.5) * resolution
-    radius, capped = closed.radius, int(closed.caps.sum())
-    free = _cave_free_space(closed, surface, grid)
-    del closed  # the labels are not needed any more
-    occupancy = _cropped_occupancy(free, grid)
+        seed_map = grid.lower + (_deepest_voxel(cave.core) + 0.5) * resolution
+    occupancy = _cropped_occupancy(cave.free, grid)
     elapsed = time.perf_counter() - started
     world = ScanWorld(
         grid=occupancy,
         free_point_map=np.asarray(seed_map, dtype=np.float64),
         free_point_file=map_to_file_frame(seed_map, axis),
-        closing_radius_voxels=radius,
-        capped_voxels=capped,
+        method=cave.method,
+        closing_radius_voxels=cave.radius,
+        capped_voxels=cave.capped,
+        winding_evaluations=cave.evaluations,
         is_mesh=scan.is_mesh,
         build_s=elapsed,
     )
     LOG.info(
-        "scan %s: %d x %d x %d voxels at %g m, free %.0f m^3, closing radius %d voxels, %d cap voxels, free point %s (file frame), %.2f s",
-        path.name, *occupancy.shape, resolution, occupancy.free_volume_m3, radius, world.capped_voxels,
-        np.round(world.free_point_file, 2).tolist(), elapsed,
+        "scan %s: %d x %d x %d voxels at %g m, free %.0f m^3 by %s (closing radius %d voxels, %d cap voxels, "
+        "%d winding numbers), free point %s (file frame), %.2f s",
+        path.name, *occupancy.shape, resolution, occupancy.free_volume_m3, world.method, world.closing_radius_voxels,
+        world.capped_voxels, world.winding_evaluations, np.round(world.free_point_file, 2).tolist(), elapsed,
     )
     return world
 
