@@ -13,3 +13,4 @@
     resend_after_s: 2.0           # lock-step: re-publish a step's odometry after this long without a command [s, wall]
     command_timeout_s: 0.5        # realtime: hover when the latest command is older than this [s, sim]
     feedback_period_s: 0.25       # sim time between two feedback messages of the fly-to-goal action [s, sim]
+    ground_goals_keep_altitude: false  # a /goal_pose goal at z = 0 (RViz's 2D Goal Pose) flies at the current altitude

@@ -304,7 +304,7 @@ def test_send_goal_follows_the_action_and_a_cancel_ends_the_flight(tmp_path):
             statics.append([(e.header.frame_id, e.child_frame_id, _pose(e.transform.translation, e.transform.rotation))
                             for e in msg.transforms])
         elif topic == "/task/status":
-            outcomes.append(msg.message)
+            outcomes.append(msg.state)
         elif topic == "/map/sdf":
             assert msg.header.frame_id == "map" and len(msg.data) == msg.size_x * msg.size_y * msg.size_z
     check_tf(poses, transforms, statics)

@@ -26,6 +26,7 @@ NODE_READERS = {
     "simulator.yaml": ("simulator", "resend_after_s"),
     "supervisor.yaml": ("supervisor", "answer_timeout_s"),
     "tracker.yaml": ("tracker", "replanning.replan_error_m"),
+    "viewer.yaml": ("viewer", "discovery_period_s"),
 }
 """File -> (a node that reads it, the parameter broken in the test)."""
 

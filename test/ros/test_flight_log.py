@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.serialization import serialize_message
 from rosbags.typesys import Stores, get_typestore
 
@@ -13,9 +12,13 @@ from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.bag import BagWriter
-from underground_ros.ros.conversions import goal_to_pose, seconds_to_stamp, state_to_odometry
+from underground_ros.ros.conversions import (
+    flight_status_message,
+    goal_to_pose,
+    seconds_to_stamp,
+    state_to_odometry,
+)
 from underground_ros.ros.flight_log import read_flights
-from underground_ros.ros.nodes.simulator import status_values
 
 QUAD = QuadrotorParams()
 FAILSAFE = load_params(FailsafeParams, "failsafe")
@@ -44,7 +47,7 @@ def write_flight(path, command_steps, odometry_steps, timeout_s=0.5):
     """A flight of STEPS steps whose commands exist only for ``command_steps`` and odometry for ``odometry_steps``."""
     writer = BagWriter(path, compression="none")
     for name, msgtype in ((topics.TASK_GOAL, "geometry_msgs/msg/PoseStamped"), (topics.ODOM, "nav_msgs/msg/Odometry"),
-                          (topics.CMD, "sensor_msgs/msg/JointState"), (topics.TASK_STATUS, "diagnostic_msgs/msg/DiagnosticStatus")):
+                          (topics.CMD, "sensor_msgs/msg/JointState"), (topics.TASK_STATUS, "underground_ros_interfaces/msg/FlightStatus")):
         writer.add_topic(name, msgtype, [topics.publisher_qos(name)])
     writer.write(topics.TASK_GOAL, 0, serialize_message(goal_to_pose(np.array([3.0, 0.0, -2.0]), seconds_to_stamp(0.0))))
     for step in range(STEPS + 1):
@@ -54,9 +57,8 @@ def write_flight(path, command_steps, odometry_steps, timeout_s=0.5):
             writer.write(topics.ODOM, step * DT_NS, serialize_message(state_to_odometry(state, stamp)))
         if step < STEPS and step in command_steps:
             writer.write(topics.CMD, step * DT_NS + 1, joint_state_bytes(command_of(step), step * DT_NS))
-    status = DiagnosticStatus(name="task", message="succeeded", hardware_id="simulator")
-    status.values = status_values({"flight": 1, "steps": STEPS, "stale_steps": STEPS - len(command_steps),
-                                   "command_timeout_s": timeout_s})
+    status = flight_status_message("succeeded", {"flight": 1, "steps": STEPS, "stale_steps": STEPS - len(command_steps),
+                                                 "command_timeout_s": timeout_s}, seconds_to_stamp(STEPS * DT_NS * 1e-9))
     writer.write(topics.TASK_STATUS, STEPS * DT_NS + 2, serialize_message(status))
     writer.close()
 

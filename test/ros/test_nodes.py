@@ -13,6 +13,7 @@ from graph_harness import Harness, box_field
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+from underground_ros_interfaces.msg import FlightStatus
 from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.mapping.frames import core_to_map_points
@@ -21,9 +22,11 @@ from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     controls_to_joint_state,
+    flight_status_values,
     goal_to_pose,
     joint_state_to_controls,
     odometry_to_state,
+    pose_to_goal,
     seconds_to_stamp,
     state_to_odometry,
 )
@@ -52,8 +55,7 @@ def goal_message(position_map, frame: str = "map") -> PoseStamped:
 def start_flight(graph: Harness) -> None:
     """What the simulator sends when a flight starts: the accepted goal, then 'flying'."""
     graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(0)))
-    status = DiagnosticStatus(name="task", message="flying")
-    graph.publish(topics.TASK_STATUS, status)
+    graph.publish(topics.TASK_STATUS, FlightStatus(state="flying", flight=1))
 
 
 # -- map server --------------------------------------------------------------------------------
@@ -97,16 +99,28 @@ def simulator(graph):
     ((0.5, -2.0, -4.0), "map", "within the vehicle radius"),
 ])
 def test_simulator_rejects_a_bad_goal_and_says_why(graph, simulator, position, frame, reason):
-    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    statuses = graph.listen(topics.TASK_STATUS, FlightStatus)
     goals = graph.listen(topics.TASK_GOAL, PoseStamped)
     graph.publish(topics.GOAL_POSE, goal_message(position, frame))
-    assert graph.spin_until(lambda: any(s.message == "rejected" for s in statuses))
-    rejected = next(s for s in statuses if s.message == "rejected")
-    values = {kv.key: kv.value for kv in rejected.values}
-    assert reason in values["reason"]
-    assert values["rejected_goal_stamp_ns"] == str(7 * 10**9)
-    assert rejected.level == DiagnosticStatus.WARN
+    assert graph.spin_until(lambda: any(s.state == "rejected" for s in statuses))
+    rejected = next(s for s in statuses if s.state == "rejected")
+    assert reason in rejected.reason
+    assert stamp_ns(rejected.goal_stamp) == 7 * 10**9 and not rejected.has_goal
     assert not goals and simulator.status == "idle"  # nothing flies; the vehicle stays where it is
+
+
+def test_a_goal_at_z_0_keeps_the_altitude_when_the_simulator_is_told_to(graph):
+    """RViz's 2D Goal Pose publishes z = 0: with ground_goals_keep_altitude it flies at the current altitude."""
+    from underground_ros.ros.nodes.simulator import SimulatorNode
+
+    graph.publish_map(box_field())
+    node = graph.add(SimulatorNode, start=core_to_map_points(START).tolist(), ground_goals_keep_altitude=True)
+    assert graph.spin_until(lambda: node.ready)
+    goals = graph.listen(topics.TASK_GOAL, PoseStamped)
+    x, y, _ = core_to_map_points(GOAL)
+    graph.publish(topics.GOAL_POSE, goal_message((x, y, 0.0)))
+    assert graph.spin_until(lambda: goals)
+    np.testing.assert_allclose(pose_to_goal(goals[0]), [GOAL[0], GOAL[1], START[2]], atol=1e-12)
 
 
 def test_simulator_advances_only_on_the_command_stamped_for_the_step(graph, simulator):
@@ -129,7 +143,7 @@ def test_simulator_advances_only_on_the_command_stamped_for_the_step(graph, simu
 
 
 def test_a_new_goal_during_a_flight_ends_it_with_a_preempted_status(graph, simulator):
-    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    statuses = graph.listen(topics.TASK_STATUS, FlightStatus)
     goals = graph.listen(topics.TASK_GOAL, PoseStamped)
     odometry = graph.listen(topics.ODOM, Odometry)
     graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
@@ -144,10 +158,10 @@ def test_a_new_goal_during_a_flight_ends_it_with_a_preempted_status(graph, simul
     graph.spin_for(0.3)
     graph.publish(topics.CMD, controls_to_joint_state(hover, stamp_of(3)))
     assert graph.spin_until(lambda: len(goals) == 2)
-    assert graph.spin_until(lambda: any(s.message == "preempted" for s in statuses))
-    ended = {kv.key: kv.value for kv in next(s for s in statuses if s.message == "preempted").values}
-    assert ended["goal_stamp_ns"] == str(7 * 10**9) and ended["flight"] == "1" and ended["steps"] == "4"
-    assert ended["success"] == "false" and ended["collision"] == "false"
+    assert graph.spin_until(lambda: any(s.state == "preempted" for s in statuses))
+    ended = flight_status_values(next(s for s in statuses if s.state == "preempted"))
+    assert ended["goal_stamp_ns"] == 7 * 10**9 and ended["flight"] == 1 and ended["steps"] == 4
+    assert ended["success"] is False and ended["collision"] is False
     assert stamp_ns(goals[1].header.stamp) == 4 * 25_000_000  # the next flight starts at that very step
     assert simulator.status == "flying" and simulator.flights == 2
     assert graph.spin_until(lambda: stamp_ns(odometry[-1].header.stamp) == 4 * 25_000_000)
@@ -180,20 +194,20 @@ def test_a_simulator_with_a_run_token_takes_only_commands_that_carry_it(graph):
 
 
 def test_simulator_judges_a_collision_by_the_paper_rule(graph, simulator):
-    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    statuses = graph.listen(topics.TASK_STATUS, FlightStatus)
     odometry = graph.listen(topics.ODOM, Odometry)
     graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
     assert graph.spin_until(lambda: odometry)
     step = 0
-    while not any(s.message == "collided" for s in statuses) and step < 200:  # free fall onto the floor
+    while not any(s.state == "collided" for s in statuses) and step < 200:  # free fall onto the floor
         graph.publish(topics.CMD, controls_to_joint_state(np.zeros(4), stamp_of(step)))
         step += 1
         assert graph.spin_until(lambda s=step: stamp_ns(odometry[-1].header.stamp) == s * 25_000_000
-                                or any(x.message == "collided" for x in statuses))
-    final = next(s for s in statuses if s.message == "collided")
-    values = {kv.key: kv.value for kv in final.values}
-    assert values["collision"] == "true" and values["success"] == "false"
-    assert values["stale_steps"] == "0" and int(values["steps"]) > 0  # lock-step: every step had its own command
+                                or any(x.state == "collided" for x in statuses))
+    final = next(s for s in statuses if s.state == "collided")
+    values = flight_status_values(final)
+    assert values["collision"] is True and values["success"] is False
+    assert values["stale_steps"] == 0 and values["steps"] > 0  # lock-step: every step had its own command
     floor_clearance = 7.4 - odometry_to_state(odometry[-1])[2]  # free space ends at z = 7.4 m (NED)
     assert floor_clearance <= PARAMS.radius + 0.05
 
@@ -205,7 +219,7 @@ def test_realtime_simulator_counts_the_steps_flown_without_their_own_command(gra
     graph.publish_map(box_field())
     node = graph.add(SimulatorNode, start=core_to_map_points(START).tolist(), realtime=True)
     assert graph.spin_until(lambda: node.ready)
-    statuses = graph.listen(topics.TASK_STATUS, DiagnosticStatus)
+    statuses = graph.listen(topics.TASK_STATUS, FlightStatus)
     odometry = graph.listen(topics.ODOM, Odometry)
     graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
     assert graph.spin_until(lambda: odometry and node.status == "flying")
@@ -217,12 +231,11 @@ def test_realtime_simulator_counts_the_steps_flown_without_their_own_command(gra
         if step % 2 == 0 and step not in answered:
             answered.add(step)
             graph.publish(topics.CMD, controls_to_joint_state(np.zeros(4), odometry[-1].header.stamp))
-        return any(s.message == "collided" for s in statuses)
+        return any(s.state == "collided" for s in statuses)
 
     assert graph.spin_until(answer_even_steps, timeout_s=30.0)  # free fall onto the floor
-    final = next(s for s in statuses if s.message == "collided")
-    values = {kv.key: kv.value for kv in final.values}
-    steps, stale = int(values["steps"]), int(values["stale_steps"])
+    final = next(s for s in statuses if s.state == "collided")
+    steps, stale = int(final.steps), int(final.stale_steps)
     assert steps > 10 and 0.4 * steps <= stale < steps  # at least the odd steps; never all of them
 
 
@@ -271,16 +284,14 @@ def test_supervisor_asks_the_safety_controller_and_forwards_its_answer(graph, su
 
 def test_supervisor_keeps_flying_when_a_preempted_flight_ends_after_the_next_one_began(graph, supervisor_for):
     """The end of flight 1 taken after flight 2's goal (two topics keep no order) must not stop flight 2."""
-    from underground_ros.ros.nodes.simulator import status_values
-
     supervisor_for("safety")
     requests = graph.listen(topics.controller_request("safety"), Odometry)
-    graph.publish(topics.TASK_STATUS, DiagnosticStatus(name="task", message="flying", values=status_values({"flight": 1})))
+    graph.publish(topics.TASK_STATUS, FlightStatus(state="flying", flight=1))
     graph.spin_for(0.2)
     graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(4)))  # flight 2's goal first
     graph.spin_for(0.2)
-    graph.publish(topics.TASK_STATUS, DiagnosticStatus(name="task", message="preempted", values=status_values({"flight": 1})))
-    graph.publish(topics.TASK_STATUS, DiagnosticStatus(name="task", message="flying", values=status_values({"flight": 2})))
+    graph.publish(topics.TASK_STATUS, FlightStatus(state="preempted", flight=1))
+    graph.publish(topics.TASK_STATUS, FlightStatus(state="flying", flight=2))
     graph.spin_for(0.3)
     graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(4)))
     assert graph.spin_until(lambda: requests, timeout_s=5.0), "flight 2 was taken for over"

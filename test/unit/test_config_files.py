@@ -52,6 +52,7 @@ from underground_ros.ros.settings import (
     SimulatorSettings,
     SupervisorNodeSettings,
     TrackerSettings,
+    ViewerSettings,
 )
 
 SECTIONS: dict[str, dict[str, type]] = {
@@ -67,6 +68,7 @@ SECTIONS: dict[str, dict[str, type]] = {
     "supervisor.yaml": {"": SupervisorNodeSettings, "supervisor": SupervisorParams, "combined": CombinedSettings},
     "recorder.yaml": {"": RecorderSettings},
     "plugin_controller.yaml": {"": PluginControllerSettings},
+    "viewer.yaml": {"": ViewerSettings},
     "tasks.yaml": {"tasks": TaskSetParams},
 }
 """File -> section ("" = the bare values) -> the dataclass it fills. worlds.yaml: WORLD_RECIPES."""

@@ -1,6 +1,6 @@
 """``bringup.py --world W [--controller combined|flowmppi|mppi|safety|PLUGIN] [--goal X Y Z | --task I]
-[--start X Y Z] [--model DIR] [--record DIR] [--realtime] [--exit-on-done] [--timeout S]
-[--domain-id N] [--params-file FILE]... [-p NAME:=VALUE]...``: the whole graph.
+[--start X Y Z] [--model DIR] [--record DIR] [--viewer [--viewer-port N]] [--realtime] [--exit-on-done]
+[--timeout S] [--domain-id N] [--params-file FILE]... [-p NAME:=VALUE]...``: the whole graph.
 
 Starts every node as its own process (``ros/launch.py``), waits until each reports ready on
 /diagnostics, then flies the goal: ``--task I`` flies task I of the world's stored set (its start
@@ -9,7 +9,9 @@ and goal), ``--goal X Y Z`` (map frame, z up) flies from ``--start`` or the worl
 and exits 0 on success, 1 on failure (collision, timeout, no graph), 2 on bad input (a rejected
 goal among them). Without it, it keeps running and the simulator flies every goal that arrives
 on /goal_pose (``send_goal.py``, RViz), until Ctrl-C or SIGTERM, which stop every node (SIGINT,
-SIGTERM, SIGKILL; the recorder last). Discovery stays on this host
+SIGTERM, SIGKILL; the recorder last). ``--viewer`` also starts the live viewer, a Foxglove
+WebSocket server (``ros/nodes/viewer.py``; port 8765 or ``--viewer-port N``), whose URL the log
+and the JSON report give. Discovery stays on this host
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) unless the environment says otherwise.
 """
 
@@ -53,6 +55,8 @@ _DISCOVERY_S = 2.0
 found later, while its own nodes come up, still ends the run (discovery can be slower than this
 on a loaded machine)."""
 _POLL_S = 0.05
+_VIEWER_PORT = 8765
+"""The viewer's port without --viewer-port (``config/viewer.yaml``'s)."""
 
 
 def resolve_flight(args: argparse.Namespace) -> tuple[list[float], list[float] | None, int | None]:
@@ -120,6 +124,9 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
                                ("controller", string_value(args.controller)),
                                ("task", "" if args.task is None else string_value(str(args.task)))),
                               Respawn(enabled=False), stop_grace_s=15.0))
+    if getattr(args, "viewer", False):
+        port = (("port", str(args.viewer_port)),) if args.viewer_port is not None else ()
+        specs.append(NodeSpec("viewer", ("nodes.yaml", "viewer.yaml"), port))
     specs += [
         NodeSpec("map_server", ("nodes.yaml", "map_server.yaml"), tuple(world_params)),
         NodeSpec("simulator", ("nodes.yaml", "quadrotor.yaml", "failsafe.yaml", "simulator.yaml"),
@@ -192,12 +199,13 @@ class GraphMonitor:
     """
 
     def __init__(self, names: Sequence[str], learned_name: str):
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+        from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
         from rclpy.node import Node
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
         from std_msgs.msg import String
+        from underground_ros_interfaces.msg import FlightStatus
 
         from underground_ros.ros import topics
 
@@ -212,7 +220,7 @@ class GraphMonitor:
         self.counting = False
         deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics, deep)
-        self.node.create_subscription(DiagnosticStatus, topics.TASK_STATUS, self._on_status,
+        self.node.create_subscription(FlightStatus, topics.TASK_STATUS, self._on_status,
                                       topics.subscriber_qos(topics.TASK_STATUS))
         self.node.create_subscription(String, topics.SUPERVISOR_MODE, self._on_mode, deep)
         self.clock_ns = -1
@@ -322,6 +330,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, help="trained model directory (default: the world's shipped model)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampling controllers")
     parser.add_argument("--record", type=Path, metavar="DIR", help="record every topic into this new bag folder")
+    parser.add_argument("--viewer", action="store_true",
+                        help="also start the live viewer: a Foxglove WebSocket server (ws://127.0.0.1:8765)")
+    parser.add_argument("--viewer-port", type=int, metavar="N", help="the viewer's port (implies --viewer)")
     parser.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lock-step")
     parser.add_argument("--exit-on-done", action="store_true", help="print one JSON object when the flight ends and exit")
     add_time_limit_argument(parser)
@@ -344,6 +355,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(f"--time-limit must be positive, got {args.time_limit}")
     if args.record is not None and args.record.exists():
         raise InputError(f"--record {args.record} exists already: give a new folder")
+    if args.viewer_port is not None:
+        if not 1 <= args.viewer_port <= 65535:
+            raise InputError(f"--viewer-port must be in 1..65535, got {args.viewer_port}")
+        args.viewer = True
     for path in args.params_file:
         _check_params_file(Path(path))
     for text in args.param:
@@ -375,6 +390,10 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     learned_name = learned_mode_name(args.controller)
     report: dict[str, Any] = {"world": str(args.world), "controller": args.controller, "task": task,
                               "start": start, "goal": goal}
+    if args.viewer:
+        from underground_ros.ros.nodes.viewer import viewer_url
+
+        report["viewer"] = viewer_url("127.0.0.1", args.viewer_port or _VIEWER_PORT)
     code = EXIT_OK
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     monitor = None
@@ -388,6 +407,9 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
         group.start()
         code, message = _wait_until_up(monitor, group, stop, args.startup_timeout, launched, args.timeout)
         report["startup_s"] = round(time.monotonic() - launched, 2)
+        if code == EXIT_OK and args.viewer:
+            print(f"[launch] viewer: open {report['viewer']} in Foxglove (Open connection, Foxglove WebSocket)",
+                  file=sys.stderr)
         if code != EXIT_OK:
             report["error"] = message
             print(f"error: {message}", file=sys.stderr)
@@ -448,7 +470,7 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
     from underground_ros.core.evaluation.episode import Outcome
     from underground_ros.ros import topics
-    from underground_ros.ros.conversions import diagnostic_values
+    from underground_ros.ros.conversions import flight_status_values
     from underground_ros.ros.discovery import wait_for_subscribers
 
     # Every node is up, but the recorder's /goal_pose subscription may not be matched yet (the
@@ -476,17 +498,17 @@ def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: flo
             return EXIT_FAILED
         while monitor.statuses:
             status = monitor.statuses.pop(0)
-            values = diagnostic_values(status)
-            if status.message == "rejected" and values.get("rejected_goal_stamp_ns") == goal_stamp:
+            values = flight_status_values(status)
+            if status.state == "rejected" and values["goal_stamp_ns"] == goal_stamp:
                 report.update(success=False, outcome="rejected", error=values.get("reason"))
                 print(f"error: goal rejected: {values.get('reason')}", file=sys.stderr)
                 return EXIT_BAD_INPUT
             if values.get("goal_stamp_ns") != goal_stamp:
                 continue
             answered = True
-            if status.message == Outcome.FLYING and flight_started is None:
+            if status.state == Outcome.FLYING and flight_started is None:
                 flight_started = time.monotonic()
-            if Outcome.ends_flight(status.message):
+            if Outcome.ends_flight(status.state):
                 return _finish(monitor, group, status, values, report, flight_started, memory, args)
 
 
@@ -509,7 +531,7 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
     report.update({
         "success": bool(values.get("success")),
         "collision": bool(values.get("collision")),
-        "outcome": status.message,
+        "outcome": status.state,
         "t_done_s": values.get("t_done_s"),
         "mean_speed": values.get("mean_speed"),
         "path_length_m": values.get("path_length_m"),
@@ -522,13 +544,13 @@ def _finish(monitor, group, status, values, report, flight_started, memory, args
         "real_time_factor": round(sim_s / wall, 3) if wall > 0 else None,
         "mode": "realtime" if args.realtime else "lock-step",
     })
-    print(f"[launch] flight {status.message}: {json.dumps({k: report[k] for k in ('t_done_s', 'wall_s', 'real_time_factor', 'stale_steps')})}",
+    print(f"[launch] flight {status.state}: {json.dumps({k: report[k] for k in ('t_done_s', 'wall_s', 'real_time_factor', 'stale_steps')})}",
           file=sys.stderr)
     return EXIT_OK if report["success"] else EXIT_FAILED
 
 
 def _keep_running(monitor, group, stop) -> int:
-    from underground_ros.ros.conversions import diagnostic_values
+    from underground_ros.ros.conversions import flight_status_values
 
     while not stop:
         monitor.spin(0.2)
@@ -538,9 +560,9 @@ def _keep_running(monitor, group, stop) -> int:
             return EXIT_FAILED
         while monitor.statuses:
             status = monitor.statuses.pop(0)
-            values = diagnostic_values(status)
-            print(f"[launch] task {status.message}: "
-                  f"{json.dumps({k: v for k, v in values.items() if k not in ('goal_stamp_ns', 'rejected_goal_stamp_ns')})}",
+            values = flight_status_values(status)
+            print(f"[launch] task {status.state}: "
+                  f"{json.dumps({k: v for k, v in values.items() if k != 'goal_stamp_ns'})}",
                   file=sys.stderr)
         monitor.modes.clear()
     return EXIT_OK

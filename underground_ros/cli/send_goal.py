@@ -34,17 +34,11 @@ _CANCEL_WAIT_S = 30.0
 
 
 def _status_report(status) -> dict[str, Any]:
-    """The figures of a ``FlightStatus`` (the action's result) for the JSON report."""
-    report: dict[str, Any] = {"outcome": status.state, "flight": int(status.flight)}
-    if status.reason:
-        report["reason"] = status.reason
-    if status.state not in ("rejected",):
-        report.update(success=status.state == "succeeded", collision=status.state == "collided",
-                      t_done_s=None if math.isnan(status.t_done_s) else status.t_done_s,
-                      mean_speed=status.mean_speed, path_length_m=status.path_length_m,
-                      mean_thrust_n=status.mean_thrust_n, steps=int(status.steps), duration_s=status.duration_s,
-                      stale_steps=int(status.stale_steps), failsafe_steps=int(status.failsafe_steps))
-    return report
+    """The outcome and figures of a ``FlightStatus`` (the action's result) for the JSON report."""
+    from underground_ros.ros.conversions import flight_status_values
+
+    values = flight_status_values(status)
+    return {"outcome": status.state, **{k: v for k, v in values.items() if k not in ("goal", "goal_stamp_ns", "t_s")}}
 
 
 def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float,

@@ -31,6 +31,7 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import ArrayLike, NDArray
 from sensor_msgs.msg import JointState
+from underground_ros_interfaces.msg import FlightStatus
 from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.mapping.frames import FLIP, core_to_map_points, map_to_core_points
@@ -62,7 +63,8 @@ __all__ = [
     "identity_transform",
     "stamp_to_seconds",
     "seconds_to_stamp",
-    "diagnostic_values",
+    "flight_status_message",
+    "flight_status_values",
 ]
 
 MAP_FRAME = "map"
@@ -480,14 +482,60 @@ def identity_transform(stamp: Time, parent: str = MAP_FRAME, child: str = ODOM_F
     return msg
 
 
-def diagnostic_values(status) -> dict:
-    """The key/value pairs of a ``diagnostic_msgs/DiagnosticStatus``; values holding JSON are decoded."""
-    import json
+_STATUS_FLOATS = ("duration_s", "mean_speed", "path_length_m", "mean_thrust_n", "command_timeout_s")
+_STATUS_COUNTS = ("steps", "stale_steps", "failsafe_steps", "foreign_commands")
 
-    out: dict = {}
-    for item in status.values:
-        try:
-            out[item.key] = json.loads(item.value)
-        except (json.JSONDecodeError, TypeError):
-            out[item.key] = item.value
-    return out
+
+def flight_status_message(state: str, values: dict[str, object], stamp: Time) -> FlightStatus:
+    """The ``/task/status`` message of a flight's ``state`` and its values.
+
+    Args:
+        state: idle, flying, an outcome (succeeded, collided, timed_out, preempted, canceled) or rejected.
+        values: ``flight``; ``goal`` (3,) [m; map] or None; ``goal_stamp_ns`` (the goal message's
+            stamp; for ``rejected`` the rejected goal's); ``reason``; at a flight's end its figures
+            (``flight_figures`` and the simulator's counts). Missing figures are 0, a missing
+            ``t_done_s`` NaN.
+        stamp: sim time of the step.
+    """
+    msg = FlightStatus(state=str(state), reason=str(values.get("reason") or ""), flight=int(values.get("flight") or 0))
+    msg.header.stamp = stamp
+    msg.header.frame_id = MAP_FRAME
+    goal = values.get("goal")
+    if goal is not None:
+        msg.has_goal = True
+        msg.goal.x, msg.goal.y, msg.goal.z = (float(v) for v in goal)  # type: ignore[union-attr]
+    msg.goal_stamp = ns_to_stamp(int(values.get("goal_stamp_ns") or 0))
+    for key in _STATUS_FLOATS:
+        setattr(msg, key, float(values.get(key) or 0.0))
+    t_done = values.get("t_done_s")
+    msg.t_done_s = math.nan if t_done is None else float(t_done)
+    for key in _STATUS_COUNTS:
+        setattr(msg, key, int(values.get(key) or 0))
+    return msg
+
+
+def flight_status_values(msg) -> dict[str, object]:
+    """The values of a ``/task/status`` message (rclpy's or a bag reader's), JSON-ready.
+
+    Returns:
+        flight, goal ([x, y, z] [m; map] or None), goal_stamp_ns, t_s (its stamp [s, sim]),
+        reason (when there is one) and, for a state that ends a flight, success, collision,
+        t_done_s (None unless it succeeded) and the figures of :func:`flight_status_message`.
+    """
+    from underground_ros.core.evaluation.episode import Outcome
+
+    values: dict[str, object] = {
+        "flight": int(msg.flight),
+        "goal": [float(msg.goal.x), float(msg.goal.y), float(msg.goal.z)] if msg.has_goal else None,
+        "goal_stamp_ns": stamp_ns(msg.goal_stamp),
+        "t_s": round(stamp_to_seconds(msg.header.stamp), 4),
+    }
+    if msg.reason:
+        values["reason"] = str(msg.reason)
+    if Outcome.ends_flight(msg.state):
+        t_done = float(msg.t_done_s)
+        values.update(success=msg.state == Outcome.SUCCEEDED, collision=msg.state == Outcome.COLLIDED,
+                      t_done_s=None if math.isnan(t_done) else t_done)
+        values.update({key: float(getattr(msg, key)) for key in _STATUS_FLOATS})
+        values.update({key: int(getattr(msg, key)) for key in _STATUS_COUNTS})
+    return values

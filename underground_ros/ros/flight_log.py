@@ -28,7 +28,7 @@ from underground_ros.core.params import QuadrotorParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 from underground_ros.ros import topics
 from underground_ros.ros.bag import read_messages
-from underground_ros.ros.conversions import diagnostic_values, ns_to_seconds, seconds_to_ns, stamp_ns
+from underground_ros.ros.conversions import flight_status_values, ns_to_seconds, seconds_to_ns, stamp_ns
 from underground_ros.ros.settings import SimulatorSettings
 
 __all__ = ["Flight", "BagFlights", "read_flights"]
@@ -198,9 +198,9 @@ def read_flights(path: Path, with_map: bool = False) -> BagFlights:
             current += 1
             starts.append((current, msg))
             per_flight[current] = {"modes": [], "scores": [], "plans": []}
-        elif topic == topics.TASK_STATUS and Outcome.ends_flight(msg.message):
-            values = diagnostic_values(msg)
-            ends.setdefault(int(values.get("flight", current)), (msg.message, values))
+        elif topic == topics.TASK_STATUS and Outcome.ends_flight(msg.state):
+            values = flight_status_values(msg)
+            ends.setdefault(int(msg.flight), (msg.state, values))
         elif topic == topics.ODOM:
             odom.setdefault(_stamp(msg.header), odometry_to_state(msg))
         elif topic == topics.CMD:

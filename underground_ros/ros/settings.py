@@ -29,6 +29,7 @@ __all__ = [
     "SupervisorNodeSettings",
     "RecorderSettings",
     "PluginControllerSettings",
+    "ViewerSettings",
 ]
 
 
@@ -86,6 +87,9 @@ class SimulatorSettings:
     """Realtime: hover when the latest command is older than this [s, sim]."""
     feedback_period_s: float = 0.25
     """Sim time between two feedback messages of the fly-to-goal action [s, sim]."""
+    ground_goals_keep_altitude: bool = False
+    """A /goal_pose goal at z = 0 exactly (RViz's 2D Goal Pose tool) is flown at the vehicle's
+    current altitude instead (the action's goals are flown as given)."""
 
     def __post_init__(self) -> None:
         if len(self.start) != 3:
@@ -219,3 +223,32 @@ class PluginControllerSettings:
 
     def __post_init__(self) -> None:
         check_numbers(self, non_negative=("torch_threads",))
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewerSettings:
+    """What the live viewer serves, and where (``config/viewer.yaml``)."""
+
+    host: str = "127.0.0.1"
+    """Address the Foxglove WebSocket server listens on (0.0.0.0: every interface, open to the network)."""
+    port: int = 8765
+    """Its TCP port (0 = any free one, which the node logs)."""
+    topics: tuple[str, ...] = (
+        "/quadrotor/odom", "/map/cloud", "/planner/path", "/planner/corridor", "/planner/trajectory",
+        "/controller/learned/rollouts", "/controller/mppi/rollouts", "/ood/score", "/supervisor/mode",
+        "/task/status", "/tf", "/tf_static",
+    )
+    """Topics offered to viewers, each once it has a publisher ('' entries are ignored: ROS
+    parameters cannot be empty lists)."""
+    discovery_period_s: float = 0.5
+    """How often to look for the topics' publishers [s, wall]."""
+
+    def __post_init__(self) -> None:
+        check_numbers(self, positive=("discovery_period_s",))
+        if not 0 <= self.port <= 65535:
+            raise InputError(f"ViewerSettings.port must be in 0..65535, got {self.port}")
+        if not self.host:
+            raise InputError("ViewerSettings.host must name an address (127.0.0.1, 0.0.0.0, a host name)")
+        for topic in self.topics:
+            if topic and not topic.startswith("/"):
+                raise InputError(f"ViewerSettings.topics: {topic!r} is not an absolute topic name (/...)")

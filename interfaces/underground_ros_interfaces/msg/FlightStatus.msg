@@ -13,9 +13,9 @@ std_msgs/Header header        # stamp: sim time of the step it was published at;
 string state                  # one of the constants above
 string reason                 # why a goal was rejected ("" otherwise)
 uint32 flight                 # flight number, from 1 (0 before the first flight)
-bool has_goal                 # false before the first flight
+bool has_goal                 # false before the first flight, and for a rejected goal
 geometry_msgs/Point goal      # the flight's goal [m; map]
-builtin_interfaces/Time goal_stamp  # header stamp of the goal message the flight flies to
+builtin_interfaces/Time goal_stamp  # header stamp of the goal message flown (rejected: of the goal refused)
 
 # Figures of a finished flight (terminal states; zero or NaN while flying).
 float64 duration_s            # sim time flown [s]

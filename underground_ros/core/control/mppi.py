@@ -41,6 +41,7 @@ from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
+from underground_ros.core.vehicle.dynamics import rollout
 
 __all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights"]
 
@@ -92,6 +93,10 @@ class SampledSequenceController:
     last_min_cost: float
     last_effective_samples: float
     _goal_numpy: NDArray[np.float64]
+    _last_weighed: tuple[NDArray[np.float64], torch.Tensor, NDArray[np.float64]] | None = None
+    """The last step's start state (12,), sampled sequences (K, H, 4) and weights (K,) for
+    :meth:`sampled_rollouts`: the arrays the step made anyway, kept by reference (only the
+    state's 12 numbers are copied), so the step does no extra work."""
 
     def set_goal(self, goal: NDArray[np.float64]) -> None:
         """Change the goal (3,) [m; core NED], keeping the warm start."""
@@ -106,7 +111,31 @@ class SampledSequenceController:
         weights = sample_weights(costs, self.temperature)
         self.last_min_cost = float(costs.min())
         self.last_effective_samples = float(1.0 / np.square(weights).sum())
+        self._last_weighed = (np.array(state, dtype=np.float64), samples, weights)
         return weights.astype(np.float32)
+
+    def sampled_rollouts(self, count: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Positions along ``count`` of the last step's K sampled sequences, and their weights.
+
+        The sequences are evenly spaced over the K samples (sample 0, the warm start, first; for
+        FlowMPPI both the warm-start and the flow's share), rolled out again from the step's start
+        state with the true model, as the fused kernel did (it keeps no states). Called after a
+        step, for viewers: it reads what the step left and touches neither the warm start nor the
+        generator, so a flight is the same with or without it.
+
+        Args:
+            count: how many sequences (at most K).
+
+        Returns:
+            positions (n, H + 1, 3) [m; core NED] (``[:, 0]`` is the start) and their weights
+            (n,) in MPPI's softmax; n = min(count, K), and 0 before the first step.
+        """
+        if self._last_weighed is None or count <= 0:
+            return np.zeros((0, 0, 3)), np.zeros(0)
+        state, samples, weights = self._last_weighed
+        rows = np.unique(np.linspace(0, len(weights) - 1, min(count, len(weights))).round().astype(np.int64))
+        states = rollout(state, samples.numpy()[rows], self.quadrotor)
+        return states[..., 0:3], weights[rows]
 
     def optimize(self, state: NDArray[np.float64]) -> torch.Tensor:
         raise NotImplementedError

@@ -11,6 +11,13 @@ supervisor drops this controller at once instead of waiting for it.
 Goals come from ``/task/goal`` (the simulator's accepted goal, stamped with the flight's first
 step): the first request of a flight resets the core controller with that step's state and the
 goal, as the in-process episode runner does.
+
+A controller that samples rollouts (``sampled_rollouts``: MPPI, FlowMPPI) also shows a few of
+them on ``/controller/<ns>/rollouts`` (``visualization_msgs/MarkerArray``, map frame): every
+``ROLLOUT_EVERY``-th answer, after the answer is out, and only while a subscriber other than the
+recorder listens (a viewer, RViz), so a flight nobody watches, recorded or not, does no extra
+work and its bag is as before. The rollouts are computed from what the step left; the commands
+are the same with or without them.
 """
 
 from __future__ import annotations
@@ -22,7 +29,9 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
+from visualization_msgs.msg import MarkerArray
 
+from underground_ros.core.mapping.frames import core_to_map_points
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.ros import topics
@@ -35,8 +44,14 @@ from underground_ros.ros.conversions import (
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, stamp_ns
 from underground_ros.ros.params import declare_dataclass
+from underground_ros.ros.rollout_markers import RolloutMarkers
 
-__all__ = ["ControllerNode", "command_message"]
+__all__ = ["ControllerNode", "command_message", "ROLLOUT_COUNT", "ROLLOUT_EVERY"]
+
+ROLLOUT_COUNT = 16
+"""Sampled rollouts shown per publication (evenly spaced over the K samples)."""
+ROLLOUT_EVERY = 4
+"""Rollouts go out with every this many answers (10 Hz of sim time at 25 ms steps)."""
 
 
 def command_message(command: NDArray[np.float64], stamp) -> JointState:
@@ -75,6 +90,10 @@ class ControllerNode(GraphNode):
         self.answers = 0
         self._cmd = self.create_publisher(JointState, topics.controller_cmd(self.namespace),
                                           topics.publisher_qos(topics.controller_cmd(self.namespace)))
+        self._rollouts = None
+        """The rollouts' publisher, once the controller is built and samples rollouts."""
+        self._rollout_markers: RolloutMarkers | None = None
+        self.rollouts_published = 0
         self.wait_for_map(self._on_map)
 
     def build(self, sdf: SignedDistanceField):
@@ -93,6 +112,9 @@ class ControllerNode(GraphNode):
     def _on_map(self, sdf: SignedDistanceField) -> None:
         self.sdf = sdf
         self.controller = self.build(sdf)
+        if callable(getattr(self.controller, "sampled_rollouts", None)):
+            topic = topics.controller_rollouts(self.namespace)
+            self._rollouts = self.create_publisher(MarkerArray, topic, topics.publisher_qos(topic))
         # The goal subscription comes first: a goal waiting with a request is taken before it.
         self.create_subscription(PoseStamped, topics.TASK_GOAL, self.on_goal, topics.subscriber_qos(topics.TASK_GOAL))
         self.subscribe_requests()
@@ -146,6 +168,28 @@ class ControllerNode(GraphNode):
         self.last_answer = (stamp_ns(msg.header.stamp), answer)
         self.answers += 1
         self._cmd.publish(answer)
+        if self._rollouts is not None and self.answers % ROLLOUT_EVERY == 0 and self._rollouts_watched():
+            self._publish_rollouts(msg)
+
+    def _rollouts_watched(self) -> bool:
+        """Someone other than the recorder subscribes to the rollouts (a graph query only when anyone does)."""
+        if self._rollouts.get_subscription_count() == 0:
+            return False
+        return any(info.node_name != "recorder"
+                   for info in self.get_subscriptions_info_by_topic(self._rollouts.topic_name))
+
+    def _publish_rollouts(self, msg: Odometry) -> None:
+        """``ROLLOUT_COUNT`` of the step's sampled rollouts, stamped like the step's request."""
+        positions, weights = self.controller.sampled_rollouts(ROLLOUT_COUNT)
+        if positions.shape[0] == 0 or positions.shape[1] < 2:
+            return
+        if self._rollout_markers is None or self._rollout_markers.shape != positions.shape[:2]:
+            self._rollout_markers = RolloutMarkers(*positions.shape[:2])
+        self._rollouts.publish(self._rollout_markers.serialize(core_to_map_points(positions), weights, msg.header.stamp))
+        self.rollouts_published += 1
 
     def diagnostic_values(self) -> dict[str, str]:
-        return {"answers": str(self.answers), "mode": str(getattr(self.controller, "mode", ""))}
+        values = {"answers": str(self.answers), "mode": str(getattr(self.controller, "mode", ""))}
+        if self._rollouts is not None:
+            values["rollouts_published"] = str(self.rollouts_published)
+        return values

@@ -37,7 +37,7 @@ GRAPH_TYPES = {
     topics.CMD: "sensor_msgs/msg/JointState",
     topics.GOAL_POSE: "geometry_msgs/msg/PoseStamped",
     topics.TASK_GOAL: "geometry_msgs/msg/PoseStamped",
-    topics.TASK_STATUS: "diagnostic_msgs/msg/DiagnosticStatus",
+    topics.TASK_STATUS: "underground_ros_interfaces/msg/FlightStatus",
     topics.MAP_SDF: "underground_ros_interfaces/msg/SignedDistanceField",
     topics.MAP_CLOUD: "sensor_msgs/msg/PointCloud2",
     topics.PLANNER_REQUEST: "trajectory_msgs/msg/MultiDOFJointTrajectory",

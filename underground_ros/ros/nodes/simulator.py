@@ -8,7 +8,8 @@ step flown with anything but the command stamped for that very step (an older co
 failsafe) counts as *stale*; the counts per flight are in the final ``/task/status``
 (``stale_steps``, ``failsafe_steps``; always 0 in lock-step).
 
-Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``). A goal that is not finite, not in
+Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``; with ``ground_goals_keep_altitude``
+one at z = 0, as RViz's goal tool sends, is flown at the vehicle's current altitude). A goal that is not finite, not in
 ``map``, without a unit quaternion, outside the map or within the vehicle radius of rock is rejected on ``/task/status``
 with the reason, and the vehicle keeps doing what it did. An accepted goal starts a flight from
 the current state (the start, or where the last flight ended; after a collision the vehicle is
@@ -37,11 +38,11 @@ so a node always knows the flight an odometry message belongs to.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
@@ -65,6 +66,7 @@ from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
+    flight_status_message,
     goal_to_pose,
     identity_transform,
     joint_state_to_controls,
@@ -79,14 +81,10 @@ from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.settings import SimulatorSettings
 
-__all__ = ["SimulatorNode", "check_goal", "status_values", "flight_status_message", "main", "IDLE", "REJECTED"]
+__all__ = ["SimulatorNode", "check_goal", "main", "IDLE", "REJECTED"]
 
 IDLE = "idle"
 REJECTED = "rejected"
-_LEVELS = {IDLE: DiagnosticStatus.OK, Outcome.FLYING: DiagnosticStatus.OK, Outcome.SUCCEEDED: DiagnosticStatus.OK,
-           REJECTED: DiagnosticStatus.WARN, Outcome.TIMED_OUT: DiagnosticStatus.WARN,
-           Outcome.PREEMPTED: DiagnosticStatus.WARN, Outcome.CANCELED: DiagnosticStatus.WARN,
-           Outcome.COLLIDED: DiagnosticStatus.ERROR}
 _ACK_TIMEOUT = Duration(seconds=2.0)
 
 
@@ -108,42 +106,6 @@ def check_goal(msg: PoseStamped, sdf: SignedDistanceField, radius: float) -> NDA
         where = "inside an obstacle" if clearance <= 0.0 else f"{clearance:.2f} m from rock, within the vehicle radius"
         raise InputError(f"goal ({shown}) is {where}")
     return goal
-
-
-def status_values(values: dict[str, object]) -> list[KeyValue]:
-    """``KeyValue`` list of a status; numbers are written so that ``json.loads`` reads them back."""
-    out = []
-    for key, value in values.items():
-        if isinstance(value, bool):
-            text = "true" if value else "false"
-        elif value is None:
-            text = "null"
-        else:
-            text = str(value)
-        out.append(KeyValue(key=key, value=text))
-    return out
-
-
-def flight_status_message(outcome: str, values: dict[str, object], stamp: Time) -> FlightStatus:
-    """The ``FlightStatus`` of a status's ``outcome`` and values (those of ``/task/status``)."""
-
-    def number(key: str, default: float = math.nan) -> float:
-        value = values.get(key)
-        return default if value is None else float(value)  # type: ignore[arg-type]
-
-    msg = FlightStatus(state=str(outcome), reason=str(values.get("reason") or ""), flight=int(values.get("flight", 0)))
-    msg.header.stamp = stamp
-    msg.header.frame_id = "map"
-    goal = values.get("goal")
-    if goal is not None:
-        msg.has_goal = True
-        msg.goal.x, msg.goal.y, msg.goal.z = (float(v) for v in str(goal).split())
-    msg.goal_stamp = ns_to_stamp(int(values.get("goal_stamp_ns", 0)))
-    for key in ("duration_s", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n", "command_timeout_s"):
-        setattr(msg, key, number(key, 0.0 if key != "t_done_s" else math.nan))
-    for key in ("steps", "stale_steps", "failsafe_steps", "foreign_commands"):
-        setattr(msg, key, int(values.get(key) or 0))
-    return msg
 
 
 class SimulatorNode(GraphNode):
@@ -188,7 +150,7 @@ class SimulatorNode(GraphNode):
 
         self._clock_pub = self.create_publisher(Clock, topics.CLOCK, topics.publisher_qos(topics.CLOCK))
         self._odom = self.create_publisher(Odometry, topics.ODOM, topics.publisher_qos(topics.ODOM))
-        self._status = self.create_publisher(DiagnosticStatus, topics.TASK_STATUS, topics.publisher_qos(topics.TASK_STATUS))
+        self._status = self.create_publisher(FlightStatus, topics.TASK_STATUS, topics.publisher_qos(topics.TASK_STATUS))
         self._task_goal = self.create_publisher(PoseStamped, topics.TASK_GOAL, topics.publisher_qos(topics.TASK_GOAL))
         self._tf = self.create_publisher(TFMessage, topics.TF, topics.publisher_qos(topics.TF))
         self._tf_static = self.create_publisher(TFMessage, topics.TF_STATIC, topics.publisher_qos(topics.TF_STATIC))
@@ -224,16 +186,14 @@ class SimulatorNode(GraphNode):
 
     def _publish_status(self, outcome: str, wait: bool = True, **values: object) -> None:
         """Publish ``outcome`` on /task/status; ``wait``: until every reader has it (at most 2 s)."""
-        status = DiagnosticStatus(level=_LEVELS[outcome], name="task", message=outcome, hardware_id="simulator")
-        goal = None if self.goal is None else " ".join(f"{v:.3f}" for v in core_to_map_points(self.goal))
-        base: dict[str, object] = {"goal": goal, "goal_stamp_ns": self.goal_stamp_ns, "t_s": round(self.time_s, 4),
-                                   "flight": self.flights}
-        status.values = status_values({**base, **values})
+        goal = None if self.goal is None else core_to_map_points(self.goal).tolist()
+        status = flight_status_message(outcome, {"goal": goal, "goal_stamp_ns": self.goal_stamp_ns,
+                                                 "flight": self.flights, **values}, self.stamp())
         self._status.publish(status)
         if Outcome.ends_flight(outcome) and self.action_goal is not None:
             _, result = self.action_goal
             self.action_goal = None
-            result.set_result(flight_status_message(outcome, {**base, **values}, self.stamp()))
+            result.set_result(status)
         if outcome != REJECTED:
             self.status = outcome
         if wait:
@@ -264,6 +224,9 @@ class SimulatorNode(GraphNode):
         if key == self._last_goal:
             return  # the same goal again (a sender re-sends until it is acknowledged)
         self._last_goal = key
+        if self.settings.ground_goals_keep_altitude and position.z == 0.0:
+            msg = copy.deepcopy(msg)
+            msg.pose.position.z = float(core_to_map_points(self.state[0:3])[2])  # RViz's goal tool sends z = 0
         self._accept_goal(msg)
 
     def _accept_goal(self, msg: PoseStamped, action: tuple[ServerGoalHandle, Future] | None = None) -> str | None:
@@ -274,7 +237,7 @@ class SimulatorNode(GraphNode):
             goal = check_goal(msg, self.sdf, self.quadrotor.radius)
         except InputError as error:
             self.get_logger().warning(f"goal rejected: {error}")
-            self._publish_status(REJECTED, reason=str(error), rejected_goal_stamp_ns=goal_stamp)
+            self._publish_status(REJECTED, reason=str(error), goal=None, goal_stamp_ns=goal_stamp)
             return str(error)
         if self.status == Outcome.FLYING:
             if self.pending_action is not None:  # a goal that never flew: the newer one replaces it
@@ -316,11 +279,14 @@ class SimulatorNode(GraphNode):
         reason = self._accept_goal(handle.request.goal, (handle, result))
         if reason is not None:
             handle.abort()
-            return FlyToGoal.Result(status=flight_status_message(REJECTED, {"reason": reason}, self.stamp()))
+            return FlyToGoal.Result(status=flight_status_message(
+                REJECTED, {"reason": reason, "flight": self.flights,
+                           "goal_stamp_ns": stamp_ns(handle.request.goal.header.stamp)}, self.stamp()))
         status: FlightStatus | None = await result
         if status is None:  # dropped before it flew (cancelled, or replaced by a newer goal)
             status = flight_status_message(Outcome.CANCELED if handle.is_cancel_requested else Outcome.PREEMPTED,
-                                           {"reason": "the goal was replaced before it flew"}, self.stamp())
+                                           {"reason": "the goal was dropped before it flew", "flight": self.flights},
+                                           self.stamp())
         if status.state == Outcome.SUCCEEDED:
             handle.succeed()
         elif handle.is_cancel_requested:

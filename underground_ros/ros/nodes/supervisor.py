@@ -30,12 +30,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
+from underground_ros_interfaces.msg import FlightStatus
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
 from underground_ros.core.control.supervisor import Mode, Supervisor, SupervisorParams
@@ -46,7 +47,6 @@ from underground_ros.core.params import QuadrotorParams
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     controls_to_joint_state,
-    diagnostic_values,
     joint_state_to_controls,
     ns_to_seconds,
     ns_to_stamp,
@@ -219,7 +219,7 @@ class SupervisorNode(GraphNode):
             self.monitor = self._load_monitor(sdf)
         # Goal and status before odometry: a waiting goal or status is always taken first.
         self.create_subscription(PoseStamped, topics.TASK_GOAL, self._on_goal, topics.subscriber_qos(topics.TASK_GOAL))
-        self.create_subscription(DiagnosticStatus, topics.TASK_STATUS, self._on_status,
+        self.create_subscription(FlightStatus, topics.TASK_STATUS, self._on_status,
                                  topics.subscriber_qos(topics.TASK_STATUS))
         self.create_subscription(Odometry, topics.ODOM, self._on_odom, topics.subscriber_qos(topics.ODOM))
         self.learned = (None if self.policy == "safety"
@@ -241,15 +241,15 @@ class SupervisorNode(GraphNode):
         for link in self._links():
             link.reset()
 
-    def _on_status(self, msg: DiagnosticStatus) -> None:
+    def _on_status(self, msg: FlightStatus) -> None:
         # Statuses arrive in order on their one topic, but not in order with /task/goal: the
         # flight number says whether an end belongs to the flight now flying (a preempted
         # flight's end can be taken after the next flight's goal).
-        flight = int(diagnostic_values(msg).get("flight") or 0)
-        if msg.message == Outcome.FLYING:
+        flight = int(msg.flight)
+        if msg.state == Outcome.FLYING:
             self.flight_number = flight
             self.flying = True
-        elif Outcome.ends_flight(msg.message) and flight >= self.flight_number:
+        elif Outcome.ends_flight(msg.state) and flight >= self.flight_number:
             self.flight_number = flight
             self.flying = False
             self.waiting = None
