@@ -312,6 +312,38 @@ def test_send_goal_follows_the_action_and_a_cancel_ends_the_flight(tmp_path):
     assert outcomes.count("canceled") == 1 and outcomes.count("succeeded") == 1
 
 
+def test_two_namespaced_vehicles_fly_at_once_on_one_domain(tmp_path):
+    """--namespace: two graphs on one domain, each flying its own goal; neither crosses the other
+    (the first flies exactly what fly.py flies, and its bag holds its own flight only)."""
+    domain_id = str(domain())
+    goals = {"v1": GOAL, "v2": [28.7, 26.5, 2.1]}  # both 3 m from block's default start
+    processes = {}
+    for namespace, goal in goals.items():
+        record = ["--record", str(tmp_path / "bag")] if namespace == "v1" else []
+        processes[namespace] = subprocess.Popen(
+            [sys.executable, str(SCRIPTS / "bringup.py"), "--world", "block", "--controller", "safety",
+             "--goal", *map(str, goal), "--namespace", namespace, "--exit-on-done", "--timeout", "600",
+             "--domain-id", domain_id, *record], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        outputs = {namespace: process.communicate(timeout=900) for namespace, process in processes.items()}
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.kill()
+    reports = {}
+    for namespace, (out, err) in outputs.items():
+        assert processes[namespace].returncode == 0, err[-3000:]
+        reports[namespace] = json.loads(out.strip().splitlines()[-1])
+        assert reports[namespace]["success"] and reports[namespace]["namespace"] == f"/{namespace}"
+    reference = fly_in_process("safety")
+    for key in FIGURES:
+        assert reports["v1"][key] == reference[key], key
+    from_bag = analyze(tmp_path / "bag")
+    assert from_bag["flights"] == 1 and from_bag["success"] and from_bag["steps"] == reference["steps"]
+    topics_in_bag = {topic for topic, _, _ in read_with_mcap(tmp_path / "bag")}
+    assert "/quadrotor/odom" in topics_in_bag and not any(topic.startswith(("/v1", "/v2")) for topic in topics_in_bag)
+
+
 def test_no_node_outlives_a_killed_bringup():
     graph = Graph("--world", "block", "--controller", "safety")
     try:

@@ -66,7 +66,7 @@ def test_the_goal_waits_for_a_subscriber_that_appears_after_the_simulator():
     thread = spin_in_background(harness, stop)
     try:
         sender = Sender()
-        assert wait_for_subscribers(sender.node, sender.publisher, topics.GOAL_POSE, "simulator", 20.0, settle_s=1.0)
+        assert wait_for_subscribers(sender.node, sender.publisher, "simulator", 20.0, settle_s=1.0)
         assert sender.publisher.get_subscription_count() == 2
         goal = PoseStamped()
         goal.header.frame_id = "map"
@@ -97,7 +97,7 @@ def test_without_a_simulator_the_wait_gives_up():
     try:
         sender = Sender()
         started = time.monotonic()
-        assert not wait_for_subscribers(sender.node, sender.publisher, topics.GOAL_POSE, "simulator", 2.0, settle_s=0.2)
+        assert not wait_for_subscribers(sender.node, sender.publisher, "simulator", 2.0, settle_s=0.2)
         assert time.monotonic() - started >= 2.0
     finally:
         stop.set()

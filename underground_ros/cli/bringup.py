@@ -1,6 +1,6 @@
 """``bringup.py --world W [--controller combined|flowmppi|mppi|safety|PLUGIN] [--goal X Y Z | --task I]
 [--start X Y Z] [--model DIR] [--record DIR] [--viewer [--viewer-port N]] [--realtime] [--exit-on-done]
-[--timeout S] [--domain-id N] [--params-file FILE]... [-p NAME:=VALUE]...``: the whole graph.
+[--timeout S] [--domain-id N] [--namespace NAME] [--params-file FILE]... [-p NAME:=VALUE]...``: the whole graph.
 
 Starts every node as its own process (``ros/launch.py``), waits until each reports ready on
 /diagnostics, then flies the goal: ``--task I`` flies task I of the world's stored set (its start
@@ -36,6 +36,7 @@ from underground_ros.cli.common import (
     EXIT_OK,
     add_time_limit_argument,
     add_world_arguments,
+    checked_namespace,
     emit,
 )
 from underground_ros.core.errors import InputError
@@ -153,6 +154,8 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
     if extra_files or extra_values:
         specs = [dataclasses.replace(spec, params_files=(*spec.params_files, *extra_files),
                                      parameters=(*spec.parameters, *extra_values)) for spec in specs]
+    if getattr(args, "namespace", None):
+        specs = [dataclasses.replace(spec, namespace=args.namespace) for spec in specs]
     if run_id:  # every node of this graph takes rotor commands only with this token
         specs = [dataclasses.replace(spec, parameters=(*spec.parameters, ("run_id", string_value(run_id))))
                  for spec in specs]
@@ -196,9 +199,10 @@ class GraphMonitor:
     Args:
         names: the node names to wait for.
         learned_name: what the supervisor's ``learned`` mode is called in the figures (mppi, flowmppi).
+        namespace: the graph's namespace (``""``: none).
     """
 
-    def __init__(self, names: Sequence[str], learned_name: str):
+    def __init__(self, names: Sequence[str], learned_name: str, namespace: str = ""):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
         from rclpy.node import Node
@@ -209,7 +213,8 @@ class GraphMonitor:
 
         from underground_ros.ros import topics
 
-        self.node = Node("bringup")
+        self.node = Node("bringup", namespace="/" + namespace)
+        self.namespace = self.node.get_namespace()
         self.names = set(names)
         self.learned_name = learned_name
         self.ready: set[str] = set()
@@ -219,14 +224,16 @@ class GraphMonitor:
         self.modes: list[str] = []
         self.counting = False
         deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics, deep)
-        self.node.create_subscription(FlightStatus, topics.TASK_STATUS, self._on_status,
+        relative = topics.relative  # names in the graph's namespace
+        self.node.create_subscription(DiagnosticArray, relative(topics.DIAGNOSTICS), self._on_diagnostics, deep)
+        self.node.create_subscription(FlightStatus, relative(topics.TASK_STATUS), self._on_status,
                                       topics.subscriber_qos(topics.TASK_STATUS))
-        self.node.create_subscription(String, topics.SUPERVISOR_MODE, self._on_mode, deep)
+        self.node.create_subscription(String, relative(topics.SUPERVISOR_MODE), self._on_mode, deep)
         self.clock_ns = -1
         """The latest /clock [ns, sim]: the simulator publishes a flight's final state after its status."""
-        self.node.create_subscription(Clock, topics.CLOCK, self._on_clock, topics.subscriber_qos(topics.CLOCK))
-        self.goal_publisher = self.node.create_publisher(PoseStamped, topics.GOAL_POSE, topics.publisher_qos(topics.GOAL_POSE))
+        self.node.create_subscription(Clock, relative(topics.CLOCK), self._on_clock, topics.subscriber_qos(topics.CLOCK))
+        self.goal_publisher = self.node.create_publisher(PoseStamped, relative(topics.GOAL_POSE),
+                                                         topics.publisher_qos(topics.GOAL_POSE))
 
     def _on_diagnostics(self, msg) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
@@ -249,21 +256,27 @@ class GraphMonitor:
         if self.counting:
             self.modes.append(msg.data)
 
+    def _names_here(self) -> list[str]:
+        """The names of the nodes discovery shows in this graph's namespace (ours among them)."""
+        return [name for name, namespace in self.node.get_node_names_and_namespaces() if namespace == self.namespace]
+
     def other_graph(self, seconds: float) -> list[str]:
-        """The names of graph nodes already on this domain, after ``seconds`` of discovery (before ours start)."""
+        """The names of graph nodes already in this domain and namespace, after ``seconds`` of
+        discovery (before ours start). A graph in another namespace is not in the way."""
         deadline = time.monotonic() + seconds
         found: set[str] = set()
         while time.monotonic() < deadline:
             self.spin(0.1)
-            names = self.node.get_node_names()  # our own "bringup" among them
+            names = self._names_here()  # our own "bringup" among them
             found |= {name for name in names if name in self.names}
             if names.count("bringup") > 1:
                 found.add("bringup")
         return sorted(found)
 
     def named_twice(self) -> list[str]:
-        """Graph node names (ours, and "bringup") that discovery now shows more than once: a second graph."""
-        names = self.node.get_node_names()
+        """Graph node names (ours, and "bringup") that discovery now shows more than once in this
+        namespace: a second graph."""
+        names = self._names_here()
         return sorted(name for name in self.names | {"bringup"} if names.count(name) > 1)
 
     def spin(self, seconds: float) -> None:
@@ -339,6 +352,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, help="give up after this many wall seconds (exit 1)")
     parser.add_argument("--startup-timeout", type=float, default=300.0, help="wall seconds for the graph to come up")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
+    parser.add_argument("--namespace", metavar="NAME",
+                        help="put every node and topic in /NAME (/NAME/quadrotor/odom, /NAME/clock, ...), "
+                             "so several vehicles fly on one domain")
     parser.add_argument("--json", action="store_true", help="accepted for symmetry: the report is always JSON")
     parser.add_argument("--params-file", action="append", default=[], metavar="FILE",
                         help="a ROS 2 params file given to every node after config/'s (its values win over "
@@ -349,6 +365,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.domain_id is not None and not 0 <= args.domain_id <= 101:
         raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
+    args.namespace = checked_namespace(args.namespace)
     if args.exit_on_done and args.goal is None and args.task is None:
         raise InputError("--exit-on-done needs a flight: give --goal X Y Z or --task I")
     if not (math.isfinite(args.time_limit) and args.time_limit > 0):
@@ -389,6 +406,7 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     # Mode fractions read like fly.py's: its combined controller says learned / safety / hover.
     learned_name = learned_mode_name(args.controller)
     report: dict[str, Any] = {"world": str(args.world), "controller": args.controller, "task": task,
+                              "namespace": "/" + args.namespace,
                               "start": start, "goal": goal}
     if args.viewer:
         from underground_ros.ros.nodes.viewer import viewer_url
@@ -398,12 +416,12 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     monitor = None
     try:
-        monitor = GraphMonitor([spec.name for spec in specs], learned_name)
+        monitor = GraphMonitor([spec.name for spec in specs], learned_name, args.namespace)
         others = monitor.other_graph(_DISCOVERY_S)
         if others:
             domain = os.environ.get("ROS_DOMAIN_ID", "0")
             raise InputError(f"another graph runs on ROS domain {domain} (nodes {', '.join(others)}): "
-                             f"give this one its own --domain-id")
+                             f"give this one its own --domain-id or --namespace")
         group.start()
         code, message = _wait_until_up(monitor, group, stop, args.startup_timeout, launched, args.timeout)
         report["startup_s"] = round(time.monotonic() - launched, 2)
@@ -456,7 +474,7 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
         twice = monitor.named_twice()
         if twice:  # another graph found late, while ours came up
             return EXIT_BAD_INPUT, (f"another graph runs on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')} "
-                                    f"(nodes {', '.join(twice)} twice): give this one its own --domain-id")
+                                    f"(nodes {', '.join(twice)} twice): give this one its own --domain-id or --namespace")
         if monitor.ready >= monitor.names:
             time.sleep(0.5)  # let the last subscriptions match before the first odometry
             return EXIT_OK, ""
@@ -469,14 +487,13 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
 
 def _fly(monitor, group, stop, goal, args, report: dict[str, Any], launched: float, memory) -> int:
     from underground_ros.core.evaluation.episode import Outcome
-    from underground_ros.ros import topics
     from underground_ros.ros.conversions import flight_status_values
     from underground_ros.ros.discovery import wait_for_subscribers
 
     # Every node is up, but the recorder's /goal_pose subscription may not be matched yet (the
     # middleware announces a process's readers apart from its writers): let it, so the bag has
     # the goal. Should it not settle, the goal goes out anyway (and is re-sent below).
-    wait_for_subscribers(monitor.node, monitor.goal_publisher, topics.GOAL_POSE, "simulator", 10.0)
+    wait_for_subscribers(monitor.node, monitor.goal_publisher, "simulator", 10.0)
     goal_stamp = monitor.send_goal(goal)
     sent_at = time.monotonic()
     flight_started: float | None = None

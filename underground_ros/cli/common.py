@@ -19,7 +19,8 @@ import numpy as np
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
-__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main"]
+__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main",
+           "checked_namespace"]
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -79,6 +80,24 @@ def add_time_limit_argument(parser: argparse.ArgumentParser) -> None:
     limit = configured_rules().time_limit_s
     parser.add_argument("--time-limit", type=float, default=limit,
                         help=f"sim-time limit of a flight [s] (default {limit:g}: config/simulator.yaml, rules)")
+
+
+def checked_namespace(name: str | None) -> str:
+    """A ``--namespace`` value: ``""`` for none, else one ROS name token (a letter, then letters,
+    digits or ``_``).
+
+    Raises:
+        InputError: anything else (slashes, a leading digit, punctuation).
+    """
+    import re
+
+    from underground_ros.core.errors import InputError
+
+    if not name:
+        return ""
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", name):
+        raise InputError(f"--namespace must be a ROS name (a letter, then letters, digits or _), got {name!r}")
+    return name
 
 
 def load_world_from_args(args: argparse.Namespace):

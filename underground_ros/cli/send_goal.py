@@ -1,4 +1,5 @@
-"""``send_goal.py X Y Z [--wait] [--cancel-after S] [--timeout S] [--domain-id N] --json``: fly the graph to a goal.
+"""``send_goal.py X Y Z [--wait] [--cancel-after S] [--timeout S] [--domain-id N] [--namespace NAME] --json``:
+fly the graph (the one in ``/NAME`` with ``--namespace``) to a goal.
 
 Sends the goal (``geometry_msgs/PoseStamped`` in frame ``map``, z up, stamped with the wall
 clock) through the simulator's fly-to-goal action (``/fly_to_goal``). Feedback (the distance to
@@ -23,7 +24,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, emit
+from underground_ros.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, checked_namespace, emit
 from underground_ros.core.errors import InputError
 
 __all__ = ["main", "send_goal", "FEEDBACK_PRINT_PERIOD_S"]
@@ -42,7 +43,7 @@ def _status_report(status) -> dict[str, Any]:
 
 
 def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float,
-              cancel_after_s: float | None = None) -> tuple[int, dict[str, Any]]:
+              cancel_after_s: float | None = None, namespace: str = "") -> tuple[int, dict[str, Any]]:
     """Send the goal through the action and follow it. Returns (exit code, report)."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -53,8 +54,8 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float,
     from underground_ros.ros.conversions import ns_to_stamp
 
     rclpy.init(args=[])
-    node = rclpy.create_node("send_goal")
-    client = ActionClient(node, FlyToGoal, topics.FLY_TO_GOAL)
+    node = rclpy.create_node("send_goal", namespace="/" + namespace)
+    client = ActionClient(node, FlyToGoal, topics.relative(topics.FLY_TO_GOAL))
     feedback: list[Any] = []
     last_print = [0.0]
 
@@ -77,7 +78,7 @@ def send_goal(goal: Sequence[float], frame: str, wait: bool, timeout_s: float,
     try:
         deadline = time.monotonic() + timeout_s
         if not client.wait_for_server(timeout_sec=min(timeout_s, 30.0)):
-            return EXIT_FAILED, {"sent": False, "error": f"no simulator offers {topics.FLY_TO_GOAL} (is bringup running?)"}
+            return EXIT_FAILED, {"sent": False, "error": f"no simulator offers {node.resolve_topic_name(topics.relative(topics.FLY_TO_GOAL))} (is bringup running?)"}
         stamp_ns = time.time_ns()
         msg = PoseStamped()
         msg.header.frame_id = frame
@@ -139,6 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="cancel the goal after S seconds of flight [s, sim] (the vehicle then waits where it is)")
     parser.add_argument("--frame", default="map", help="frame_id of the pose (the simulator accepts only map)")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph")
+    parser.add_argument("--namespace", metavar="NAME", default="", help="the graph's namespace (bringup --namespace)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     goal = [args.x, args.y, args.z]
@@ -153,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise InputError(f"--domain-id must be in 0..101, got {args.domain_id}")
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    code, report = send_goal(goal, args.frame, args.wait, args.timeout, args.cancel_after)
+    code, report = send_goal(goal, args.frame, args.wait, args.timeout, args.cancel_after, checked_namespace(args.namespace))
     if code == EXIT_BAD_INPUT:
         print(f"error: goal rejected: {report.get('reason')}", file=sys.stderr)
     emit(report, args.json)

@@ -15,14 +15,13 @@ matched a moment later, never saw. 2 s rather than 1: on a loaded 2-core machine
 process's view of one node's readers came more than a second after the others'."""
 
 
-def wait_for_subscribers(node, publisher, topic: str, answering_node: str, timeout_s: float,
+def wait_for_subscribers(node, publisher, answering_node: str, timeout_s: float,
                          settle_s: float = SETTLE_S) -> bool:
-    """Wait until ``publisher`` is matched to every subscriber of ``topic`` the graph knows.
+    """Wait until ``publisher`` is matched to every subscriber of its topic the graph knows.
 
     Args:
         node: the rclpy node that owns ``publisher``.
-        publisher: the publisher on ``topic``.
-        topic: the topic's name.
+        publisher: the publisher (its topic is its resolved name, in the node's namespace).
         answering_node: the node that must be among the subscribers (the one that answers).
         timeout_s: how long to wait at most [s, wall].
         settle_s: how long the set of subscribers and the match count must stay unchanged [s, wall].
@@ -34,7 +33,7 @@ def wait_for_subscribers(node, publisher, topic: str, answering_node: str, timeo
     seen: tuple | None = None
     since = time.monotonic()
     while time.monotonic() < deadline:
-        endpoints = node.get_subscriptions_info_by_topic(topic)
+        endpoints = node.get_subscriptions_info_by_topic(publisher.topic_name)
         state = (tuple(sorted(bytes(info.endpoint_gid) for info in endpoints)), publisher.get_subscription_count())
         now = time.monotonic()
         if state != seen:

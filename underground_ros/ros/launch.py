@@ -56,6 +56,7 @@ class NodeSpec:
         parameters: ``-p name:=value`` overrides.
         respawn: restart policy.
         stop_grace_s: seconds between SIGINT and SIGTERM when stopping.
+        namespace: the node's ROS namespace (``""``: none; ``v1`` puts it and its topics in ``/v1``).
     """
 
     name: str
@@ -63,6 +64,7 @@ class NodeSpec:
     parameters: tuple[tuple[str, str], ...] = ()
     respawn: Respawn = Respawn()
     stop_grace_s: float = 5.0
+    namespace: str = ""
 
     def command(self) -> list[str]:
         """The command line of this node."""
@@ -71,6 +73,8 @@ class NodeSpec:
             command += ["--params-file", str(CONFIG_DIR / file_name)]
         for key, value in self.parameters:
             command += ["-p", f"{key}:={value if value else repr('')}"]  # rcl cannot parse an empty value
+        if self.namespace:
+            command += ["-r", f"__ns:=/{self.namespace}"]
         return command
 
 

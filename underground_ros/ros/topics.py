@@ -11,6 +11,13 @@ The shared topics (``ros/qos.py``) plus the graph's internal ones:
 * ``/controller/<name>/rollouts``: a few of a sampling controller's sampled rollouts (for viewers),
   published only while something other than the recorder listens.
 
+Namespaces: the names here are absolute, as they read in a graph without a namespace and in
+every bag. Nodes hand them to rclpy through :func:`relative` (``GraphNode`` does it for its
+publishers and subscriptions, ``/clock`` included), so a graph started with
+``bringup.py --namespace NAME`` (every node in ``/NAME``) has ``/NAME/quadrotor/odom``,
+``/NAME/clock``, ``/NAME/tf`` and ``/NAME/fly_to_goal``, and two vehicles on one machine do
+not cross.
+
 Publishers of the volatile streams keep a deeper history than the table's depth 1 (depth is not
 part of QoS matching): a reliable writer with depth 1 discards a sample that a slow reader (the
 recorder) has not acknowledged yet, and the recorder must see every message.
@@ -26,7 +33,7 @@ __all__ = [
     "CLOCK", "ODOM", "CMD", "GOAL_POSE", "TASK_GOAL", "TASK_STATUS", "MAP_SDF", "MAP_CLOUD",
     "PLANNER_REQUEST", "PLANNER_TRAJECTORY", "PLANNER_PATH", "PLANNER_CORRIDOR", "OOD_SCORE",
     "SUPERVISOR_MODE", "DIAGNOSTICS", "TF", "TF_STATIC", "FLY_TO_GOAL", "FLY_TO_GOAL_STATUS", "controller_cmd", "controller_request", "controller_rollouts", "SAFETY_REPLAN",
-    "LEARNED_CONTROLLERS", "learned_namespace", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
+    "LEARNED_CONTROLLERS", "learned_namespace", "relative", "in_namespace", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
 ]
 
 CLOCK = "/clock"
@@ -61,6 +68,20 @@ a plugin controller's namespace is its name (:func:`learned_namespace`)."""
 def learned_namespace(policy: str) -> str:
     """The topic namespace of ``policy``'s learned controller (``learned``, ``mppi``, a plugin's name)."""
     return LEARNED_CONTROLLERS.get(policy, policy)
+
+
+def relative(name: str) -> str:
+    """``name`` without its leading slash: resolved in the node's namespace (``/`` when there is none)."""
+    return name[1:] if name.startswith("/") else name
+
+
+def in_namespace(full_name: str, namespace: str) -> str | None:
+    """The graph name (as in bags: ``/quadrotor/odom``) of a fully qualified topic name of the
+    graph in ``namespace`` (``/`` or ``/NAME``), or None when the topic is outside it."""
+    if namespace in ("", "/"):
+        return full_name
+    prefix = namespace.rstrip("/") + "/"
+    return "/" + full_name[len(prefix):] if full_name.startswith(prefix) else None
 
 
 _PUBLISHER_DEPTH = 100

@@ -54,7 +54,7 @@ class GraphNode(Node):
     """
 
     def __init__(self, name: str, **kwargs: Any):
-        super().__init__(name, **kwargs)
+        super().__init__(name, **kwargs)  # its TimeSource subscribes /clock through create_subscription below
         self.steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         """Wall-clock timers: they run while sim time stands still (lock-step between flights)."""
         self._level = WARN
@@ -101,6 +101,14 @@ class GraphNode(Node):
         self._diagnostics.publish(array)
 
     # -- map -----------------------------------------------------------------------------------
+
+    def create_publisher(self, msg_type, topic: str, *args: Any, **kwargs: Any):
+        """rclpy's, with ``topic`` resolved in the node's namespace (``topics.relative``)."""
+        return super().create_publisher(msg_type, topics.relative(topic), *args, **kwargs)
+
+    def create_subscription(self, msg_type, topic: str, *args: Any, **kwargs: Any):
+        """rclpy's, with ``topic`` resolved in the node's namespace (``topics.relative``)."""
+        return super().create_subscription(msg_type, topics.relative(topic), *args, **kwargs)
 
     def wait_for_map(self, on_map: Callable[[SignedDistanceField], None]) -> None:
         """Call ``on_map(sdf)`` once with the latched /map/sdf, then drop the subscription."""

@@ -4,7 +4,10 @@ Subscriptions are raw (the serialised bytes go to the file untouched) with a dee
 (``topics.RECORDER_DEPTH``) and the durability of the topic's publishers (transient_local for
 the latched ones, so the map and the plan are in the bag however late they were published). The
 graph's own topics are subscribed at start-up; any other topic (``/rosout``,
-``/parameter_events``, a user's) is picked up when it appears. Log times are sim time (the
+``/parameter_events``, a user's) is picked up when it appears. In a namespaced graph
+(``bringup.py --namespace NAME``) only the topics in ``/NAME`` are recorded, under their names
+without it (``/quadrotor/odom``), so the bag reads like any other; its ``custom_data`` names the
+namespace. Log times are sim time (the
 node uses ``use_sim_time``), like ``ros2 bag record --use-sim-time``, so a replay runs at the
 flight's pace. On SIGINT or SIGTERM the recorder first takes what is already queued (until it
 has been idle for 0.3 s, at most 5 s), then closes the bag (``metadata.yaml`` written); it is
@@ -71,7 +74,8 @@ class RecorderNode(GraphNode):
         settings = declare_dataclass(self, "", RecorderSettings)
         path = settings.path
         self.exclude = set(settings.exclude)
-        custom = {"world": settings.world, "controller": settings.controller, "task": settings.task}
+        custom = {"world": settings.world, "controller": settings.controller, "task": settings.task,
+                  "namespace": self.get_namespace() if self.get_namespace() != "/" else ""}
         if not path:
             raise InputError("recorder needs parameter path (the bag folder to create)")
         if Path(path).exists():
@@ -122,10 +126,11 @@ class RecorderNode(GraphNode):
         self.subscribed.add(name)
 
     def _discover(self) -> None:
-        for name, types in self.get_topic_names_and_types():
-            if name in self.subscribed or name in self.exclude or not types:
+        for full_name, types in self.get_topic_names_and_types():
+            name = topics.in_namespace(full_name, self.get_namespace())  # a namespaced graph's bag reads as any other
+            if name is None or name in self.subscribed or name in self.exclude or not types:
                 continue
-            publishers = self.get_publishers_info_by_topic(name)
+            publishers = self.get_publishers_info_by_topic(full_name)
             if not publishers:
                 continue
             offered = [info.qos_profile for info in publishers]

@@ -207,7 +207,7 @@ class SimulatorNode(GraphNode):
         self.create_subscription(JointState, topics.CMD, self._on_command, topics.subscriber_qos(topics.CMD))
         self.create_subscription(String, topics.SUPERVISOR_MODE, self._on_mode, topics.subscriber_qos(topics.SUPERVISOR_MODE))
         self.create_subscription(Float64, topics.OOD_SCORE, self._on_score, topics.subscriber_qos(topics.OOD_SCORE))
-        self._action = ActionServer(self, FlyToGoal, topics.FLY_TO_GOAL, self._execute_action,
+        self._action = ActionServer(self, FlyToGoal, topics.relative(topics.FLY_TO_GOAL), self._execute_action,
                                     goal_callback=self._on_action_goal, cancel_callback=self._on_action_cancel)
         if self.settings.realtime:
             self.create_timer(self.quadrotor.dt, self._realtime_tick, clock=self.steady_clock)

@@ -82,8 +82,10 @@ class ControllerLink:
         self.namespace = namespace
         self.node_name = CONTROLLER_NODES.get(namespace, PLUGIN_NODE)
         """The node that answers on this link: its /diagnostics are the heartbeat."""
-        self.request_topic = topics.controller_request(namespace)
-        self._request = node.create_publisher(Odometry, self.request_topic, topics.publisher_qos(self.request_topic))
+        request_topic = topics.controller_request(namespace)
+        self._request = node.create_publisher(Odometry, request_topic, topics.publisher_qos(request_topic))
+        self.request_topic = self._request.topic_name
+        """The request topic's fully qualified name (in the node's namespace)."""
         self._replan = (node.create_publisher(Odometry, topics.SAFETY_REPLAN, topics.publisher_qos(topics.SAFETY_REPLAN))
                         if namespace == "safety" else None)
         self._on_answer = on_answer

@@ -29,7 +29,7 @@ from typing import Any
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from underground_ros.core.errors import InputError
-from underground_ros.ros import bag
+from underground_ros.ros import bag, topics
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.settings import ViewerSettings
@@ -128,8 +128,9 @@ class ViewerNode(GraphNode):
         wanted = set(self.wanted) - set(self.channels) - self._skipped
         if not wanted:
             return
-        for name, types in self.get_topic_names_and_types():
-            if name in wanted and types and self.get_publishers_info_by_topic(name):
+        for full_name, types in self.get_topic_names_and_types():
+            name = topics.in_namespace(full_name, self.get_namespace())  # channels carry the graph's names
+            if name in wanted and types and self.get_publishers_info_by_topic(full_name):
                 self._advertise(name, types[0])
 
     def definition(self, msgtype: str) -> str:
@@ -182,7 +183,7 @@ class ViewerNode(GraphNode):
                 self._latched.pop(topic, None)
 
     def _subscribe(self, topic: str, channel: Any) -> None:
-        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topics.relative(topic))]
         latched = bool(offered) and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
         reliable = bool(offered) and all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
         profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=_DEPTH,
