@@ -37,7 +37,7 @@ from underground_ros.core.control.costs import CostParams
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at
 from underground_ros.core.params import QuadrotorParams
-from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at
+from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at, goal_detour_field
 from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
 
 __all__ = ["FusedRolloutCost", "cost_weights_vector"]
@@ -222,6 +222,25 @@ class FusedRolloutCost:
                        self._values, self._origin, self._inverse_resolution,
                        detours, detour_origin, detour_inverse_resolution, rows, costs, clearances)
         return costs, clearances
+
+    def compile(self) -> None:
+        """Compile the kernel now, for the argument types of a control step (float32 commands).
+
+        numba compiles on first use otherwise: with a cold cache (a fresh checkout) that took
+        more than 10 s, inside a node's first answer, long enough for the supervisor to drop
+        the node for a missing heartbeat. A one-step rollout of one sequence without a detour
+        field, and (``goal_term: geodesic``) the detour field of a 4 x 4 x 4 free grid; nothing
+        of this object changes.
+        """
+        if self.detours is not None:
+            tiny = SignedDistanceField(values=np.full((4, 4, 4), 4.0, dtype=np.float32), origin=np.zeros(3),
+                                       resolution=1.0)
+            goal_detour_field(tiny, np.full(3, 1.5), self.quadrotor.radius, stride=1)
+        starts, goals = np.zeros((1, STATE_DIM)), np.zeros((1, 3))
+        controls = np.zeros((1, 1, CONTROL_DIM), dtype=np.float32)
+        _rollout_costs(starts, goals, controls, float(self.quadrotor.dt), self._model, self._weights,
+                       self._values, self._origin, self._inverse_resolution, self._no_detour, self._origin,
+                       1.0, np.full(1, -1, dtype=np.int64), np.empty(1), np.empty(1))
 
     def __call__(self, starts: ArrayLike, controls: NDArray, goals: ArrayLike) -> NDArray[np.float64]:
         """Costs C^n (N,) of (N, H, 4) sequences; see :meth:`costs_and_clearances`."""

@@ -112,6 +112,7 @@ class ControllerNode(GraphNode):
     def _on_map(self, sdf: SignedDistanceField) -> None:
         self.sdf = sdf
         self.controller = self.build(sdf)
+        self.prepare()
         if callable(getattr(self.controller, "sampled_rollouts", None)):
             topic = topics.controller_rollouts(self.namespace)
             self._rollouts = self.create_publisher(MarkerArray, topic, topics.publisher_qos(topic))
@@ -119,6 +120,9 @@ class ControllerNode(GraphNode):
         self.create_subscription(PoseStamped, topics.TASK_GOAL, self.on_goal, topics.subscriber_qos(topics.TASK_GOAL))
         self.subscribe_requests()
         self.set_status(OK, "ready")
+
+    def prepare(self) -> None:
+        """Work to do once the controller is built, before the node reports ready (none here)."""
 
     def on_goal(self, msg: PoseStamped) -> None:
         """A new flight: remember the goal; the next request resets the controller."""

@@ -51,6 +51,10 @@ class SamplingControllerNode(ControllerNode):
             self.controller.rollout_cost.set_weights(cost)
         self.get_logger().info("cost weights changed")
 
+    def prepare(self) -> None:
+        """Compile the fused rollout kernel before reporting ready (``FusedRolloutCost.compile``)."""
+        self.controller.rollout_cost.compile()
+
     def generator(self) -> torch.Generator:
         """The sampling generator, seeded as the controller factory seeds it."""
         return torch.Generator().manual_seed(self.sampling.seed)
