@@ -2,6 +2,7 @@
 /**:
   ros__parameters:
     path_stride: 4                   # the planner node shows every n-th plan step on /planner/path
+    niceness: 10                     # the planner process's nice value: a plan must not take the CPU from the control loop
     scp:
       state_trust_radius: 1.0        # r_s
       state_trust_decay: 0.95        # gamma_s

@@ -229,3 +229,25 @@ def test_sdf_message_validation():
         mutate(msg)
         with pytest.raises(ValueError, match=pattern):
             cv.message_to_sdf(msg)
+
+
+def test_batched_pose_twist_conversion_equals_the_matrix_helpers():
+    """pose_twist_to_states against the scalar helpers (quaternion -> matrix -> Z-Y-X angles), gimbal lock included."""
+    rng = np.random.default_rng(8)
+    count = 300
+    quaternions = rng.normal(size=(count, 4)) * rng.uniform(0.2, 5.0, (count, 1))  # not normalised
+    quaternions[0] = (0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4))  # pitch +pi/2 in map
+    positions, linear, angular = rng.normal(size=(count, 3)), rng.normal(size=(count, 3)), rng.normal(size=(count, 3))
+    states = cv.pose_twist_to_states(positions, quaternions, linear, angular)
+    flip = np.array([1.0, -1.0, -1.0])
+    for index in range(count):
+        rotation = np.diag(flip) @ cv.quaternion_to_matrix(quaternions[index]) @ np.diag(flip)  # R_ned_frd
+        np.testing.assert_allclose(states[index, 0:3], flip * positions[index], rtol=0, atol=0)
+        np.testing.assert_allclose(states[index, 3:6], cv.matrix_to_euler_zyx(rotation), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(states[index, 6:9], rotation @ (flip * linear[index]), atol=1e-12, rtol=0)
+        np.testing.assert_array_equal(states[index, 9:12], flip * angular[index])
+    assert states[0, 5] == 0.0 and abs(states[0, 4]) == pytest.approx(math.pi / 2)
+    with pytest.raises(ValueError, match="quaternion"):
+        cv.pose_twist_to_states(positions[:2], np.zeros((2, 4)), linear[:2], angular[:2])
+    with pytest.raises(ValueError, match="position"):
+        cv.pose_twist_to_states(np.full((1, 3), np.nan), quaternions[:1], linear[:1], angular[:1])

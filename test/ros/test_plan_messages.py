@@ -84,3 +84,46 @@ def test_cloud_is_the_rock_surface_in_the_map_frame():
     np.testing.assert_array_equal(back, points)
     centre = core_to_map_points(grid.origin + 2.5 * 0.5)
     np.testing.assert_allclose(back.mean(axis=0), centre, atol=1e-6)
+
+
+def test_a_serialized_trajectory_decodes_to_the_plan_as_the_message_does():
+    """The tracker reads plans from their bytes: the same states, controls and stamp as from the message."""
+    from rclpy.serialization import serialize_message
+    from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+    from underground_ros.ros.conversions import odometry_to_state
+
+    states, controls, params = flown_plan(60)
+    states[:, 3] = np.linspace(-3.0, 3.0, len(states))  # every heading, both signs
+    msg = pm.plan_to_trajectory(states, controls, params.dt, params.hover_command, STAMP)
+    stamp, back_states, back_controls = pm.serialized_trajectory_to_plan(serialize_message(msg))
+    assert stamp == STAMP.sec * 1_000_000_000 + STAMP.nanosec
+    np.testing.assert_allclose(back_states, states, atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(back_controls, controls)
+    for point, state in zip(msg.points, back_states, strict=True):  # each point as odometry would decode it
+        from nav_msgs.msg import Odometry
+
+        odometry = Odometry()
+        odometry.pose.pose.position.x, odometry.pose.pose.position.y, odometry.pose.pose.position.z = (
+            point.transforms[0].translation.x, point.transforms[0].translation.y, point.transforms[0].translation.z)
+        odometry.pose.pose.orientation = point.transforms[0].rotation
+        odometry.twist.twist = point.velocities[0]
+        np.testing.assert_array_equal(odometry_to_state(odometry), state)
+    empty = MultiDOFJointTrajectory()
+    empty.header.stamp = STAMP
+    stamp, no_states, no_controls = pm.serialized_trajectory_to_plan(serialize_message(empty))
+    assert no_states.shape == (0, 12) and no_controls.shape == (0, 4)
+
+
+def test_a_truncated_or_foreign_serialized_trajectory_is_refused():
+    from rclpy.serialization import serialize_message
+
+    states, controls, params = flown_plan(5)
+    data = serialize_message(pm.plan_to_trajectory(states, controls, params.dt, params.hover_command, STAMP))
+    for bad in (data[: len(data) // 2], data[:3], b"\x00\x07" + data[2:]):
+        with pytest.raises(ValueError):
+            pm.serialized_trajectory_to_plan(bad)
+    msg = pm.plan_to_trajectory(states, controls, params.dt, params.hover_command, STAMP)
+    msg.joint_names = ["base_link", "a", "b", "c", "d"]
+    with pytest.raises(ValueError, match="joints"):
+        pm.serialized_trajectory_to_plan(serialize_message(msg))

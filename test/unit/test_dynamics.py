@@ -293,3 +293,23 @@ def test_yaw_turns_removes_whole_turns_and_nothing_else():
     for toward, offset in zip(rng.uniform(-20.0, 20.0, 200), rng.uniform(-3.1, 3.1, 200), strict=True):
         assert dynamics.yaw_turns(toward + offset, toward) == 0.0  # within a half turn: exactly nothing to remove
     assert dynamics.yaw_turns(10 * np.pi + 0.2) == pytest.approx(10 * np.pi)
+
+
+def test_compiled_closed_loop_rollout_equals_the_step_loop(params: QuadrotorParams) -> None:
+    """The tracker's line search flies u = u_nom + alpha d + K (s - s_nom); the kernel equals stepping it."""
+    rng = np.random.default_rng(11)
+    steps = 30
+    nominal_controls = hover_control(params) + rng.normal(0.0, 0.2, (steps, 4))
+    nominal_states = dynamics.rollout(hover_state(np.array([1.0, -2.0, 3.0])), nominal_controls, params)
+    gains = rng.normal(0.0, 0.05, (steps, 4, 12))
+    feedforward = rng.normal(0.0, 0.1, (steps, 4))
+    start = nominal_states[0] + rng.normal(0.0, 0.05, 12)
+    states, controls = dynamics.closed_loop_rollout(start, nominal_states, nominal_controls, gains, feedforward, 0.5,
+                                                    params)
+    expected_state = start
+    for t in range(steps):
+        control = nominal_controls[t] + 0.5 * feedforward[t] + gains[t] @ (expected_state - nominal_states[t])
+        np.testing.assert_allclose(controls[t], control, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(states[t], expected_state, rtol=1e-12, atol=1e-12)
+        expected_state = step(expected_state, control, params)
+    np.testing.assert_allclose(states[-1], expected_state, rtol=1e-12, atol=1e-12)

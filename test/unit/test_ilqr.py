@@ -17,6 +17,7 @@ from underground_ros.core.control.ilqr import (
     shift_sequence,
     tracking_weights,
 )
+from underground_ros.core.control.riccati import riccati_pass
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import TrackerParams
 
@@ -364,3 +365,56 @@ def test_regularised_backward_pass_reduces_to_riccati(lti_problem):
     np.testing.assert_allclose(tiny_expected, exact_expected, rtol=1e-8)
     # Predicted decrease of a Newton step on a quadratic model: dV2 = -dV1 / 2 < 0 < -dV1.
     assert exact_expected[0] < 0.0 and exact_expected[1] == pytest.approx(-0.5 * exact_expected[0])
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.3])
+def test_compiled_riccati_pass_equals_the_textbook_recursion(rho):
+    """The compiled backward pass against Tassa et al.'s update, written out in numpy, on a time-varying system."""
+    rng = np.random.default_rng(5)
+    steps, n_state, n_control = 17, 6, 3
+    a_batch = np.eye(n_state) + rng.normal(scale=0.1, size=(steps, n_state, n_state))
+    b_batch = rng.normal(scale=0.3, size=(steps, n_state, n_control))
+    cost_terms = np.zeros((steps, n_state + n_control, n_state + 1))
+    for t in range(steps):
+        root = rng.normal(size=(n_state, n_state))
+        cost_terms[t, :n_state, :n_state] = root @ root.T / n_state
+    cost_terms[:, :, n_state] = rng.normal(size=(steps, n_state + n_control))
+    cost_terms[:, n_state:, :n_state] = rng.normal(scale=0.05, size=(steps, n_control, n_state))  # l_ux
+    cost_uu = np.stack([np.diag(rng.uniform(0.5, 2.0, n_control)) for _ in range(steps)])
+    value_final = np.concatenate([2.0 * np.eye(n_state), rng.normal(size=(n_state, 1))], axis=1)
+
+    solutions = np.empty((steps, n_control, n_state + 1))
+    ok, dv1, dv2 = riccati_pass(a_batch, b_batch, cost_terms, cost_uu, value_final, rho, solutions)
+
+    v_xx, v_x = value_final[:, :n_state], value_final[:, n_state]
+    expected_dv1 = expected_dv2 = 0.0
+    for t in range(steps - 1, -1, -1):
+        a, b = a_batch[t], b_batch[t]
+        q_xx = cost_terms[t, :n_state, :n_state] + a.T @ v_xx @ a
+        q_x = cost_terms[t, :n_state, n_state] + a.T @ v_x
+        q_ux = cost_terms[t, n_state:, :n_state] + b.T @ v_xx @ a
+        q_u = cost_terms[t, n_state:, n_state] + b.T @ v_x
+        q_uu = cost_uu[t] + b.T @ v_xx @ b
+        regularised = np.linalg.inv(q_uu + rho * np.eye(n_control))
+        gain, feedforward = -regularised @ q_ux, -regularised @ q_u
+        np.testing.assert_allclose(-solutions[t, :, :n_state], gain, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(-solutions[t, :, n_state], feedforward, rtol=1e-9, atol=1e-11)
+        v_x = q_x + gain.T @ q_uu @ feedforward + gain.T @ q_u + q_ux.T @ feedforward
+        v_xx = q_xx + gain.T @ q_uu @ gain + gain.T @ q_ux + q_ux.T @ gain
+        v_xx = 0.5 * (v_xx + v_xx.T)
+        expected_dv1 += feedforward @ q_u
+        expected_dv2 += 0.5 * feedforward @ q_uu @ feedforward
+    assert ok
+    assert dv1 == pytest.approx(expected_dv1, rel=1e-9) and dv2 == pytest.approx(expected_dv2, rel=1e-9)
+
+
+def test_the_riccati_pass_reports_an_indefinite_q_uu():
+    steps, n_state, n_control = 4, 2, 1
+    solutions = np.empty((steps, n_control, n_state + 1))
+    cost_uu = np.full((steps, 1, 1), -1.0)  # negative curvature in u: not positive definite
+    ok, _, _ = riccati_pass(np.tile(np.eye(2), (steps, 1, 1)), np.zeros((steps, 2, 1)),
+                            np.zeros((steps, 3, 3)), cost_uu, np.zeros((2, 3)), 0.0, solutions)
+    assert not ok
+    ok, _, _ = riccati_pass(np.tile(np.eye(2), (steps, 1, 1)), np.zeros((steps, 2, 1)),
+                            np.zeros((steps, 3, 3)), cost_uu, np.zeros((2, 3)), 2.0, solutions)
+    assert ok  # rho = 2 makes Q_uu + rho I = 1

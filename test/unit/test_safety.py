@@ -271,3 +271,52 @@ def test_a_plan_that_arrives_for_an_earlier_step_is_not_flown_from_a_later_one(s
     assert command is not None and controller.status == "tracking"
     assert len(controller.plans) == 2
     np.testing.assert_allclose(controller.plans[-1].states[0, :3], later[:3], atol=1e-9)
+
+
+def _realtime_controller(sdf, source) -> SafetyController:
+    return SafetyController(QUAD, TRACKER, REPLANNING, source, fly_while_planning=True)
+
+
+def test_flying_while_planning_hovers_at_the_start_then_joins_the_plan_where_the_vehicle_is(short_plan, block):
+    """Realtime: every step gets a command; the plan that arrives later is flown from where the vehicle is, not re-made."""
+    planner, _, start, goal = short_plan
+    source = _PendingFirst(planner)
+    controller = _realtime_controller(block.sdf, source)
+    state = dynamics.hover_state(start)
+    controller.reset(state, goal)
+    for step in range(40):  # one second of waiting for the planner
+        command = controller.command(step * QUAD.dt, state)
+        assert command is not None and np.all(np.isfinite(command))
+        state = dynamics.step(state, command, QUAD)
+    assert controller.status == "plan pending" and np.linalg.norm(state[:3] - start) < 0.05
+    source.ready = True
+    for step in range(40, 200):
+        state = dynamics.step(state, controller.command(step * QUAD.dt, state), QUAD)
+    assert len(controller.plans) == 1 and controller.status == "tracking"
+    np.testing.assert_allclose(controller.plans[0].states[0, :3], start, atol=1e-9)  # the plan asked for at the start
+    assert np.linalg.norm(state[:3] - goal) < np.linalg.norm(start - goal) - 3.0  # and flown on from there
+
+
+def test_flying_while_planning_follows_the_old_plan_while_a_replan_is_pending(short_plan, block):
+    planner, _, start, goal = short_plan
+    source = _PendingFirst(planner)
+    source.ready = True
+    controller = _realtime_controller(block.sdf, source)
+    state = dynamics.hover_state(start)
+    controller.reset(state, goal)
+    for step in range(40):
+        state = dynamics.step(state, controller.command(step * QUAD.dt, state), QUAD)
+    source.ready = False
+    controller.request_replan()
+    asked_from = state.copy()
+    reference = controller.plans[0].states
+    for step in range(40, 80):
+        command = controller.command(step * QUAD.dt, state)
+        assert command is not None
+        state = dynamics.step(state, command, QUAD)
+    assert controller.status == "plan pending"
+    assert np.linalg.norm(state[:3] - reference[80, :3]) < 0.3  # still on the first plan, one second later
+    source.ready = True
+    controller.command(80 * QUAD.dt, state)
+    assert len(controller.plans) == 2 and controller.status == "tracking"
+    np.testing.assert_allclose(controller.plans[1].states[0, :3], asked_from[:3], atol=1e-6)  # asked at the request

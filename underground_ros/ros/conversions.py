@@ -53,6 +53,8 @@ __all__ = [
     "quaternion_to_matrix",
     "state_to_odometry",
     "odometry_to_state",
+    "pose_twist_to_state",
+    "pose_twist_to_states",
     "controls_to_joint_state",
     "joint_state_to_controls",
     "pose_to_goal",
@@ -266,21 +268,65 @@ def odometry_to_state(msg: Odometry) -> NDArray[np.float64]:
     """
     pose, twist = msg.pose.pose, msg.twist.twist
     orientation = pose.orientation
-    rotation_map_flu = quaternion_to_matrix((orientation.x, orientation.y, orientation.z, orientation.w))
-    rotation_ned_frd = _F @ rotation_map_flu @ _F
-    position = map_to_core_points(
-        _finite_vector((pose.position.x, pose.position.y, pose.position.z), 3, "position")
-    )
-    linear_flu = _finite_vector((twist.linear.x, twist.linear.y, twist.linear.z), 3, "linear velocity")
-    angular_flu = _finite_vector((twist.angular.x, twist.angular.y, twist.angular.z), 3, "angular velocity")
-    yaw, pitch, roll = matrix_to_euler_zyx(rotation_ned_frd)
+    return pose_twist_to_state((pose.position.x, pose.position.y, pose.position.z),
+                               (orientation.x, orientation.y, orientation.z, orientation.w),
+                               (twist.linear.x, twist.linear.y, twist.linear.z),
+                               (twist.angular.x, twist.angular.y, twist.angular.z))
 
-    state = np.empty(12)
-    state[0:3] = position
-    state[3:6] = (yaw, pitch, roll)
-    state[6:9] = rotation_ned_frd @ (FLIP * linear_flu)
-    state[9:12] = FLIP * angular_flu
-    return state
+
+def pose_twist_to_state(position: ArrayLike, quaternion: ArrayLike, linear: ArrayLike,
+                        angular: ArrayLike) -> NDArray[np.float64]:
+    """The core state (12,) of one pose and twist; see :func:`pose_twist_to_states`.
+
+    Raises:
+        ValueError: a value is not finite or the quaternion is zero.
+    """
+    shapes = {"position": 3, "quaternion": 4, "linear velocity": 3, "angular velocity": 3}
+    vectors = [_finite_vector(value, size, what)[None, :]
+               for value, (what, size) in zip((position, quaternion, linear, angular), shapes.items(), strict=True)]
+    return pose_twist_to_states(*vectors)[0]
+
+
+def pose_twist_to_states(positions: NDArray[np.float64], quaternions: NDArray[np.float64], linear: NDArray[np.float64],
+                         angular: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Core states (N, 12) [core NED / FRD] of poses in ``map`` and twists in base_link (FLU), as in odometry.
+
+    The inverse of :func:`state_to_odometry`, vectorised (a plan's 200 points at once).
+
+    Args:
+        positions: (N, 3) [m; map, z up].
+        quaternions: (N, 4) orientations of base_link in ``map``, (x, y, z, w); normalised here.
+        linear: (N, 3) velocities [m/s; base_link FLU].
+        angular: (N, 3) body rates [rad/s; base_link FLU].
+
+    Raises:
+        ValueError: a value is not finite or a quaternion is (near) zero.
+    """
+    for values, what in ((positions, "position"), (linear, "linear velocity"), (angular, "angular velocity")):
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{what} must be finite")
+    q = np.asarray(quaternions, dtype=np.float64)
+    norms = np.linalg.norm(q, axis=1)
+    if not np.all(np.isfinite(q)) or np.any(norms < 1e-9):
+        raise ValueError("orientation quaternion must be finite and non-zero")
+    x, y, z, w = (q / norms[:, None]).T
+    # R_ned_frd = F R_map_flu F with F = diag(1, -1, -1): entry (i, j) of R_map_flu times F_i F_j.
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), -(2 * (x * y - z * w)), -(2 * (x * z + y * w))
+    r10, r11, r12 = -(2 * (x * y + z * w)), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    r20, r21, r22 = -(2 * (x * z - y * w)), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    horizontal = np.hypot(r00, r10)
+    upright = horizontal > _GIMBAL_EPS  # else gimbal lock: roll 0, the whole heading in yaw
+    states = np.empty((q.shape[0], 12))
+    states[:, 0:3] = map_to_core_points(positions)
+    states[:, 3] = np.where(upright, np.arctan2(r10, r00), np.arctan2(-r01, r11))
+    states[:, 4] = np.arctan2(-r20, horizontal)
+    states[:, 5] = np.where(upright, np.arctan2(r21, r22), 0.0)
+    vx, vy, vz = (FLIP * np.asarray(linear, dtype=np.float64)).T
+    states[:, 6] = r00 * vx + r01 * vy + r02 * vz
+    states[:, 7] = r10 * vx + r11 * vy + r12 * vz
+    states[:, 8] = r20 * vx + r21 * vy + r22 * vz
+    states[:, 9:12] = FLIP * np.asarray(angular, dtype=np.float64)
+    return states
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, Transform, Twist
 from nav_msgs.msg import Path
 from numpy.typing import ArrayLike, NDArray
+from rclpy.serialization import serialize_message
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -33,7 +34,8 @@ from underground_ros.ros.conversions import (
     BODY_FRAME,
     MAP_FRAME,
     ROTOR_NAMES,
-    odometry_to_state,
+    pose_twist_to_state,
+    pose_twist_to_states,
     seconds_to_ns,
     state_to_odometry,
 )
@@ -42,6 +44,7 @@ __all__ = [
     "TRAJECTORY_JOINTS",
     "plan_to_trajectory",
     "trajectory_to_plan",
+    "serialized_trajectory_to_plan",
     "request_message",
     "request_from_message",
     "path_message",
@@ -68,15 +71,9 @@ def _state_point(state: NDArray[np.float64], stamp: Time) -> tuple[Transform, Tw
 
 
 def _point_state(transform: Transform, twist: Twist) -> NDArray[np.float64]:
-    from nav_msgs.msg import Odometry
-
-    odometry = Odometry()
-    pose = odometry.pose.pose
-    pose.position.x, pose.position.y, pose.position.z = (
-        transform.translation.x, transform.translation.y, transform.translation.z)
-    pose.orientation = transform.rotation
-    odometry.twist.twist = twist
-    return odometry_to_state(odometry)
+    t, q = transform.translation, transform.rotation
+    return pose_twist_to_state((t.x, t.y, t.z), (q.x, q.y, q.z, q.w), (twist.linear.x, twist.linear.y, twist.linear.z),
+                               (twist.angular.x, twist.angular.y, twist.angular.z))
 
 
 def plan_to_trajectory(states: ArrayLike, controls: ArrayLike, dt: float, hover: float, stamp: Time) -> MultiDOFJointTrajectory:
@@ -115,15 +112,87 @@ def trajectory_to_plan(msg: MultiDOFJointTrajectory) -> tuple[NDArray[np.float64
     Raises:
         ValueError: other joints, or a point without a transform and velocity per joint.
     """
-    if tuple(msg.joint_names) != TRAJECTORY_JOINTS:
-        raise ValueError(f"trajectory joints must be {', '.join(TRAJECTORY_JOINTS)}, got {list(msg.joint_names)}")
-    states, controls = [], []
-    for point in msg.points:
-        if len(point.transforms) != len(TRAJECTORY_JOINTS) or len(point.velocities) != len(TRAJECTORY_JOINTS):
+    return serialized_trajectory_to_plan(serialize_message(msg))[1:]
+
+
+class _CdrReader:
+    """Reads the primitives of a serialized ROS 2 message (XCDR1: a 4-byte encapsulation header,
+    then fields aligned to their own size, counted from the end of the header)."""
+
+    def __init__(self, data: bytes) -> None:
+        if len(data) < 4 or data[1] not in (0, 1):
+            raise ValueError("not a CDR-serialized message")
+        self.data = data
+        self.little = data[1] == 1
+        self.offset = 4
+
+    def _take(self, size: int, count: int = 1) -> int:
+        self.offset += -(self.offset - 4) % size  # align
+        start = self.offset
+        self.offset += size * count
+        if self.offset > len(self.data):
+            raise ValueError("serialized message is truncated")
+        return start
+
+    def uint32(self) -> int:
+        start = self._take(4)
+        return int.from_bytes(self.data[start:start + 4], "little" if self.little else "big")
+
+    def string(self) -> str:
+        length = self.uint32()
+        start = self._take(1, length)
+        return bytes(self.data[start:start + length]).rstrip(b"\x00").decode("utf-8", errors="replace")
+
+    def doubles(self, count: int) -> NDArray[np.float64]:
+        if count == 0:
+            return np.empty(0)
+        start = self._take(8, count)
+        return np.frombuffer(self.data, dtype="<f8" if self.little else ">f8", count=count, offset=start)
+
+
+def serialized_trajectory_to_plan(data: bytes) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+    """A serialized /planner/trajectory (the bytes of a raw subscription) to (stamp [ns], states
+    (N, 12), controls (N-1, 4)) [core frame].
+
+    Read straight from the bytes: a plan is ~200 points of five transforms and five twists, and
+    rclpy's message objects for them took 60-80 ms to build, and as long again to convert, inside
+    the tracker's 25 ms control period.
+
+    An empty trajectory (the planner's "no usable plan") gives no states and no controls.
+
+    Raises:
+        ValueError: not such a message, other joints, or a point without a transform and velocity per joint.
+    """
+    reader = _CdrReader(data)
+    seconds = reader.uint32()
+    seconds -= (seconds >> 31) << 32  # int32
+    stamp_ns = seconds * _NS + reader.uint32()
+    reader.string()  # frame_id
+    joints = tuple(reader.string() for _ in range(reader.uint32()))
+    count = reader.uint32()
+    if count == 0:  # "no usable plan"
+        return stamp_ns, np.empty((0, 12)), np.empty((0, 4))
+    if joints != TRAJECTORY_JOINTS:
+        raise ValueError(f"trajectory joints must be {', '.join(TRAJECTORY_JOINTS)}, got {list(joints)}")
+    if count > len(data):
+        raise ValueError("serialized message is truncated")
+    poses = np.empty((count, 7))  # base_link's translation x, y, z and rotation x, y, z, w
+    twists_flu = np.empty((count, 6))  # base_link's linear x, y, z and angular x, y, z
+    commands = np.empty((count, 4))
+    for index in range(count):
+        transforms = reader.uint32()
+        pose = reader.doubles(7 * transforms)  # (translation x, y, z, rotation x, y, z, w) per joint
+        twists = reader.uint32()
+        velocity = reader.doubles(6 * twists)  # (linear x, y, z, angular x, y, z) per joint
+        reader.doubles(6 * reader.uint32())  # accelerations (unused)
+        reader.uint32(), reader.uint32()  # time_from_start
+        if transforms != len(TRAJECTORY_JOINTS) or twists != len(TRAJECTORY_JOINTS):
             raise ValueError("every trajectory point needs a transform and a velocity per joint")
-        states.append(_point_state(point.transforms[0], point.velocities[0]))
-        controls.append([twist.angular.z for twist in point.velocities[1:]])
-    return np.array(states).reshape(-1, 12), np.array(controls, dtype=np.float64).reshape(-1, 4)[:-1]
+        poses[index] = pose[0:7]
+        twists_flu[index] = velocity[0:6]
+        commands[index] = velocity[6 + 5::6]  # angular.z of each rotor joint
+    states = pose_twist_to_states(poses[:, 0:3], poses[:, 3:7], twists_flu[:, 0:3], twists_flu[:, 3:6])
+    return stamp_ns, states, commands[:-1]
 
 
 def request_message(state: ArrayLike, goal: ArrayLike, stamp: Time) -> MultiDOFJointTrajectory:

@@ -103,9 +103,14 @@ class PlannerSettings:
 
     path_stride: int = 4
     """Publish every n-th plan step on /planner/path."""
+    niceness: int = 10
+    """The planner process's nice value (0-19; it is only ever raised): a solve takes a second or
+    more of one core, and on a small computer it must not take the CPU from the 40 Hz control loop."""
 
     def __post_init__(self) -> None:
-        check_numbers(self, positive=("path_stride",))
+        check_numbers(self, positive=("path_stride",), non_negative=("niceness",))
+        if self.niceness > 19:
+            raise InputError(f"planner parameter niceness must be in 0..19, got {self.niceness}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -61,15 +61,15 @@ from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dpotrf as _potrf
-from scipy.linalg.lapack import dpotrs as _potrs
 
+from underground_ros.core.control.riccati import riccati_pass
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import TrackerParams
 
 __all__ = [
     "StepFunction",
     "JacobiansFunction",
+    "ClosedLoopFunction",
     "DiscreteDynamics",
     "IlqrSettings",
     "IlqrResult",
@@ -93,6 +93,14 @@ class JacobiansFunction(Protocol):
     def __call__(self, states: Array, controls: Array, /) -> tuple[Array, Array]: ...
 
 
+class ClosedLoopFunction(Protocol):
+    """``u_t = u_nom_t + alpha d_t + K_t (s_t - s_nom_t)`` flown from s0 (n,): nominal states (T, n),
+    nominal controls (T-1, m), K (T-1, m, n), d (T-1, m), alpha -> (states (T, n), controls (T-1, m))."""
+
+    def __call__(self, initial_state: Array, nominal_states: Array, nominal_controls: Array, gains: Array,
+                 feedforward: Array, alpha: float, /) -> tuple[Array, Array]: ...
+
+
 @dataclasses.dataclass(frozen=True)
 class DiscreteDynamics:
     """A discrete-time model as the solver sees it."""
@@ -101,11 +109,37 @@ class DiscreteDynamics:
     """One step: state (n,), control (m,) -> next state (n,)."""
     jacobians_batch: JacobiansFunction
     """Vectorised Jacobians: states (N, n), controls (N, m) -> (df/ds (N, n, n), df/du (N, n, m))."""
+    closed_loop: ClosedLoopFunction | None = None
+    """Optional compiled closed-loop rollout, equal to the loop over ``step`` in
+    :meth:`closed_loop_rollout` (the rollouts are most of a solve once the backward pass is compiled)."""
+
+    def closed_loop_rollout(self, initial_state: Array, nominal_states: Array, nominal_controls: Array,
+                            gains: Array, feedforward: Array, alpha: float) -> tuple[Array, Array]:
+        """Fly the control law ``u_t = u_nom_t + alpha d_t + K_t (s_t - s_nom_t)`` from s0 (n,).
+
+        Returns:
+            the states (T, n) (``states[0] = s0``) and the controls applied (T-1, m).
+        """
+        if self.closed_loop is not None:
+            return self.closed_loop(initial_state, nominal_states, nominal_controls, gains, feedforward, alpha)
+        step = self.step
+        states = np.empty((nominal_controls.shape[0] + 1, initial_state.shape[0]))
+        controls = np.empty_like(nominal_controls)
+        states[0] = initial_state
+        for t in range(nominal_controls.shape[0]):
+            controls[t] = nominal_controls[t] + alpha * feedforward[t] + gains[t] @ (states[t] - nominal_states[t])
+            states[t + 1] = step(states[t], controls[t])
+        return states, controls
 
     def rollout(self, initial_state: ArrayLike, controls: ArrayLike) -> Array:
         """Open-loop rollout: s0 (n,), controls (T-1, m) -> states (T, n), ``states[0] = s0``."""
         state = np.asarray(initial_state, dtype=np.float64)
         controls = np.asarray(controls, dtype=np.float64)
+        if self.closed_loop is not None:  # the compiled rollout with no feedback
+            steps, n_control = controls.shape
+            no_gains = np.zeros((steps, n_control, state.shape[0]))
+            return self.closed_loop(state, np.zeros((steps + 1, state.shape[0])), controls, no_gains,
+                                    np.zeros_like(controls), 0.0)[0]
         states = np.empty((controls.shape[0] + 1, state.shape[0]))
         states[0] = state
         step = self.step
@@ -721,24 +755,15 @@ class AlIlqr:
         n_ext = n_state + 1
         steps = controls.shape[0]
         a_batch, b_batch = self.dynamics.jacobians_batch(states[:-1], controls)
-        # The value function is kept as one (n, n+1) block V = [V_xx | V_x]. With the extended
-        # Jacobian E_t = [[A, 0, B], [0, 1, 0]] ((n+1, n+1+m)) and J_t = [A B]^T ((n+m, n)),
-        # J_t (V E_t) = [[A'V_xx A, A'V_x, A'V_xx B], [B'V_xx A, B'V_x, B'V_xx B]]: two matmuls
-        # give every second-order term of the Q-function.
-        extended = np.zeros((steps, n_ext, n_ext + n_control))
-        extended[:, :n_state, :n_state] = a_batch
-        extended[:, :n_state, n_ext:] = b_batch
-        extended[:, n_state, n_state] = 1.0
-        stacked_t = np.concatenate([a_batch, b_batch], axis=2).transpose(0, 2, 1).copy()  # (T-1, n+m, n)
-
+        a_batch = np.ascontiguousarray(a_batch, dtype=np.float64)  # the linear test bed broadcasts one A
+        b_batch = np.ascontiguousarray(b_batch, dtype=np.float64)
         # Cost derivatives, vectorised over time (l_t has no 1/2, hence the factors 2).
         lam, mu, control_ref = problem.multipliers, problem.penalty, problem.control_ref
         error = states - problem.reference
         values = self.constraints(controls)
         active = ((values >= 0.0) | (lam > 0.0)).astype(np.float64) * mu
         dual = lam + active * values  # dL_A/dc; c_u = [I; -I]
-        # First-order and mixed cost terms per step, stacked like the rows of J_t (V E_t):
-        # rows :n = [l_xx | l_x], rows n: = [l_ux = 0 | l_u].
+        # First-order and mixed cost terms per step: rows :n = [l_xx | l_x], rows n: = [l_ux = 0 | l_u].
         cost_terms = np.zeros((steps, n_state + n_control, n_ext))
         cost_terms[:, :n_state, :n_state] = 2.0 * self.state_weight
         cost_terms[:, :n_state, n_state] = 2.0 * error[:-1] @ self.state_weight
@@ -752,53 +777,11 @@ class AlIlqr:
         value_final[:, :n_state] = self.final_state_weight
         value_final[:, n_state] = self.final_state_weight @ error[-1]
 
-        # Python lists of per-step views: cheaper to index in the loop than the 3-d arrays.
-        extended_list, stacked_list = list(extended), list(stacked_t)
-        terms_list, cost_uu_list = list(cost_terms), list(cost_uu)
-        eye = np.eye(n_control)
-        matmul = np.matmul
+        solutions = np.empty((steps, n_control, n_ext))  # Q_uu^-1 [Q_ux | Q_u] per step
         while True:
-            value = value_final
-            dv1 = 0.0
-            dv2 = 0.0
-            failed = False
-            solutions: list[Array] = []  # -[K_t | d_t], from t = T-2 down to 0
-            for t in range(steps - 1, -1, -1):
-                blocks = matmul(stacked_list[t], matmul(value, extended_list[t]))
-                q_first = blocks[:, :n_ext] + terms_list[t]  # [[Q_xx | Q_x], [Q_ux | Q_u]]
-                q_uu = blocks[n_state:, n_ext:] + cost_uu_list[t]
-                factor, info = _potrf(q_uu + rho * eye if rho > 0.0 else q_uu, lower=1, clean=0)
-                if info != 0:
-                    failed = True
-                    break
-                q_control = q_first[n_state:]
-                solution, info = _potrs(factor, q_control, lower=1)
-                solutions.append(solution)
-                q_u = q_control[:, n_state]
-                step_ff = solution[:, n_state]  # -d_t
-                q_ux = q_control[:, :n_state]
-                if rho == 0.0:
-                    # Q_uu K = -Q_ux and Q_uu d = -Q_u: V = [Q_xx | Q_x] - Q_ux' Q_uu^-1 [Q_ux | Q_u].
-                    value = q_first[:n_state] - q_ux.T @ solution
-                    reduction = step_ff @ q_u
-                    dv1 -= reduction
-                    dv2 += 0.5 * reduction
-                else:
-                    # Regularised gains: the full update with the unregularised Q_uu (Tassa et al.).
-                    gain_ff = -solution  # [K | d]
-                    gain = gain_ff[:, :n_state]
-                    value = q_first[:n_state] + gain.T @ (q_uu @ gain_ff + q_control) + q_ux.T @ gain_ff
-                    dv1 -= step_ff @ q_u
-                    dv2 += 0.5 * step_ff @ q_uu @ step_ff
-                if t % 8 == 0:
-                    # V_xx is symmetric up to rounding; re-symmetrise now and then so that it
-                    # cannot drift on long horizons (Q_uu's Cholesky reads one triangle only).
-                    square = value[:, :n_state]
-                    square += square.T.copy()
-                    square *= 0.5
-            if not failed:
-                stacked = np.stack(solutions[::-1])
-                return -stacked[:, :, :n_state], -stacked[:, :, n_state], (dv1, dv2), rho
+            ok, dv1, dv2 = riccati_pass(a_batch, b_batch, cost_terms, cost_uu, value_final, rho, solutions)
+            if ok:
+                return -solutions[:, :, :n_state], -solutions[:, :, n_state], (dv1, dv2), rho
             rho = max(settings.regularization_min, rho * settings.regularization_factor)
             if rho > settings.regularization_max:
                 return None, np.zeros((steps, n_control)), (0.0, 0.0), rho
@@ -814,21 +797,10 @@ class AlIlqr:
         problem: _Subproblem,
     ) -> tuple[Array, Array, float] | None:
         """Closed-loop rollouts with alpha = 1, 1/2, ...; the first that decreases L_A enough."""
-        step = self.dynamics.step
-        state0 = problem.initial_state
-        steps = controls.shape[0]
-        new_states = np.empty_like(states)
-        new_controls = np.empty_like(controls)
         alpha = 1.0
         for _ in range(self.settings.line_search_steps):
-            new_states[0] = state0
-            state = state0
-            shifted = controls + alpha * feedforward
-            for t in range(steps):
-                control = shifted[t] + gains[t] @ (state - states[t])
-                new_controls[t] = control
-                state = step(state, control)
-                new_states[t + 1] = state
+            new_states, new_controls = self.dynamics.closed_loop_rollout(
+                problem.initial_state, states, controls, gains, feedforward, alpha)
             if np.all(np.isfinite(new_states)):
                 new_cost = self._subproblem_cost(new_states, new_controls, problem)
                 predicted = -(alpha * expected[0] + alpha * alpha * expected[1])

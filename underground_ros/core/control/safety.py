@@ -22,7 +22,13 @@ Plans come from a :class:`PlanSource` given to the constructor: a local
 a client of the planner node that answers "pending" (``None``) until the node's plan is in. A
 pending plan is an explicit state of the controller (:attr:`SafetyController.pending_plan`):
 :meth:`SafetyController.command` returns ``None`` for the step, and the same step asked again
-once the plan has arrived flies exactly what the in-process controller flies.
+once the plan has arrived flies exactly what the in-process controller flies (lock-step).
+
+When the vehicle does not wait for the plan (``fly_while_planning``: the graph in realtime,
+where the simulator steps on the wall clock while the planner works), every step gets a
+command: while a plan is pending the controller goes on tracking what it tracked (the previous
+plan, or a hover where the flight began), and a plan that arrives is joined at its state
+nearest the vehicle, since the vehicle has moved on from the state the plan was asked from.
 """
 
 from __future__ import annotations
@@ -83,12 +89,15 @@ class SafetyController:
         tracker: AL-iLQR hyperparameters (``config/tracker.yaml``, section ``tracker``).
         settings: re-planning rules (section ``replanning``).
         planner: where plans come from.
+        fly_while_planning: command every step while a plan is pending (see the module
+            docstring); ``False``: a step whose plan is pending gets ``None``.
     """
 
     mode = "safety"
 
     def __init__(self, quadrotor: QuadrotorParams, tracker: TrackerParams, settings: SafetySettings,
-                 planner: PlanSource):
+                 planner: PlanSource, fly_while_planning: bool = False):
+        self.fly_while_planning = fly_while_planning
         self.quadrotor = quadrotor
         self.tracker_params = tracker
         self.settings = settings
@@ -96,6 +105,8 @@ class SafetyController:
         model_dynamics = DiscreteDynamics(
             step=lambda s, u: dynamics.step(s, u, quadrotor),
             jacobians_batch=lambda s, u: dynamics.step_jacobians_batch(s, u, quadrotor),
+            closed_loop=lambda s0, states, controls, gains, feedforward, alpha: dynamics.closed_loop_rollout(
+                s0, states, controls, gains, feedforward, alpha, quadrotor),
         )
         self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, quadrotor.u_min),
                                         np.full(4, quadrotor.u_max))
@@ -118,7 +129,22 @@ class SafetyController:
         self._previous: IlqrResult | None = None
         self.pending_plan: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         """(state (12,), goal (3,)) of the plan asked of the planner and not yet in; ``None`` when
-        no plan is pending. While one is, :meth:`command` returns ``None``."""
+        no plan is pending. While one is, :meth:`command` returns ``None`` (unless
+        ``fly_while_planning``)."""
+        self._asked_step = 0
+        """Control step at which the pending plan was asked for."""
+
+    def compile(self) -> None:
+        """Load the tracker's compiled kernels now (one solve about a hover; nothing of this object changes).
+
+        numba loads or compiles each kernel on first use: without this, the first step of the
+        first flight took over 0.1 s, long enough for the supervisor to call the answer stale in
+        realtime.
+        """
+        hover_state = dynamics.hover_state(np.zeros(3))
+        horizon = self.tracker_params.horizon_steps
+        self._ilqr.solve(hover_state, np.tile(hover_state, (horizon + 1, 1)), np.tile(self._hover, (horizon, 1)),
+                         u_ref=np.tile(self._hover, (horizon, 1)))
 
     # -- planning ---------------------------------------------------------------------------
 
@@ -146,12 +172,15 @@ class SafetyController:
         self._failed_plans = 0  # a new goal starts the back-off afresh
         self._replan(np.asarray(state, dtype=np.float64), raise_errors=False)
 
-    def _hold_here(self, state: NDArray[np.float64], reason: str) -> None:
-        hold = dynamics.hover_state(state[:3], yaw=float(state[3]))
-        self._reference_states = hold[None, :]
+    def _track_hover_at(self, state: NDArray[np.float64]) -> None:
+        """Make a hover at ``state``'s position and heading the reference."""
+        self._reference_states = dynamics.hover_state(state[:3], yaw=float(state[3]))[None, :]
         self._reference_controls = np.zeros((0, 4))
         self._plan_step = self._step
         self._previous = None
+
+    def _hold_here(self, state: NDArray[np.float64], reason: str) -> None:
+        self._track_hover_at(state)
         self._failed_plans += 1
         # One warning per reason: a retry that fails the same way again is not news.
         level = logging.DEBUG if self.status == f"hover: {reason}" else logging.WARNING
@@ -171,6 +200,10 @@ class SafetyController:
             self._hold_here(state, str(error))
             return
         if plan is None:
+            if self.pending_plan is None:
+                self._asked_step = self._step
+                if self.fly_while_planning and self.status == "idle":  # a new flight: hover where it starts
+                    self._track_hover_at(state)
             self.pending_plan = (state.copy(), self.goal.copy())
             self.status = "plan pending"
             return
@@ -207,32 +240,53 @@ class SafetyController:
         controls[inside] = self._reference_controls[control_index[inside]]
         return states, controls
 
+    def _nearest_plan_index(self, state: NDArray[np.float64], elapsed_steps: int) -> int:
+        """Index of the reference state nearest ``state``'s position, among those the vehicle can
+        have reached ``elapsed_steps`` after the plan's start (so a plan that passes the same
+        place twice is joined at its first pass)."""
+        last = min(len(self._reference_states), elapsed_steps + self.tracker_params.horizon_steps + 1)
+        distances = np.linalg.norm(self._reference_states[:last, :3] - state[:3], axis=1)
+        return int(np.argmin(distances))
+
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``; ``None``
         while the plan this step needs is pending (ask again for the same step when it is in)."""
         state = np.asarray(state, dtype=np.float64)
+        joined = False
         if self.pending_plan is not None:  # the plan this step asked for: in by now?
             asked_from, requested = self.pending_plan[0], self._replan_requested
+            elapsed_steps = self._step - self._asked_step
             self._replan(asked_from, raise_errors=False)
             if self.pending_plan is not None:
-                return None
-            # A re-plan asked for while waiting, or a later step than the one that asked (the
-            # supervisor moved on meanwhile), plans again from here rather than fly a stale start.
-            self._replan_requested = requested or not np.array_equal(asked_from, state)
+                if not self.fly_while_planning:
+                    return None
+                # Go on tracking the current reference; a re-plan asked for meanwhile is the pending one.
+                self._replan_requested = False
+                joined = True
+            elif self.fly_while_planning:
+                # The vehicle moved on while the plan was made: join the plan where it is nearest.
+                self._plan_step -= self._nearest_plan_index(state, elapsed_steps)
+                self._replan_requested = False
+                joined = True
+            else:
+                # A re-plan asked for while waiting, or a later step than the one that asked (the
+                # supervisor moved on meanwhile), plans again from here rather than fly a stale start.
+                self._replan_requested = requested or not np.array_equal(asked_from, state)
         offset = self._step - self._plan_step
         reference_index = min(offset, len(self._reference_states) - 1)
         error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))
         since_replan = self._step - self._last_replan_step
         tracking = self.status == "tracking"
-        if (
+        if not joined and (
             self._replan_requested
             or (tracking and error > self.settings.replan_error_m and since_replan >= self._replan_interval_steps)
             or (not tracking and since_replan >= self._retry_interval_steps())
         ):
             self._replan(state, raise_errors=False)
-            if self.pending_plan is not None:
+            if self.pending_plan is None:
+                offset = 0
+            elif not self.fly_while_planning:
                 return None
-            offset = 0
         s_ref, u_ref = self._window(offset)
         turns = dynamics.yaw_turns(state[3], s_ref[0, 3])
         if turns:  # the reference's heading, whole turns away (a yaw read from odometry is wrapped)

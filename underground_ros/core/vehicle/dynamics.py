@@ -61,6 +61,7 @@ __all__ = [
     "state_derivative",
     "step",
     "rollout",
+    "closed_loop_rollout",
     "step_jacobians",
     "step_jacobians_batch",
     "derivative_into",
@@ -146,6 +147,53 @@ def _derivative_kernel(states: NDArray[np.float64], controls: NDArray[np.float64
         derivative_into(states[n], controls[n, 0], controls[n, 1], controls[n, 2], controls[n, 3], constants, out[n])
 
 
+@numba.njit(cache=True)
+def _closed_loop_kernel(state0: NDArray[np.float64], nominal_states: NDArray[np.float64],
+                        nominal_controls: NDArray[np.float64], gains: NDArray[np.float64],
+                        feedforward: NDArray[np.float64], alpha: float, constants: NDArray[np.float64], dt: float,
+                        states: NDArray[np.float64], controls: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """The closed-loop rollout of :func:`closed_loop_rollout` into ``states`` (T, 12), ``controls`` (T-1, 4)."""
+    derivative = np.empty(STATE_DIM)
+    states[0] = state0
+    for t in range(nominal_controls.shape[0]):
+        for i in range(CONTROL_DIM):
+            value = nominal_controls[t, i] + alpha * feedforward[t, i]
+            for j in range(STATE_DIM):
+                value += gains[t, i, j] * (states[t, j] - nominal_states[t, j])
+            controls[t, i] = value
+        derivative_into(states[t], controls[t, 0], controls[t, 1], controls[t, 2], controls[t, 3], constants, derivative)
+        for j in range(STATE_DIM):
+            states[t + 1, j] = states[t, j] + dt * derivative[j]
+
+
+def closed_loop_rollout(state0: ArrayLike, nominal_states: ArrayLike, nominal_controls: ArrayLike, gains: ArrayLike,
+                        feedforward: ArrayLike, alpha: float,
+                        quadrotor: QuadrotorParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Fly ``u_t = u_nom_t + alpha d_t + K_t (s_t - s_nom_t)`` from ``state0`` (compiled; the tracker's line search).
+
+    Args:
+        state0: (12,) initial state [core frame].
+        nominal_states: (T, 12) the nominal trajectory the feedback is about.
+        nominal_controls: (T-1, 4) its rotor commands [-].
+        gains: K_t (T-1, 4, 12).
+        feedforward: d_t (T-1, 4).
+        alpha: step length on the feedforward.
+        quadrotor: model constants.
+
+    Returns:
+        states (T, 12) with ``states[0] = state0``, and the commands applied (T-1, 4), not clamped.
+    """
+    nominal_controls = np.ascontiguousarray(nominal_controls, dtype=np.float64)
+    steps = nominal_controls.shape[0]
+    states = np.empty((steps + 1, STATE_DIM))
+    controls = np.empty((steps, CONTROL_DIM))
+    _closed_loop_kernel(np.ascontiguousarray(state0, dtype=np.float64), np.ascontiguousarray(nominal_states, dtype=np.float64),
+                        nominal_controls, np.ascontiguousarray(gains, dtype=np.float64),
+                        np.ascontiguousarray(feedforward, dtype=np.float64), float(alpha), kernel_constants(quadrotor),
+                        float(quadrotor.dt), states, controls)
+    return states, controls
+
+
 @functools.lru_cache(maxsize=32)
 def kernel_constants(quadrotor: QuadrotorParams) -> NDArray[np.float64]:
     """(m, k, g, I_x, I_y, I_z, k r, b) (8,): the model constants as :func:`derivative_into` reads them (read-only)."""
@@ -221,70 +269,75 @@ def rollout(state: ArrayLike, controls: ArrayLike, quadrotor: QuadrotorParams) -
     return np.stack(states, axis=-2)
 
 
-def _derivative_jacobians(
-    s: NDArray[np.float64], u: NDArray[np.float64], quadrotor: QuadrotorParams
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """df/ds (..., 12, 12) and df/du (..., 12, 4), vectorised over leading dimensions."""
-    batch = np.broadcast_shapes(s.shape[:-1], u.shape[:-1])
-    s = np.broadcast_to(s, batch + (STATE_DIM,))
-    u = np.broadcast_to(u, batch + (CONTROL_DIM,))
-    _, _, _, rz, ry, rx, _, _, _, wx, wy, wz = np.moveaxis(s, -1, 0)
-    m, k = quadrotor.mass, quadrotor.thrust_coefficient
-    ix, iy, iz = quadrotor.inertia_x, quadrotor.inertia_y, quadrotor.inertia_z
-    kr, b = k * quadrotor.radius, quadrotor.yaw_drag
-    sz, cz, sy, cy, sx, cx = np.sin(rz), np.cos(rz), np.sin(ry), np.cos(ry), np.sin(rx), np.cos(rx)
-    ty = sy / cy
-    thrust = k * u.sum(axis=-1) / m
-    coupled = wy * sx + wz * cx  # d/dr_x of it is wy cx - wz sx
-    coupled_rx = wy * cx - wz * sx
+@numba.njit(cache=True)
+def _step_jacobians_kernel(states: NDArray[np.float64], controls: NDArray[np.float64], constants: NDArray[np.float64],
+                           dt: float, a_out: NDArray[np.float64], b_out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """A = I + dt df/ds (N, 12, 12) and B = dt df/du (N, 12, 4) of (N, 12) states and (N, 4) controls.
 
-    fs = np.zeros(batch + (STATE_DIM, STATE_DIM))
-    fs[..., 0, 6] = fs[..., 1, 7] = fs[..., 2, 8] = 1.0
-    # r_z' = coupled / cy
-    fs[..., 3, 4] = coupled * ty / cy
-    fs[..., 3, 5] = coupled_rx / cy
-    fs[..., 3, 10] = sx / cy
-    fs[..., 3, 11] = cx / cy
-    # r_y' = wy cx - wz sx
-    fs[..., 4, 5] = -wy * sx - wz * cx
-    fs[..., 4, 10] = cx
-    fs[..., 4, 11] = -sx
-    # r_x' = wx + coupled ty
-    fs[..., 5, 4] = coupled / cy**2
-    fs[..., 5, 5] = coupled_rx * ty
-    fs[..., 5, 9] = 1.0
-    fs[..., 5, 10] = sx * ty
-    fs[..., 5, 11] = cx * ty
-    # vx' = -(sx sz + cz cx sy) T
-    fs[..., 6, 3] = -(sx * cz - sz * cx * sy) * thrust
-    fs[..., 6, 4] = -(cz * cx * cy) * thrust
-    fs[..., 6, 5] = -(cx * sz - cz * sx * sy) * thrust
-    # vy' = -(cx sz sy - cz sx) T
-    fs[..., 7, 3] = -(cx * cz * sy + sz * sx) * thrust
-    fs[..., 7, 4] = -(cx * sz * cy) * thrust
-    fs[..., 7, 5] = (sx * sz * sy + cz * cx) * thrust
-    # vz' = g - cx cy T
-    fs[..., 8, 4] = cx * sy * thrust
-    fs[..., 8, 5] = sx * cy * thrust
-    # body rates
-    fs[..., 9, 10] = (iy - iz) * wz / ix
-    fs[..., 9, 11] = (iy - iz) * wy / ix
-    fs[..., 10, 9] = (iz - ix) * wz / iy
-    fs[..., 10, 11] = (iz - ix) * wx / iy
-    fs[..., 11, 9] = (ix - iy) * wy / iz
-    fs[..., 11, 10] = (ix - iy) * wx / iz
-
-    fu = np.zeros(batch + (STATE_DIM, CONTROL_DIM))
-    fu[..., 6, :] = (-(sx * sz + cz * cx * sy) * (k / m))[..., None]
-    fu[..., 7, :] = (-(cx * sz * sy - cz * sx) * (k / m))[..., None]
-    fu[..., 8, :] = (-(cx * cy) * (k / m))[..., None]
-    u1, u2, u3, u4 = np.moveaxis(u, -1, 0)
-    fu[..., 9, 0] = -2.0 * kr * u1 / ix
-    fu[..., 9, 2] = 2.0 * kr * u3 / ix
-    fu[..., 10, 1] = -2.0 * kr * u2 / iy
-    fu[..., 10, 3] = 2.0 * kr * u4 / iy
-    fu[..., 11, :] = 2.0 * b * u * np.array([-1.0, 1.0, -1.0, 1.0]) / iz
-    return fs, fu
+    ``a_out`` and ``b_out`` must come in zeroed: only the structurally non-zero entries are written.
+    """
+    m, k, ix, iy, iz, kr, b = constants[0], constants[1], constants[3], constants[4], constants[5], constants[6], constants[7]
+    for n in range(states.shape[0]):
+        rz, ry, rx = states[n, 3], states[n, 4], states[n, 5]
+        wx, wy, wz = states[n, 9], states[n, 10], states[n, 11]
+        u1, u2, u3, u4 = controls[n, 0], controls[n, 1], controls[n, 2], controls[n, 3]
+        sz, cz, sy, cy, sx, cx = math.sin(rz), math.cos(rz), math.sin(ry), math.cos(ry), math.sin(rx), math.cos(rx)
+        ty = sy / cy
+        thrust = k * (u1 + u2 + u3 + u4) / m
+        coupled = wy * sx + wz * cx  # d/dr_x of it is wy cx - wz sx
+        coupled_rx = wy * cx - wz * sx
+        fs = a_out[n]
+        fs[0, 6] = fs[1, 7] = fs[2, 8] = 1.0
+        # r_z' = coupled / cy
+        fs[3, 4] = coupled * ty / cy
+        fs[3, 5] = coupled_rx / cy
+        fs[3, 10] = sx / cy
+        fs[3, 11] = cx / cy
+        # r_y' = wy cx - wz sx
+        fs[4, 5] = -wy * sx - wz * cx
+        fs[4, 10] = cx
+        fs[4, 11] = -sx
+        # r_x' = wx + coupled ty
+        fs[5, 4] = coupled / (cy * cy)
+        fs[5, 5] = coupled_rx * ty
+        fs[5, 9] = 1.0
+        fs[5, 10] = sx * ty
+        fs[5, 11] = cx * ty
+        # vx' = -(sx sz + cz cx sy) T
+        fs[6, 3] = -(sx * cz - sz * cx * sy) * thrust
+        fs[6, 4] = -(cz * cx * cy) * thrust
+        fs[6, 5] = -(cx * sz - cz * sx * sy) * thrust
+        # vy' = -(cx sz sy - cz sx) T
+        fs[7, 3] = -(cx * cz * sy + sz * sx) * thrust
+        fs[7, 4] = -(cx * sz * cy) * thrust
+        fs[7, 5] = (sx * sz * sy + cz * cx) * thrust
+        # vz' = g - cx cy T
+        fs[8, 4] = cx * sy * thrust
+        fs[8, 5] = sx * cy * thrust
+        # body rates
+        fs[9, 10] = (iy - iz) * wz / ix
+        fs[9, 11] = (iy - iz) * wy / ix
+        fs[10, 9] = (iz - ix) * wz / iy
+        fs[10, 11] = (iz - ix) * wx / iy
+        fs[11, 9] = (ix - iy) * wy / iz
+        fs[11, 10] = (ix - iy) * wx / iz
+        for i in range(STATE_DIM):
+            for j in range(STATE_DIM):
+                fs[i, j] *= dt
+            fs[i, i] += 1.0
+        fu = b_out[n]
+        for j in range(CONTROL_DIM):
+            fu[6, j] = -(sx * sz + cz * cx * sy) * (k / m) * dt
+            fu[7, j] = -(cx * sz * sy - cz * sx) * (k / m) * dt
+            fu[8, j] = -(cx * cy) * (k / m) * dt
+        fu[9, 0] = -2.0 * kr * u1 / ix * dt
+        fu[9, 2] = 2.0 * kr * u3 / ix * dt
+        fu[10, 1] = -2.0 * kr * u2 / iy * dt
+        fu[10, 3] = 2.0 * kr * u4 / iy * dt
+        fu[11, 0] = -2.0 * b * u1 / iz * dt
+        fu[11, 1] = 2.0 * b * u2 / iz * dt
+        fu[11, 2] = -2.0 * b * u3 / iz * dt
+        fu[11, 3] = 2.0 * b * u4 / iz * dt
 
 
 def step_jacobians(
@@ -305,14 +358,19 @@ def step_jacobians(
         of the inputs, if any, are kept (see :func:`step_jacobians_batch`).
     """
     s, u = _as_arrays(state, control)
-    fs, fu = _derivative_jacobians(s, u, quadrotor)
-    return np.eye(STATE_DIM) + quadrotor.dt * fs, quadrotor.dt * fu
+    batch = np.broadcast_shapes(s.shape[:-1], u.shape[:-1])
+    flat_s = np.ascontiguousarray(np.broadcast_to(s, batch + (STATE_DIM,)).reshape(-1, STATE_DIM))
+    flat_u = np.ascontiguousarray(np.broadcast_to(u, batch + (CONTROL_DIM,)).reshape(-1, CONTROL_DIM))
+    a_matrices = np.zeros((flat_s.shape[0], STATE_DIM, STATE_DIM))
+    b_matrices = np.zeros((flat_s.shape[0], STATE_DIM, CONTROL_DIM))
+    _step_jacobians_kernel(flat_s, flat_u, kernel_constants(quadrotor), float(quadrotor.dt), a_matrices, b_matrices)
+    return (a_matrices.reshape(batch + (STATE_DIM, STATE_DIM)), b_matrices.reshape(batch + (STATE_DIM, CONTROL_DIM)))
 
 
 def step_jacobians_batch(
     states: ArrayLike, controls: ArrayLike, quadrotor: QuadrotorParams
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Analytic discrete-step Jacobians along a trajectory, vectorised (no loop over T).
+    """Analytic discrete-step Jacobians along a trajectory (one compiled pass over T).
 
     Args:
         states: (T, 12) states [core frame] (any leading dimensions (..., 12) work).
@@ -323,7 +381,7 @@ def step_jacobians_batch(
         ``(A, B)`` of shapes (T, 12, 12) and (T, 12, 4): ``A[t] = I + dt df/ds(s_t, u_t)``,
         ``B[t] = dt df/du(s_t, u_t)``.
     """
-    return step_jacobians(states, controls, quadrotor)  # step_jacobians is vectorised already
+    return step_jacobians(states, controls, quadrotor)  # step_jacobians takes any leading dimensions
 
 
 def hover_control(quadrotor: QuadrotorParams) -> NDArray[np.float64]:

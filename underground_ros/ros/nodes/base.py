@@ -7,6 +7,7 @@ ExternalShutdownException, destroy, ``try_shutdown``).
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -75,6 +76,8 @@ class GraphNode(Node):
         """Set this node's diagnostic level and message and publish them at once."""
         changed = (level, message) != (self._level, self._message)
         self._level, self._message = level, message
+        if changed and level == OK and message == "ready":
+            freeze_heap()
         if changed:
             self.publish_diagnostics()
 
@@ -174,6 +177,18 @@ def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
     while time.monotonic() - stopping[0] < drain_s and node.idle_s() < DRAIN_IDLE_S:
         executor.spin_once(timeout_sec=0.05)
     executor.remove_node(node)
+
+
+def freeze_heap() -> None:
+    """Collect, then exempt every object alive now from Python's garbage collector (``gc.freeze``).
+
+    A node is ready with a heap of ~10^5 long-lived objects (modules, compiled kernels, the map):
+    a full collection scanned them all and paused the node for 150-230 ms (measured in the
+    tracker), six control steps at 40 Hz, which the supervisor rightly calls a stale controller.
+    What is allocated per step is still collected as before.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = None, drain_s: float = 0.0) -> None:

@@ -6,10 +6,13 @@ with ``/planner/trajectory`` stamped like the request, and shows the plan on ``/
 and its corridor on ``/planner/corridor``. A plan that did not converge or comes within the
 vehicle radius of rock is not sent: the trajectory is then empty and the tracker hovers where
 the vehicle is, as the in-process safety controller does. Parameters: ``config/planner.yaml``
-(section ``scp``) and ``config/quadrotor.yaml``.
+(section ``scp``) and ``config/quadrotor.yaml``. The node runs at nice value ``niceness`` (10):
+a plan takes a second or more of one core, and the control loop comes first.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 from nav_msgs.msg import Path
@@ -43,6 +46,7 @@ class PlannerNode(GraphNode):
         self.quadrotor = declare_dataclass(self, "quadrotor", QuadrotorParams)
         self.scp = declare_dataclass(self, "scp", ScpParams)
         self.settings = declare_dataclass(self, "", PlannerSettings)
+        os.nice(max(0, self.settings.niceness - os.nice(0)))  # planning yields the CPU to the control loop
         self.planner: SafetyPlanner | None = None
         self.plans = 0
         self.failures = 0

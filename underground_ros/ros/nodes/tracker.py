@@ -9,6 +9,11 @@ the request) is in, by asking the controller for the same step again. So the con
 when to re-plan (new goal, handover, large tracking error) exactly as in-process, and a
 lock-step run flies the same commands as ``fly.py --controller safety``.
 
+In realtime the simulator does not wait, so neither does the tracker: the controller flies
+every step while the plan is made (``fly_while_planning``: on along the previous plan, or a
+hover where the flight began) and joins the plan when it is in, and every step is answered at
+once, so the supervisor never sees the safety controller go stale for want of a plan.
+
 Retries are the supervisor's: when it asks again for a step that waits for its plan, the node
 sends the plan request again (the planner answers a repeated request from its cache), so a lost
 request or trajectory costs one resend period, not the flight.
@@ -42,7 +47,7 @@ from underground_ros.ros.conversions import seconds_to_ns
 from underground_ros.ros.nodes.base import run_node, stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
 from underground_ros.ros.params import declare_dataclass
-from underground_ros.ros.plan_messages import request_message, trajectory_to_plan
+from underground_ros.ros.plan_messages import request_message, serialized_trajectory_to_plan
 from underground_ros.ros.settings import TrackerSettings
 
 __all__ = ["TrackerNode", "RemotePlanner", "ReceivedPlan", "main"]
@@ -125,13 +130,20 @@ class TrackerNode(ControllerNode):
                                               topics.publisher_qos(topics.PLANNER_REQUEST))
 
     def build(self, sdf: SignedDistanceField) -> SafetyController:
-        return SafetyController(self.quadrotor, self.tracker, self.replanning, self.remote)
+        return SafetyController(self.quadrotor, self.tracker, self.replanning, self.remote,
+                                fly_while_planning=self.settings.realtime)
+
+    def prepare(self) -> None:
+        """Load the tracker's compiled kernels before reporting ready (``SafetyController.compile``)."""
+        self.controller.compile()
 
     def subscribe_requests(self) -> None:
         super().subscribe_requests()
         self.create_subscription(Odometry, topics.SAFETY_REPLAN, self.on_replan, topics.subscriber_qos(topics.SAFETY_REPLAN))
+        # Raw: a plan is decoded from its bytes (plan_messages.serialized_trajectory_to_plan), 40x
+        # faster than through rclpy's message objects.
         self.create_subscription(MultiDOFJointTrajectory, topics.PLANNER_TRAJECTORY, self.on_trajectory,
-                                 topics.subscriber_qos(topics.PLANNER_TRAJECTORY))
+                                 topics.subscriber_qos(topics.PLANNER_TRAJECTORY), raw=True)
         # Raw: only the flight's first state is decoded, the other steps cost a stamp read.
         self.create_subscription(Odometry, topics.ODOM, self.on_odom_raw, topics.subscriber_qos(topics.ODOM), raw=True)
 
@@ -179,21 +191,22 @@ class TrackerNode(ControllerNode):
         self.needs_reset = False
         self.reset_controller(odometry_to_state(msg), self.goal, msg)
 
-    def on_trajectory(self, msg: MultiDOFJointTrajectory) -> None:
-        """The planner's answer to our request: hand it to the controller, answer the waiting step."""
-        if self.asked is None or stamp_ns(msg.header.stamp) != stamp_ns(self.asked[0]):
+    def on_trajectory(self, data: bytes) -> None:
+        """The planner's answer to our request (serialized): hand it to the controller, answer the waiting step."""
+        try:
+            stamp, states, controls = serialized_trajectory_to_plan(data)
+        except ValueError as error:
+            if self.asked is not None:
+                self.get_logger().warning(f"ignored trajectory: {error}")
+            return
+        if self.asked is None or stamp != stamp_ns(self.asked[0]):
             return
         _, state, goal = self.asked
         self.asked = None
-        if msg.points:
-            try:
-                states, controls = trajectory_to_plan(msg)
-            except ValueError as error:
-                result: ReceivedPlan | InputError = InputError(f"bad trajectory: {error}")
-            else:
-                clearance = float(self.sdf.query(states[:, :3]).min())
-                result = ReceivedPlan(states, controls, clearance)
-                self.plans_received += 1
+        if len(states):
+            clearance = float(self.sdf.query(states[:, :3]).min())
+            result: ReceivedPlan | InputError = ReceivedPlan(states, controls, clearance)
+            self.plans_received += 1
         else:
             result = InputError("the planner found no usable plan")
         self.remote.deliver(state, goal, result)
@@ -222,17 +235,20 @@ class TrackerNode(ControllerNode):
     def answer(self, msg: Odometry, state: NDArray[np.float64]) -> None:
         if self.needs_reset:
             self._reset_from(msg)
-        if self.asked is not None:  # the planner has not answered: this step waits for it
-            self.deferred = msg
+        if self.asked is not None:  # the planner has not answered yet
+            if not self.settings.realtime:  # lock-step: this step waits for the plan
+                self.deferred = msg
+                return
             waited = self.steady_clock.now().nanoseconds - self.asked_at_ns
             if waited >= seconds_to_ns(self.settings.resend_after_s):  # realtime: no repeated request comes
                 self._send_request()
-            return
         command = self.controller.command(self.time_in_flight(msg), state)
-        if command is None:  # this step needs a plan: ask for it, answer when it is in
+        if command is None:  # lock-step: this step needs a plan: ask for it, answer when it is in
             self._ask_planner(msg)
             self.deferred = msg
             return
+        if self.asked is None and self.controller.pending_plan is not None:  # realtime: fly on, plan meanwhile
+            self._ask_planner(msg)
         self.publish_command(msg, command)
 
     def diagnostic_values(self) -> dict[str, str]:
