@@ -320,3 +320,27 @@ def test_flying_while_planning_follows_the_old_plan_while_a_replan_is_pending(sh
     controller.command(80 * QUAD.dt, state)
     assert len(controller.plans) == 2 and controller.status == "tracking"
     np.testing.assert_allclose(controller.plans[1].states[0, :3], asked_from[:3], atol=1e-6)  # asked at the request
+
+
+def test_a_handover_far_from_the_old_plan_hovers_where_the_vehicle_is_until_the_new_plan_is_in(short_plan, block):
+    """Realtime handover: the tracker was not asked while the learned controller flew, so its old
+    reference is wherever it was left; it must not pull the vehicle back there."""
+    planner, _, start, goal = short_plan
+    source = _PendingFirst(planner)
+    source.ready = True
+    controller = _realtime_controller(block.sdf, source)
+    controller.reset(dynamics.hover_state(start), goal)
+    controller.command(0.0, dynamics.hover_state(start))
+    source.ready = False
+    elsewhere = dynamics.hover_state(start + np.array([0.0, 2.5, 0.0]))  # 2.5 m off the plan's first point
+    elsewhere[6:9] = (0.0, 1.0, 0.0)  # still moving away from it at 1 m/s
+    controller.request_replan()
+    state = elsewhere
+    for step in range(1, 81):
+        command = controller.command(step * QUAD.dt, state)
+        assert command is not None
+        state = dynamics.step(state, command, QUAD)
+    assert controller.status == "plan pending"
+    assert np.linalg.norm(state[6:9]) < 0.2  # braked into a hover
+    assert np.linalg.norm(state[:3] - elsewhere[:3]) < 1.5  # near the handover, not back on the old plan
+    assert np.linalg.norm(state[:3] - start) > 2.0

@@ -27,8 +27,9 @@ once the plan has arrived flies exactly what the in-process controller flies (lo
 When the vehicle does not wait for the plan (``fly_while_planning``: the graph in realtime,
 where the simulator steps on the wall clock while the planner works), every step gets a
 command: while a plan is pending the controller goes on tracking what it tracked (the previous
-plan, or a hover where the flight began), and a plan that arrives is joined at its state
-nearest the vehicle, since the vehicle has moved on from the state the plan was asked from.
+plan, or a hover where the flight began) while the vehicle is within ``replan_error_m`` of it,
+else it hovers where the vehicle is; a plan that arrives is joined at its state nearest the
+vehicle, since the vehicle has moved on from the state the plan was asked from.
 """
 
 from __future__ import annotations
@@ -240,6 +241,14 @@ class SafetyController:
         controls[inside] = self._reference_controls[control_index[inside]]
         return states, controls
 
+    def _fly_on_while_pending(self, state: NDArray[np.float64]) -> None:
+        """While a plan is pending (``fly_while_planning``): keep the current reference while the
+        vehicle is within ``replan_error_m`` of it, else hover where the vehicle is (a handover from
+        the learned controller finds the old plan's reference wherever it was left)."""
+        index = min(self._step - self._plan_step, len(self._reference_states) - 1)
+        if np.linalg.norm(state[:3] - self._reference_states[index, :3]) > self.settings.replan_error_m:
+            self._track_hover_at(state)
+
     def _nearest_plan_index(self, state: NDArray[np.float64], elapsed_steps: int) -> int:
         """Index of the reference state nearest ``state``'s position, among those the vehicle can
         have reached ``elapsed_steps`` after the plan's start (so a plan that passes the same
@@ -260,7 +269,8 @@ class SafetyController:
             if self.pending_plan is not None:
                 if not self.fly_while_planning:
                     return None
-                # Go on tracking the current reference; a re-plan asked for meanwhile is the pending one.
+                # Fly on while it is made; a re-plan asked for meanwhile is the pending one.
+                self._fly_on_while_pending(state)
                 self._replan_requested = False
                 joined = True
             elif self.fly_while_planning:
@@ -287,6 +297,9 @@ class SafetyController:
                 offset = 0
             elif not self.fly_while_planning:
                 return None
+            else:
+                self._fly_on_while_pending(state)
+                offset = self._step - self._plan_step
         s_ref, u_ref = self._window(offset)
         turns = dynamics.yaw_turns(state[3], s_ref[0, 3])
         if turns:  # the reference's heading, whole turns away (a yaw read from odometry is wrapped)
