@@ -83,16 +83,27 @@ def analyze(bag: Path) -> dict:
 
 
 def read_with_mcap(bag: Path):
-    """(topic, log_time, decoded) of every message, file by file, with the mcap reader (independent of ours)."""
+    """(topic, log_time, decoded) of every message, file by file, with the mcap reader (independent of ours).
+
+    An action's feedback (schema ``pkg/action/Name_FeedbackMessage``) comes undecoded (``None``):
+    mcap-ros2-support's parser (0.6.0, the latest) refuses that rosidl-generated name in any bag,
+    rosbag2's included. Our reader (rosbags) decodes it; the tests check it there."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
+    factory = DecoderFactory()
+    decoders: dict[int, object] = {}
     files = sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
     for path in files:
         with path.open("rb") as stream:
-            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-            for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
-                yield channel.topic, message.log_time, decoded
+            reader = make_reader(stream)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                if schema.name.endswith("_FeedbackMessage"):
+                    yield channel.topic, message.log_time, None
+                    continue
+                if schema.id not in decoders:
+                    decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+                yield channel.topic, message.log_time, decoders[schema.id](message.data)
 
 
 def _pose(position, orientation) -> tuple[float, ...]:
@@ -308,8 +319,14 @@ def test_send_goal_follows_the_action_and_a_cancel_ends_the_flight(tmp_path):
         elif topic == "/map/sdf":
             assert msg.header.frame_id == "map" and len(msg.data) == msg.size_x * msg.size_y * msg.size_z
     check_tf(poses, transforms, statics)
-    assert counts.get("/fly_to_goal/_action/status", 0) >= 1 and "/fly_to_goal/_action/feedback" not in counts
+    assert counts.get("/fly_to_goal/_action/status", 0) >= 1 and counts.get("/fly_to_goal/_action/feedback", 0) >= 1
     assert outcomes.count("canceled") == 1 and outcomes.count("succeeded") == 1
+    from underground_ros.ros.bag import read_messages
+
+    feedback = [m.feedback for _, _, m, _ in read_messages(tmp_path / "bag", ["/fly_to_goal/_action/feedback"])]
+    assert len(feedback) == counts["/fly_to_goal/_action/feedback"]  # both flights went through the action
+    assert max(f.elapsed_s for f in feedback) >= 3.0 and {f.active_controller for f in feedback} <= {"", "safety"}
+    assert all(0.0 <= f.distance_to_goal_m < 30.0 for f in feedback)
 
 
 def test_two_namespaced_vehicles_fly_at_once_on_one_domain(tmp_path):

@@ -126,3 +126,36 @@ def test_recovering_a_folder_without_bag_files_is_a_one_line_error(tmp_path):
     (tmp_path / "junk" / "junk_0.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
     with pytest.raises(InputError, match="no complete message"):
         recover_bag(tmp_path / "junk")
+
+
+def test_an_actions_feedback_topic_is_written_with_its_full_schema_and_reads_back(tmp_path):
+    """/fly_to_goal/_action/feedback (pkg/action/FlyToGoal_FeedbackMessage): the schema rosbag2 writes for it
+    (the UUID and pkg/FlyToGoal_Feedback), no type hash (see BagWriter.add_topic_entries), and the
+    messages back through rosbags."""
+    from underground_ros_interfaces.action import FlyToGoal
+
+    from underground_ros.ros.bag import message_class
+
+    msgtype = "underground_ros_interfaces/action/FlyToGoal_FeedbackMessage"
+    assert message_class(msgtype) is FlyToGoal.Impl.FeedbackMessage
+    bag = tmp_path / "bag"
+    writer = BagWriter(bag, compression="none")
+    writer.add_topic("/fly_to_goal/_action/feedback", msgtype)
+    for index in range(3):
+        msg = FlyToGoal.Impl.FeedbackMessage()
+        msg.goal_id.uuid = np.arange(16, dtype=np.uint8) + index
+        msg.feedback.distance_to_goal_m = 5.0 - index
+        msg.feedback.active_controller = "safety"
+        msg.feedback.elapsed_s = 0.25 * index
+        writer.write("/fly_to_goal/_action/feedback", index * 250_000_000, serialize_message(msg))
+    writer.close()
+    schema = writer.topics["/fly_to_goal/_action/feedback"].msgdef
+    assert schema.startswith("unique_identifier_msgs/UUID goal_id\nunderground_ros_interfaces/FlyToGoal_Feedback feedback\n")
+    assert "MSG: underground_ros_interfaces/FlyToGoal_Feedback\nfloat64 distance_to_goal_m\nstring active_controller" in schema
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    [entry] = info["topics_with_message_count"]
+    assert entry["topic_metadata"]["type_description_hash"] == ""
+    back = [m for _, _, m, _ in read_messages(bag, ["/fly_to_goal/_action/feedback"])]
+    assert [m.feedback.distance_to_goal_m for m in back] == [5.0, 4.0, 3.0]
+    assert [m.feedback.active_controller for m in back] == ["safety"] * 3
+    assert list(back[2].goal_id.uuid) == list(range(2, 18))

@@ -127,3 +127,19 @@ def test_a_truncated_or_foreign_serialized_trajectory_is_refused():
     msg.joint_names = ["base_link", "a", "b", "c", "d"]
     with pytest.raises(ValueError, match="joints"):
         pm.serialized_trajectory_to_plan(serialize_message(msg))
+
+
+def test_the_stamp_of_a_serialized_trajectory_reads_without_decoding_it():
+    from rclpy.serialization import serialize_message
+
+    from underground_ros.ros.conversions import seconds_to_stamp
+
+    states, controls, params = flown_plan(5)
+    for seconds in (0.0, 3.25, 1e6):
+        stamp = seconds_to_stamp(seconds)
+        msg = pm.plan_to_trajectory(states, controls, params.dt, params.hover_command, stamp)
+        data = serialize_message(msg)
+        assert pm.serialized_stamp_ns(data) == stamp.sec * 1_000_000_000 + stamp.nanosec
+        assert pm.serialized_stamp_ns(data[:12]) == pm.serialized_stamp_ns(data)  # the rest may be broken
+    with pytest.raises(ValueError):
+        pm.serialized_stamp_ns(b"\x00\x01\x00\x00\x01")

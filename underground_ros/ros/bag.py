@@ -172,7 +172,10 @@ class BagWriter:
 
         try:
             msgdef, _ = self._typestore.generate_msgdef(msgtype, ros_version=2)
-            rihs01 = self._typestore.hash_rihs01(msgtype)
+            # An action's feedback type: no hash. A reader that checks hashes (rosbags) recomputes them
+            # from the ros2msg text, where the action's nested Name_Feedback reads as a msg type, so the
+            # true (rosidl) hash would fail its check and the computed one would be wrong for ROS.
+            rihs01 = "" if "/action/" in msgtype else self._typestore.hash_rihs01(msgtype)
         except TypesysError as error:
             raise KeyError(f"{msgtype}: {error}") from None
         topic = _Topic(name, msgtype, msgdef, rihs01, qos)
@@ -355,6 +358,11 @@ def read_messages(path: Path, topics: Iterable[str] | None = None, raw: bool = F
 
 
 def message_class(msgtype: str):
-    """The rclpy message class of ``pkg/msg/Name``."""
-    package, _, name = msgtype.split("/")
+    """The rclpy message class of ``pkg/msg/Name``, or of an action's ``pkg/action/Name_FeedbackMessage``."""
+    from underground_ros.ros.interfaces import FEEDBACK_MESSAGE_SUFFIX
+
+    package, kind, name = msgtype.split("/")
+    if kind == "action" and name.endswith(FEEDBACK_MESSAGE_SUFFIX):
+        action = getattr(importlib.import_module(f"{package}.action"), name[:-len(FEEDBACK_MESSAGE_SUFFIX)])
+        return action.Impl.FeedbackMessage
     return getattr(importlib.import_module(f"{package}.msg"), name)

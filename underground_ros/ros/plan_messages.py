@@ -45,6 +45,7 @@ __all__ = [
     "plan_to_trajectory",
     "trajectory_to_plan",
     "serialized_trajectory_to_plan",
+    "serialized_stamp_ns",
     "request_message",
     "request_from_message",
     "path_message",
@@ -150,6 +151,21 @@ class _CdrReader:
         return np.frombuffer(self.data, dtype="<f8" if self.little else ">f8", count=count, offset=start)
 
 
+def _header_stamp(reader: _CdrReader) -> int:
+    seconds = reader.uint32()
+    seconds -= (seconds >> 31) << 32  # int32
+    return seconds * _NS + reader.uint32()
+
+
+def serialized_stamp_ns(data: bytes) -> int:
+    """``header.stamp`` [ns] of a serialized message that starts with a ``std_msgs/Header``.
+
+    Raises:
+        ValueError: not a CDR-serialized message, or too short.
+    """
+    return _header_stamp(_CdrReader(data))
+
+
 def serialized_trajectory_to_plan(data: bytes) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
     """A serialized /planner/trajectory (the bytes of a raw subscription) to (stamp [ns], states
     (N, 12), controls (N-1, 4)) [core frame].
@@ -164,9 +180,7 @@ def serialized_trajectory_to_plan(data: bytes) -> tuple[int, NDArray[np.float64]
         ValueError: not such a message, other joints, or a point without a transform and velocity per joint.
     """
     reader = _CdrReader(data)
-    seconds = reader.uint32()
-    seconds -= (seconds >> 31) << 32  # int32
-    stamp_ns = seconds * _NS + reader.uint32()
+    stamp_ns = _header_stamp(reader)
     reader.string()  # frame_id
     joints = tuple(reader.string() for _ in range(reader.uint32()))
     count = reader.uint32()

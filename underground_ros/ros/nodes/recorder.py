@@ -58,7 +58,6 @@ GRAPH_TYPES = {
     **{topics.controller_request(ns): "nav_msgs/msg/Odometry" for ns in ("safety", "learned", "mppi")},
 }
 """Every topic of the graph and its type (subscribed from the start)."""
-_ACTION_FEEDBACK = "/_action/feedback"
 
 
 def _recording_qos(durability: DurabilityPolicy, reliability: ReliabilityPolicy) -> QoSProfile:
@@ -98,11 +97,6 @@ class RecorderNode(GraphNode):
 
     def _subscribe(self, name: str, msgtype: str, profile: QoSProfile, offered) -> None:
         if name in self.subscribed or name in self.exclude:
-            return
-        if name.endswith(_ACTION_FEEDBACK):
-            # An action's feedback type (pkg/action/Name_FeedbackMessage) has no valid ros2msg name:
-            # the mcap reader refuses its schema. The flight it reports on is in /task/status.
-            self.exclude.add(name)
             return
         try:
             cls = message_class(msgtype)

@@ -47,7 +47,11 @@ from underground_ros.ros.conversions import seconds_to_ns
 from underground_ros.ros.nodes.base import run_node, stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
 from underground_ros.ros.params import declare_dataclass
-from underground_ros.ros.plan_messages import request_message, serialized_trajectory_to_plan
+from underground_ros.ros.plan_messages import (
+    request_message,
+    serialized_stamp_ns,
+    serialized_trajectory_to_plan,
+)
 from underground_ros.ros.settings import TrackerSettings
 
 __all__ = ["TrackerNode", "RemotePlanner", "ReceivedPlan", "main"]
@@ -194,21 +198,24 @@ class TrackerNode(ControllerNode):
     def on_trajectory(self, data: bytes) -> None:
         """The planner's answer to our request (serialized): hand it to the controller, answer the waiting step."""
         try:
-            stamp, states, controls = serialized_trajectory_to_plan(data)
-        except ValueError as error:
-            if self.asked is not None:
-                self.get_logger().warning(f"ignored trajectory: {error}")
+            stamp = serialized_stamp_ns(data)
+        except ValueError:
             return
         if self.asked is None or stamp != stamp_ns(self.asked[0]):
             return
         _, state, goal = self.asked
         self.asked = None
-        if len(states):
-            clearance = float(self.sdf.query(states[:, :3]).min())
-            result: ReceivedPlan | InputError = ReceivedPlan(states, controls, clearance)
-            self.plans_received += 1
+        try:
+            _, states, controls = serialized_trajectory_to_plan(data)
+        except ValueError as error:
+            result: ReceivedPlan | InputError = InputError(f"bad trajectory: {error}")
         else:
-            result = InputError("the planner found no usable plan")
+            if len(states):
+                clearance = float(self.sdf.query(states[:, :3]).min())
+                result = ReceivedPlan(states, controls, clearance)
+                self.plans_received += 1
+            else:
+                result = InputError("the planner found no usable plan")
         self.remote.deliver(state, goal, result)
         if self.deferred is not None:
             deferred, self.deferred = self.deferred, None
