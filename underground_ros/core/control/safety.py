@@ -245,9 +245,13 @@ class SafetyController:
         """While a plan is pending (``fly_while_planning``): keep the current reference while the
         vehicle is within ``replan_error_m`` of it, else hover where the vehicle is (a handover from
         the learned controller finds the old plan's reference wherever it was left)."""
-        index = min(self._step - self._plan_step, len(self._reference_states) - 1)
-        if np.linalg.norm(state[:3] - self._reference_states[index, :3]) > self.settings.replan_error_m:
+        if self._tracking_error(state) > self.settings.replan_error_m:
             self._track_hover_at(state)
+
+    def _tracking_error(self, state: NDArray[np.float64]) -> float:
+        """Distance [m] from ``state``'s position to this step's reference state (the last one past the end)."""
+        index = min(self._step - self._plan_step, len(self._reference_states) - 1)
+        return float(np.linalg.norm(state[:3] - self._reference_states[index, :3]))
 
     def _nearest_plan_index(self, state: NDArray[np.float64], elapsed_steps: int) -> int:
         """Index of the reference state nearest ``state``'s position, among those the vehicle can
@@ -261,7 +265,7 @@ class SafetyController:
         """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``; ``None``
         while the plan this step needs is pending (ask again for the same step when it is in)."""
         state = np.asarray(state, dtype=np.float64)
-        joined = False
+        settled = False  # this step's plan question is answered: no re-plan trigger applies
         if self.pending_plan is not None:  # the plan this step asked for: in by now?
             asked_from, requested = self.pending_plan[0], self._replan_requested
             elapsed_steps = self._step - self._asked_step
@@ -272,22 +276,21 @@ class SafetyController:
                 # Fly on while it is made; a re-plan asked for meanwhile is the pending one.
                 self._fly_on_while_pending(state)
                 self._replan_requested = False
-                joined = True
+                settled = True
             elif self.fly_while_planning:
                 # The vehicle moved on while the plan was made: join the plan where it is nearest.
                 self._plan_step -= self._nearest_plan_index(state, elapsed_steps)
                 self._replan_requested = False
-                joined = True
+                settled = True
             else:
                 # A re-plan asked for while waiting, or a later step than the one that asked (the
                 # supervisor moved on meanwhile), plans again from here rather than fly a stale start.
                 self._replan_requested = requested or not np.array_equal(asked_from, state)
         offset = self._step - self._plan_step
-        reference_index = min(offset, len(self._reference_states) - 1)
-        error = float(np.linalg.norm(state[:3] - self._reference_states[reference_index, :3]))
+        error = self._tracking_error(state)
         since_replan = self._step - self._last_replan_step
         tracking = self.status == "tracking"
-        if not joined and (
+        if not settled and (
             self._replan_requested
             or (tracking and error > self.settings.replan_error_m and since_replan >= self._replan_interval_steps)
             or (not tracking and since_replan >= self._retry_interval_steps())
