@@ -31,10 +31,9 @@ from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.control.mppi import MppiController, MppiParams
 from underground_ros.core.errors import InputError
-from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
+from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams
 from underground_ros.core.learning.models import (
     LearnedModels,
-    OodNormalization,
     architecture_of,
     build_modules,
 )
@@ -162,13 +161,13 @@ def _small_flow_models():
         VaeParams(hidden_sizes=(32,), latent_size=8),
         ControlFlowParams(horizon=10, transforms=2, hidden_sizes=(32,), context_size=32, embedding_hidden=32,
                           embedding_size=8),
-        LatentPriorParams(features=8, transforms=2, hidden_sizes=(16,)),
+        ContextPriorParams(features=20, transforms=2, hidden_sizes=(16,)),
     )
     torch.manual_seed(0)
     modules = build_modules(architecture, PARAMS)
     for module in modules.values():
         module.eval().requires_grad_(False)
-    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization(0.0, 1.0), {})
+    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], None, {})
 
 
 def _sampling_controller(kind: str, field):

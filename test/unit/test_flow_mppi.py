@@ -13,7 +13,7 @@ from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiP
 from underground_ros.core.control.learned import CombinedController, CombinedSettings
 from underground_ros.core.control.supervisor import Supervisor, SupervisorParams
 from underground_ros.core.evaluation.episode import EpisodeRules, fly_episode
-from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
+from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams
 from underground_ros.core.learning.models import (
     LearnedModels,
     OodNormalization,
@@ -44,13 +44,13 @@ def models() -> LearnedModels:
     architecture = architecture_of(
         VaeParams(hidden_sizes=(32,), latent_size=8),
         ControlFlowParams(horizon=30, transforms=2, hidden_sizes=(32,), context_size=32, embedding_hidden=32, embedding_size=8),
-        LatentPriorParams(features=8, transforms=2, hidden_sizes=(16,)),
+        ContextPriorParams(features=20, transforms=2, hidden_sizes=(16,)),
     )
     torch.manual_seed(0)
     modules = build_modules(architecture, QUAD)
     for module in modules.values():
         module.eval().requires_grad_(False)
-    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization(0.0, 1.0), {})
+    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization.fit(np.random.default_rng(0).normal(size=2000)), {})
 
 
 def _controller(room, models, seed=0, samples=256):
@@ -155,7 +155,7 @@ def _combined(room, models, threshold, settings=None):
 def test_combined_flies_learned_in_distribution_and_hands_over_out_of_it(room, models):
     state = dynamics.hover_state([0.0, 0.0, 0.0])
     goal = np.array([2.0, 0.0, 0.0])
-    score = OodMonitor(models, room).score(state[:3])
+    score = OodMonitor(models, room).score(state, goal)
     inside = _combined(room, models, threshold=score + 1.0)
     inside.reset(state, goal)
     for step in range(3):

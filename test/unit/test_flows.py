@@ -10,12 +10,12 @@ import torch
 
 from underground_ros.core.learning.flows import (
     AffineCoupling,
+    ContextPrior,
+    ContextPriorParams,
     ControlFlow,
     ControlFlowParams,
     CouplingFlow,
     DenseFlowSampler,
-    LatentPrior,
-    LatentPriorParams,
     context_vector,
     control_masks,
 )
@@ -64,7 +64,7 @@ def test_log_density_matches_the_autograd_jacobian(small_flow):
 
 
 def test_a_two_dimensional_prior_integrates_to_one():
-    prior = LatentPrior(LatentPriorParams(features=2, transforms=4, hidden_sizes=(16,))).double()
+    prior = ContextPrior(ContextPriorParams(features=2, transforms=4, hidden_sizes=(16,))).double()
     _randomise(prior, 1, scale=0.5)
     axis = torch.linspace(-12, 12, 601, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)
@@ -132,7 +132,7 @@ def test_dense_sampler_is_the_flow_sampling_pass(conditional):
         _randomise(flow, 3, scale=0.2)
         coupling, embedding = flow.flow, flow.embedding(torch.randn(10, generator=torch.Generator().manual_seed(1)))
     else:
-        prior = LatentPrior(LatentPriorParams(features=12, transforms=3, hidden_sizes=(24,)))
+        prior = ContextPrior(ContextPriorParams(features=12, transforms=3, hidden_sizes=(24,)))
         _randomise(prior, 4, scale=0.2)
         coupling, embedding = prior.flow, None
     noise = torch.randn(64, coupling.features, generator=torch.Generator().manual_seed(2))

@@ -11,7 +11,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--set", "vae_patches=600", "vae_steps=20", "prior_steps=20", "episodes=2", "episode_steps=10",
-        "synthetic_contexts=100", "flow_pretrain_steps=4", "flow_steps_per_round=2"]
+        "synthetic_contexts=300", "flow_pretrain_steps=4", "flow_steps_per_round=2"]
 
 
 def _run(script: str, *args: str) -> subprocess.CompletedProcess:
@@ -35,7 +35,11 @@ def test_quick_training_writes_a_complete_verified_model(quick_model):
     assert manifest["architecture"]["control_flow"]["transforms"] == 8
     assert manifest["architecture"]["vae"]["latent_size"] == 128
     assert manifest["training_config"]["episodes"] == 4 and manifest["seed"] == 0
-    assert "holdout_score_quantiles" in manifest["metrics"]
+    metrics = manifest["metrics"]
+    assert manifest["format_version"] == 2 and manifest["architecture"]["ood_prior"]["features"] == 140
+    assert 0.0 <= metrics["monitor_holdout_false_alarm_rate"] <= 1.0
+    assert metrics["monitor_stated_false_alarm_rate"] == pytest.approx(0.000904, abs=1e-5)
+    assert sum(metrics["monitor_contexts"].values()) == metrics["contexts_synthetic"] + metrics["contexts_from_episodes"]
     for name in ("train.log", "history.json", "loss_curves.png"):
         assert (quick_model / name).stat().st_size > 0
     assert "control flow" in (quick_model / "train.log").read_text()
@@ -50,6 +54,38 @@ def test_training_is_repeatable_for_a_seed(tmp_path):
     assert hashes[0] == hashes[1]
 
 
+def test_monitor_only_retrains_the_monitor_of_an_older_model_and_keeps_its_flow(quick_model, tmp_path):
+    """A format-1 model (latent-only monitor) is refused with the way out, which then works."""
+    import shutil
+
+    import torch
+
+    from underground_ros.core.learning.models import ModelError, load_models
+
+    old = tmp_path / "old"
+    shutil.copytree(quick_model, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    manifest["format_version"] = 1
+    manifest["architecture"]["ood_prior"]["features"] = 128
+    manifest["ood_normalization"] = {"nll_mean": -200.0, "nll_std": 30.0, "threshold": 3.12}
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="--monitor-only"):
+        load_models(old)
+    result = _run("train.py", "--world", "block", "--out", str(old), "--monitor-only", "--quick", "--json")
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    assert report["monitor_only"] is True and 0.0 <= report["monitor_holdout_false_alarm_rate"] <= 1.0
+    retrained, original = load_models(old), load_models(quick_model)
+    assert retrained.manifest["format_version"] == 2 and "monitor_training" in retrained.manifest
+    assert retrained.manifest["metrics"]["flow_over_prior_cost_ratio"] == original.manifest["metrics"]["flow_over_prior_cost_ratio"]
+    patches = torch.randn(3, 864)
+    assert torch.equal(retrained.vae.embed(patches), original.vae.embed(patches))
+    for mine, theirs in zip(retrained.control_flow.parameters(), original.control_flow.parameters(), strict=True):
+        assert torch.equal(mine, theirs)
+    wrong_world = _run("train.py", "--world", "tunnels", "--out", str(old), "--monitor-only", "--quick")
+    assert wrong_world.returncode == 2 and "trained on 'block'" in wrong_world.stderr
+
+
 def test_ood_report_prints_the_separation_figures_and_draws_histograms(quick_model, tmp_path):
     result = _run("ood_report.py", "--train-world", "block", "--worlds", "block", "pillars", "--model", str(quick_model),
                   "--patches", "200", "--plots", str(tmp_path), "--json")
@@ -58,6 +94,8 @@ def test_ood_report_prints_the_separation_figures_and_draws_histograms(quick_mod
     assert 0.0 <= report["auroc"] <= 1.0 and report["threshold"] == 3.12
     assert 0.0 <= report["false_alarm_rate"] <= 1.0 and 0.0 <= report["detection_rate"] <= 1.0
     assert report["per_world"]["pillars"]["auroc"] == report["auroc"]
+    regions = report["per_region"]["block"]
+    assert set(regions) >= {"all", "fast", "near_rock", "open"} and regions["all"]["count"] == 200
     assert (tmp_path / "ood_scores_block.png").stat().st_size > 0
 
 

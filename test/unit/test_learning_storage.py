@@ -6,10 +6,11 @@ import hashlib
 import json
 import pickle
 
+import numpy as np
 import pytest
 import torch
 
-from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
+from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams
 from underground_ros.core.learning.models import (
     ModelError,
     OodNormalization,
@@ -23,8 +24,9 @@ from underground_ros.core.learning.vae import VaeParams
 from underground_ros.core.params import QuadrotorParams
 
 QUAD = QuadrotorParams()
+NORMALIZATION = OodNormalization.fit(np.random.default_rng(0).normal(size=500))
 ARCHITECTURE = architecture_of(VaeParams(hidden_sizes=(32,), latent_size=8), ControlFlowParams(horizon=3, transforms=2, hidden_sizes=(16,),
-                               embedding_hidden=16, embedding_size=8), LatentPriorParams(features=8, transforms=2, hidden_sizes=(16,)))
+                               embedding_hidden=16, embedding_size=8), ContextPriorParams(features=20, transforms=2, hidden_sizes=(16,)))
 
 
 @pytest.fixture
@@ -35,7 +37,7 @@ def model_dir(tmp_path):
         for module in modules.values():
             for parameter in module.parameters():
                 parameter.add_(torch.randn_like(parameter) * 0.1)
-    save_models(tmp_path / "m", modules, ARCHITECTURE, OodNormalization(1.5, 2.0), QUAD, {"metrics": {"x": 1}})
+    save_models(tmp_path / "m", modules, ARCHITECTURE, NORMALIZATION, QUAD, {"metrics": {"x": 1}})
     return tmp_path / "m", modules
 
 
@@ -50,9 +52,9 @@ def test_round_trip_gives_the_same_networks(model_dir):
     models = load_models(directory, QUAD)
     patches = torch.randn(4, 864)
     assert torch.equal(models.vae.embed(patches), modules["vae"].embed(patches))
-    latents = torch.randn(4, 8)
-    assert torch.equal(models.ood_prior.log_prob(latents), modules["ood_prior"].log_prob(latents))
-    assert models.normalization == OodNormalization(1.5, 2.0)
+    features = torch.randn(4, 20)
+    assert torch.equal(models.ood_prior.log_prob(features), modules["ood_prior"].log_prob(features))
+    assert models.normalization == NORMALIZATION
     assert not any(parameter.requires_grad for parameter in models.control_flow.parameters())
 
 

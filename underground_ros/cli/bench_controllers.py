@@ -43,11 +43,10 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.control.mppi import MppiController, MppiParams
     from underground_ros.core.control.rollout_kernel import FusedRolloutCost
     from underground_ros.core.evaluation.tasks import load_tasks
-    from underground_ros.core.learning.flows import ControlFlowParams, LatentPriorParams
+    from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams
     from underground_ros.core.learning.models import (
         LearnedModels,
         ModelError,
-        OodNormalization,
         architecture_of,
         build_modules,
         default_model_dir,
@@ -81,9 +80,9 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         models = load_models(default_model_dir("chamber"), quadrotor)
         report["flowmppi_model"] = "models/tunnels"
     except ModelError:
-        architecture = architecture_of(VaeParams(), ControlFlowParams(horizon=horizon), LatentPriorParams())
+        architecture = architecture_of(VaeParams(), ControlFlowParams(horizon=horizon), ContextPriorParams())
         modules = build_modules(architecture, quadrotor)
-        models = LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization(0.0, 1.0), {})
+        models = LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], None, {})  # FlowMPPI needs no monitor
         report["flowmppi_model"] = "untrained (no shipped model)"
     step_ms: dict[str, float] = {}
     controllers: dict[str, FlowMppiController] = {}

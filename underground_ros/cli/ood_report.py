@@ -1,12 +1,16 @@
 """``ood_report.py --train-world IND --worlds IND OOD [--model DIR] [--plots DIR] --json``.
 
-Scores SDF patches of each world with the OOD monitor of the model trained on IND and reports
-how well the score separates IND from the other worlds: ``auroc`` (IND patches against all the
-other worlds' patches pooled; ``per_world`` breaks it down), ``threshold``,
-``false_alarm_rate`` (IND patches scored above the threshold) and ``detection_rate`` (other
-worlds' patches above it). Patches are taken at positions drawn uniformly over each world's
-free space (clearance at least the vehicle radius) with a seed different from training's.
-``--plots DIR`` draws the score histograms with the threshold.
+Scores contexts (the map patch, the vehicle's state and its goal) of each world with the OOD
+monitor of the model trained on IND and reports how well the score separates IND from the other
+worlds: ``auroc`` (IND contexts against all the other worlds' pooled; ``per_world`` breaks it
+down), ``threshold``, ``false_alarm_rate`` (IND contexts scored above the threshold) and
+``detection_rate`` (other worlds' above it). Contexts are drawn as training draws its synthetic
+ones (positions uniform over the free space with clearance 1.5 r, speeds up to 2.5 m/s, small
+attitudes and rates, goals from a pool of free points), with a seed different from training's.
+``per_region`` gives each world's share above the threshold and median score near rock
+(clearance below 1 m), in the open (clearance above 3 m), for fast states (the same contexts at
+4-6 m/s) and, on Chamber, in its mineshafts (:func:`region_masks`). ``--plots DIR`` draws the
+score histograms with the threshold.
 """
 
 from __future__ import annotations
@@ -20,7 +24,22 @@ import numpy as np
 from underground_ros.cli.common import EXIT_OK, emit
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "plot_histograms"]
+__all__ = ["main", "plot_histograms", "region_masks"]
+
+FAST_SPEEDS_M_S = (4.0, 6.0)
+"""The 'fast' region: the same contexts with speeds drawn uniformly from this range [m/s]."""
+
+
+def region_masks(world_name: str, sdf, states: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks (N,) of the report's position regions for states (N, 12) [core NED] in a world."""
+    clearance = sdf.query(states[:, 0:3])
+    masks = {"near_rock": clearance < 1.0, "open": clearance > 3.0}
+    if world_name == "chamber":
+        from underground_ros.core.worlds import world_recipe
+        from underground_ros.core.worlds.chamber import in_shafts
+
+        masks["shafts"] = in_shafts(world_recipe("chamber"), states[:, 0:3])
+    return masks
 
 
 def plot_histograms(scores: dict[str, np.ndarray], threshold: float, train_world: str, path: Path) -> None:
@@ -45,7 +64,7 @@ def plot_histograms(scores: dict[str, np.ndarray], threshold: float, train_world
         axis.hist(np.clip(values, low, high), bins=bins, alpha=0.55, label=label, density=True)
     axis.axvline(threshold, color="k", ls="--", lw=1.2, label=f"threshold {threshold:g}")
     axis.set_xscale("symlog", linthresh=10.0)
-    axis.set_xlabel("OOD score (normalised NLL; linear to 10, then logarithmic; extremes clipped)")
+    axis.set_xlabel("OOD score (quantile-normalised NLL; linear to 10, then logarithmic; extremes clipped)")
     axis.set_ylabel("density")
     axis.set_yscale("log")
     axis.set_title(f"OOD scores, model trained on {train_world}")
@@ -60,6 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from underground_ros.core.learning.models import default_model_dir, load_models
     from underground_ros.core.learning.ood import OodMonitor, auroc
     from underground_ros.core.learning.patches import sample_free_positions
+    from underground_ros.core.learning.training import synthetic_contexts
     from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, load_params
 
@@ -67,14 +87,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--train-world", required=True, help="the in-distribution world the model was trained on")
     parser.add_argument("--worlds", nargs="+", required=True, help="worlds to score (include the training world)")
     parser.add_argument("--model", type=Path, help="model directory (default: the shipped model of --train-world)")
-    parser.add_argument("--patches", type=int, default=2000, help="patches per world (default 2000)")
+    parser.add_argument("--patches", type=int, default=2000, help="contexts per world (default 2000)")
     parser.add_argument("--threshold", type=float, help="override the model's threshold (default: its manifest's, 3.12)")
     parser.add_argument("--seed", type=int, default=12345)
     parser.add_argument("--plots", type=Path, help="directory for ood_scores_<train-world>.png")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if args.train_world not in args.worlds:
-        raise InputError("--worlds must include the --train-world (its patches are the in-distribution class)")
+        raise InputError("--worlds must include the --train-world (its contexts are the in-distribution class)")
     if len(set(args.worlds)) < 2:
         raise InputError("--worlds needs at least one world besides the training world")
     if args.patches < 10:
@@ -83,13 +103,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     model_dir = args.model if args.model is not None else default_model_dir(args.train_world)
     models = load_models(model_dir, quadrotor)
     scores: dict[str, np.ndarray] = {}
+    regions: dict[str, dict[str, dict[str, float]]] = {}
     threshold = None
+
+    def figures(values: np.ndarray) -> dict[str, float]:
+        return {"count": int(values.size), "above_threshold": round(float(np.mean(values > threshold)), 4) if values.size else None,
+                "score_median": round(float(np.median(values)), 3) if values.size else None}
+
     for index, name in enumerate(dict.fromkeys(args.worlds)):
         world = load_world(name)
         monitor = OodMonitor(models, world.sdf, threshold=args.threshold)
         threshold = monitor.threshold
         rng = np.random.default_rng([args.seed, index])
-        scores[world.name] = monitor.scores(sample_free_positions(world.sdf, args.patches, rng, quadrotor.radius))
+        goal_pool = sample_free_positions(world.sdf, 64, rng, 2.0 * quadrotor.radius)
+        states, goals = synthetic_contexts(world.sdf, args.patches, rng, quadrotor.radius, goal_pool)
+        scores[world.name] = monitor.scores(states, goals)
+        fast = states.copy()
+        speed = np.linalg.norm(fast[:, 6:9], axis=1, keepdims=True)
+        direction = np.where(speed > 1e-9, fast[:, 6:9] / np.maximum(speed, 1e-9), np.array([1.0, 0.0, 0.0]))
+        fast[:, 6:9] = direction * rng.uniform(*FAST_SPEEDS_M_S, (len(fast), 1))
+        regions[world.name] = {"all": figures(scores[world.name]), "fast": figures(monitor.scores(fast, goals))}
+        for region, mask in region_masks(world.name, world.sdf, states).items():
+            regions[world.name][region] = figures(scores[world.name][mask])
     assert threshold is not None
     ind = scores[args.train_world]
     others = {name: values for name, values in scores.items() if name != args.train_world}
@@ -97,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = {
         "train_world": args.train_world,
         "model": str(model_dir),
-        "patches_per_world": args.patches,
+        "contexts_per_world": args.patches,
         "threshold": threshold,
         "auroc": round(auroc(ind, pooled), 4),
         "false_alarm_rate": round(float(np.mean(ind > threshold)), 4),
@@ -111,6 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
             for name, values in scores.items()
         },
+        "per_region": regions,
     }
     if args.plots is not None:
         args.plots.mkdir(parents=True, exist_ok=True)

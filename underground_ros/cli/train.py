@@ -1,9 +1,14 @@
-"""``train.py --world block|tunnels --out models/NAME [--episodes 256] [--quick] [--seed S] --json``.
+"""``train.py --world block|tunnels --out models/NAME [--episodes 256] [--quick] [--seed S] [--monitor-only] --json``.
 
-Trains the VAE, the OOD prior and FlowMPPI's control flow on one in-distribution world
+Trains the VAE, FlowMPPI's control flow and the OOD monitor on one in-distribution world
 (:mod:`underground_ros.core.learning.training`), then writes the model directory with its
 manifest, ``train.log``, ``history.json`` and loss curves (``loss_curves.png``). Seeded and
 repeatable: the same arguments on the same machine give the same weights.
+
+``--monitor-only`` retrains only the OOD monitor of the trained model in ``--out`` (also one
+of an older format, whose monitor scored the map patch alone), on contexts drawn as training
+draws them, with the model's own flow flying the episodes; the VAE and the flow are kept, and
+the manifest records both runs (``monitor_training``).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ def plot_history(history: dict[str, list[float]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     figure, axes = plt.subplots(1, 3, figsize=(15, 4))
-    panels = [("vae_loss", "VAE: negative ELBO per patch"), ("prior_nll_per_dim", "OOD prior: NLL per dimension [nats]"),
+    panels = [("vae_loss", "VAE: negative ELBO per patch"), ("monitor_nll_per_dim", "OOD monitor: NLL per dimension [nats]"),
               ("flow_loss", "control flow: target NLL per dimension")]
     for axis, (key, title) in zip(axes, panels, strict=True):
         values = history.get(key, [])
@@ -69,6 +74,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="a tiny run of the whole pipeline (about a minute)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    parser.add_argument("--monitor-only", action="store_true",
+                        help="retrain only the OOD monitor of the trained model in --out")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override TrainingConfig fields")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
@@ -89,8 +96,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     world = load_world_from_args(args)
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     cost = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
+    if args.monitor_only and not (args.out / "manifest.json").is_file():
+        raise InputError(f"--monitor-only: {args.out} holds no trained model")
     args.out.mkdir(parents=True, exist_ok=True)
-    log_handler = logging.FileHandler(args.out / "train.log", mode="w")
+    # --monitor-only adds to the training run's log: it keeps the record of how the flow was trained.
+    log_handler = logging.FileHandler(args.out / "train.log", mode="a" if args.monitor_only else "w")
     log_handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
     logging.getLogger().addHandler(log_handler)
     LOG.info("training on %s with %s", world.name, json.dumps(dataclasses.asdict(config)))
@@ -108,6 +118,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.use_deterministic_algorithms(True, warn_only=True)
     started = time.perf_counter()
+    if args.monitor_only:
+        metrics = _retrain_monitor(args.out, world, quadrotor, cost, config, progress)
+        LOG.info("wrote %s in %.1f s", args.out, time.perf_counter() - started)
+        logging.getLogger().removeHandler(log_handler)
+        log_handler.close()
+        emit({"world": world.name, "out": str(args.out), "seed": config.seed, "quick": args.quick, "monitor_only": True,
+              **metrics}, args.json)
+        return EXIT_OK
     result = train_models(world.name, world.sdf, quadrotor, cost, config, progress)
     extra = {
         "world": world.name,
@@ -133,6 +151,54 @@ def main(argv: Sequence[str] | None = None) -> int:
     log_handler.close()
     emit({"world": world.name, "out": str(args.out), "seed": config.seed, "quick": args.quick, **result.metrics}, args.json)
     return EXIT_OK
+
+
+_MONITOR_METRICS_OF_FORMAT_1 = ("prior_holdout_nll_mean", "prior_holdout_nll_std", "prior_train_nll_mean",
+                                "holdout_false_alarm_rate", "holdout_score_quantiles")
+
+
+def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) -> dict:
+    """``--monitor-only``: the monitor of the model in ``directory`` trained again; returns its metrics."""
+    import torch
+
+    from underground_ros.core.learning.flows import ContextPriorParams
+    from underground_ros.core.learning.models import load_models, save_models
+    from underground_ros.core.learning.training import monitor_contexts, train_monitor
+
+    models = load_models(directory, quadrotor, without_monitor=True)
+    if models.manifest.get("world") != world.name:
+        raise InputError(f"{directory} was trained on {models.manifest.get('world')!r}, not {world.name!r}")
+    old_architecture = models.manifest["architecture"]
+    prior_params = ContextPriorParams(
+        features=models.ood_prior.params.features, transforms=int(old_architecture["ood_prior"]["transforms"]),
+        hidden_sizes=tuple(old_architecture["ood_prior"]["hidden_sizes"]),
+    )
+    started = time.perf_counter()
+    latents, states, goals, drawn = monitor_contexts(models, world.sdf, quadrotor, cost, config, progress)
+    prior, normalization, curve, metrics = train_monitor(latents, states, goals, prior_params, config, progress)
+    metrics = {**metrics, **{f"monitor_{key}": value for key, value in drawn.items()},
+               "monitor_training_s": round(time.perf_counter() - started, 1)}
+    manifest = models.manifest
+    kept = {key: value for key, value in manifest.items()
+            if key not in ("format_version", "architecture", "quadrotor", "ood_normalization", "sha256", "metrics")}
+    old_metrics = {key: value for key, value in manifest.get("metrics", {}).items()
+                   if key not in _MONITOR_METRICS_OF_FORMAT_1 and not key.startswith("monitor_")}
+    kept["monitor_training"] = {
+        "training_config": dataclasses.asdict(config), "torch_version": torch.__version__,
+        "contexts": f"{config.synthetic_contexts} drawn over free space + every {config.context_stride}th state of "
+                    f"{config.episodes} hop episodes flown with this model's flow",
+    }
+    architecture = {**old_architecture, "ood_prior": dataclasses.asdict(prior_params)}
+    models.ood_prior = prior
+    save_models(directory, models.modules(), architecture, normalization, quadrotor, {**kept, "metrics": {**old_metrics, **metrics}})
+    history_path = directory / "history.json"
+    history = json.loads(history_path.read_text()) if history_path.is_file() else {}
+    history.pop("prior_nll_per_dim", None)
+    history["monitor_nll_per_dim"] = curve
+    history_path.write_text(json.dumps(history) + "\n")
+    plot_history(history, directory / "loss_curves.png")
+    load_models(directory, quadrotor)  # what was written loads and verifies
+    return metrics
 
 
 def run() -> None:

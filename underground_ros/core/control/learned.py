@@ -1,7 +1,7 @@
 """The learned controllers as the runner and the benchmark fly them: FlowMPPI, and the combined controller.
 
 The combined controller (paper, Intro and V-C) flies FlowMPPI while the OOD monitor's score of
-the local map stays in distribution and hands over to the safety controller when the score
+the local map, the vehicle's state and the goal stays in distribution and hands over to the safety controller when the score
 passes the threshold, with the hysteresis and dwell of :class:`Supervisor`. At a handover the
 safety controller plans from where the vehicle is (it never plans before it is first needed,
 so an in-distribution flight costs no planning time). The node graph makes the same decision
@@ -9,9 +9,10 @@ in the supervisor node with the same :class:`Supervisor`.
 
 Two variants go beyond the paper (measured as extra rows of the benchmark table):
 
-* ``combined-calibrated``: the threshold is the in-distribution score quantile that gives a
-  stated false-alarm rate on held-out in-distribution patches (from the model's manifest,
-  ``CombinedSettings.false_alarm_rate``) instead of the fixed 3.12.
+* ``combined-calibrated``: the threshold is the score that held-out in-distribution contexts
+  exceed at a stated false-alarm rate (``CombinedSettings.false_alarm_rate``; with the
+  monitor's quantile normalisation that is Phi^-1(1 - rate), 2.33 for 1%) instead of the
+  fixed 3.12 (a rate of 0.09%).
 * ``combined-checked``: additionally, before a learned command is applied, FlowMPPI's optimal
   sequence is rolled out for ``check_steps`` steps with the true model; if that rollout comes
   within ``check_margin_m`` of the vehicle radius of rock, the safety controller takes over for
@@ -31,7 +32,7 @@ from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
 from underground_ros.core.control.supervisor import Mode, Supervisor, SupervisorParams
 from underground_ros.core.errors import InputError
-from underground_ros.core.learning.models import ModelError, default_model_dir, load_models
+from underground_ros.core.learning.models import ModelError, OodNormalization, default_model_dir, load_models
 from underground_ros.core.learning.ood import OodMonitor
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, check_numbers, load_params
@@ -143,7 +144,8 @@ class CombinedController:
         previous = self._last_mode
         # One VAE encoding per step serves the monitor and FlowMPPI (the same patch, the same VAE).
         latent = self.learned.encode(state[0:3]) if self._shared_encoder else None
-        self.last_score = self.monitor.score(state[0:3]) if latent is None else self.monitor.score_of_latent(latent)
+        self.last_score = (self.monitor.score(state, self._goal) if latent is None
+                           else self.monitor.score_of_latent(latent, state, self._goal))
         self.scores.append(self.last_score)
         decision = self.supervisor.update(time_s, self.last_score, learned_ok=True, safety_ok=not self._safety_failed)
         if decision.mode == Mode.LEARNED:
@@ -203,21 +205,10 @@ def build_learned_controller(
     supervisor_params = load_params(SupervisorParams, "supervisor", CONFIG_DIR / "supervisor.yaml")
     threshold = None
     if settings.false_alarm_rate > 0:
-        threshold = calibrated_threshold(models.manifest, settings.false_alarm_rate)
+        threshold = OodNormalization.threshold_for(settings.false_alarm_rate)
         supervisor_params = dataclasses.replace(supervisor_params, threshold=threshold)
     monitor = OodMonitor(models, learned.sdf, threshold=supervisor_params.threshold)
     safety = build_safety_controller(sdf, quadrotor)
     return CombinedController(learned, safety, monitor, Supervisor(supervisor_params, "combined"), settings)
 
 
-def calibrated_threshold(manifest: dict, false_alarm_rate: float) -> float:
-    """The held-out in-distribution score quantile 1 - ``false_alarm_rate`` stored in the manifest.
-
-    Raises:
-        ModelError: the manifest has no quantile for that rate.
-    """
-    quantiles = manifest.get("metrics", {}).get("holdout_score_quantiles", {})
-    key = f"{1.0 - false_alarm_rate:.4f}"
-    if key not in quantiles:
-        raise ModelError(f"the model's manifest has no held-out score quantile {key} (retrain to calibrate)")
-    return float(quantiles[key])

@@ -1,4 +1,4 @@
-"""Normalizing flows: FlowMPPI's conditional control flow and the OOD monitor's latent prior.
+"""Normalizing flows: FlowMPPI's conditional control flow and the OOD monitor's context prior.
 
 Both are stacks of affine coupling layers (Table II: "AffineCouplingTransform", Dinh et al.'s
 RealNVP). Layer l splits its input x by a fixed mask into a conditioning half x_a and a
@@ -26,9 +26,12 @@ hover command: every sample is inside the command bounds, and the training loss 
 differentiable where a clamp would not be. Masks alternate between even and odd steps, rotor
 pairs, the two halves of the horizon and a checkerboard.
 
-Latent prior (OOD monitor). An unconditional coupling flow over the VAE's 128-d encodings,
-trained by maximum likelihood on in-distribution patches; its negative log-likelihood drives
-the OOD score (:mod:`underground_ros.core.learning.ood`).
+Context prior (OOD monitor). An unconditional coupling flow over the monitor's features: the
+parts of FlowMPPI's context that vary (:func:`monitor_features`: the VAE's 128-d encoding, the
+attitude, scaled velocity and body rates, and the scaled goal offset, 140 in all), trained by
+maximum likelihood on the contexts the control flow was trained on. So the monitor "considers
+the environment, current state, and goal state" as the paper's does; its negative
+log-likelihood drives the OOD score (:mod:`underground_ros.core.learning.ood`).
 """
 
 from __future__ import annotations
@@ -49,16 +52,20 @@ __all__ = [
     "DenseFlowSampler",
     "ControlFlowParams",
     "ControlFlow",
-    "LatentPriorParams",
-    "LatentPrior",
+    "ContextPriorParams",
+    "ContextPrior",
     "CONTEXT_SIZE",
+    "STATE_GOAL_FEATURES",
     "context_vector",
+    "monitor_features",
     "control_masks",
     "standard_normal_log_prob",
 ]
 
 CONTEXT_SIZE = 152
 """VAE latent 128 + start state 12 + goal state 12 (Table II)."""
+STATE_GOAL_FEATURES = 12
+"""The monitor's features beside the latent: attitude 3, velocity 3, body rates 3, goal offset 3."""
 SCALE_LIMIT = 3.0
 """S: bound of each coupling's log-scale."""
 _GOAL_CLIP_M = 6.0
@@ -238,6 +245,17 @@ class DenseFlowSampler:
         return x
 
 
+def _vehicle_frame(state: torch.Tensor, goal: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """The state's varying entries (..., 9) (yaw, pitch, roll [rad], velocity / 3 m/s, body rates /
+    3 rad/s) and the goal offset (..., 3) from the vehicle, shortened to at most 6 m, / 6 m."""
+    state = state.to(dtype)
+    offset = goal.to(dtype) - state[..., 0:3]
+    distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)
+    offset = offset * torch.clamp(_GOAL_CLIP_M / torch.clamp(distance, min=1e-9), max=1.0) / _GOAL_CLIP_M
+    motion = torch.cat((state[..., 3:6], state[..., 6:9] / _SPEED_SCALE, state[..., 9:12] / _RATE_SCALE), dim=-1)
+    return motion, offset
+
+
 def context_vector(latent: torch.Tensor, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """The context C (..., 152) of FlowMPPI, in a frame centred on the vehicle.
 
@@ -253,16 +271,23 @@ def context_vector(latent: torch.Tensor, state: torch.Tensor, goal: torch.Tensor
     Centring on the vehicle, like the patch, makes the context independent of where the
     world's origin is.
     """
-    state = state.to(latent.dtype)
-    offset = goal.to(state.dtype) - state[..., 0:3]
-    distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)
-    offset = offset * torch.clamp(_GOAL_CLIP_M / torch.clamp(distance, min=1e-9), max=1.0) / _GOAL_CLIP_M
-    start = torch.cat(
-        (torch.zeros_like(offset), state[..., 3:6], state[..., 6:9] / _SPEED_SCALE, state[..., 9:12] / _RATE_SCALE), dim=-1
-    )
+    motion, offset = _vehicle_frame(state, goal, latent.dtype)
+    start = torch.cat((torch.zeros_like(offset), motion), dim=-1)
     rest = torch.zeros((*offset.shape[:-1], 9), dtype=offset.dtype, device=offset.device)
-    latent = latent.expand(*state.shape[:-1], latent.shape[-1])
+    latent = latent.expand(*motion.shape[:-1], latent.shape[-1])
     return torch.cat((latent, start, offset, rest), dim=-1)
+
+
+def monitor_features(latent: torch.Tensor, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """The OOD monitor's features (..., L + 12): the entries of :func:`context_vector` that vary.
+
+    The latent (..., L), then the start state's attitude, velocity and rates and the goal offset,
+    scaled as in the context. The context's constant entries (the start position, always 0, and
+    the goal's rest state) are left out: a density over a constant is unbounded.
+    """
+    motion, offset = _vehicle_frame(state, goal, latent.dtype)
+    latent = latent.expand(*motion.shape[:-1], latent.shape[-1])
+    return torch.cat((latent, motion, offset), dim=-1)
 
 
 def control_masks(horizon: int, count: int) -> list[NDArray[np.bool_]]:
@@ -347,25 +372,25 @@ class ControlFlow(nn.Module):
 
 
 @dataclasses.dataclass(frozen=True)
-class LatentPriorParams:
+class ContextPriorParams:
     """OOD prior architecture (the paper says only "a normalizing flow-based prior")."""
 
-    features: int = 128
-    """VAE latent size."""
+    features: int = 128 + STATE_GOAL_FEATURES
+    """Monitor features: the VAE latent size plus 12 (:func:`monitor_features`)."""
     transforms: int = 6
     """Coupling layers."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layers of each coupling network."""
 
 
-class LatentPrior(nn.Module):
-    """p(z): an unconditional affine-coupling flow over VAE encodings.
+class ContextPrior(nn.Module):
+    """p(c): an unconditional affine-coupling flow over the monitor's features (:func:`monitor_features`).
 
     Args:
         params: architecture.
     """
 
-    def __init__(self, params: LatentPriorParams = LatentPriorParams()):
+    def __init__(self, params: ContextPriorParams = ContextPriorParams()):
         super().__init__()
         self.params = params
         index = np.arange(params.features)
@@ -373,6 +398,6 @@ class LatentPrior(nn.Module):
         masks = [mask for pattern in patterns for mask in (pattern, ~pattern)]
         self.flow = CouplingFlow([masks[layer % len(masks)] for layer in range(params.transforms)], 0, tuple(params.hidden_sizes))
 
-    def log_prob(self, latents: torch.Tensor) -> torch.Tensor:
-        """log p(z) (B,) of latents (B, 128) [nats]."""
-        return self.flow.log_prob(latents)
+    def log_prob(self, features: torch.Tensor) -> torch.Tensor:
+        """log p(c) (B,) of monitor features (B, F) [nats]."""
+        return self.flow.log_prob(features)

@@ -4,8 +4,8 @@ Layout of ``models/NAME/``::
 
     vae.pt           state dict of :class:`SdfVae`
     control_flow.pt  state dict of :class:`ControlFlow`
-    ood_prior.pt     state dict of :class:`LatentPrior`
-    manifest.json    format version, architecture, OOD normalisation constants, training
+    ood_prior.pt     state dict of :class:`ContextPrior` (the OOD monitor)
+    manifest.json    format version, architecture, OOD normalisation quantiles, training
                      config, data, seed, metrics, and the SHA-256 of each weights file
 
 Loading checks everything before anything is used: the manifest parses and has the expected
@@ -23,13 +23,22 @@ import json
 import os
 import tempfile
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from underground_ros.core.errors import InputError
-from underground_ros.core.learning.flows import ControlFlow, ControlFlowParams, LatentPrior, LatentPriorParams
+from underground_ros.core.learning.flows import (
+    STATE_GOAL_FEATURES,
+    ContextPrior,
+    ContextPriorParams,
+    ControlFlow,
+    ControlFlowParams,
+)
 from underground_ros.core.learning.vae import SdfVae, VaeParams
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.paths import MODELS_DIR
@@ -46,7 +55,8 @@ __all__ = [
     "IN_DISTRIBUTION_PARTNER",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the monitor is a prior over latent, state and goal with quantile normalisation (1: latent only, z-score)."""
 WEIGHT_FILES = {"vae": "vae.pt", "control_flow": "control_flow.pt", "ood_prior": "ood_prior.pt"}
 MANIFEST = "manifest.json"
 IN_DISTRIBUTION_PARTNER = {"block": "block", "pillars": "block", "tunnels": "tunnels", "chamber": "tunnels"}
@@ -59,23 +69,77 @@ class ModelError(InputError):
 
 @dataclasses.dataclass(frozen=True)
 class OodNormalization:
-    """Constants that turn the prior's negative log-likelihood into the OOD score.
+    """Turns the prior's negative log-likelihood into the OOD score, with one meaning for every model.
 
-    score = (NLL(z) - nll_mean) / nll_std, with NLL = -log p(z) [nats] and the mean and
-    standard deviation measured on held-out in-distribution encodings
-    (:mod:`underground_ros.core.learning.ood`).
+    score = Phi^-1(F(NLL)), with NLL = -log p(c) [nats], F the distribution of the NLL of
+    held-out in-distribution contexts (piecewise linear between its stored quantiles) and
+    Phi^-1 the standard normal quantile function. A score s is therefore exceeded by a share
+    1 - Phi(s) of in-distribution contexts whatever the model: Table II's 3.12 is a false-alarm
+    rate of 0.09%, 2.33 one of 1%. Beyond the outermost stored quantiles the score continues
+    linearly with the tail's slope (the last unit of score), so it keeps growing with the NLL.
     """
 
-    nll_mean: float
-    """Mean NLL of held-out in-distribution encodings [nats]."""
-    nll_std: float
-    """Their standard deviation [nats]."""
+    levels: tuple[float, ...]
+    """Probabilities (M,) of the stored quantiles, increasing in (0, 1)."""
+    nll_quantiles: tuple[float, ...]
+    """NLL [nats] (M,) of held-out in-distribution contexts at ``levels``, increasing."""
     threshold: float = 3.12
     """Scores above this are out of distribution (Table II)."""
 
     def __post_init__(self) -> None:
-        if not (self.nll_std > 0 and all(map(_finite, (self.nll_mean, self.nll_std, self.threshold)))):
-            raise ValueError("OOD normalisation needs a finite mean and a positive, finite standard deviation")
+        levels = np.asarray(self.levels, dtype=np.float64)
+        quantiles = np.asarray(self.nll_quantiles, dtype=np.float64)
+        if (levels.ndim != 1 or len(levels) < 3 or levels.shape != quantiles.shape
+                or not (np.all(np.isfinite(quantiles)) and _finite(self.threshold))
+                or np.any(np.diff(levels) <= 0) or np.any(np.diff(quantiles) <= 0)
+                or levels[0] <= 0.0 or levels[-1] >= 1.0):
+            raise ValueError("OOD normalisation needs at least 3 increasing levels in (0, 1) with increasing, finite quantiles")
+        object.__setattr__(self, "levels", tuple(float(v) for v in levels))
+        object.__setattr__(self, "nll_quantiles", tuple(float(v) for v in quantiles))
+
+    @classmethod
+    def fit(cls, nll: ArrayLike, threshold: float = 3.12, tail_count: int = 5) -> OodNormalization:
+        """The normalisation of held-out in-distribution NLLs (N,) [nats].
+
+        Quantiles are stored every 0.25 in score out to the level that leaves ``tail_count``
+        samples beyond it on each side (|score| <= 4).
+        """
+        values = np.sort(np.asarray(nll, dtype=np.float64).ravel())
+        values = values[np.isfinite(values)]
+        if len(values) < 4 * tail_count:
+            raise ValueError(f"OOD normalisation needs at least {4 * tail_count} finite held-out NLLs, got {len(values)}")
+        outer = min(4.0, _NORMAL.inv_cdf(1.0 - tail_count / len(values)))
+        scores = np.unique(np.concatenate((np.arange(-outer, outer, 0.25), [outer])))
+        levels = np.array([_NORMAL.cdf(float(z)) for z in scores])
+        quantiles = np.quantile(values, levels)
+        # Ties would make F a step; keep the quantiles strictly increasing.
+        spacing = 1e-9 * (1.0 + np.abs(quantiles))
+        for index in range(1, len(quantiles)):
+            quantiles[index] = max(quantiles[index], quantiles[index - 1] + spacing[index])
+        return cls(tuple(levels), tuple(quantiles), threshold)
+
+    def scores(self, nll: ArrayLike) -> NDArray[np.float64]:
+        """OOD scores (...) of negative log-likelihoods (...) [nats]; NaN stays NaN."""
+        nll = np.asarray(nll, dtype=np.float64)
+        quantiles = np.asarray(self.nll_quantiles)
+        z = np.array([_NORMAL.inv_cdf(level) for level in self.levels])
+        tail = min(4, len(z) - 1)  # the slope of the last unit of score on each side [score per nat]
+        upper_slope = (z[-1] - z[-1 - tail]) / (quantiles[-1] - quantiles[-1 - tail])
+        lower_slope = (z[tail] - z[0]) / (quantiles[tail] - quantiles[0])
+        inside = np.interp(nll, quantiles, z)
+        above = z[-1] + (nll - quantiles[-1]) * upper_slope
+        below = z[0] + (nll - quantiles[0]) * lower_slope
+        return np.where(nll > quantiles[-1], above, np.where(nll < quantiles[0], below, inside))
+
+    @staticmethod
+    def threshold_for(false_alarm_rate: float) -> float:
+        """The score exceeded by ``false_alarm_rate`` of in-distribution contexts (0 < rate < 1)."""
+        if not 0.0 < false_alarm_rate < 1.0:
+            raise ValueError(f"a false-alarm rate lies in (0, 1), got {false_alarm_rate}")
+        return _NORMAL.inv_cdf(1.0 - false_alarm_rate)
+
+
+_NORMAL = NormalDist()
 
 
 def _finite(value: float) -> bool:
@@ -88,8 +152,9 @@ class LearnedModels:
 
     vae: SdfVae
     control_flow: ControlFlow
-    ood_prior: LatentPrior
-    normalization: OodNormalization
+    ood_prior: ContextPrior
+    normalization: OodNormalization | None
+    """The monitor's score normalisation (None only while training, before the monitor is fitted)."""
     manifest: dict[str, Any]
     directory: Path | None = None
 
@@ -104,11 +169,15 @@ def build_modules(architecture: dict[str, Any], quadrotor: QuadrotorParams) -> d
         _dataclass_from(ControlFlowParams, architecture["control_flow"]),
         u_min=quadrotor.u_min, u_max=quadrotor.u_max, u_hover=quadrotor.hover_command,
     )
-    prior = LatentPrior(_dataclass_from(LatentPriorParams, architecture["ood_prior"]))
+    prior_params = _dataclass_from(ContextPriorParams, architecture["ood_prior"])
+    if prior_params.features != vae.params.latent_size + STATE_GOAL_FEATURES:
+        raise ValueError(f"the OOD prior's {prior_params.features} features are not the latent's "
+                         f"{vae.params.latent_size} + {STATE_GOAL_FEATURES}")
+    prior = ContextPrior(prior_params)
     return {"vae": vae, "control_flow": flow, "ood_prior": prior}
 
 
-def architecture_of(vae: VaeParams, flow: ControlFlowParams, prior: LatentPriorParams) -> dict[str, Any]:
+def architecture_of(vae: VaeParams, flow: ControlFlowParams, prior: ContextPriorParams) -> dict[str, Any]:
     """The manifest's ``architecture`` section."""
     return {"vae": dataclasses.asdict(vae), "control_flow": dataclasses.asdict(flow), "ood_prior": dataclasses.asdict(prior)}
 
@@ -182,12 +251,15 @@ def save_models(
     return manifest
 
 
-def load_models(directory: Path, quadrotor: QuadrotorParams | None = None) -> LearnedModels:
+def load_models(directory: Path, quadrotor: QuadrotorParams | None = None, without_monitor: bool = False) -> LearnedModels:
     """Load and verify a model directory (see the module docstring).
 
     Args:
         directory: the model directory.
         quadrotor: if given, must equal the vehicle the model was trained for.
+        without_monitor: load only the VAE and the control flow, for retraining the monitor
+            (``train.py --monitor-only``): any format from 1 on, with an untrained
+            :class:`ContextPrior` and no normalisation.
 
     Raises:
         ModelError: one line naming the file and the problem.
@@ -202,18 +274,29 @@ def load_models(directory: Path, quadrotor: QuadrotorParams | None = None) -> Le
         manifest = json.loads(manifest_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ModelError(f"{manifest_path} is not valid JSON ({error.__class__.__name__})") from None
-    if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
-        raise ModelError(f"{manifest_path}: unsupported format (expected format_version {FORMAT_VERSION})")
+    accepted = range(1, FORMAT_VERSION + 1) if without_monitor else (FORMAT_VERSION,)
+    if not isinstance(manifest, dict) or manifest.get("format_version") not in accepted:
+        found = manifest.get("format_version") if isinstance(manifest, dict) else None
+        hint = " (a latent-only monitor: retrain it with train.py --monitor-only)" if found == 1 else ""
+        raise ModelError(f"{manifest_path}: unsupported format {found} (expected format_version {FORMAT_VERSION}){hint}")
     try:
         hashes = manifest["sha256"]
         trained_for = QuadrotorParams(**manifest["quadrotor"])
-        normalization = OodNormalization(**manifest["ood_normalization"])
-        modules = build_modules(manifest["architecture"], trained_for)
+        architecture = dict(manifest["architecture"])
+        if without_monitor:
+            latent_size = int(architecture["vae"]["latent_size"])
+            architecture["ood_prior"] = {**architecture["ood_prior"], "features": latent_size + STATE_GOAL_FEATURES}
+            normalization = None
+        else:
+            normalization = OodNormalization(**manifest["ood_normalization"])
+        modules = build_modules(architecture, trained_for)
     except (KeyError, TypeError, ValueError) as error:
         raise ModelError(f"{manifest_path}: incomplete or invalid manifest ({error})") from None
     if quadrotor is not None and quadrotor != trained_for:
         raise ModelError(f"{directory} was trained for different vehicle parameters than the ones in use")
     for name, filename in WEIGHT_FILES.items():
+        if without_monitor and name == "ood_prior":
+            continue
         path = directory / filename
         if not path.is_file():
             raise ModelError(f"{path} is missing")

@@ -1,17 +1,20 @@
-"""The runtime OOD monitor: how far the local map is from what the learned controller saw.
+"""The runtime OOD monitor: how far the vehicle's situation is from what the learned controller saw.
 
-Score (Table II: "normalized OOD threshold (log space) 3.12"). The prior p(z) is a flow over
-the VAE encodings z = mu(x) of in-distribution patches. The negative log-likelihood
-NLL(z) = -log p(z) is already a log-space quantity [nats]; we normalise it by the mean and
-standard deviation of the NLL of *held-out* in-distribution encodings:
+The paper's monitor "considers the environment, current state, and goal state". Ours scores the
+monitor features c of :func:`~underground_ros.core.learning.flows.monitor_features`: the VAE
+encoding mu(x) of the local SDF patch, the vehicle's attitude, velocity and body rates, and the
+goal's offset from it, each scaled as in FlowMPPI's context. The prior p(c) is a flow trained on
+the contexts the control flow was trained on; NLL(c) = -log p(c) [nats] becomes the score by
+the quantile normalisation of :class:`~underground_ros.core.learning.models.OodNormalization`:
 
-    score(x) = (NLL(mu(x)) - mean_InD NLL) / std_InD NLL.
+    score = Phi^-1(F_InD(NLL(c))),
 
-So a score is "standard deviations of in-distribution surprise": 0 is a typical
-in-distribution patch, and the paper's threshold 3.12 means 3.12 standard deviations more
-surprising than typical (the 99.9th percentile were the in-distribution NLL Gaussian; the
-measured false-alarm rate is reported by ``scripts/ood_report.py``). Scores are computed in
-float32; a non-finite score is treated as out of distribution by the supervisor.
+F_InD the NLL's distribution on held-out in-distribution contexts. The score therefore has one
+meaning for every model (Table II's "normalized OOD threshold (log space) 3.12" is a held-out
+false-alarm rate of 1 - Phi(3.12) = 0.09%), where a z-score would mean something else for each
+model's NLL spread. The held-out false-alarm rate at the threshold is measured on a split not
+used for the quantiles and stored in the manifest. A non-finite score is treated as out of
+distribution by the supervisor.
 """
 
 from __future__ import annotations
@@ -20,21 +23,17 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.learning.models import LearnedModels, OodNormalization
+from underground_ros.core.learning.flows import monitor_features
+from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.mapping.sdf_torch import TorchSdf
 
-__all__ = ["OodMonitor", "normalized_scores", "auroc"]
-
-
-def normalized_scores(nll: torch.Tensor, normalization: OodNormalization) -> torch.Tensor:
-    """OOD scores (...) of negative log-likelihoods (...) [nats]."""
-    return (nll - normalization.nll_mean) / normalization.nll_std
+__all__ = ["OodMonitor", "auroc"]
 
 
 class OodMonitor:
-    """Scores vehicle positions in one map with one trained model.
+    """Scores the vehicle's situation (map patch, state, goal) in one map with one trained model.
 
     Args:
         models: the loaded model directory.
@@ -43,35 +42,48 @@ class OodMonitor:
     """
 
     def __init__(self, models: LearnedModels, sdf: SignedDistanceField | TorchSdf, threshold: float | None = None):
+        if models.normalization is None:
+            raise ValueError("these models have no trained OOD monitor")
         self.models = models
+        self.normalization = models.normalization
         self.sdf = TorchSdf.of(sdf, torch.float32)
-        self.threshold = float(models.normalization.threshold if threshold is None else threshold)
+        self.threshold = float(self.normalization.threshold if threshold is None else threshold)
 
     def encode(self, positions: torch.Tensor) -> torch.Tensor:
-        """VAE encodings (B, 128) of the patches at positions (B, 3) [m; core NED]."""
+        """VAE encodings (B, L) of the patches at positions (B, 3) [m; core NED]."""
         return self.models.vae.embed(patch_features(self.sdf, positions))
 
-    def scores_of_latents(self, latents: torch.Tensor) -> torch.Tensor:
-        """OOD scores (B,) of encodings (B, 128)."""
-        return normalized_scores(-self.models.ood_prior.log_prob(latents), self.models.normalization)
+    def nll_of_latents(self, latents: torch.Tensor, states: ArrayLike, goals: ArrayLike) -> NDArray[np.float64]:
+        """-log p(c) (B,) [nats] of encodings (B, L) with states (B, 12) and goals (B, 3) [core NED]."""
+        states_t = torch.as_tensor(np.asarray(states, dtype=np.float64).reshape(-1, 12), dtype=torch.float32)
+        goals_t = torch.as_tensor(np.asarray(goals, dtype=np.float64).reshape(-1, 3), dtype=torch.float32)
+        with torch.inference_mode():
+            features = monitor_features(latents.reshape(len(states_t), -1), states_t, goals_t)
+            return (-self.models.ood_prior.log_prob(features)).double().numpy()
 
-    def scores(self, positions: ArrayLike, batch_size: int = 4096) -> NDArray[np.float64]:
-        """OOD scores (B,) of positions (B, 3) [m; core NED]."""
-        points = torch.as_tensor(np.asarray(positions, dtype=np.float64).reshape(-1, 3), dtype=torch.float32)
+    def scores_of_latents(self, latents: torch.Tensor, states: ArrayLike, goals: ArrayLike) -> NDArray[np.float64]:
+        """OOD scores (B,) of encodings (B, L) with states (B, 12) and goals (B, 3) [core NED]."""
+        return self.normalization.scores(self.nll_of_latents(latents, states, goals))
+
+    def scores(self, states: ArrayLike, goals: ArrayLike, batch_size: int = 4096) -> NDArray[np.float64]:
+        """OOD scores (B,) of vehicle states (B, 12) flying to goals (B, 3) [core NED]."""
+        states = np.asarray(states, dtype=np.float64).reshape(-1, 12)
+        goals = np.broadcast_to(np.asarray(goals, dtype=np.float64).reshape(-1, 3), (len(states), 3))
         out = []
-        with torch.inference_mode():
-            for start in range(0, len(points), batch_size):
-                out.append(self.scores_of_latents(self.encode(points[start:start + batch_size])))
-        return torch.cat(out).double().numpy() if out else np.zeros(0)
+        for start in range(0, len(states), batch_size):
+            chunk = slice(start, start + batch_size)
+            with torch.inference_mode():
+                latents = self.encode(torch.as_tensor(states[chunk, 0:3], dtype=torch.float32))
+            out.append(self.scores_of_latents(latents, states[chunk], goals[chunk]))
+        return np.concatenate(out) if out else np.zeros(0)
 
-    def score_of_latent(self, latent: torch.Tensor) -> float:
-        """OOD score of one encoding (128,) (as :meth:`encode` gives it)."""
-        with torch.inference_mode():
-            return float(self.scores_of_latents(latent.reshape(1, -1))[0])
+    def score_of_latent(self, latent: torch.Tensor, state: ArrayLike, goal: ArrayLike) -> float:
+        """OOD score of one encoding (L,) (as :meth:`encode` gives it) with a state (12,) and goal (3,)."""
+        return float(self.scores_of_latents(latent.reshape(1, -1), state, goal)[0])
 
-    def score(self, position: ArrayLike) -> float:
-        """OOD score of one position (3,) [m; core NED]."""
-        return float(self.scores(np.asarray(position, dtype=np.float64).reshape(1, 3))[0])
+    def score(self, state: ArrayLike, goal: ArrayLike) -> float:
+        """OOD score of one vehicle state (12,) flying to a goal (3,) [core NED]."""
+        return float(self.scores(state, goal)[0])
 
 
 def auroc(negatives: ArrayLike, positives: ArrayLike) -> float:

@@ -4,10 +4,16 @@ Three phases, each seeded from ``TrainingConfig.seed``:
 
 1. **VAE** on SDF patches at positions drawn uniformly from the world's free space (clearance
    at least the vehicle radius r), by the negative ELBO of :class:`SdfVae`.
-2. **OOD prior** by maximum likelihood on the VAE encodings mu(x) of those patches; the NLL of
-   a held-out in-distribution split gives the score's normalisation constants
-   (:class:`OodNormalization`).
-3. **Control flow**, the variational-inference MPC setting (Okada and Taniguchi; the training
+2. **Control flow** (below).
+3. **OOD monitor**: the context prior (:class:`ContextPrior`) by maximum likelihood on the
+   monitor features of the contexts the control flow was trained on (latent, state, goal: the
+   synthetic contexts and the training episodes' states). A held-out share of them is split in
+   two: the NLL of one half gives the score's quantile normalisation (:class:`OodNormalization`),
+   the other half measures the false-alarm rate at the threshold (``monitor_holdout_false_alarm_rate``,
+   to compare with 1 - Phi(threshold)). ``train.py --monitor-only`` retrains this phase alone for
+   a trained model, on contexts drawn the same way (its own flow flies the episodes).
+
+The control flow is trained in the variational-inference MPC setting (Okada and Taniguchi; the training
    of FlowMPPI in Power and Berenson). For a context C the optimal control distribution is
    q*(y | C) proportional to p(y) exp(-J(y; C) / lambda), with p = N(0, I) the prior over flow
    coordinates y (y = 0 is hover) and J the trajectory cost of :class:`TrajectoryCost` of the
@@ -62,6 +68,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -73,11 +80,13 @@ from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.episode import EpisodeRules, Outcome, TaskJudge
 from underground_ros.core.learning.flows import (
+    STATE_GOAL_FEATURES,
+    ContextPrior,
+    ContextPriorParams,
     ControlFlow,
     ControlFlowParams,
-    LatentPrior,
-    LatentPriorParams,
     context_vector,
+    monitor_features,
 )
 from underground_ros.core.learning.models import LearnedModels, OodNormalization, architecture_of
 from underground_ros.core.learning.patches import patch_features, sample_free_positions
@@ -90,7 +99,7 @@ from underground_ros.core.vehicle import dynamics
 
 __all__ = [
     "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingResult", "flow_evaluation", "hop_tasks",
-    "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models",
+    "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
 ]
 
 LOG = logging.getLogger(__name__)
@@ -108,11 +117,12 @@ class TrainingConfig:
     vae_patches: int = 20000
     """Patches drawn for the VAE and the prior."""
     holdout_fraction: float = 0.2
-    """Share of patches held out (VAE validation, OOD normalisation)."""
+    """Share of patches (VAE validation) and of contexts (OOD normalisation and its check) held out."""
     vae_steps: int = 2500
     vae_batch: int = 256
     vae_learning_rate: float = 1e-3
     prior_steps: int = 2000
+    """Steps of the OOD monitor's context prior."""
     prior_batch: int = 512
     prior_learning_rate: float = 1e-3
     episodes: int = 256
@@ -234,19 +244,34 @@ def train_vae(
                         "vae_holdout_kl": float(parts["kl"])}
 
 
-def train_prior(
-    train: torch.Tensor, holdout: torch.Tensor, params: LatentPriorParams, config: TrainingConfig, progress: ProgressFactory
-) -> tuple[LatentPrior, OodNormalization, list[float], dict[str, float]]:
-    """Fit the latent prior on encodings (N, 128); normalise the score on the held-out split."""
+def train_monitor(
+    latents: torch.Tensor, states: torch.Tensor, goals: torch.Tensor, params: ContextPriorParams, config: TrainingConfig,
+    progress: ProgressFactory,
+) -> tuple[ContextPrior, OodNormalization, list[float], dict[str, Any]]:
+    """Fit the OOD monitor's context prior on in-distribution contexts; normalise and check it on held-out ones.
+
+    Args:
+        latents: VAE encodings (N, L) of the contexts' patches.
+        states: vehicle states (N, 12) [core NED].
+        goals: goals (N, 3) [m; core NED].
+
+    A random ``holdout_fraction`` of the contexts is held out and split in two halves: the
+    calibration half gives :class:`OodNormalization`'s quantiles, the check half the reported
+    false-alarm rates (the share scored above a threshold, against 1 - Phi(threshold)).
+    """
     generator = _torch_generator(config.seed, 3)
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=generator)))
-    prior = LatentPrior(params)
+    features = monitor_features(latents.float(), states.float(), goals.float())
+    order = torch.randperm(len(features), generator=generator)
+    held = int(round(len(features) * config.holdout_fraction))
+    calibration, check, train = order[: held // 2], order[held // 2: held], order[held:]
+    prior = ContextPrior(params)
     optimizer = torch.optim.Adam(prior.parameters(), lr=config.prior_learning_rate)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, max(config.prior_steps, 1))
     curve = []
-    bar = progress(config.prior_steps, "ood prior")
+    bar = progress(config.prior_steps, "ood monitor")
     for _ in range(config.prior_steps):
-        batch = train[_batches(len(train), config.prior_batch, generator)]
+        batch = features[train[_batches(len(train), config.prior_batch, generator)]]
         loss = -prior.log_prob(batch).mean() / params.features
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -259,17 +284,21 @@ def train_prior(
     bar.close()
     prior.eval()
     with torch.no_grad():
-        nll = -prior.log_prob(holdout).double()
-        train_nll = -prior.log_prob(train[: len(holdout)]).double()
-    normalization = OodNormalization(nll_mean=float(nll.mean()), nll_std=float(nll.std()))
-    scores = (nll - normalization.nll_mean) / normalization.nll_std
+        nll = {name: (-prior.log_prob(features[rows])).double().numpy()
+               for name, rows in (("calibration", calibration), ("check", check), ("train", train[: len(check)]))}
+    normalization = OodNormalization.fit(nll["calibration"])
+    check_scores = normalization.scores(nll["check"])
     return prior, normalization, curve, {
-        "prior_holdout_nll_mean": normalization.nll_mean,
-        "prior_holdout_nll_std": normalization.nll_std,
-        "prior_train_nll_mean": float(train_nll.mean()),
-        "holdout_false_alarm_rate": float((scores > normalization.threshold).double().mean()),
-        # For thresholds calibrated to a false-alarm rate (the benchmark's calibrated variant).
-        "holdout_score_quantiles": {f"{q:.4f}": float(torch.quantile(scores, q)) for q in (0.95, 0.99, 0.995, 0.999)},
+        "monitor_contexts": {"train": len(train), "calibration": len(calibration), "check": len(check)},
+        "monitor_train_nll_mean": float(np.mean(nll["train"])),
+        "monitor_holdout_nll_mean": float(np.mean(nll["check"])),
+        "monitor_threshold": normalization.threshold,
+        "monitor_stated_false_alarm_rate": 1.0 - NormalDist().cdf(normalization.threshold),
+        "monitor_holdout_false_alarm_rate": float(np.mean(check_scores > normalization.threshold)),
+        # The check half's share above each score, beside the share the normalisation states.
+        "monitor_holdout_exceedance": {f"{threshold:.2f}": [round(float(np.mean(check_scores > threshold)), 5),
+                                                            round(1.0 - NormalDist().cdf(threshold), 5)]
+                                       for threshold in (1.0, 2.0, 2.33, 3.12)},
     }
 
 
@@ -320,13 +349,13 @@ def hop_tasks(sdf: SignedDistanceField, goal_pool: np.ndarray, detours: GoalDeto
 class ContextTargets:
     """The training contexts and each one's target T_C = N(mean, s^2 I) over flow coordinates y.
 
-    Latents (N, 128), states (N, 12) and goals (N, 3) float32; targets (N, D); ``visits`` (N,)
+    Latents (N, L), states (N, 12) and goals (N, 3) float32; targets (N, D); ``visits`` (N,)
     counts the reweighting visits (0: the target is still the prior).
     """
 
-    def __init__(self, features: int) -> None:
+    def __init__(self, features: int, latent_size: int = 128) -> None:
         self.features = features
-        self.latents = torch.zeros((0, 128))
+        self.latents = torch.zeros((0, latent_size))
         self.states = torch.zeros((0, 12))
         self.goals = torch.zeros((0, 3))
         self.mean = torch.zeros((0, features))
@@ -488,6 +517,92 @@ def _fly_training_episode(
     return np.array(visited), outcome, flow_weight / (len(visited) - 1)
 
 
+@dataclasses.dataclass
+class _FlownRound:
+    """What one round of training episodes gave: the trainable states and their goals, and figures."""
+
+    states: list[torch.Tensor] = dataclasses.field(default_factory=list)
+    goals: list[torch.Tensor] = dataclasses.field(default_factory=list)
+    outcomes: dict[str, int] = dataclasses.field(default_factory=dict)
+    succeeded: int = 0
+    flow_weight: float = 0.0
+
+
+def _fly_round(
+    models: LearnedModels, torch_sdf: TorchSdf, sdf: SignedDistanceField, quadrotor: QuadrotorParams,
+    rollout_cost: FusedRolloutCost, config: TrainingConfig, tasks: list[tuple[np.ndarray, np.ndarray]],
+    generator: torch.Generator, bar: Any,
+) -> _FlownRound:
+    """Fly ``tasks`` (start, goal) with FlowMPPI on the models' current flow; keep every
+    ``context_stride``-th trainable state (:func:`_trainable_states`) with its goal."""
+    controller = FlowMppiController(
+        torch_sdf, quadrotor, FlowMppiParams(samples=config.collection_samples, temperature=config.temperature),
+        rollout_cost.cost_params, models, generator,
+    )
+    controller.rollout_cost = rollout_cost  # the same cost, with the goal pool's detour fields already computed
+    flown = _FlownRound()
+    for start, goal in tasks:
+        visited, outcome, episode_flow_weight = _fly_training_episode(controller, start, goal, sdf, quadrotor,
+                                                                      config.episode_steps)
+        flown.flow_weight += episode_flow_weight
+        flown.outcomes[outcome] = flown.outcomes.get(outcome, 0) + 1
+        flown.succeeded += outcome == Outcome.SUCCEEDED
+        kept = torch.as_tensor(visited[:: config.context_stride], dtype=torch.float32)
+        kept = kept[_trainable_states(kept, sdf, quadrotor.radius)]
+        if len(kept):
+            flown.states.append(kept)
+            flown.goals.append(torch.as_tensor(goal, dtype=torch.float32).expand(len(kept), 3))
+        bar.update(1)
+        bar.set_postfix(**flown.outcomes)
+    return flown
+
+
+def _training_draws(sdf: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams,
+                    config: TrainingConfig) -> tuple[np.random.Generator, np.ndarray, FusedRolloutCost]:
+    """The run's generator after the VAE's patch positions, the goal pool, and the rollout cost."""
+    rng = np.random.default_rng([config.seed, 17])
+    sample_free_positions(sdf, config.vae_patches, rng, quadrotor.radius)  # the VAE's patches: the same stream
+    goal_pool = sample_free_positions(sdf, config.goal_pool, rng, 2.0 * quadrotor.radius)
+    return rng, goal_pool, FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
+
+
+def _hop_tasks_of(sdf: SignedDistanceField, goal_pool: np.ndarray, rollout_cost: FusedRolloutCost,
+                  rng: np.random.Generator, quadrotor: QuadrotorParams, config: TrainingConfig,
+                  cost_params: CostParams) -> list[tuple[np.ndarray, np.ndarray]]:
+    detours = rollout_cost.detours or GoalDetourCache(sdf, quadrotor.radius, cost_params.geodesic_stride, config.goal_pool)
+    return hop_tasks(sdf, goal_pool, detours, config.episodes, rng, quadrotor.radius, config.hop_min_m, config.hop_max_m)
+
+
+def monitor_contexts(
+    models: LearnedModels, sdf: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams,
+    config: TrainingConfig, progress: ProgressFactory,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """In-distribution contexts for retraining a trained model's monitor alone: latents (N, L), states
+    (N, 12), goals (N, 3) and the episodes' outcomes.
+
+    Drawn as :func:`train_models` draws the control flow's: ``synthetic_contexts`` over the free
+    space, then the trainable states of ``episodes`` hop episodes, flown in one round with the
+    model's own flow (training flies them in rounds while the flow learns).
+    """
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    torch_sdf = TorchSdf(sdf, torch.float32)
+    rng, goal_pool, rollout_cost = _training_draws(sdf, quadrotor, cost_params, config)
+    states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
+    all_states = [torch.as_tensor(states, dtype=torch.float32)]
+    all_goals = [torch.as_tensor(goals, dtype=torch.float32)]
+    tasks = _hop_tasks_of(sdf, goal_pool, rollout_cost, rng, quadrotor, config, cost_params)
+    bar = progress(len(tasks), "episodes")
+    flown = _fly_round(models, torch_sdf, sdf, quadrotor, rollout_cost, config, tasks, _torch_generator(config.seed, 100),
+                       bar)
+    bar.close()
+    states_t = torch.cat(all_states + flown.states)
+    goals_t = torch.cat(all_goals + flown.goals)
+    figures = {"episode_outcomes": flown.outcomes, "contexts_synthetic": int(config.synthetic_contexts),
+               "contexts_from_episodes": int(sum(len(part) for part in flown.states))}
+    return _encode(models.vae, torch_sdf, states_t[:, 0:3]), states_t, goals_t, figures
+
+
 def train_models(
     world_name: str,
     sdf: SignedDistanceField,
@@ -497,12 +612,12 @@ def train_models(
     progress: ProgressFactory,
     vae_params: VaeParams | None = None,
     flow_params: ControlFlowParams | None = None,
-    prior_params: LatentPriorParams | None = None,
+    prior_params: ContextPriorParams | None = None,
 ) -> TrainingResult:
     """Run the three phases on one world (see the module docstring); architectures default to Table II's."""
     vae_params = vae_params or VaeParams()
     flow_params = flow_params or ControlFlowParams()
-    prior_params = prior_params or LatentPriorParams()
+    prior_params = prior_params or ContextPriorParams(features=vae_params.latent_size + STATE_GOAL_FEATURES)
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     started = time.perf_counter()
@@ -516,17 +631,13 @@ def train_models(
     vae, vae_curve, vae_metrics = train_vae(features[:split], features[split:], vae_params, config, progress)
     timings["vae_s"] = time.perf_counter() - started
 
-    latents = _encode(vae, torch_sdf, positions)
-    prior, normalization, prior_curve, prior_metrics = train_prior(latents[:split], latents[split:], prior_params, config, progress)
-    timings["prior_s"] = time.perf_counter() - started - timings["vae_s"]
-
     generator = _torch_generator(config.seed, 4)
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=generator)))
     flow = ControlFlow(flow_params, quadrotor.u_min, quadrotor.u_max, quadrotor.hover_command)
     goal_pool = sample_free_positions(sdf, config.goal_pool, rng, 2.0 * quadrotor.radius)
     rollout_cost = FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
     optimizer = torch.optim.Adam(flow.parameters(), lr=config.flow_learning_rate)
-    targets = ContextTargets(flow.features)
+    targets = ContextTargets(flow.features, vae_params.latent_size)
     states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
     states_t = torch.as_tensor(states, dtype=torch.float32)
     targets.add(_encode(vae, torch_sdf, states_t[:, 0:3]), states_t, torch.as_tensor(goals, dtype=torch.float32))
@@ -545,14 +656,14 @@ def train_models(
 
     before = evaluate()
     LOG.info("control flow before training: %s", before)
-    models = LearnedModels(vae=vae, control_flow=flow, ood_prior=prior, normalization=normalization, manifest={})
+    # The monitor is trained last, on the contexts the flow was trained on; FlowMPPI needs only the VAE and flow.
+    models = LearnedModels(vae=vae, control_flow=flow, ood_prior=ContextPrior(prior_params), normalization=None, manifest={})
     flow_curve: dict[str, list[float]] = {}
     total_flow_steps = config.flow_pretrain_steps + config.rounds * config.flow_steps_per_round
     flow_bar = progress(total_flow_steps, "control flow")
     _flow_steps(flow, optimizer, targets, config.flow_pretrain_steps, config, rollout_cost, generator, flow_bar, flow_curve)
 
-    detours = rollout_cost.detours or GoalDetourCache(sdf, quadrotor.radius, cost_params.geodesic_stride, config.goal_pool)
-    tasks = hop_tasks(sdf, goal_pool, detours, config.episodes, rng, quadrotor.radius, config.hop_min_m, config.hop_max_m)
+    tasks = _hop_tasks_of(sdf, goal_pool, rollout_cost, rng, quadrotor, config, cost_params)
     episode_bar = progress(config.episodes, "episodes")
     outcomes: dict[str, int] = {}
     round_success: list[float] = []
@@ -562,29 +673,16 @@ def train_models(
     for round_index in range(config.rounds):
         chosen = tasks[round_index * per_round:(round_index + 1) * per_round]
         flow.eval()
-        controller = FlowMppiController(
-            torch_sdf, quadrotor, FlowMppiParams(samples=config.collection_samples, temperature=config.temperature),
-            cost_params, models, _torch_generator(config.seed, 100 + round_index),
-        )
-        controller.rollout_cost = rollout_cost  # the same cost, with the goal pool's detour fields already computed
-        succeeded, flow_weight = 0, 0.0
-        for start, goal in chosen:
-            visited, outcome, episode_flow_weight = _fly_training_episode(controller, start, goal, sdf, quadrotor,
-                                                                          config.episode_steps)
-            flow_weight += episode_flow_weight
-            outcomes[outcome] = outcomes.get(outcome, 0) + 1
-            succeeded += outcome == Outcome.SUCCEEDED
-            kept = torch.as_tensor(visited[:: config.context_stride], dtype=torch.float32)
-            kept = kept[_trainable_states(kept, sdf, quadrotor.radius)]
-            if len(kept):
-                goal_t = torch.as_tensor(goal, dtype=torch.float32).expand(len(kept), 3)
-                targets.add(_encode(vae, torch_sdf, kept[:, 0:3]), kept, goal_t)
-                flown_contexts += len(kept)
-            episode_bar.update(1)
-            episode_bar.set_postfix(**outcomes)
+        flown = _fly_round(models, torch_sdf, sdf, quadrotor, rollout_cost, config, chosen,
+                           _torch_generator(config.seed, 100 + round_index), episode_bar)
+        for states_kept, goals_kept in zip(flown.states, flown.goals, strict=True):
+            targets.add(_encode(vae, torch_sdf, states_kept[:, 0:3]), states_kept, goals_kept)
+            flown_contexts += len(states_kept)
+        for outcome, count in flown.outcomes.items():
+            outcomes[outcome] = outcomes.get(outcome, 0) + count
         if chosen:
-            round_success.append(round(succeeded / len(chosen), 4))
-            round_flow_weight.append(round(flow_weight / len(chosen), 4))
+            round_success.append(round(flown.succeeded / len(chosen), 4))
+            round_flow_weight.append(round(flown.flow_weight / len(chosen), 4))
             LOG.info("round %d: success %.2f, flow weight %.2f", round_index, round_success[-1], round_flow_weight[-1])
         flow.train()
         _flow_steps(flow, optimizer, targets, config.flow_steps_per_round, config, rollout_cost, generator, flow_bar, flow_curve)
@@ -593,7 +691,12 @@ def train_models(
     after = evaluate()
     LOG.info("control flow after training: %s", after)
     flow.eval()
-    timings["flow_s"] = time.perf_counter() - started - timings["vae_s"] - timings["prior_s"]
+    timings["flow_s"] = time.perf_counter() - started - timings["vae_s"]
+
+    prior, normalization, prior_curve, prior_metrics = train_monitor(targets.latents, targets.states, targets.goals,
+                                                                     prior_params, config, progress)
+    models.ood_prior, models.normalization = prior, normalization
+    timings["monitor_s"] = time.perf_counter() - started - timings["vae_s"] - timings["flow_s"]
     for module in (vae, flow, prior):
         module.requires_grad_(False)
 
@@ -616,6 +719,6 @@ def train_models(
         "timings_s": {key: round(value, 1) for key, value in timings.items()},
         "training_s": round(time.perf_counter() - started, 1),
     }
-    history = {"vae_loss": vae_curve, "prior_nll_per_dim": prior_curve, **flow_curve}
+    history = {"vae_loss": vae_curve, "monitor_nll_per_dim": prior_curve, **flow_curve}
     return TrainingResult(models=models, architecture=architecture_of(vae_params, flow_params, prior_params),
                           history=history, metrics=metrics)

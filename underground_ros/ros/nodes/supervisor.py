@@ -2,8 +2,8 @@
 
 Each step (``/quadrotor/odom``, stamp k) the supervisor
 
-1. computes the OOD score of the local map at the vehicle's position (``core.learning.ood``),
-   publishes it on ``/ood/score``;
+1. computes the OOD score of the vehicle's situation (the local map, its state and the flight's
+   goal; ``core.learning.ood``), publishes it on ``/ood/score``;
 2. decides who flies with :class:`~underground_ros.core.control.supervisor.Supervisor` (policy
    combined, flowmppi, mppi or safety; threshold, hysteresis and dwell from
    ``config/supervisor.yaml``);
@@ -51,6 +51,7 @@ from underground_ros.ros.conversions import (
     ns_to_seconds,
     ns_to_stamp,
     odometry_to_state,
+    pose_to_goal,
     seconds_to_ns,
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
@@ -186,6 +187,8 @@ class SupervisorNode(GraphNode):
         self.step_stamp: int | None = None
         self.odom: Odometry | None = None
         self.score: float | None = None
+        self.goal: NDArray[np.float64] | None = None
+        """The flight's goal [m; core NED] (the monitor scores it with the state)."""
         self.waiting: ControllerLink | None = None
         self.forwarded: JointState | None = None
         self.mode_counts: dict[str, int] = {}
@@ -233,6 +236,11 @@ class SupervisorNode(GraphNode):
     # -- flights ----------------------------------------------------------------------------------
 
     def _on_goal(self, msg: PoseStamped) -> None:
+        try:
+            self.goal = pose_to_goal(msg)
+        except ValueError as error:  # the simulator checked it; a bad one scores as out of distribution
+            self.get_logger().error(f"unreadable flight goal: {error}")
+            self.goal = None
         self.flying = True
         self.flight_start_ns = stamp_ns(msg.header.stamp)
         self.supervisor.reset()
@@ -278,7 +286,8 @@ class SupervisorNode(GraphNode):
             early.request(msg)  # overlap the controller's work with the score
         self.score = None
         if self.monitor is not None:
-            self.score = self.monitor.score(odometry_to_state(msg)[0:3])
+            state = odometry_to_state(msg)
+            self.score = math.nan if self.goal is None else self.monitor.score(state, self.goal)
             self._score.publish(Float64(data=float(self.score)))
         self._decide()
 
