@@ -59,11 +59,18 @@
         ramp_end_m: [26.0, 50.0]    # top of the ramp, at shelf height
         ramp_width_m: 4.0
         ramp_flank_slope: 0.8
-        shaft_points: [3, 3]        # two mineshafts leading off the cavern (south, north-west)
-        shaft_xy_m: [12.0, 17.0, 10.0, 7.0, 10.5, 1.4, 10.0, 38.0, 4.0, 42.0, 2.0, 50.0]
-        shaft_width_m: 2.7
-        shaft_height_m: 2.7
-        shaft_corner_m: 0.8
+        shaft_points: [3, 4]        # two blind mineshafts leading off the cavern floor (south, west)
+        shaft_xy_m: [17.0, 14.0, 17.3, 1.6, 3.0, 1.3, 11.0, 28.0, 2.0, 28.4, 1.6, 42.0, 2.1, 54.0]
+        shaft_width_m: 2.5          # the shafts' section and walls are the tunnels' (same values)
+        shaft_jagged_extra_width_m: 0.4
+        shaft_height_m: 2.6
+        shaft_smooth_corner_m: 0.15
+        shaft_jagged_corner_m: 1.0
+        shaft_jagged_amplitude_m: 0.22
+        shaft_jagged_max_narrowing_m: 0.25
+        shaft_jagged_cell_m: 2.4
+        shaft_roughness_cell_m: 10.0
+        shaft_jagged_fraction: 0.55
         floor_undulation_m: 0.15
         floor_undulation_cell_m: 8.0
         shape_amplitude_m: 1.4      # one sigma large-scale wall displacement

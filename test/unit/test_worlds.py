@@ -230,7 +230,7 @@ def test_chamber_has_a_ramp_to_an_elevated_area(grids_02: dict[str, VoxelGrid]) 
     # The elevated area: a shelf of free columns whose floor is at the gallery's height.
     gx, gy = recipe.gallery_centre_m
     assert floor_at(gx, gy + 2.0) == pytest.approx(recipe.gallery_floor_m, abs=0.8)
-    # Its mineshafts are about 3 x 3 m: a 1 m sphere passes along them.
+    # Its mineshafts have the tunnels' section (2.5 to 2.9 m by 2.6 m): a 1 m sphere passes along them.
     clearance = edt.edt(~grid.occupied, anisotropy=(grid.resolution,) * 3)
     core_clearance = VoxelGrid(occupied=clearance < 1.0, origin=grid.origin, resolution=grid.resolution)
     for line in recipe.shafts:
@@ -247,11 +247,72 @@ def test_chamber_has_a_ramp_to_an_elevated_area(grids_02: dict[str, VoxelGrid]) 
         assert not core_clearance.is_occupied(points).all()
 
 
+def test_chamber_shafts_are_tunnels_drifts_clear_of_the_cavern(grids_02: dict[str, VoxelGrid]) -> None:
+    """The shafts have the tunnels' section, and a long stretch of each sees nothing but itself."""
+    recipe = world_recipe("chamber")
+    assert recipe.shaft_section == world_recipe("tunnels").section
+    grid = grids_02["chamber"]
+    occupied_map, origin = grid.to_map_frame()
+    x_axis, y_axis = (origin[a] + grid.resolution * np.arange(occupied_map.shape[a]) for a in range(2))
+    free_columns = (~occupied_map).any(axis=2)
+    # A shaft is free out to its widest half width plus the wall noise (and a voxel) from its line.
+    reach = recipe.shaft_section.max_half_width_m + recipe.shaft_section.noise_bound_m + grid.resolution
+    # The 6 x 6 x 6 m neighbourhood of the learned models, around a vehicle anywhere across the shaft.
+    half_patch = 3.0 + 0.5 * recipe.shaft_width_m
+    for line in recipe.shafts:
+        lateral = tunnels.distance_to_segments(x_axis, y_axis, tunnels.polyline_segments([line]))
+        assert lateral[free_columns].min() < 0.5 * recipe.shaft_width_m  # the shaft is there
+        clear_m = 0.0
+        points = np.asarray(line)
+        for a, b in zip(points[:-1], points[1:], strict=True):
+            length = float(np.linalg.norm(b - a))
+            for t in np.arange(0.125, length, 0.25) / length:
+                x, y = a + t * (b - a)
+                window = np.ix_(np.abs(x_axis - x) <= half_patch, np.abs(y_axis - y) <= half_patch)
+                free_here = free_columns[window]
+                # No free column in the patch's footprint beyond this shaft: no cavern, no other shaft.
+                if free_here.any() and lateral[window][free_here].max() <= reach:
+                    clear_m += 0.25
+        assert clear_m >= 12.0, (line, clear_m)
+
+
+def test_the_shaft_region_holds_free_shaft_points_and_no_cavern(grids_02: dict[str, VoxelGrid]) -> None:
+    """``chamber.in_shafts`` (the OOD report's region): free points it selects lie in a narrow drift."""
+    from underground_ros.core.mapping.sdf import SignedDistanceField
+
+    recipe = world_recipe("chamber")
+    field = SignedDistanceField.from_grid(grids_02["chamber"])
+    rng = np.random.default_rng(0)
+    lower, upper = field.lower, field.upper
+    points = rng.uniform(lower, upper, (40000, 3))
+    points = points[field.query(points) > 0.25]
+    inside = chamber.in_shafts(recipe, points)
+    assert inside.sum() > 50
+    # A shaft is at most 2.9 m wide plus noise: nothing in it is 1.6 m from rock; the cavern is mostly farther.
+    assert field.query(points[inside]).max() < 1.6
+    assert np.mean(field.query(points[~inside]) > 1.6) > 0.3
+    cavern_centre = map_to_core_points([[*recipe.cavern_centre_m, 2.0]])
+    assert not chamber.in_shafts(recipe, cavern_centre)[0]
+
+
 def test_chamber_recipe_validates() -> None:
     with pytest.raises(InputError):
         chamber.ChamberRecipe(shaft_width_m=1.0)
+    with pytest.raises(InputError, match="shaft_"):
+        chamber.ChamberRecipe(shaft_jagged_corner_m=2.0)
     with pytest.raises(InputError):
         chamber.ChamberRecipe(cavern_centre_m=(1.0, 2.0, 3.0))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"width_m": 1.5}, {"height_m": 1.9}, {"jagged_fraction": 1.2}, {"jagged_amplitude_m": -0.1},
+     {"jagged_corner_m": 1.4}, {"smooth_corner_m": -0.1}, {"roughness_cell_m": 0.0}],
+)
+def test_drift_section_validates(bad: dict) -> None:
+    with pytest.raises(InputError, match="drift section"):
+        tunnels.DriftSection(**bad)
+    assert tunnels.DriftSection() == world_recipe("tunnels").section
 
 
 # --------------------------------------------------------------------------- noise

@@ -6,16 +6,25 @@ and a ramp leading to an elevated area", extents 41 x 62 x 11 m, internal volume
 
 The geometry is an implicit field in the map frame (z up), negative in free space:
 
-* the main cavern: an elliptic footprint whose walls rise vertically to a spring line and then
-  close in an elliptic dome, standing on an undulating floor (z = 0 on average);
+* the main cavern: a superelliptic footprint whose walls rise vertically to a spring line and
+  then close in an elliptic dome, standing on an undulating floor (z = 0 on average);
 * the elevated area: a smaller domed gallery at the north end whose floor is a shelf several
   metres above the cavern floor, blended into the cavern with a smooth union;
 * a ramp: a rock wedge with sloping flanks that rises from the cavern floor to the shelf;
-* two mineshafts with the tunnels' rounded-rectangle cross-section (about 3 x 3 m) leading off
-  the cavern floor through its walls;
-* rock-surface noise at two scales: a large-scale displacement that makes the cavern outline and
-  dome irregular, and a fine, jagged roughness on every surface (bounded where it narrows the
-  shafts); rubble piles (lumpy half-ellipsoids) lie on the cavern floor.
+* rock-surface noise at two scales on cavern, gallery and ramp: a large-scale displacement that
+  makes the cavern outline and dome irregular, and a fine, jagged roughness (bounded where it
+  narrows free space); rubble piles (lumpy half-ellipsoids) lie on the cavern floor;
+* two mineshafts built like the tunnels' drifts (:class:`~underground_ros.core.worlds.tunnels.Drifts`
+  with the recipe's ``shaft_*`` section, by default the Tunnels values: 2.5 to 2.9 m wide, 2.6 m
+  high, alternating concrete and natural-rock sections with the same wall noise), standing on
+  the cavern's floor. Each leaves the cavern floor through its wall, turns in the rock and
+  ends blind; by default the south shaft runs along x and the west one along y (like the tunnels'
+  cross-cut and main shaft), each with more than 12 m of its length farther than 3 m from the
+  cavern, so that a 6 m patch around a vehicle there sees only the shaft. They are joined to the
+  cavern after its roughness, so their walls keep only their own noise.
+
+The cavern's noise lattices are anchored on the cavern's own box and drawn first, so the shafts'
+layout does not reshape the cavern (only its floor noise, which also covers the shafts, moves).
 
 Everything is evaluated slab by slab in float32 so that 0.1 m (about 43 M voxels) stays small.
 """
@@ -37,14 +46,15 @@ from underground_ros.core.worlds.noise import (
     smooth_min,
 )
 from underground_ros.core.worlds.tunnels import (
+    Drifts,
+    DriftSection,
     as_polylines,
     distance_to_segments,
     polyline_segments,
-    rounded_rect_sdf,
     stamp_rubble,
 )
 
-__all__ = ["ChamberRecipe", "build"]
+__all__ = ["ChamberRecipe", "build", "in_shafts"]
 
 
 def _pair(value: object, name: str) -> tuple[float, float]:
@@ -90,17 +100,33 @@ class ChamberRecipe:
     """Width of the ramp's flat top [m]."""
     ramp_flank_slope: float = 0.8
     """Slope of the ramp's side flanks (rise per run)."""
-    shaft_points: tuple = (3, 3)
+    shaft_points: tuple = (3, 4)
     """Number of vertices of each mineshaft's centre line."""
-    shaft_xy_m: tuple = (12.0, 17.0, 10.0, 7.0, 10.5, 1.4, 10.0, 38.0, 4.0, 42.0, 2.0, 50.0)
+    shaft_xy_m: tuple = (17.0, 14.0, 17.3, 1.6, 3.0, 1.3, 11.0, 28.0, 2.0, 28.4, 1.6, 42.0, 2.1, 54.0)
     """Centre-line vertices (x, y) [m] of the mineshafts, concatenated; each starts inside the
-    cavern and leads off through its wall."""
-    shaft_width_m: float = 2.7
-    """Mineshaft width [m]."""
-    shaft_height_m: float = 2.7
-    """Mineshaft height [m]."""
-    shaft_corner_m: float = 0.8
-    """Corner radius of the mineshaft cross-section [m]."""
+    cavern (the mouth), leads off through its wall and ends blind in the rock (a shaft is free
+    out to about its half width plus wall noise around the line, and rounded at its ends). Keep
+    the lines at least 6 m from the cavern wall where a shaft should look like a tunnel drift."""
+    shaft_width_m: float = 2.5
+    """Wall-to-wall width of a concrete (smooth) mineshaft section [m] (tunnels: width_m)."""
+    shaft_jagged_extra_width_m: float = 0.4
+    """Natural (jagged) mineshaft sections are this much wider, before their noise [m]."""
+    shaft_height_m: float = 2.6
+    """Nominal floor-to-ceiling height of a mineshaft [m]."""
+    shaft_smooth_corner_m: float = 0.15
+    """Corner radius of the concrete mineshaft cross-section [m] (square profile)."""
+    shaft_jagged_corner_m: float = 1.0
+    """Corner radius of the natural mineshaft cross-section [m] (arched profile)."""
+    shaft_jagged_amplitude_m: float = 0.22
+    """Typical rock-surface displacement in natural mineshaft sections [m]; 3x it bounds it."""
+    shaft_jagged_max_narrowing_m: float = 0.25
+    """Rock may bulge into a mineshaft by at most this much per surface [m]."""
+    shaft_jagged_cell_m: float = 2.4
+    """Feature length of the coarsest mineshaft rock-surface octave [m] (four octaves)."""
+    shaft_roughness_cell_m: float = 10.0
+    """Length scale over which mineshaft sections alternate between jagged and concrete [m]."""
+    shaft_jagged_fraction: float = 0.55
+    """Rough share of the mineshafts' centre lines with natural (jagged) walls, 0..1."""
     floor_undulation_m: float = 0.15
     """Typical floor height variation [m] (2-D noise)."""
     floor_undulation_cell_m: float = 8.0
@@ -136,8 +162,10 @@ class ChamberRecipe:
         ):
             object.__setattr__(self, name, _pair(getattr(self, name), name))
         self.shafts  # noqa: B018 - validates the polylines
-        if min(self.shaft_width_m, self.shaft_height_m) < 2.0:
-            raise InputError("chamber: shaft_width_m and shaft_height_m must be at least 2 m")
+        try:
+            self.shaft_section  # noqa: B018 - validates the cross-section
+        except InputError as error:
+            raise InputError(f"chamber: the shaft_* fields give a bad {error}") from None
         if min(*self.cavern_radii_m, *self.gallery_radii_m) <= 0:
             raise InputError("chamber: cavern and gallery radii must be positive")
         if self.margin_m < 0.5:
@@ -153,6 +181,22 @@ class ChamberRecipe:
     def shafts(self) -> tuple[tuple[tuple[float, float], ...], ...]:
         """The mineshafts' centre lines as polylines of (x, y) [m]."""
         return as_polylines(self.shaft_points, self.shaft_xy_m, "chamber shafts")
+
+    @property
+    def shaft_section(self) -> DriftSection:
+        """The mineshafts' cross-section and wall character (the recipe's shaft_* section fields)."""
+        return DriftSection(
+            width_m=self.shaft_width_m,
+            jagged_extra_width_m=self.shaft_jagged_extra_width_m,
+            height_m=self.shaft_height_m,
+            smooth_corner_m=self.shaft_smooth_corner_m,
+            jagged_corner_m=self.shaft_jagged_corner_m,
+            jagged_amplitude_m=self.shaft_jagged_amplitude_m,
+            jagged_max_narrowing_m=self.shaft_jagged_max_narrowing_m,
+            jagged_cell_m=self.shaft_jagged_cell_m,
+            roughness_cell_m=self.shaft_roughness_cell_m,
+            jagged_fraction=self.shaft_jagged_fraction,
+        )
 
 
 def _smooth_max(a: NDArray[np.float32], b: NDArray[np.float32], blend_m: float) -> NDArray[np.float32]:
@@ -219,46 +263,58 @@ def _segment_frame(
     return along, across, length
 
 
+_MOUTH_BLEND_M = 0.8
+"""Radius of the smooth union between the cavern and a mineshaft (rounds the mouth) [m]."""
+
+
 def build(recipe: ChamberRecipe, resolution: float) -> VoxelGrid:
     """Voxelise the chamber world at ``resolution`` [m]; geometry does not depend on it."""
     rng = np.random.default_rng(recipe.seed)
-    shaft_segments = polyline_segments(recipe.shafts)
+    section = recipe.shaft_section
+    shaft_points = polyline_segments(recipe.shafts).reshape(-1, 2)
     footprints = [
         np.subtract(recipe.cavern_centre_m, recipe.cavern_radii_m),
         np.add(recipe.cavern_centre_m, recipe.cavern_radii_m),
         np.subtract(recipe.gallery_centre_m, recipe.gallery_radii_m),
         np.add(recipe.gallery_centre_m, recipe.gallery_radii_m),
-        shaft_segments.reshape(-1, 2).min(axis=0) - 0.5 * recipe.shaft_width_m,
-        shaft_segments.reshape(-1, 2).max(axis=0) + 0.5 * recipe.shaft_width_m,
     ]
-    xy_min = np.min(footprints, axis=0)
-    xy_max = np.max(footprints, axis=0)
     top = max(
         recipe.cavern_wall_height_m + recipe.cavern_dome_rise_m,
         recipe.gallery_floor_m + recipe.gallery_wall_height_m + recipe.gallery_dome_rise_m,
     )
-    # The free region may not leave this box: beyond it the rock face is flat. The slack is about
-    # where the bounded noise could push a surface (the large-scale part rarely exceeds 1 sigma
-    # at the extremes of a smooth outline).
+    # The free region may not leave this box: beyond it the rock face is flat. Around the cavern
+    # the slack is about where the bounded noise could push a surface (the large-scale part
+    # rarely exceeds 1 sigma at the extremes of a smooth outline); around the shafts it is the
+    # bound of their wall noise.
     rough_bound = 3.0 * recipe.rough_amplitude_m
     slack_xy = recipe.shape_amplitude_m + rough_bound
-    envelope_lower = np.array(
-        [xy_min[0] - slack_xy, xy_min[1] - slack_xy, -3.0 * recipe.floor_undulation_m - rough_bound]
-    )
-    envelope_upper = np.array([xy_max[0] + slack_xy, xy_max[1] + slack_xy, top + 0.5 * slack_xy])
+    cave_lower = np.append(np.min(footprints, axis=0) - slack_xy, -3.0 * recipe.floor_undulation_m - rough_bound)
+    cave_upper = np.append(np.max(footprints, axis=0) + slack_xy, top + 0.5 * slack_xy)
+    shaft_reach = section.max_half_width_m + section.noise_bound_m
+    envelope_lower = np.minimum(cave_lower, np.append(shaft_points.min(axis=0) - shaft_reach, cave_lower[2]))
+    envelope_upper = np.maximum(cave_upper, np.append(shaft_points.max(axis=0) + shaft_reach, cave_upper[2]))
     grid_lower = envelope_lower - recipe.margin_m
     grid_upper = envelope_upper + recipe.margin_m
     axes = map_frame_axes(grid_lower, grid_upper, resolution)
     x_axis, y_axis, _ = axes
 
+    # Noise fields, drawn in a fixed order from the seed. The cavern's lattices come first and
+    # are anchored on the cavern's own box, so the shafts' layout does not reshape the cavern
+    # (only its floor, which the shafts stand on too and so covers the whole grid).
+    noise_lower = cave_lower - recipe.margin_m
+    noise_upper = cave_upper + recipe.margin_m
+    shape_noise = NoiseField(rng, noise_lower, noise_upper, recipe.shape_cell_m, octaves=2)
+    rough_noise = NoiseField(rng, noise_lower, noise_upper, recipe.rough_cell_m, octaves=3, persistence=0.55)
+    rock_noise = NoiseField(rng, noise_lower, noise_upper, 0.9, octaves=2)
     floor_noise = NoiseField(rng, grid_lower[:2], grid_upper[:2], recipe.floor_undulation_cell_m, octaves=2)
-    shape_noise = NoiseField(rng, grid_lower, grid_upper, recipe.shape_cell_m, octaves=2)
-    rough_noise = NoiseField(rng, grid_lower, grid_upper, recipe.rough_cell_m, octaves=3, persistence=0.55)
-    rock_noise = NoiseField(rng, grid_lower, grid_upper, 0.9, octaves=2)
+    piles = _rubble_piles(rng, recipe, floor_noise)
 
     # Column fields over (x, y).
     floor = (recipe.floor_undulation_m * floor_noise.standard_grid(x_axis, y_axis)).astype(np.float32)
     floor3 = floor[:, :, None]
+    # The mineshafts: the tunnels' drifts (section, concrete / rock alternation, wall noise) on the
+    # cavern's floor; their noise is drawn last, so the rubble does not depend on it either.
+    shafts = Drifts(section, recipe.shafts, rng, grid_lower, grid_upper, x_axis, y_axis, floor)
     cavern = _Dome(
         x_axis,
         y_axis,
@@ -283,8 +339,6 @@ def build(recipe: ChamberRecipe, resolution: float) -> VoxelGrid:
         across - np.float32(0.5 * recipe.ramp_width_m), 0.0
     )
     ramp_surface3 = (ramp_surface + floor)[:, :, None]
-    shaft_lateral3 = distance_to_segments(x_axis, y_axis, shaft_segments)[:, :, None]
-    shaft_mid3 = floor3 + np.float32(0.5 * recipe.shaft_height_m)
     gallery_floor3 = floor3 + np.float32(recipe.gallery_floor_m)
     shape_scale = np.float32(recipe.shape_amplitude_m)
     fade = np.float32(1.0 - recipe.dome_shape_fraction)
@@ -298,7 +352,7 @@ def build(recipe: ChamberRecipe, resolution: float) -> VoxelGrid:
     noise_bound = 3.0 * (recipe.shape_amplitude_m + recipe.rough_amplitude_m)
     floor_bound = 3.0 * recipe.floor_undulation_m
     gallery_from = recipe.gallery_floor_m - floor_bound - 0.25 * recipe.blend_m - 1.0 - noise_bound
-    shafts_to = recipe.shaft_height_m + floor_bound + 0.25 * 0.8 + 3.0 * recipe.rough_amplitude_m + 0.5
+    shafts_to = section.height_m + floor_bound + section.noise_bound_m + _MOUTH_BLEND_M + 0.25
     dome_from = recipe.cavern_wall_height_m - floor_bound
 
     def rock(x: NDArray[np.float32], y: NDArray[np.float32], z: NDArray[np.float32]) -> NDArray[np.bool_]:
@@ -315,31 +369,49 @@ def build(recipe: ChamberRecipe, resolution: float) -> VoxelGrid:
         if z_high > gallery_from:
             high = _smooth_max(gallery.field(z - floor3) - shape, gallery_floor3 - z, 1.0)
             cave = smooth_min(cave, high, recipe.blend_m)
-        if z_low < shafts_to:
-            shafts = rounded_rect_sdf(
-                shaft_lateral3,
-                z - shaft_mid3,
-                0.5 * recipe.shaft_width_m,
-                0.5 * recipe.shaft_height_m,
-                recipe.shaft_corner_m,
-            )
-            cave = smooth_min(cave, shafts, 0.8)
         if z_low < recipe.gallery_floor_m + floor_bound:
             cave = np.maximum(cave, ramp_surface3 - z)  # the ramp is rock below its surface
+        # The cavern's jagged roughness; the shafts, joined after it, keep their own wall noise.
         rough = rough_noise.standard_grid(xs, ys, zs)
         rough *= rough_scale
         np.maximum(rough, -narrowing, out=rough)
-        return cave - rough >= 0.0
+        cave = cave - rough
+        if z_low < shafts_to:
+            cave = smooth_min(cave, shafts.field(x, y, z), _MOUTH_BLEND_M)
+        return cave >= 0.0
 
     occupied = sample_in_slabs(axes, rock)
 
-    for centre, radii, yaw in _rubble_piles(rng, recipe, floor_noise):
+    for centre, radii, yaw in piles:
         stamp_rubble(occupied, axes, centre, radii, yaw, rock_noise, 0.12)
 
     enclose(occupied, axes, envelope_lower, envelope_upper)
     keep_largest_free_component(occupied)
     origin = np.array([axis[0] for axis in axes])
     return VoxelGrid.from_map_frame(occupied, origin, resolution)
+
+
+def in_shafts(recipe: ChamberRecipe, points: ArrayLike, beyond_cavern_m: float = 3.0) -> NDArray[np.bool_]:
+    """Mask (N,) of points (N, 3) [m; core NED] inside a mineshaft, away from its mouth.
+
+    A point is in a shaft when it lies, horizontally, within the shaft's half width (its jagged
+    sections' included) of a centre line and more than about ``beyond_cavern_m`` outside the
+    design footprints of the cavern and the elevated area (their superellipses before noise, so
+    the distance is approximate). ``scripts/ood_report.py`` reports the region.
+    """
+    from underground_ros.core.mapping.frames import core_to_map_points
+
+    xy = core_to_map_points(np.asarray(points, dtype=np.float64).reshape(-1, 3))[:, 0:2]
+    half_width = 0.5 * (recipe.shaft_width_m + recipe.shaft_jagged_extra_width_m)
+    segments = polyline_segments(recipe.shafts)
+    lateral = np.array([distance_to_segments(point[:1], point[1:], segments)[0, 0] for point in xy])
+    outside = np.ones(len(xy), dtype=bool)
+    for centre, radii in ((recipe.cavern_centre_m, recipe.cavern_radii_m), (recipe.gallery_centre_m, recipe.gallery_radii_m)):
+        u = np.abs(xy[:, 0] - centre[0]) / radii[0]
+        v = np.abs(xy[:, 1] - centre[1]) / radii[1]
+        radius = (u**recipe.footprint_exponent + v**recipe.footprint_exponent) ** (1.0 / recipe.footprint_exponent)
+        outside &= radius > 1.0 + beyond_cavern_m / min(radii)
+    return (lateral <= half_width) & outside
 
 
 def _rubble_piles(

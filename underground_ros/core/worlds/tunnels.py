@@ -8,6 +8,10 @@ gives them a rounded-rectangle cross-section standing on a gently rising, undula
 roughens the rock surface with 3-D noise where a slowly varying 2-D "roughness" field says the
 section is natural rock; elsewhere the walls stay flat and square like shotcrete.
 
+The drift construction itself (cross-section, concrete / natural-rock alternation, wall noise) is
+:class:`Drifts`, built from a :class:`DriftSection`; the chamber lays its mineshafts with the same
+class and section values, so they are geometrically like these drifts.
+
 Everything is in the map frame (z up) and in metres. The module also holds the shape helpers the
 chamber reuses for its mineshafts and rubble (:func:`distance_to_segments`,
 :func:`rounded_rect_sdf`, :func:`stamp_rubble`, :func:`stamp_barrel`).
@@ -34,6 +38,8 @@ from underground_ros.core.worlds.noise import (
 
 __all__ = [
     "TunnelsRecipe",
+    "DriftSection",
+    "Drifts",
     "build",
     "distance_to_segments",
     "polyline_segments",
@@ -73,6 +79,63 @@ def as_polylines(counts: Sequence[int], flat_xy: Sequence[float], what: str) -> 
         polylines.append(tuple((pairs[2 * i], pairs[2 * i + 1]) for i in range(count)))
         start += count
     return tuple(polylines)
+
+
+@dataclasses.dataclass(frozen=True)
+class DriftSection:
+    """Cross-section and wall character of a drift (metres); the defaults are the Tunnels recipe's.
+
+    A drift alternates along its length between smooth concrete (square profile, flat walls) and
+    natural rock (wider, arched, jagged walls); :class:`Drifts` lays it out.
+    """
+
+    width_m: float = 2.5
+    """Wall-to-wall width of a concrete (smooth) section [m]."""
+    jagged_extra_width_m: float = 0.4
+    """Natural (jagged) sections are this much wider, before their rock-surface noise [m]."""
+    height_m: float = 2.6
+    """Nominal floor-to-ceiling height [m]."""
+    smooth_corner_m: float = 0.15
+    """Corner radius of the concrete cross-section [m] (square profile)."""
+    jagged_corner_m: float = 1.0
+    """Corner radius of the natural cross-section [m] (arched profile)."""
+    jagged_amplitude_m: float = 0.22
+    """Typical rock-surface displacement in natural sections [m]; three times it bounds it."""
+    jagged_max_narrowing_m: float = 0.25
+    """Rock may bulge into a drift by at most this much per surface [m] (it may recede by 3x the
+    amplitude), so a bare drift keeps at least ``width_m - 2 * jagged_max_narrowing_m``."""
+    jagged_cell_m: float = 2.4
+    """Feature length of the coarsest rock-surface octave [m] (four octaves)."""
+    roughness_cell_m: float = 10.0
+    """Length scale over which sections alternate between jagged rock and smooth concrete [m]."""
+    jagged_fraction: float = 0.55
+    """Rough share of the drifts' centre lines with natural (jagged) walls, 0..1."""
+
+    def __post_init__(self) -> None:
+        if min(self.width_m, self.height_m) < 2.0:
+            raise InputError("drift section: width_m and height_m must be at least 2 m (vehicle clearance)")
+        if not 0.0 <= self.jagged_fraction <= 1.0:
+            raise InputError("drift section: jagged_fraction must lie in [0, 1]")
+        if min(self.jagged_extra_width_m, self.jagged_amplitude_m, self.jagged_max_narrowing_m) < 0.0:
+            raise InputError(
+                "drift section: jagged_extra_width_m, jagged_amplitude_m and jagged_max_narrowing_m must be >= 0"
+            )
+        if min(self.jagged_cell_m, self.roughness_cell_m) <= 0.0:
+            raise InputError("drift section: jagged_cell_m and roughness_cell_m must be positive")
+        if not 0.0 <= min(self.smooth_corner_m, self.jagged_corner_m):
+            raise InputError("drift section: corner radii must be >= 0")
+        if max(self.smooth_corner_m, self.jagged_corner_m) > 0.5 * min(self.width_m, self.height_m):
+            raise InputError("drift section: corner radii may be at most half of width_m and height_m")
+
+    @property
+    def max_half_width_m(self) -> float:
+        """Half the width of a natural section before its noise [m] (the widest nominal profile)."""
+        return 0.5 * (self.width_m + self.jagged_extra_width_m)
+
+    @property
+    def noise_bound_m(self) -> float:
+        """Farthest the wall noise can push a rock surface back [m] (3x the amplitude)."""
+        return 3.0 * self.jagged_amplitude_m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,11 +217,28 @@ class TunnelsRecipe:
             raise InputError("tunnels: margin_m must be at least 0.5 m")
         if min(self.rubble_piles, self.barrels) < 0:
             raise InputError("tunnels: rubble_piles and barrels must be >= 0")
+        self.section  # noqa: B018 - validates the rest of the cross-section
 
     @property
     def drifts(self) -> tuple[Polyline, ...]:
         """The drifts' centre lines as polylines of (x, y) [m]."""
         return as_polylines(self.drift_points, self.drift_xy_m, "tunnels drifts")
+
+    @property
+    def section(self) -> DriftSection:
+        """The drifts' cross-section and wall character (the recipe's section fields)."""
+        return DriftSection(
+            width_m=self.width_m,
+            jagged_extra_width_m=self.jagged_extra_width_m,
+            height_m=self.height_m,
+            smooth_corner_m=self.smooth_corner_m,
+            jagged_corner_m=self.jagged_corner_m,
+            jagged_amplitude_m=self.jagged_amplitude_m,
+            jagged_max_narrowing_m=self.jagged_max_narrowing_m,
+            jagged_cell_m=self.jagged_cell_m,
+            roughness_cell_m=self.roughness_cell_m,
+            jagged_fraction=self.jagged_fraction,
+        )
 
 
 # --------------------------------------------------------------------------- shape helpers
@@ -363,19 +443,112 @@ def _junctions(polylines: Sequence[Polyline]) -> list[tuple[float, float]]:
     return found
 
 
+# --------------------------------------------------------------------------- drifts
+
+
+class Drifts:
+    """Drifts of one cross-section along centre-line polylines: a signed field over a grid.
+
+    The construction: a rounded rectangle ``section.width_m`` wide and ``section.height_m`` high
+    stands on ``floor`` around each centre line (lateral distance to the nearest segment, so
+    drifts that cross join). A slowly varying 2-D roughness field, thresholded so that
+    ``section.jagged_fraction`` of the centre lines is natural rock, blends each column between
+    concrete (flat walls, corner radius ``smooth_corner_m``) and natural rock (wider by
+    ``jagged_extra_width_m``, corner radius ``jagged_corner_m``, surfaces displaced by four
+    octaves of 3-D noise of typical size ``jagged_amplitude_m`` that bulge in by at most
+    ``jagged_max_narrowing_m``).
+
+    Args:
+        section: cross-section and wall character.
+        polylines: centre lines of (x, y) [m; map frame].
+        rng: draws the roughness field (2-D over the box's x, y), then the wall noise (3-D over
+            the box), and is advanced by both.
+        lower_m: (3,) lower corner of the noise box [m; map frame] (the grid's box).
+        upper_m: (3,) upper corner [m].
+        x_axis: (nx,) voxel-centre x coordinates of the grid [m].
+        y_axis: (ny,) voxel-centre y coordinates [m].
+        floor: (nx, ny) float32 floor height under each column [m; map z].
+    """
+
+    def __init__(
+        self,
+        section: DriftSection,
+        polylines: Sequence[Polyline],
+        rng: np.random.Generator,
+        lower_m: ArrayLike,
+        upper_m: ArrayLike,
+        x_axis: NDArray[np.float64],
+        y_axis: NDArray[np.float64],
+        floor: NDArray[np.float32],
+    ) -> None:
+        lower = np.asarray(lower_m, dtype=np.float64)
+        upper = np.asarray(upper_m, dtype=np.float64)
+        self.section = section
+        self._roughness_noise = NoiseField(rng, lower[:2], upper[:2], section.roughness_cell_m, octaves=2)
+        self._wall_noise = NoiseField(rng, lower, upper, section.jagged_cell_m, octaves=4, persistence=0.55)
+        # Threshold the roughness noise at the quantile of its values along the centre lines
+        # (sampled every 0.25 m, independent of the grid), so the jagged share is as asked.
+        centre_points = _sample_polylines(polylines, 0.25)
+        along_lines = self._roughness_noise.sample(centre_points).astype(np.float64) / self._roughness_noise.std
+        self._threshold = float(np.quantile(along_lines, 1.0 - section.jagged_fraction))
+
+        # Column fields (x, y): lateral distance to the centre lines, corner radius, mid height.
+        lateral = distance_to_segments(x_axis, y_axis, polyline_segments(polylines))
+        jagged = self.jaggedness(x_axis, y_axis)
+        corner = (section.smooth_corner_m + (section.jagged_corner_m - section.smooth_corner_m) * jagged).astype(
+            np.float32
+        )
+        self._mid_height = (floor + np.float32(0.5 * section.height_m))[:, :, None]
+        # Widen natural sections by growing the drift: lateral distance shrinks where jagged.
+        lateral -= np.float32(0.5 * section.jagged_extra_width_m) * jagged
+        self._lateral3, self._corner3, self._jagged3 = lateral[:, :, None], corner[:, :, None], jagged[:, :, None]
+
+    def jaggedness(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float32]:
+        """(nx, ny) float32 on the grid of (x, y) [m]: 0 (concrete) .. 1 (natural rock)."""
+        values = self._roughness_noise.standard_grid(np.asarray(x, float), np.asarray(y, float))
+        return smoothstep(self._threshold - 0.25, self._threshold + 0.25, values).astype(np.float32)
+
+    def half_width(self, x: float, y: float) -> float:
+        """Nominal half width [m] of the section at a centre-line point (x, y) [m], before noise."""
+        jagged = float(self.jaggedness([x], [y])[0, 0])
+        return 0.5 * self.section.width_m + 0.5 * self.section.jagged_extra_width_m * jagged
+
+    def field(self, x: NDArray[np.float32], y: NDArray[np.float32], z: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Signed field [m] on a slab of the grid, negative inside the drifts.
+
+        Args:
+            x: (nx, 1, 1) float32 voxel-centre x [m], the grid's full x axis.
+            y: (1, ny, 1) float32, the full y axis.
+            z: (1, 1, nz) float32 heights of the slab [m].
+
+        Returns:
+            (nx, ny, nz) float32: the section's rounded-rectangle distance less the wall noise.
+        """
+        section = self.section
+        field = rounded_rect_sdf(
+            self._lateral3, z - self._mid_height, 0.5 * section.width_m, 0.5 * section.height_m, self._corner3
+        )
+        bumps = self._wall_noise.standard_grid(x.ravel(), y.ravel(), z.ravel())
+        bumps *= np.float32(section.jagged_amplitude_m)
+        np.maximum(bumps, -np.float32(section.jagged_max_narrowing_m), out=bumps)
+        bumps *= self._jagged3
+        return field - bumps
+
+
 # --------------------------------------------------------------------------- the world
 
 
 def build(recipe: TunnelsRecipe, resolution: float) -> VoxelGrid:
     """Voxelise the tunnels world at ``resolution`` [m]; geometry does not depend on it."""
     rng = np.random.default_rng(recipe.seed)
-    half_width = 0.5 * (recipe.width_m + recipe.jagged_extra_width_m)
+    section = recipe.section
+    half_width = section.max_half_width_m
     segments = polyline_segments(recipe.drifts)
     xy_points = segments.reshape(-1, 2)
     xy_min = xy_points.min(axis=0) - half_width
     xy_max = xy_points.max(axis=0) + half_width
     y_span = max(float(xy_max[1] - xy_min[1]), 1e-9)
-    slack = 3.0 * recipe.jagged_amplitude_m
+    slack = section.noise_bound_m
     floor_low = -3.0 * recipe.floor_undulation_m
     ceiling_high = recipe.floor_rise_m + 3.0 * recipe.floor_undulation_m + recipe.height_m
     # The free region may not leave this box (flat rock faces where the noise would push out).
@@ -384,52 +557,17 @@ def build(recipe: TunnelsRecipe, resolution: float) -> VoxelGrid:
     grid_lower = envelope_lower - recipe.margin_m
     grid_upper = envelope_upper + recipe.margin_m
     axes = map_frame_axes(grid_lower, grid_upper, resolution)
+    x_axis, y_axis, _ = axes
 
-    # Noise fields, drawn in a fixed order from the seed (box in metres, not the grid).
+    # Noise fields, drawn in a fixed order from the seed (box in metres, not the grid): the floor,
+    # the drifts' roughness and wall noise, the rubble's rock.
     floor_noise = NoiseField(rng, grid_lower[:2], grid_upper[:2], recipe.floor_undulation_cell_m, octaves=2)
-    roughness_noise = NoiseField(rng, grid_lower[:2], grid_upper[:2], recipe.roughness_cell_m, octaves=2)
-    wall_noise = NoiseField(rng, grid_lower, grid_upper, recipe.jagged_cell_m, octaves=4, persistence=0.55)
+    floor = _floor_height(recipe, floor_noise, x_axis, y_axis, xy_min[1], y_span)
+    drifts = Drifts(section, recipe.drifts, rng, grid_lower, grid_upper, x_axis, y_axis, floor)
     rock_noise = NoiseField(rng, grid_lower, grid_upper, 0.7, octaves=2)
 
-    # Column fields (x, y): distance to the drifts, floor height, roughness and corner radius.
-    x_axis, y_axis, _ = axes
-    lateral = distance_to_segments(x_axis, y_axis, segments)
-    floor = _floor_height(recipe, floor_noise, x_axis, y_axis, xy_min[1], y_span)
-    # Threshold the roughness noise at the quantile of its values along the centre lines (sampled
-    # every 0.25 m, independent of the grid), so the jagged share of the drifts is as asked.
-    centre_points = _sample_polylines(recipe.drifts, 0.25)
-    along_lines = roughness_noise.sample(centre_points).astype(np.float64) / roughness_noise.std
-    threshold = float(np.quantile(along_lines, 1.0 - recipe.jagged_fraction))
-
-    def jaggedness(x: ArrayLike, y: ArrayLike) -> NDArray[np.float32]:
-        """0 (concrete) .. 1 (natural rock) on the (x, y) grid."""
-        values = roughness_noise.standard_grid(np.asarray(x, float), np.asarray(y, float))
-        return smoothstep(threshold - 0.25, threshold + 0.25, values).astype(np.float32)
-
-    def local_half_width(x: float, y: float) -> float:
-        return 0.5 * recipe.width_m + 0.5 * recipe.jagged_extra_width_m * float(jaggedness([x], [y])[0, 0])
-
-    jagged = jaggedness(x_axis, y_axis)
-    corner = (recipe.smooth_corner_m + (recipe.jagged_corner_m - recipe.smooth_corner_m) * jagged).astype(
-        np.float32
-    )
-    mid_height = (floor + np.float32(0.5 * recipe.height_m))[:, :, None]
-    # Widen natural sections by growing the drift: lateral distance shrinks where jagged.
-    lateral -= np.float32(0.5 * recipe.jagged_extra_width_m) * jagged
-    lateral3, corner3, jagged3 = lateral[:, :, None], corner[:, :, None], jagged[:, :, None]
-    concrete_half_width = 0.5 * recipe.width_m
-    displacement = np.float32(recipe.jagged_amplitude_m)
-    narrowing = np.float32(recipe.jagged_max_narrowing_m)
-
     def rock(x: NDArray[np.float32], y: NDArray[np.float32], z: NDArray[np.float32]) -> NDArray[np.bool_]:
-        field = rounded_rect_sdf(
-            lateral3, z - mid_height, concrete_half_width, 0.5 * recipe.height_m, corner3
-        )
-        bumps = wall_noise.standard_grid(x.ravel(), y.ravel(), z.ravel())
-        bumps *= displacement
-        np.maximum(bumps, -narrowing, out=bumps)
-        bumps *= jagged3
-        return field - bumps >= 0.0
+        return drifts.field(x, y, z) >= 0.0
 
     occupied = sample_in_slabs(axes, rock)
 
@@ -440,7 +578,7 @@ def build(recipe: TunnelsRecipe, resolution: float) -> VoxelGrid:
     for pile in piles:
         side = 1.0 if rng.uniform() < 0.5 else -1.0
         radii = np.array([rng.uniform(1.4, 2.2), rng.uniform(1.0, 1.3), rng.uniform(0.6, 0.9)])
-        offset = side * (local_half_width(pile.x, pile.y) - 0.45)
+        offset = side * (drifts.half_width(pile.x, pile.y) - 0.45)
         cx, cy = pile.x - pile.dy * offset, pile.y + pile.dx * offset
         base_z = float(_floor_height(recipe, floor_noise, [cx], [cy], xy_min[1], y_span)[0, 0]) - 0.1
         stamp_rubble(
@@ -456,7 +594,7 @@ def build(recipe: TunnelsRecipe, resolution: float) -> VoxelGrid:
     clearance = recipe.barrel_radius_m + 0.12
     for spot, size in zip(spots, groups, strict=True):
         side = 1.0 if rng.uniform() < 0.5 else -1.0
-        offset = side * (local_half_width(spot.x, spot.y) - clearance)
+        offset = side * (drifts.half_width(spot.x, spot.y) - clearance)
         for member in range(size):
             shift = (member - 0.5 * (size - 1)) * (2.0 * recipe.barrel_radius_m + 0.08)
             bx = spot.x - spot.dy * offset + spot.dx * shift
