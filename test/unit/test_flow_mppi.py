@@ -50,7 +50,7 @@ def models() -> LearnedModels:
     modules = build_modules(architecture, QUAD)
     for module in modules.values():
         module.eval().requires_grad_(False)
-    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization.fit(np.random.default_rng(0).normal(size=2000)), {})
+    return LearnedModels(modules["vae"], modules["control_flow"], modules["ood_prior"], OodNormalization.fit(*np.random.default_rng(0).normal(size=(2, 2000))), {})
 
 
 def _controller(room, models, seed=0, samples=256):

@@ -63,15 +63,33 @@ def test_log_density_matches_the_autograd_jacobian(small_flow):
         assert float(small_flow.log_prob(y, embedding)) == pytest.approx(float(expected), abs=1e-9)
 
 
-def test_a_two_dimensional_prior_integrates_to_one():
-    prior = ContextPrior(ContextPriorParams(features=2, transforms=4, hidden_sizes=(16,))).double()
-    _randomise(prior, 1, scale=0.5)
+def test_a_two_dimensional_flow_integrates_to_one():
+    masks = [np.array([True, False]), np.array([False, True])] * 2
+    flow = CouplingFlow(masks, context_size=0, hidden_sizes=(16,)).double()
+    _randomise(flow, 1, scale=0.5)
     axis = torch.linspace(-12, 12, 601, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)
     with torch.no_grad():
-        density = prior.log_prob(grid).exp()
+        density = flow.log_prob(grid).exp()
     cell = float(axis[1] - axis[0]) ** 2
     assert float(density.sum()) * cell == pytest.approx(1.0, abs=2e-3)
+
+
+def test_the_context_prior_is_the_latent_density_times_the_motion_given_the_latent():
+    """log p(c) = log p(z) + log p(m | z), and the motion part really depends on z."""
+    prior = ContextPrior(ContextPriorParams(features=16, transforms=3, hidden_sizes=(24,))).double()
+    _randomise(prior, 5, scale=0.2)
+    features = torch.randn(7, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        environment, motion = prior.log_probs(features)
+        torch.testing.assert_close(environment, prior.environment.log_prob(features[:, :4]))
+        torch.testing.assert_close(motion, prior.motion.log_prob(features[:, 4:], features[:, :4]))
+        torch.testing.assert_close(prior.log_prob(features), environment + motion)
+        moved = features.clone()
+        moved[:, :4] += 1.0
+        assert not torch.allclose(prior.log_probs(moved)[1], motion)
+    with pytest.raises(ValueError):
+        ContextPrior(ContextPriorParams(features=12))
 
 
 def test_control_flow_samples_are_commands_within_bounds_and_zero_is_hover():
@@ -132,9 +150,9 @@ def test_dense_sampler_is_the_flow_sampling_pass(conditional):
         _randomise(flow, 3, scale=0.2)
         coupling, embedding = flow.flow, flow.embedding(torch.randn(10, generator=torch.Generator().manual_seed(1)))
     else:
-        prior = ContextPrior(ContextPriorParams(features=12, transforms=3, hidden_sizes=(24,)))
+        prior = ContextPrior(ContextPriorParams(features=24, transforms=3, hidden_sizes=(24,)))
         _randomise(prior, 4, scale=0.2)
-        coupling, embedding = prior.flow, None
+        coupling, embedding = prior.environment, None
     noise = torch.randn(64, coupling.features, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         expected = coupling.sample(noise, embedding)

@@ -24,7 +24,7 @@ from underground_ros.core.learning.vae import VaeParams
 from underground_ros.core.params import QuadrotorParams
 
 QUAD = QuadrotorParams()
-NORMALIZATION = OodNormalization.fit(np.random.default_rng(0).normal(size=500))
+NORMALIZATION = OodNormalization.fit(*np.random.default_rng(0).normal(size=(2, 500)))
 ARCHITECTURE = architecture_of(VaeParams(hidden_sizes=(32,), latent_size=8), ControlFlowParams(horizon=3, transforms=2, hidden_sizes=(16,),
                                embedding_hidden=16, embedding_size=8), ContextPriorParams(features=20, transforms=2, hidden_sizes=(16,)))
 

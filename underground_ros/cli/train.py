@@ -108,9 +108,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     def progress(total: int, description: str):
         bar = tqdm(total=total, desc=description, file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
         original_close = bar.close
+        logged = []
 
-        def close() -> None:
-            LOG.info("%s: %s", description, bar.postfix or "done")
+        def close() -> None:  # tqdm closes again when the bar is collected: log once
+            if not logged:
+                LOG.info("%s: %s", description, bar.postfix or "done")
+                logged.append(True)
             original_close()
 
         bar.close = close
@@ -143,6 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "torch_version": torch.__version__,
     }
     save_models(args.out, result.models.modules(), result.architecture, result.models.normalization, quadrotor, extra)
+    save_contexts(args.out, result.context_states, result.context_goals)
     (args.out / "history.json").write_text(json.dumps(result.history) + "\n")
     plot_history(result.history, args.out / "loss_curves.png")
     load_models(args.out, quadrotor)  # what was written loads and verifies
@@ -151,6 +155,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     log_handler.close()
     emit({"world": world.name, "out": str(args.out), "seed": config.seed, "quick": args.quick, **result.metrics}, args.json)
     return EXIT_OK
+
+
+CONTEXTS_FILE = "contexts.npz"
+"""The states and goals of the contexts a model's flow and monitor were trained on (float32)."""
+
+
+def save_contexts(directory: Path, states, goals) -> None:
+    """Write the training contexts' states (N, 12) and goals (N, 3) [core NED] to the model directory."""
+    import numpy as np
+
+    np.savez_compressed(directory / CONTEXTS_FILE, states=np.asarray(states, dtype=np.float32),
+                        goals=np.asarray(goals, dtype=np.float32))
+
+
+def load_contexts(directory: Path):
+    """The stored training contexts as float32 tensors (states, goals), or None when there are none.
+
+    Raises:
+        InputError: the file is unreadable or its arrays have the wrong shapes.
+    """
+    import numpy as np
+    import torch
+
+    path = directory / CONTEXTS_FILE
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as stored:
+            states, goals = stored["states"], stored["goals"]
+    except (OSError, ValueError, KeyError) as error:
+        raise InputError(f"{path} cannot be read ({error.__class__.__name__})") from None
+    if states.ndim != 2 or states.shape[1] != 12 or goals.shape != (len(states), 3) or not len(states):
+        raise InputError(f"{path}: expected states (N, 12) and goals (N, 3), got {states.shape} and {goals.shape}")
+    return torch.as_tensor(states, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32)
 
 
 _MONITOR_METRICS_OF_FORMAT_1 = ("prior_holdout_nll_mean", "prior_holdout_nll_std", "prior_train_nll_mean",
@@ -163,7 +201,7 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
 
     from underground_ros.core.learning.flows import ContextPriorParams
     from underground_ros.core.learning.models import load_models, save_models
-    from underground_ros.core.learning.training import monitor_contexts, train_monitor
+    from underground_ros.core.learning.training import encode_contexts, monitor_contexts, train_monitor
 
     models = load_models(directory, quadrotor, without_monitor=True)
     if models.manifest.get("world") != world.name:
@@ -174,7 +212,16 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
         hidden_sizes=tuple(old_architecture["ood_prior"]["hidden_sizes"]),
     )
     started = time.perf_counter()
-    latents, states, goals, drawn = monitor_contexts(models, world.sdf, quadrotor, cost, config, progress)
+    stored = load_contexts(directory)
+    if stored is None:  # a model of an older format: draw them as training does, and keep them
+        latents, states, goals, drawn = monitor_contexts(models, world.sdf, quadrotor, cost, config, progress)
+        save_contexts(directory, states, goals)
+        source = (f"{config.synthetic_contexts} drawn over free space + every {config.context_stride}th state of "
+                  f"{config.episodes} hop episodes flown with this model's flow (stored in {CONTEXTS_FILE})")
+    else:
+        states, goals = stored
+        latents, drawn = encode_contexts(models, world.sdf, states), {}
+        source = f"the {len(states)} contexts stored in {CONTEXTS_FILE}"
     prior, normalization, curve, metrics = train_monitor(latents, states, goals, prior_params, config, progress)
     metrics = {**metrics, **{f"monitor_{key}": value for key, value in drawn.items()},
                "monitor_training_s": round(time.perf_counter() - started, 1)}
@@ -184,9 +231,7 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
     old_metrics = {key: value for key, value in manifest.get("metrics", {}).items()
                    if key not in _MONITOR_METRICS_OF_FORMAT_1 and not key.startswith("monitor_")}
     kept["monitor_training"] = {
-        "training_config": dataclasses.asdict(config), "torch_version": torch.__version__,
-        "contexts": f"{config.synthetic_contexts} drawn over free space + every {config.context_stride}th state of "
-                    f"{config.episodes} hop episodes flown with this model's flow",
+        "training_config": dataclasses.asdict(config), "torch_version": torch.__version__, "contexts": source,
     }
     architecture = {**old_architecture, "ood_prior": dataclasses.asdict(prior_params)}
     models.ood_prior = prior

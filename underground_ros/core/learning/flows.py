@@ -26,10 +26,10 @@ hover command: every sample is inside the command bounds, and the training loss 
 differentiable where a clamp would not be. Masks alternate between even and odd steps, rotor
 pairs, the two halves of the horizon and a checkerboard.
 
-Context prior (OOD monitor). An unconditional coupling flow over the monitor's features: the
-parts of FlowMPPI's context that vary (:func:`monitor_features`: the VAE's 128-d encoding, the
-attitude, scaled velocity and body rates, and the scaled goal offset, 140 in all), trained by
-maximum likelihood on the contexts the control flow was trained on. So the monitor "considers
+Context prior (OOD monitor). Coupling flows over the monitor's features: the parts of
+FlowMPPI's context that vary (:func:`monitor_features`: the VAE's 128-d encoding, the attitude,
+scaled velocity and body rates, and the scaled goal offset, 140 in all), as p(z) p(m | z),
+trained by maximum likelihood on the contexts the control flow was trained on. So the monitor "considers
 the environment, current state, and goal state" as the paper's does; its negative
 log-likelihood drives the OOD score (:mod:`underground_ros.core.learning.ood`).
 """
@@ -378,13 +378,25 @@ class ContextPriorParams:
     features: int = 128 + STATE_GOAL_FEATURES
     """Monitor features: the VAE latent size plus 12 (:func:`monitor_features`)."""
     transforms: int = 6
-    """Coupling layers."""
+    """Coupling layers of each of its two flows."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layers of each coupling network."""
 
 
+def _prior_masks(features: int, transforms: int, block: int) -> list[NDArray[np.bool_]]:
+    index = np.arange(features)
+    patterns = [index % 2 == 0, index < features // 2, (index // block) % 2 == 0]
+    masks = [mask for pattern in patterns for mask in (pattern, ~pattern)]
+    return [masks[layer % len(masks)] for layer in range(transforms)]
+
+
 class ContextPrior(nn.Module):
-    """p(c): an unconditional affine-coupling flow over the monitor's features (:func:`monitor_features`).
+    """p(c) = p(z) p(m | z) over the monitor's features c = (z, m) (:func:`monitor_features`).
+
+    Two affine-coupling flows: ``environment``, unconditional over the latent z (L), and
+    ``motion``, over the 12 state and goal features m conditioned on z (the state that is usual
+    here). Keeping the two densities apart lets the monitor flag an unusual state in a usual
+    place: in the joint density the 128 latent dimensions' spread drowns the state's few.
 
     Args:
         params: architecture.
@@ -393,11 +405,20 @@ class ContextPrior(nn.Module):
     def __init__(self, params: ContextPriorParams = ContextPriorParams()):
         super().__init__()
         self.params = params
-        index = np.arange(params.features)
-        patterns = [index % 2 == 0, index < params.features // 2, (index // 4) % 2 == 0]
-        masks = [mask for pattern in patterns for mask in (pattern, ~pattern)]
-        self.flow = CouplingFlow([masks[layer % len(masks)] for layer in range(params.transforms)], 0, tuple(params.hidden_sizes))
+        latent_size = params.features - STATE_GOAL_FEATURES
+        if latent_size < 1:
+            raise ValueError(f"the context prior needs more than {STATE_GOAL_FEATURES} features, got {params.features}")
+        hidden = tuple(params.hidden_sizes)
+        self.environment = CouplingFlow(_prior_masks(latent_size, params.transforms, 4), 0, hidden)
+        self.motion = CouplingFlow(_prior_masks(STATE_GOAL_FEATURES, params.transforms, 3), latent_size, hidden)
+        self.latent_size = latent_size
+
+    def log_probs(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """log p(z) (B,) and log p(m | z) (B,) of monitor features (B, F) [nats]."""
+        latent, motion = features[..., : self.latent_size], features[..., self.latent_size:]
+        return self.environment.log_prob(latent), self.motion.log_prob(motion, latent)
 
     def log_prob(self, features: torch.Tensor) -> torch.Tensor:
-        """log p(c) (B,) of monitor features (B, F) [nats]."""
-        return self.flow.log_prob(features)
+        """log p(c) = log p(z) + log p(m | z) (B,) of monitor features (B, F) [nats]."""
+        environment, motion = self.log_probs(features)
+        return environment + motion

@@ -48,6 +48,7 @@ __all__ = [
     "WEIGHT_FILES",
     "ModelError",
     "OodNormalization",
+    "QuantileScale",
     "LearnedModels",
     "save_models",
     "load_models",
@@ -68,46 +69,41 @@ class ModelError(InputError):
 
 
 @dataclasses.dataclass(frozen=True)
-class OodNormalization:
-    """Turns the prior's negative log-likelihood into the OOD score, with one meaning for every model.
+class QuantileScale:
+    """A monotone map from a surprise value to a standard-normal score, fitted on held-out values.
 
-    score = Phi^-1(F(NLL)), with NLL = -log p(c) [nats], F the distribution of the NLL of
-    held-out in-distribution contexts (piecewise linear between its stored quantiles) and
-    Phi^-1 the standard normal quantile function. A score s is therefore exceeded by a share
-    1 - Phi(s) of in-distribution contexts whatever the model: Table II's 3.12 is a false-alarm
-    rate of 0.09%, 2.33 one of 1%. Beyond the outermost stored quantiles the score continues
-    linearly with the tail's slope (the last unit of score), so it keeps growing with the NLL.
+    score = Phi^-1(F(value)), F the values' distribution on held-out in-distribution contexts
+    (piecewise linear between the stored quantiles), Phi^-1 the standard normal quantile
+    function. A share 1 - Phi(s) of in-distribution contexts scores above s. Beyond the
+    outermost stored quantiles the score continues linearly with the tail's slope (over its
+    last unit of score), so it keeps growing with the value.
     """
 
     levels: tuple[float, ...]
     """Probabilities (M,) of the stored quantiles, increasing in (0, 1)."""
-    nll_quantiles: tuple[float, ...]
-    """NLL [nats] (M,) of held-out in-distribution contexts at ``levels``, increasing."""
-    threshold: float = 3.12
-    """Scores above this are out of distribution (Table II)."""
+    quantiles: tuple[float, ...]
+    """The held-out values at ``levels`` (M,), increasing."""
 
     def __post_init__(self) -> None:
         levels = np.asarray(self.levels, dtype=np.float64)
-        quantiles = np.asarray(self.nll_quantiles, dtype=np.float64)
-        if (levels.ndim != 1 or len(levels) < 3 or levels.shape != quantiles.shape
-                or not (np.all(np.isfinite(quantiles)) and _finite(self.threshold))
-                or np.any(np.diff(levels) <= 0) or np.any(np.diff(quantiles) <= 0)
-                or levels[0] <= 0.0 or levels[-1] >= 1.0):
-            raise ValueError("OOD normalisation needs at least 3 increasing levels in (0, 1) with increasing, finite quantiles")
+        quantiles = np.asarray(self.quantiles, dtype=np.float64)
+        if (levels.ndim != 1 or len(levels) < 3 or levels.shape != quantiles.shape or not np.all(np.isfinite(quantiles))
+                or np.any(np.diff(levels) <= 0) or np.any(np.diff(quantiles) <= 0) or levels[0] <= 0.0 or levels[-1] >= 1.0):
+            raise ValueError("an OOD quantile scale needs at least 3 increasing levels in (0, 1) with increasing, finite quantiles")
         object.__setattr__(self, "levels", tuple(float(v) for v in levels))
-        object.__setattr__(self, "nll_quantiles", tuple(float(v) for v in quantiles))
+        object.__setattr__(self, "quantiles", tuple(float(v) for v in quantiles))
 
     @classmethod
-    def fit(cls, nll: ArrayLike, threshold: float = 3.12, tail_count: int = 5) -> OodNormalization:
-        """The normalisation of held-out in-distribution NLLs (N,) [nats].
+    def fit(cls, values: ArrayLike, tail_count: int = 5) -> QuantileScale:
+        """The scale of held-out in-distribution values (N,).
 
         Quantiles are stored every 0.25 in score out to the level that leaves ``tail_count``
         samples beyond it on each side (|score| <= 4).
         """
-        values = np.sort(np.asarray(nll, dtype=np.float64).ravel())
+        values = np.sort(np.asarray(values, dtype=np.float64).ravel())
         values = values[np.isfinite(values)]
         if len(values) < 4 * tail_count:
-            raise ValueError(f"OOD normalisation needs at least {4 * tail_count} finite held-out NLLs, got {len(values)}")
+            raise ValueError(f"an OOD quantile scale needs at least {4 * tail_count} finite held-out values, got {len(values)}")
         outer = min(4.0, _NORMAL.inv_cdf(1.0 - tail_count / len(values)))
         scores = np.unique(np.concatenate((np.arange(-outer, outer, 0.25), [outer])))
         levels = np.array([_NORMAL.cdf(float(z)) for z in scores])
@@ -116,20 +112,66 @@ class OodNormalization:
         spacing = 1e-9 * (1.0 + np.abs(quantiles))
         for index in range(1, len(quantiles)):
             quantiles[index] = max(quantiles[index], quantiles[index - 1] + spacing[index])
-        return cls(tuple(levels), tuple(quantiles), threshold)
+        return cls(tuple(levels), tuple(quantiles))
 
-    def scores(self, nll: ArrayLike) -> NDArray[np.float64]:
-        """OOD scores (...) of negative log-likelihoods (...) [nats]; NaN stays NaN."""
-        nll = np.asarray(nll, dtype=np.float64)
-        quantiles = np.asarray(self.nll_quantiles)
+    def scores(self, values: ArrayLike) -> NDArray[np.float64]:
+        """Scores (...) of values (...); NaN stays NaN."""
+        values = np.asarray(values, dtype=np.float64)
+        quantiles = np.asarray(self.quantiles)
         z = np.array([_NORMAL.inv_cdf(level) for level in self.levels])
-        tail = min(4, len(z) - 1)  # the slope of the last unit of score on each side [score per nat]
+        tail = min(4, len(z) - 1)  # the slope of the last unit of score on each side
         upper_slope = (z[-1] - z[-1 - tail]) / (quantiles[-1] - quantiles[-1 - tail])
         lower_slope = (z[tail] - z[0]) / (quantiles[tail] - quantiles[0])
-        inside = np.interp(nll, quantiles, z)
-        above = z[-1] + (nll - quantiles[-1]) * upper_slope
-        below = z[0] + (nll - quantiles[0]) * lower_slope
-        return np.where(nll > quantiles[-1], above, np.where(nll < quantiles[0], below, inside))
+        inside = np.interp(values, quantiles, z)
+        above = z[-1] + (values - quantiles[-1]) * upper_slope
+        below = z[0] + (values - quantiles[0]) * lower_slope
+        return np.where(values > quantiles[-1], above, np.where(values < quantiles[0], below, inside))
+
+
+@dataclasses.dataclass(frozen=True)
+class OodNormalization:
+    """Turns the prior's two negative log-likelihoods into the OOD score, with one meaning for every model.
+
+    The environment's NLL -log p(z) and the motion's -log p(m | z) [nats] are each mapped to a
+    standard-normal score by their :class:`QuantileScale`; the larger of the two is mapped once
+    more by ``combined``, fitted on the same held-out contexts. So a share 1 - Phi(s) of
+    in-distribution contexts scores above s whatever the model (Table II's 3.12: a false-alarm
+    rate of 0.09%, 2.33: 1%), and a context is flagged when its place or its state and goal is
+    unusual, whichever it is.
+    """
+
+    environment: QuantileScale
+    """The scale of -log p(z)."""
+    motion: QuantileScale
+    """The scale of -log p(m | z)."""
+    combined: QuantileScale
+    """The scale of max(environment score, motion score)."""
+    threshold: float = 3.12
+    """Scores above this are out of distribution (Table II)."""
+
+    def __post_init__(self) -> None:
+        for name in ("environment", "motion", "combined"):
+            value = getattr(self, name)
+            if isinstance(value, dict):  # as a manifest stores it
+                object.__setattr__(self, name, QuantileScale(**value))
+        if not _finite(self.threshold):
+            raise ValueError("the OOD threshold must be finite")
+
+    @classmethod
+    def fit(cls, environment_nll: ArrayLike, motion_nll: ArrayLike, threshold: float = 3.12) -> OodNormalization:
+        """The normalisation of held-out in-distribution NLLs (N,) and (N,) [nats]."""
+        environment = QuantileScale.fit(environment_nll)
+        motion = QuantileScale.fit(motion_nll)
+        combined = QuantileScale.fit(np.maximum(environment.scores(environment_nll), motion.scores(motion_nll)))
+        return cls(environment, motion, combined, threshold)
+
+    def part_scores(self, environment_nll: ArrayLike, motion_nll: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The environment's and the motion's own scores (...) of their NLLs (...)."""
+        return self.environment.scores(environment_nll), self.motion.scores(motion_nll)
+
+    def scores(self, environment_nll: ArrayLike, motion_nll: ArrayLike) -> NDArray[np.float64]:
+        """OOD scores (...) of the two NLLs (...) [nats]; NaN stays NaN."""
+        return self.combined.scores(np.maximum(*self.part_scores(environment_nll, motion_nll)))
 
     @staticmethod
     def threshold_for(false_alarm_rate: float) -> float:

@@ -3,14 +3,18 @@
 The paper's monitor "considers the environment, current state, and goal state". Ours scores the
 monitor features c of :func:`~underground_ros.core.learning.flows.monitor_features`: the VAE
 encoding mu(x) of the local SDF patch, the vehicle's attitude, velocity and body rates, and the
-goal's offset from it, each scaled as in FlowMPPI's context. The prior p(c) is a flow trained on
-the contexts the control flow was trained on; NLL(c) = -log p(c) [nats] becomes the score by
-the quantile normalisation of :class:`~underground_ros.core.learning.models.OodNormalization`:
+goal's offset from it, each scaled as in FlowMPPI's context. The prior p(c) = p(z) p(m | z) (z
+the encoding, m the rest) is a pair of flows trained on the contexts the control flow was
+trained on. Each NLL [nats] becomes a score by a quantile normalisation,
 
-    score = Phi^-1(F_InD(NLL(c))),
+    s_env = Phi^-1(F_env(-log p(z))),   s_motion = Phi^-1(F_motion(-log p(m | z))),
+    score = Phi^-1(F_max(max(s_env, s_motion))),
 
-F_InD the NLL's distribution on held-out in-distribution contexts. The score therefore has one
-meaning for every model (Table II's "normalized OOD threshold (log space) 3.12" is a held-out
+each F the distribution on held-out in-distribution contexts
+(:class:`~underground_ros.core.learning.models.OodNormalization`). The parts are kept apart
+because in the joint NLL the 128 latent dimensions' spread drowns the state's few: a vehicle at
+twice its trained speed in a familiar place would go unflagged. The score has one meaning for
+every model (Table II's "normalized OOD threshold (log space) 3.12" is a held-out
 false-alarm rate of 1 - Phi(3.12) = 0.09%), where a z-score would mean something else for each
 model's NLL spread. The held-out false-alarm rate at the threshold is measured on a split not
 used for the quantiles and stored in the manifest. A non-finite score is treated as out of
@@ -53,17 +57,19 @@ class OodMonitor:
         """VAE encodings (B, L) of the patches at positions (B, 3) [m; core NED]."""
         return self.models.vae.embed(patch_features(self.sdf, positions))
 
-    def nll_of_latents(self, latents: torch.Tensor, states: ArrayLike, goals: ArrayLike) -> NDArray[np.float64]:
-        """-log p(c) (B,) [nats] of encodings (B, L) with states (B, 12) and goals (B, 3) [core NED]."""
+    def nll_of_latents(self, latents: torch.Tensor, states: ArrayLike, goals: ArrayLike
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """-log p(z) and -log p(m | z) (B,) [nats] of encodings (B, L) with states (B, 12) and goals (B, 3) [core NED]."""
         states_t = torch.as_tensor(np.asarray(states, dtype=np.float64).reshape(-1, 12), dtype=torch.float32)
         goals_t = torch.as_tensor(np.asarray(goals, dtype=np.float64).reshape(-1, 3), dtype=torch.float32)
         with torch.inference_mode():
             features = monitor_features(latents.reshape(len(states_t), -1), states_t, goals_t)
-            return (-self.models.ood_prior.log_prob(features)).double().numpy()
+            environment, motion = self.models.ood_prior.log_probs(features)
+            return (-environment).double().numpy(), (-motion).double().numpy()
 
     def scores_of_latents(self, latents: torch.Tensor, states: ArrayLike, goals: ArrayLike) -> NDArray[np.float64]:
         """OOD scores (B,) of encodings (B, L) with states (B, 12) and goals (B, 3) [core NED]."""
-        return self.normalization.scores(self.nll_of_latents(latents, states, goals))
+        return self.normalization.scores(*self.nll_of_latents(latents, states, goals))
 
     def scores(self, states: ArrayLike, goals: ArrayLike, batch_size: int = 4096) -> NDArray[np.float64]:
         """OOD scores (B,) of vehicle states (B, 12) flying to goals (B, 3) [core NED]."""

@@ -99,7 +99,7 @@ from underground_ros.core.vehicle import dynamics
 
 __all__ = [
     "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingResult", "flow_evaluation", "hop_tasks",
-    "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
+    "encode_contexts", "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
 ]
 
 LOG = logging.getLogger(__name__)
@@ -205,6 +205,15 @@ class TrainingResult:
     architecture: dict[str, Any]
     history: dict[str, list[float]]
     metrics: dict[str, Any]
+    context_states: torch.Tensor
+    """The states (N, 12) [core NED] of the contexts the flow and the monitor were trained on."""
+    context_goals: torch.Tensor
+    """Their goals (N, 3) [m; core NED]."""
+
+
+def encode_contexts(models: LearnedModels, sdf: SignedDistanceField, states: torch.Tensor) -> torch.Tensor:
+    """VAE encodings (N, L) of the patches at the states' positions (states (N, 12) [core NED])."""
+    return _encode(models.vae, TorchSdf(sdf, torch.float32), states[:, 0:3].float())
 
 
 def _torch_generator(seed: int, stream: int) -> torch.Generator:
@@ -256,7 +265,7 @@ def train_monitor(
         goals: goals (N, 3) [m; core NED].
 
     A random ``holdout_fraction`` of the contexts is held out and split in two halves: the
-    calibration half gives :class:`OodNormalization`'s quantiles, the check half the reported
+    calibration half gives :class:`OodNormalization`'s three quantile scales, the check half the reported
     false-alarm rates (the share scored above a threshold, against 1 - Phi(threshold)).
     """
     generator = _torch_generator(config.seed, 3)
@@ -284,14 +293,18 @@ def train_monitor(
     bar.close()
     prior.eval()
     with torch.no_grad():
-        nll = {name: (-prior.log_prob(features[rows])).double().numpy()
+        nll = {name: tuple((-part).double().numpy() for part in prior.log_probs(features[rows]))
                for name, rows in (("calibration", calibration), ("check", check), ("train", train[: len(check)]))}
-    normalization = OodNormalization.fit(nll["calibration"])
-    check_scores = normalization.scores(nll["check"])
+    normalization = OodNormalization.fit(*nll["calibration"])
+    check_scores = normalization.scores(*nll["check"])
+    environment_scores, motion_scores = normalization.part_scores(*nll["check"])
     return prior, normalization, curve, {
         "monitor_contexts": {"train": len(train), "calibration": len(calibration), "check": len(check)},
-        "monitor_train_nll_mean": float(np.mean(nll["train"])),
-        "monitor_holdout_nll_mean": float(np.mean(nll["check"])),
+        "monitor_train_nll_mean": float(np.mean(sum(nll["train"]))),
+        "monitor_holdout_nll_mean": float(np.mean(sum(nll["check"]))),
+        # Which part flags the held-out contexts above the threshold (both may).
+        "monitor_holdout_flagged_by": {"environment": float(np.mean(environment_scores > normalization.threshold)),
+                                       "motion": float(np.mean(motion_scores > normalization.threshold))},
         "monitor_threshold": normalization.threshold,
         "monitor_stated_false_alarm_rate": 1.0 - NormalDist().cdf(normalization.threshold),
         "monitor_holdout_false_alarm_rate": float(np.mean(check_scores > normalization.threshold)),
@@ -721,4 +734,4 @@ def train_models(
     }
     history = {"vae_loss": vae_curve, "monitor_nll_per_dim": prior_curve, **flow_curve}
     return TrainingResult(models=models, architecture=architecture_of(vae_params, flow_params, prior_params),
-                          history=history, metrics=metrics)
+                          history=history, metrics=metrics, context_states=targets.states, context_goals=targets.goals)
