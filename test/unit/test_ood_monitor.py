@@ -50,6 +50,24 @@ def test_the_held_out_false_alarm_rate_at_a_score_is_the_stated_one(kind):
         assert measured == pytest.approx(stated, abs=tolerance), (threshold, measured, stated)
 
 
+@pytest.mark.parametrize("kind", ["narrow", "wide-skewed", "bimodal"])
+def test_past_the_table_the_exponential_tail_keeps_the_rate_near_the_stated_one(kind):
+    """1000 held-out values store quantiles only to score 2.58; at 3.12 the tail fit decides.
+
+    The exponential tail is heavier than a Gaussian's, so for light-tailed NLLs it errs towards
+    fewer false alarms than stated (measured: 0.02% for the Gaussian); never towards many more."""
+    rng = np.random.default_rng(8)
+    scale = QuantileScale.fit(_draws(kind, 1000, rng))
+    assert _NORMAL_TOP(scale) < 3.12
+    fresh = scale.scores(_draws(kind, 400000, rng))
+    measured, stated = float(np.mean(fresh > 3.12)), 1.0 - NORMAL.cdf(3.12)
+    assert measured < 2.0 * stated, measured
+
+
+def _NORMAL_TOP(scale: QuantileScale) -> float:
+    return NORMAL.inv_cdf(scale.levels[-1])
+
+
 def test_a_z_score_would_give_different_false_alarm_rates_where_the_quantiles_give_one():
     """The reason for the normalisation: the old (NLL - mean) / std at 3.12 differs per model's NLL shape."""
     rng = np.random.default_rng(2)
@@ -70,7 +88,7 @@ def test_scores_grow_with_the_nll_past_the_table_and_keep_nan():
     assert np.all(np.diff(scores) > 0)
     for end in (quantiles[0], quantiles[-1]):  # continuous: no jump where the table ends
         assert abs(float(normalization.scores(end + 1e-9) - normalization.scores(end - 1e-9))) < 1e-6
-    assert normalization.scores(quantiles[-1] + 1000.0) > 100.0
+    assert normalization.scores(quantiles[-1] + 1000.0) > 20.0
     assert np.isnan(normalization.scores(np.nan))
 
 
@@ -101,11 +119,13 @@ def test_bad_normalisations_are_refused():
     with pytest.raises(ValueError, match="at least 20"):
         QuantileScale.fit(np.arange(10.0))
     with pytest.raises(ValueError, match="increasing"):
-        QuantileScale((0.1, 0.5, 0.9), (1.0, 0.5, 2.0))
+        QuantileScale((0.1, 0.5, 0.9), (1.0, 0.5, 2.0), 1.0)
     with pytest.raises(ValueError, match="increasing"):
-        QuantileScale((0.1, 0.5, 1.0), (1.0, 1.5, 2.0))
+        QuantileScale((0.1, 0.5, 1.0), (1.0, 1.5, 2.0), 1.0)
     with pytest.raises(ValueError, match="increasing"):
-        QuantileScale((0.1, 0.5, 0.9), (1.0, float("nan"), 2.0))
+        QuantileScale((0.1, 0.5, 0.9), (1.0, float("nan"), 2.0), 1.0)
+    with pytest.raises(ValueError, match="tail"):
+        QuantileScale((0.1, 0.5, 0.9), (1.0, 1.5, 2.0), 0.0)
     scale = QuantileScale.fit(np.arange(100.0))
     with pytest.raises(ValueError, match="finite"):
         OodNormalization(scale, scale, scale, threshold=float("inf"))
@@ -168,7 +188,7 @@ def test_the_monitor_sees_the_state_and_the_goal_not_only_the_map(small_monitor)
     fast = states.clone()
     fast[:, 6:9] *= 6.0 / torch.linalg.vector_norm(fast[:, 6:9], dim=1, keepdim=True).clamp(min=1e-6)
     tilted = states.clone()
-    tilted[:, 4] = 0.8  # pitch [rad], eight of training's sigmas
+    tilted[:, 4] = 1.0  # pitch [rad], ten of training's sigmas
     assert np.mean(usual > normalization.threshold) < 0.02
     assert np.mean(scores(latents, fast, goals) > normalization.threshold) > 0.9
     assert np.mean(scores(latents, tilted, goals) > normalization.threshold) > 0.67

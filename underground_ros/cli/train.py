@@ -146,7 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "torch_version": torch.__version__,
     }
     save_models(args.out, result.models.modules(), result.architecture, result.models.normalization, quadrotor, extra)
-    save_contexts(args.out, result.context_states, result.context_goals)
+    save_contexts(args.out, result.context_states, result.context_goals, extra["data"]["contexts"],
+                  {key: result.metrics[key] for key in ("contexts_synthetic", "contexts_from_episodes", "episode_outcomes")})
     (args.out / "history.json").write_text(json.dumps(result.history) + "\n")
     plot_history(result.history, args.out / "loss_curves.png")
     load_models(args.out, quadrotor)  # what was written loads and verifies
@@ -161,16 +162,19 @@ CONTEXTS_FILE = "contexts.npz"
 """The states and goals of the contexts a model's flow and monitor were trained on (float32)."""
 
 
-def save_contexts(directory: Path, states, goals) -> None:
-    """Write the training contexts' states (N, 12) and goals (N, 3) [core NED] to the model directory."""
+def save_contexts(directory: Path, states, goals, description: str, figures: dict) -> None:
+    """Write the training contexts' states (N, 12) and goals (N, 3) [core NED] to the model
+    directory, with how they were drawn (a sentence and figures, so a later run can say)."""
     import numpy as np
 
     np.savez_compressed(directory / CONTEXTS_FILE, states=np.asarray(states, dtype=np.float32),
-                        goals=np.asarray(goals, dtype=np.float32))
+                        goals=np.asarray(goals, dtype=np.float32), description=np.str_(description),
+                        figures=np.str_(json.dumps(figures)))
 
 
 def load_contexts(directory: Path):
-    """The stored training contexts as float32 tensors (states, goals), or None when there are none.
+    """The stored training contexts: float32 tensors (states, goals), how they were drawn (a
+    sentence) and their figures; or None when the directory has none.
 
     Raises:
         InputError: the file is unreadable or its arrays have the wrong shapes.
@@ -184,11 +188,12 @@ def load_contexts(directory: Path):
     try:
         with np.load(path) as stored:
             states, goals = stored["states"], stored["goals"]
+            description, figures = str(stored["description"]), json.loads(str(stored["figures"]))
     except (OSError, ValueError, KeyError) as error:
         raise InputError(f"{path} cannot be read ({error.__class__.__name__})") from None
     if states.ndim != 2 or states.shape[1] != 12 or goals.shape != (len(states), 3) or not len(states):
         raise InputError(f"{path}: expected states (N, 12) and goals (N, 3), got {states.shape} and {goals.shape}")
-    return torch.as_tensor(states, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32)
+    return torch.as_tensor(states, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32), description, figures
 
 
 _MONITOR_METRICS_OF_FORMAT_1 = ("prior_holdout_nll_mean", "prior_holdout_nll_std", "prior_train_nll_mean",
@@ -215,13 +220,12 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
     stored = load_contexts(directory)
     if stored is None:  # a model of an older format: draw them as training does, and keep them
         latents, states, goals, drawn = monitor_contexts(models, world.sdf, quadrotor, cost, config, progress)
-        save_contexts(directory, states, goals)
         source = (f"{config.synthetic_contexts} drawn over free space + every {config.context_stride}th state of "
-                  f"{config.episodes} hop episodes flown with this model's flow (stored in {CONTEXTS_FILE})")
+                  f"{config.episodes} hop episodes flown with this model's flow (seed {config.seed})")
+        save_contexts(directory, states, goals, source, drawn)
     else:
-        states, goals = stored
-        latents, drawn = encode_contexts(models, world.sdf, states), {}
-        source = f"the {len(states)} contexts stored in {CONTEXTS_FILE}"
+        states, goals, source, drawn = stored
+        latents = encode_contexts(models, world.sdf, states)
     prior, normalization, curve, metrics = train_monitor(latents, states, goals, prior_params, config, progress)
     metrics = {**metrics, **{f"monitor_{key}": value for key, value in drawn.items()},
                "monitor_training_s": round(time.perf_counter() - started, 1)}
@@ -231,7 +235,8 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
     old_metrics = {key: value for key, value in manifest.get("metrics", {}).items()
                    if key not in _MONITOR_METRICS_OF_FORMAT_1 and not key.startswith("monitor_")}
     kept["monitor_training"] = {
-        "training_config": dataclasses.asdict(config), "torch_version": torch.__version__, "contexts": source,
+        "training_config": dataclasses.asdict(config), "torch_version": torch.__version__,
+        "contexts": f"{source} ({CONTEXTS_FILE})",
     }
     architecture = {**old_architecture, "ood_prior": dataclasses.asdict(prior_params)}
     models.ood_prior = prior

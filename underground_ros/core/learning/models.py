@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -74,24 +75,35 @@ class QuantileScale:
 
     score = Phi^-1(F(value)), F the values' distribution on held-out in-distribution contexts
     (piecewise linear between the stored quantiles), Phi^-1 the standard normal quantile
-    function. A share 1 - Phi(s) of in-distribution contexts scores above s. Beyond the
-    outermost stored quantiles the score continues linearly with the tail's slope (over its
-    last unit of score), so it keeps growing with the value.
+    function. A share 1 - Phi(s) of in-distribution contexts scores above s. Beyond the last
+    stored quantile q_M (level p_M) the upper tail is exponential,
+    P(value > v) = (1 - p_M) exp(-(v - q_M) / beta), with beta the held-out values' mean excess
+    over their 0.9 quantile (a peaks-over-threshold fit), so the score keeps its meaning past
+    the table, where a few held-out values decide, and keeps growing with the value. The
+    exponential tail is heavier than a Gaussian's: for light-tailed values it errs towards fewer
+    false alarms than stated, for heavy-tailed NLLs (an overfitted prior's) it holds the rate
+    where a linear extrapolation of the score gave ten times too many. Below the
+    first stored quantile the score continues linearly (unusually low surprise is no alarm).
     """
 
     levels: tuple[float, ...]
     """Probabilities (M,) of the stored quantiles, increasing in (0, 1)."""
     quantiles: tuple[float, ...]
     """The held-out values at ``levels`` (M,), increasing."""
+    upper_tail_scale: float
+    """beta: the exponential upper tail's scale, in the values' unit (> 0)."""
 
     def __post_init__(self) -> None:
         levels = np.asarray(self.levels, dtype=np.float64)
         quantiles = np.asarray(self.quantiles, dtype=np.float64)
         if (levels.ndim != 1 or len(levels) < 3 or levels.shape != quantiles.shape or not np.all(np.isfinite(quantiles))
-                or np.any(np.diff(levels) <= 0) or np.any(np.diff(quantiles) <= 0) or levels[0] <= 0.0 or levels[-1] >= 1.0):
-            raise ValueError("an OOD quantile scale needs at least 3 increasing levels in (0, 1) with increasing, finite quantiles")
+                or np.any(np.diff(levels) <= 0) or np.any(np.diff(quantiles) <= 0) or levels[0] <= 0.0 or levels[-1] >= 1.0
+                or not (_finite(self.upper_tail_scale) and self.upper_tail_scale > 0)):
+            raise ValueError("an OOD quantile scale needs at least 3 increasing levels in (0, 1) with increasing, finite "
+                             "quantiles and a positive tail scale")
         object.__setattr__(self, "levels", tuple(float(v) for v in levels))
         object.__setattr__(self, "quantiles", tuple(float(v) for v in quantiles))
+        object.__setattr__(self, "upper_tail_scale", float(self.upper_tail_scale))
 
     @classmethod
     def fit(cls, values: ArrayLike, tail_count: int = 5) -> QuantileScale:
@@ -112,18 +124,24 @@ class QuantileScale:
         spacing = 1e-9 * (1.0 + np.abs(quantiles))
         for index in range(1, len(quantiles)):
             quantiles[index] = max(quantiles[index], quantiles[index - 1] + spacing[index])
-        return cls(tuple(levels), tuple(quantiles))
+        top = np.quantile(values, 0.9)
+        excess = values[values > top] - top
+        tail_scale = float(excess.mean()) if excess.size and excess.mean() > 0 else float(spacing[-1])
+        return cls(tuple(levels), tuple(quantiles), tail_scale)
 
     def scores(self, values: ArrayLike) -> NDArray[np.float64]:
         """Scores (...) of values (...); NaN stays NaN."""
+        from scipy.special import ndtri_exp
+
         values = np.asarray(values, dtype=np.float64)
         quantiles = np.asarray(self.quantiles)
         z = np.array([_NORMAL.inv_cdf(level) for level in self.levels])
-        tail = min(4, len(z) - 1)  # the slope of the last unit of score on each side
-        upper_slope = (z[-1] - z[-1 - tail]) / (quantiles[-1] - quantiles[-1 - tail])
+        tail = min(4, len(z) - 1)
         lower_slope = (z[tail] - z[0]) / (quantiles[tail] - quantiles[0])
         inside = np.interp(values, quantiles, z)
-        above = z[-1] + (values - quantiles[-1]) * upper_slope
+        # log P(value > v) in the exponential tail, then Phi^-1(1 - P) = -Phi^-1(P), accurate for tiny P.
+        log_exceedance = math.log(1.0 - self.levels[-1]) - np.maximum(values - quantiles[-1], 0.0) / self.upper_tail_scale
+        above = -ndtri_exp(log_exceedance)
         below = z[0] + (values - quantiles[0]) * lower_slope
         return np.where(values > quantiles[-1], above, np.where(values < quantiles[0], below, inside))
 

@@ -121,8 +121,9 @@ class TrainingConfig:
     vae_steps: int = 2500
     vae_batch: int = 256
     vae_learning_rate: float = 1e-3
-    prior_steps: int = 2000
-    """Steps of the OOD monitor's context prior."""
+    prior_steps: int = 500
+    """Steps of the OOD monitor's context prior (measured on Block's 8090 training contexts: 2000
+    steps overfitted them, train NLL -327 nats against held-out +204; 500 steps -190 against -175)."""
     prior_batch: int = 512
     prior_learning_rate: float = 1e-3
     episodes: int = 256
