@@ -215,7 +215,7 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
     prior_params = ContextPriorParams(
         features=models.ood_prior.params.features, transforms=int(old_architecture["ood_prior"]["transforms"]),
         hidden_sizes=tuple(old_architecture["ood_prior"]["hidden_sizes"]),
-    )
+    )  # the motion flow's architecture: this code's default
     started = time.perf_counter()
     stored = load_contexts(directory)
     if stored is None:  # a model of an older format: draw them as training does, and keep them

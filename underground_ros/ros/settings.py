@@ -167,7 +167,8 @@ class SupervisorNodeSettings:
     model_dir: str = ""
     """Trained model directory ('' = the world's shipped model)."""
     score_all_modes: bool = True
-    """Publish the OOD score in every policy when a model is available (combined needs one)."""
+    """Publish the OOD score in every policy when a model is available (combined needs one); in lock-step
+    only: in realtime a policy that does not switch on it does not spend the period on it."""
     realtime: bool = False
     """The simulator steps on the wall clock (else lock-step)."""
     torch_threads: int = 1

@@ -378,9 +378,14 @@ class ContextPriorParams:
     features: int = 128 + STATE_GOAL_FEATURES
     """Monitor features: the VAE latent size plus 12 (:func:`monitor_features`)."""
     transforms: int = 6
-    """Coupling layers of each of its two flows."""
+    """Coupling layers of the latent's flow."""
     hidden_sizes: tuple[int, ...] = (256, 256)
-    """Hidden layers of each coupling network."""
+    """Hidden layers of each of its coupling networks."""
+    motion_transforms: int = 4
+    """Coupling layers of the state and goal's flow (12 features need less than the latent's 128;
+    the score runs every control step)."""
+    motion_hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layers of each of its coupling networks."""
 
 
 def _prior_masks(features: int, transforms: int, block: int) -> list[NDArray[np.bool_]]:
@@ -408,9 +413,9 @@ class ContextPrior(nn.Module):
         latent_size = params.features - STATE_GOAL_FEATURES
         if latent_size < 1:
             raise ValueError(f"the context prior needs more than {STATE_GOAL_FEATURES} features, got {params.features}")
-        hidden = tuple(params.hidden_sizes)
-        self.environment = CouplingFlow(_prior_masks(latent_size, params.transforms, 4), 0, hidden)
-        self.motion = CouplingFlow(_prior_masks(STATE_GOAL_FEATURES, params.transforms, 3), latent_size, hidden)
+        self.environment = CouplingFlow(_prior_masks(latent_size, params.transforms, 4), 0, tuple(params.hidden_sizes))
+        self.motion = CouplingFlow(_prior_masks(STATE_GOAL_FEATURES, params.motion_transforms, 3), latent_size,
+                                   tuple(params.motion_hidden_sizes))
         self.latent_size = latent_size
 
     def log_probs(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -220,7 +220,9 @@ class SupervisorNode(GraphNode):
         return OodMonitor(models, sdf, threshold=self.params.threshold)
 
     def _on_map(self, sdf: SignedDistanceField) -> None:
-        if self.policy == "combined" or self.settings.score_all_modes:
+        # A policy that does not switch on the score scores only in lock-step: in realtime the score
+        # (about 10 ms on a 2-core machine) would take from the period the flight needs.
+        if self.policy == "combined" or (self.settings.score_all_modes and not self.settings.realtime):
             self.monitor = self._load_monitor(sdf)
         # Goal and status before odometry: a waiting goal or status is always taken first.
         self.create_subscription(PoseStamped, topics.TASK_GOAL, self._on_goal, topics.subscriber_qos(topics.TASK_GOAL))
