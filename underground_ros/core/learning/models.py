@@ -104,6 +104,12 @@ class QuantileScale:
         object.__setattr__(self, "levels", tuple(float(v) for v in levels))
         object.__setattr__(self, "quantiles", tuple(float(v) for v in quantiles))
         object.__setattr__(self, "upper_tail_scale", float(self.upper_tail_scale))
+        # Derived once (not fields): scores run every control step.
+        z = np.array([_NORMAL.inv_cdf(level) for level in self.levels])
+        tail = min(4, len(z) - 1)
+        object.__setattr__(self, "_z", z)
+        object.__setattr__(self, "_lower_slope", (z[tail] - z[0]) / (quantiles[tail] - quantiles[0]))
+        object.__setattr__(self, "_log_top_exceedance", math.log(1.0 - self.levels[-1]))
 
     @classmethod
     def fit(cls, values: ArrayLike, tail_count: int = 5) -> QuantileScale:
@@ -134,15 +140,12 @@ class QuantileScale:
         from scipy.special import ndtri_exp
 
         values = np.asarray(values, dtype=np.float64)
-        quantiles = np.asarray(self.quantiles)
-        z = np.array([_NORMAL.inv_cdf(level) for level in self.levels])
-        tail = min(4, len(z) - 1)
-        lower_slope = (z[tail] - z[0]) / (quantiles[tail] - quantiles[0])
+        quantiles, z = np.asarray(self.quantiles), self._z
         inside = np.interp(values, quantiles, z)
         # log P(value > v) in the exponential tail, then Phi^-1(1 - P) = -Phi^-1(P), accurate for tiny P.
-        log_exceedance = math.log(1.0 - self.levels[-1]) - np.maximum(values - quantiles[-1], 0.0) / self.upper_tail_scale
+        log_exceedance = self._log_top_exceedance - np.maximum(values - quantiles[-1], 0.0) / self.upper_tail_scale
         above = -ndtri_exp(log_exceedance)
-        below = z[0] + (values - quantiles[0]) * lower_slope
+        below = z[0] + (values - quantiles[0]) * self._lower_slope
         return np.where(values > quantiles[-1], above, np.where(values < quantiles[0], below, inside))
 
 

@@ -74,7 +74,7 @@ class OodMonitor:
     def scores(self, states: ArrayLike, goals: ArrayLike, batch_size: int = 4096) -> NDArray[np.float64]:
         """OOD scores (B,) of vehicle states (B, 12) flying to goals (B, 3) [core NED]."""
         states = np.asarray(states, dtype=np.float64).reshape(-1, 12)
-        goals = np.broadcast_to(np.asarray(goals, dtype=np.float64).reshape(-1, 3), (len(states), 3))
+        goals = np.broadcast_to(np.asarray(goals, dtype=np.float64).reshape(-1, 3), (len(states), 3)).copy()
         out = []
         for start in range(0, len(states), batch_size):
             chunk = slice(start, start + batch_size)

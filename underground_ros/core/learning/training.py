@@ -571,13 +571,14 @@ def _fly_round(
     return flown
 
 
-def _training_draws(sdf: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams,
-                    config: TrainingConfig) -> tuple[np.random.Generator, np.ndarray, FusedRolloutCost]:
-    """The run's generator after the VAE's patch positions, the goal pool, and the rollout cost."""
+def _training_draws(sdf: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams, config: TrainingConfig
+                    ) -> tuple[np.random.Generator, np.ndarray, np.ndarray, FusedRolloutCost]:
+    """The run's generator (advanced past these draws), the VAE's patch positions (N, 3), the goal
+    pool (G, 3) [core NED] and the rollout cost: one stream, so a monitor-only run draws what training drew."""
     rng = np.random.default_rng([config.seed, 17])
-    sample_free_positions(sdf, config.vae_patches, rng, quadrotor.radius)  # the VAE's patches: the same stream
+    positions = sample_free_positions(sdf, config.vae_patches, rng, quadrotor.radius)
     goal_pool = sample_free_positions(sdf, config.goal_pool, rng, 2.0 * quadrotor.radius)
-    return rng, goal_pool, FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
+    return rng, positions, goal_pool, FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
 
 
 def _hop_tasks_of(sdf: SignedDistanceField, goal_pool: np.ndarray, rollout_cost: FusedRolloutCost,
@@ -601,7 +602,7 @@ def monitor_contexts(
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     torch_sdf = TorchSdf(sdf, torch.float32)
-    rng, goal_pool, rollout_cost = _training_draws(sdf, quadrotor, cost_params, config)
+    rng, _, goal_pool, rollout_cost = _training_draws(sdf, quadrotor, cost_params, config)
     states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
     all_states = [torch.as_tensor(states, dtype=torch.float32)]
     all_goals = [torch.as_tensor(goals, dtype=torch.float32)]
@@ -635,11 +636,11 @@ def train_models(
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     started = time.perf_counter()
-    rng = np.random.default_rng([config.seed, 17])
     torch_sdf = TorchSdf(sdf, torch.float32)
     timings: dict[str, float] = {}
 
-    positions = torch.as_tensor(sample_free_positions(sdf, config.vae_patches, rng, quadrotor.radius), dtype=torch.float32)
+    rng, drawn_positions, goal_pool, rollout_cost = _training_draws(sdf, quadrotor, cost_params, config)
+    positions = torch.as_tensor(drawn_positions, dtype=torch.float32)
     features = patch_features(torch_sdf, positions)
     split = int(round(len(features) * (1.0 - config.holdout_fraction)))
     vae, vae_curve, vae_metrics = train_vae(features[:split], features[split:], vae_params, config, progress)
@@ -648,8 +649,6 @@ def train_models(
     generator = _torch_generator(config.seed, 4)
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=generator)))
     flow = ControlFlow(flow_params, quadrotor.u_min, quadrotor.u_max, quadrotor.hover_command)
-    goal_pool = sample_free_positions(sdf, config.goal_pool, rng, 2.0 * quadrotor.radius)
-    rollout_cost = FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
     optimizer = torch.optim.Adam(flow.parameters(), lr=config.flow_learning_rate)
     targets = ContextTargets(flow.features, vae_params.latent_size)
     states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
