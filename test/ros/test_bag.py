@@ -159,3 +159,30 @@ def test_an_actions_feedback_topic_is_written_with_its_full_schema_and_reads_bac
     assert [m.feedback.distance_to_goal_m for m in back] == [5.0, 4.0, 3.0]
     assert [m.feedback.active_controller for m in back] == ["safety"] * 3
     assert list(back[2].goal_id.uuid) == list(range(2, 18))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_sequence_gaps_count_exactly_what_one_publisher_lost(seed):
+    from underground_ros.ros.nodes.recorder import SequenceGaps
+
+    rng = np.random.default_rng(seed)
+    published = np.arange(1, 2001)
+    received = published[rng.uniform(size=len(published)) < 0.7]
+    received = received[received >= received[0]]  # what came before the first received is not counted
+    gaps = SequenceGaps(streams=1)
+    for number in received:
+        gaps.observe(int(number))
+    assert gaps.lost == received[-1] - received[0] + 1 - len(received)
+
+
+def test_sequence_gaps_follow_a_restarted_publisher_and_two_apart():
+    from underground_ros.ros.nodes.recorder import SequenceGaps
+
+    gaps = SequenceGaps(streams=1)
+    for number in (1, 2, 5, 6, 1, 2, 3, 10):  # lost 3 and 4; restarted; lost 4 to 9
+        gaps.observe(number)
+    assert gaps.lost == 2 + 6
+    two = SequenceGaps(streams=2)  # a goal publisher far along and one that just started, interleaved
+    for number in (500, 1, 501, 2, 504, 3, 505, 7):
+        two.observe(number)
+    assert two.lost == 2 + 3

@@ -462,6 +462,26 @@ def test_recorder_keeps_every_message_and_the_latched_ones(graph, tmp_path):
     assert stamps == [step * 25_000_000 for step in range(200)]
 
 
+def test_the_recorder_counts_what_overflowed_its_history_and_bringup_can_read_it(graph, tmp_path):
+    from underground_ros.ros.bag import bag_lost_messages, bag_topics
+    from underground_ros.ros.nodes.recorder import RecorderNode
+
+    recorder = graph.add(RecorderNode, path=str(tmp_path / "bag"))
+    graph.spin_for(0.5)
+    graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
+    assert graph.spin_until(lambda: recorder.writer.topics[topics.ODOM].count == 1)
+    burst = topics.RECORDER_DEPTH + 300
+    for step in range(1, burst + 1):  # no spin in between: the recorder's history keeps the last RECORDER_DEPTH
+        graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(step)))
+    assert graph.spin_until(lambda: recorder.idle_s() > 1.0)  # everything it kept is taken
+    recorded = recorder.writer.topics[topics.ODOM].count
+    assert recorded < burst + 1  # the burst did overflow it
+    assert recorder.lost_messages() == {topics.ODOM: burst + 1 - recorded}
+    recorder.close()
+    assert bag_topics(tmp_path / "bag")[topics.ODOM]["count"] == recorded
+    assert bag_lost_messages(tmp_path / "bag") == {topics.ODOM: burst + 1 - recorded}
+
+
 def test_a_full_disk_stops_the_recording_with_an_error_and_keeps_what_was_flushed(graph, tmp_path):
     import errno
 

@@ -2,7 +2,9 @@
 
 Metrics: fly.py's fields (success, collision, outcome, t_done_s, mean_speed, path_length_m,
 mean_thrust_n, steps, mode_fractions) from ``core.evaluation.episode.flight_figures``, plus the mode
-switches, OOD score statistics and the bag's topics with message counts. Pictures (``--plots``):
+switches, OOD score statistics, the bag's topics with message counts and the messages its
+recorder counted as never received (``lost_messages``: topic -> count, None for a bag recorded
+without the count). Pictures (``--plots``):
 ``trajectory.png`` (top and side views over the map slice at the flight's median height and
 width, with the planned paths), ``ood.png`` (the score against the threshold over time, the
 active mode shaded) and ``rotors.png`` (the four rotor commands). Exit 0 when the flight
@@ -30,7 +32,7 @@ def analyze(path: Path, flight: int | None = None, with_map: bool = False):
     """Metrics (a dict) and the chosen flight of the bag at ``path`` (default: the last flight)."""
     from underground_ros.core.control.supervisor import SupervisorParams
     from underground_ros.core.params import QuadrotorParams, load_params
-    from underground_ros.ros.bag import bag_topics
+    from underground_ros.ros.bag import bag_lost_messages, bag_topics
     from underground_ros.ros.flight_log import read_flights
 
     bag = read_flights(path, with_map=with_map)
@@ -56,6 +58,7 @@ def analyze(path: Path, flight: int | None = None, with_map: bool = False):
     threshold = load_params(SupervisorParams, "supervisor").threshold
     metrics["ood_score"] = chosen.score_figures(threshold)
     metrics["topics"] = {name: info["count"] for name, info in sorted(bag_topics(path).items())}
+    metrics["lost_messages"] = bag_lost_messages(path)  # what the recorder never received (None: not counted)
     metrics["bag_bytes"] = sum(f.stat().st_size for f in Path(path).iterdir() if f.is_file())
     return metrics, chosen, bag
 

@@ -451,6 +451,12 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
         rclpy.try_shutdown()
     if args.record is not None:
         report["bag"] = str(args.record)
+        lost = _bag_losses(args.record)
+        if lost is not None:
+            report["bag_lost_messages"] = lost
+            if lost:
+                print(f"warning: the recorder never received {sum(lost.values())} message(s): "
+                      f"{', '.join(f'{topic} {count}' for topic, count in lost.items())}", file=sys.stderr)
         if monitor is not None and monitor.recorder_failure is not None:
             report["bag_error"] = monitor.recorder_failure  # the bag holds what was flushed before it
             print(f"error: {monitor.recorder_failure} ({args.record})", file=sys.stderr)
@@ -458,6 +464,19 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     if args.exit_on_done:
         emit(report, True)
     return code
+
+
+def _bag_losses(path: Path) -> dict[str, int] | None:
+    """The recorder's count of messages it never received (topic -> count), or None when the bag
+    has no readable metadata (a recorder that died: ``bag_error`` says so)."""
+    import yaml
+
+    from underground_ros.ros.bag import bag_lost_messages
+
+    try:
+        return bag_lost_messages(path)
+    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return None
 
 
 def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float, timeout: float | None) -> tuple[int, str]:

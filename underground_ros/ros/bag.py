@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import os
 import shutil
 import tempfile
@@ -336,6 +337,17 @@ def bag_topics(path: Path) -> dict[str, dict[str, Any]]:
     info = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     return {item["topic_metadata"]["name"]: {"type": item["topic_metadata"]["type"], "count": item["message_count"]}
             for item in info["topics_with_message_count"]}
+
+
+def bag_lost_messages(path: Path) -> dict[str, int] | None:
+    """Topic -> messages the recorder never received (``custom_data`` ``lost_messages`` of the
+    bag's ``metadata.yaml``); None for a bag without the count (an older or foreign one)."""
+    info = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    text = (info.get("custom_data") or {}).get("lost_messages")
+    if text is None:
+        return None
+    counts = json.loads(text)
+    return {str(topic): int(count) for topic, count in counts.items()}
 
 
 def read_messages(path: Path, topics: Iterable[str] | None = None, raw: bool = False) -> Iterator[tuple[str, int, Any, str]]:

@@ -20,7 +20,9 @@ flight goes on, and bringup's JSON says the bag failed. Parameters: ``config/rec
 
 from __future__ import annotations
 
+import json
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -32,7 +34,7 @@ from underground_ros.ros.nodes.base import ERROR, OK, GraphNode, run_node
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.settings import RecorderSettings
 
-__all__ = ["RecorderNode", "main", "GRAPH_TYPES"]
+__all__ = ["RecorderNode", "SequenceGaps", "main", "GRAPH_TYPES"]
 
 GRAPH_TYPES = {
     topics.CLOCK: "rosgraph_msgs/msg/Clock",
@@ -60,6 +62,42 @@ GRAPH_TYPES = {
 """Every topic of the graph and its type (subscribed from the start)."""
 
 
+class SequenceGaps:
+    """Messages one subscription never received, counted from the publication sequence numbers of
+    those it did.
+
+    Each publisher numbers its messages 1, 2, 3, ...; a message whose number is more than one past
+    its publisher's last received one means the ones between were lost. rclpy gives the number
+    but not the publisher, so each message is taken to continue the *stream* whose last number is
+    the highest below its own (a number at or below every stream's last starts a new stream: a
+    new or restarted publisher). With one publisher that is exact; with several it is an
+    estimate. At most ``streams`` streams are kept (the least recently continued one is dropped).
+    """
+
+    def __init__(self, streams: int = 1) -> None:
+        self.streams = max(int(streams), 1)
+        """How many publishers the topic has (the recorder updates it from discovery)."""
+        self.lost = 0
+        """Messages lost so far."""
+        self._last: OrderedDict[int, int] = OrderedDict()  # stream id -> its last number, least recent first
+        self._next_id = 0
+
+    def observe(self, number: int) -> int:
+        """Take the publication sequence number of a received message; returns the messages newly counted lost."""
+        below = [(last, stream) for stream, last in self._last.items() if last < number]
+        if not below:
+            self._last[self._next_id] = number
+            self._next_id += 1
+            while len(self._last) > self.streams:
+                self._last.popitem(last=False)
+            return 0
+        last, stream = max(below)
+        self._last[stream] = number
+        self._last.move_to_end(stream)
+        self.lost += number - last - 1
+        return number - last - 1
+
+
 def _recording_qos(durability: DurabilityPolicy, reliability: ReliabilityPolicy) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=topics.RECORDER_DEPTH,
                       durability=durability, reliability=reliability)
@@ -83,6 +121,9 @@ class RecorderNode(GraphNode):
         self.writer = BagWriter(self.bag_path, split_bytes=int(settings.split_mb * 1e6), compression=settings.compression,
                                 custom_data={key: value for key, value in custom.items() if value})
         self.subscribed: set[str] = set()
+        self.gaps: dict[str, SequenceGaps] = {}
+        """Per recorded topic: the messages it never received (see :class:`SequenceGaps`)."""
+        self._recording: dict[str, object] = {}
         self.closed = False
         self.last_message = time.monotonic()
         self.failure: str | None = None
@@ -107,19 +148,25 @@ class RecorderNode(GraphNode):
             return
         writer = self.writer
         clock = self.get_clock()
+        gaps = self.gaps[name] = SequenceGaps()
 
-        def received(data: bytes, topic: str = name) -> None:
+        def received(data: bytes, info: dict, topic: str = name) -> None:
             self.last_message = time.monotonic()
+            number = info.get("publication_sequence_number")
+            if number:  # 0 or None: the middleware gave none
+                gaps.observe(number)
             if not self.closed and self.failure is None:
                 try:
                     writer.write(topic, clock.now().nanoseconds, data)
                 except OSError as error:
                     self._fail(error)
 
-        self.create_subscription(cls, name, received, profile, raw=True)
+        self._recording[name] = self.create_subscription(cls, name, received, profile, raw=True)
         self.subscribed.add(name)
 
     def _discover(self) -> None:
+        for name, subscription in self._recording.items():
+            self.gaps[name].streams = max(self.count_publishers(subscription.topic_name), 1)
         for full_name, types in self.get_topic_names_and_types():
             name = topics.in_namespace(full_name, self.get_namespace())  # a namespaced graph's bag reads as any other
             if name is None or name in self.subscribed or name in self.exclude or not types:
@@ -138,10 +185,19 @@ class RecorderNode(GraphNode):
     def idle_s(self) -> float:
         return time.monotonic() - self.last_message
 
+    def lost_messages(self) -> dict[str, int]:
+        """Messages never received so far, per topic that lost any."""
+        return {name: gaps.lost for name, gaps in sorted(self.gaps.items()) if gaps.lost}
+
+    def _note_losses(self) -> None:
+        """Put the loss counts into the bag's metadata (written at the next flush or close)."""
+        self.writer.custom_data["lost_messages"] = json.dumps(self.lost_messages())
+
     def _flush(self) -> None:
         if self.closed or self.failure is not None:
             return
         try:
+            self._note_losses()
             self.writer.flush()
         except OSError as error:
             self._fail(error)
@@ -159,13 +215,16 @@ class RecorderNode(GraphNode):
             return
         if not self.closed:
             self.closed = True
+            self._note_losses()
             self.writer.close()
+            lost = sum(self.lost_messages().values())
             self.get_logger().info(f"bag {self.bag_path}: {self.writer.message_count} messages in "
-                                   f"{len(self.writer.files)} file(s)")
+                                   f"{len(self.writer.files)} file(s)" + (f", {lost} lost" if lost else ""))
 
     def diagnostic_values(self) -> dict[str, str]:
         values = {"path": str(self.bag_path), "messages": str(self.writer.message_count),
-                  "files": str(len(self.writer.files)), "topics": str(len(self.subscribed))}
+                  "files": str(len(self.writer.files)), "topics": str(len(self.subscribed)),
+                  "lost_messages": json.dumps(self.lost_messages())}
         if self.failure is not None:
             values["failure"] = self.failure
         return values
