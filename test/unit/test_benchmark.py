@@ -191,3 +191,22 @@ def test_stopping_the_benchmark_stops_its_worker_processes(tmp_path, signal_name
             process.kill()
         for pid in _alive(_children(process.pid)):
             os.kill(pid, 9)
+
+
+def test_a_method_with_its_own_k_flies_with_that_many_samples(monkeypatch):
+    from underground_ros.core.evaluation import episode, runner
+    from underground_ros.core.evaluation.spec import EpisodeSpec
+
+    flown = {}
+
+    def fly(controller, *args, **kwargs):
+        flown["samples"] = controller.params.samples
+        raise RuntimeError("flown no further")
+
+    monkeypatch.setattr(episode, "fly_episode", fly)
+    assert METHODS["flowmppi-k128"].samples == 128 and METHODS["flowmppi"].samples is None
+    for method, expected in (("flowmppi-k128", 128), ("flowmppi", 1024)):
+        spec = EpisodeSpec(method=method, controller="flowmppi", world="block", task=0, seed=0, time_limit_s=1.0,
+                           resolution=0.2, threads=1)
+        record = runner.run_episode(spec)
+        assert flown.pop("samples") == expected and record["error_kind"] == "crash"

@@ -52,3 +52,22 @@ def test_json_output_has_no_nan_or_infinity(capsys):
     printed = capsys.readouterr().out
     assert json.loads(printed, parse_constant=lambda name: pytest.fail(f"{name} in JSON")) == {
         "a": None, "b": [1.0, None, None], "c": {"d": [None, 2.0]}, "e": 3}
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--controller", "safety", "--samples", "64"), "--samples applies to"),
+    (("--controller", "mppi", "--samples", "0"), "--samples must be at least 1"),
+])
+def test_fly_refuses_a_sample_count_it_cannot_use(args, message):
+    result = run(str(REPO / "scripts" / "fly.py"), "--world", "block", "--task", "0", *args)
+    assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--controller", "mppi", "--set", "warm_std=0.5"), "flowmppi only"),
+    (("--set", "samples=64"), "expected KEY=VALUE"),
+    (("--hops", "0"), "at least 1"),
+])
+def test_fly_hops_refuses_bad_settings_in_one_line(args, message):
+    result = run(str(REPO / "scripts" / "fly_hops.py"), "--world", "block", *args)
+    assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr

@@ -102,3 +102,52 @@ def test_contexts_pair_states_with_goals_of_the_pool() -> None:
     assert np.all(field.query(states[:, 0:3]) >= 1.5 * QUAD.radius - 1e-9)
     vector = context_vector(torch.zeros(300, 128), torch.as_tensor(states, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32))
     assert vector.shape == (300, 152)
+
+
+def test_training_draws_are_one_stream_and_hops_are_flyable() -> None:
+    """The hops train.py and fly_hops.py fly: the same for a seed, 4-12 m, to pool goals, from clear starts."""
+    from underground_ros.core.learning.training import training_draws
+
+    field = room()
+    config = TrainingConfig(vae_patches=200, goal_pool=4, synthetic_contexts=50, episodes=6, hop_min_m=3.0, hop_max_m=8.0)
+    first = training_draws(field, QUAD, CostParams(), config)
+    second = training_draws(field, QUAD, CostParams(), config)
+    assert len(first.hops) == 6
+    for (start, goal), (start_again, goal_again) in zip(first.hops, second.hops, strict=True):
+        assert np.array_equal(start, start_again) and np.array_equal(goal, goal_again)
+        assert 3.0 <= np.linalg.norm(start - goal) <= 8.0
+        assert np.any(np.all(first.goal_pool == goal, axis=1))
+        assert field.query(start[None])[0] >= 2 * QUAD.radius
+    assert np.array_equal(first.synthetic_states, second.synthetic_states)
+    # The hops follow the synthetic contexts in the stream: another count of those moves them.
+    moved = training_draws(field, QUAD, CostParams(), TrainingConfig(**{**config.__dict__, "synthetic_contexts": 51}))
+    assert not np.array_equal(moved.hops[0][0], first.hops[0][0])
+
+
+class _Constant:
+    """A controller that always commands ``u`` (the runner's interface)."""
+
+    def __init__(self, u: float) -> None:
+        self.u = u
+
+    def reset(self, state, goal) -> None:
+        del state, goal
+
+    def command(self, time_s, state):
+        del time_s, state
+        return np.full(4, self.u)
+
+
+def test_fly_hop_ends_at_success_or_collision() -> None:
+    from underground_ros.core.learning.training import fly_hop
+
+    field = room()
+    goal = np.array([3.0, 3.0, 3.0])
+    states, outcome, flow_weight = fly_hop(_Constant(QUAD.hover_command), goal, goal, field, QUAD, 480)
+    assert outcome == "succeeded" and np.isnan(flow_weight)
+    hold = round(3.0 / QUAD.dt)  # success is 3 s within r / 2 of the goal, judged from the first step on
+    assert hold <= len(states) - 1 <= hold + 1
+    states, outcome, _ = fly_hop(_Constant(0.0), goal, goal, field, QUAD, 480)  # free fall to the floor (NED: +z)
+    assert outcome == "collided" and states[-1, 2] > goal[2]
+    _, outcome, _ = fly_hop(_Constant(QUAD.hover_command), goal, goal + np.array([1.0, 0.0, 0.0]), field, QUAD, 40)
+    assert outcome == "timed_out"

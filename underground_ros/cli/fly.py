@@ -18,7 +18,7 @@ from underground_ros.cli.common import (
     emit,
     load_world_from_args,
 )
-from underground_ros.core.control.factory import controller_names
+from underground_ros.core.control.factory import controller_names, set_samples
 from underground_ros.core.errors import InputError
 
 __all__ = ["main"]
@@ -85,12 +85,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     if args.samples is not None and args.samples < 1:
         raise InputError(f"--samples must be at least 1, got {args.samples}")
+    if args.samples is not None and args.controller == "safety":
+        raise InputError(f"--samples applies to mppi, flowmppi and the combined controllers, not {args.controller}")
     controller = build_controller(args.controller, world, quadrotor, model_dir=args.model, seed=args.seed)
     if args.samples is not None:
-        sampler = getattr(controller, "learned", controller)  # the combined controller's FlowMPPI
-        if not hasattr(sampler, "params") or not hasattr(sampler.params, "samples"):
-            raise InputError(f"--samples applies to mppi, flowmppi and the combined controllers, not {args.controller}")
-        sampler.params = dataclasses.replace(sampler.params, samples=args.samples)
+        set_samples(controller, args.samples)
     result = fly_episode(controller, task.start, task.goal, world.sdf, quadrotor, configured_rules(args.time_limit))
     metrics = {"world": world.name, "task": task.index, "controller": args.controller, **result.metrics()}
     if args.out is not None:

@@ -16,7 +16,7 @@ from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 
-__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller"]
+__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller", "set_samples"]
 
 
 
@@ -82,3 +82,20 @@ def build_controller(
     if plugin is None:
         raise InputError(f"unknown controller '{name}': use one of {', '.join(controller_names())}")
     return plugin.build(sdf, quadrotor, seed)
+
+
+def set_samples(controller, samples: int) -> None:
+    """Give a sampling controller (MPPI, FlowMPPI, or a combined controller's FlowMPPI) ``samples``
+    sequences per step (K) in place of its configured number.
+
+    Raises:
+        InputError: ``samples`` below 1, or a controller that does not sample.
+    """
+    import dataclasses
+
+    if samples < 1:
+        raise InputError(f"K must be at least 1, got {samples}")
+    sampler = getattr(controller, "learned", controller)  # the combined controller's FlowMPPI
+    if not hasattr(sampler, "params") or not hasattr(sampler.params, "samples"):
+        raise InputError(f"a sample count applies to mppi, flowmppi and the combined controllers, not {type(controller).__name__}")
+    sampler.params = dataclasses.replace(sampler.params, samples=samples)

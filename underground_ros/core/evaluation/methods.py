@@ -34,6 +34,7 @@ class Method:
         label: how the table writes it.
         in_paper: whether Table I has a row for it.
         learned: whether its controller loads a trained model (the suite's training world's).
+        samples: K of a sampling controller in place of its configured one (None: as configured).
     """
 
     name: str
@@ -41,6 +42,7 @@ class Method:
     label: str
     in_paper: bool
     learned: bool = False
+    samples: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +75,9 @@ _METHOD_LIST = (
     # the benchmark reports the method as unavailable.
     Method("combined-calibrated", "combined-calibrated", "Combined, calibrated OOD threshold", False, learned=True),
     Method("combined-checked", "combined-checked", "Combined, calibrated + predictive check", False, learned=True),
+    # Beyond the paper: FlowMPPI with an eighth of MPPI's samples, the test of whether the
+    # learned proposal is worth its cost (it should match MPPI at K = 1024).
+    Method("flowmppi-k128", "flowmppi", "FlowMPPI, K = 128", False, learned=True, samples=128),
 )
 
 METHODS: dict[str, Method] = {method.name: method for method in _METHOD_LIST}

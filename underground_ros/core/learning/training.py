@@ -98,8 +98,8 @@ from underground_ros.core.planning.geodesic import GoalDetourCache
 from underground_ros.core.vehicle import dynamics
 
 __all__ = [
-    "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingResult", "flow_evaluation", "hop_tasks",
-    "encode_contexts", "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
+    "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingDraws", "TrainingResult", "flow_evaluation",
+    "fly_hop", "hop_tasks", "training_draws", "encode_contexts", "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
 ]
 
 LOG = logging.getLogger(__name__)
@@ -508,12 +508,17 @@ def _trainable_states(states: torch.Tensor, sdf: SignedDistanceField, radius: fl
     return clear & level & slow
 
 
-def _fly_training_episode(
-    controller: FlowMppiController, start: np.ndarray, goal: np.ndarray, sdf: SignedDistanceField,
-    quadrotor: QuadrotorParams, steps: int,
+def fly_hop(
+    controller: Any, start: np.ndarray, goal: np.ndarray, sdf: SignedDistanceField, quadrotor: QuadrotorParams,
+    steps: int,
 ) -> tuple[np.ndarray, str, float]:
-    """States (n, 12) of up to ``steps`` control steps, the outcome (collided flights end early) and
-    the mean share of each step's weight on the flow's own samples."""
+    """Fly one training episode from hover at ``start`` to ``goal`` [m; core NED] with ``controller``
+    (the runner's interface) for up to ``steps`` control steps.
+
+    Returns:
+        The states (n, 12), the outcome (a flight ends at success or collision) and the mean share
+        of each step's weight on the flow's own samples (NaN for a controller without a flow).
+    """
     state = dynamics.hover_state(start)
     judge = TaskJudge(sdf, goal, quadrotor, EpisodeRules(time_limit_s=steps * quadrotor.dt))
     controller.reset(state, goal)
@@ -522,7 +527,7 @@ def _fly_training_episode(
     flow_weight = 0.0
     for index in range(steps):
         command = controller.command(index * quadrotor.dt, state)
-        flow_weight += controller.last_flow_weight
+        flow_weight += getattr(controller, "last_flow_weight", math.nan)
         state = dynamics.step(state, np.clip(command, quadrotor.u_min, quadrotor.u_max), quadrotor)
         visited.append(state)
         outcome = judge.judge(index + 1, state)
@@ -556,8 +561,7 @@ def _fly_round(
     controller.rollout_cost = rollout_cost  # the same cost, with the goal pool's detour fields already computed
     flown = _FlownRound()
     for start, goal in tasks:
-        visited, outcome, episode_flow_weight = _fly_training_episode(controller, start, goal, sdf, quadrotor,
-                                                                      config.episode_steps)
+        visited, outcome, episode_flow_weight = fly_hop(controller, start, goal, sdf, quadrotor, config.episode_steps)
         flown.flow_weight += episode_flow_weight
         flown.outcomes[outcome] = flown.outcomes.get(outcome, 0) + 1
         flown.succeeded += outcome == Outcome.SUCCEEDED
@@ -571,21 +575,36 @@ def _fly_round(
     return flown
 
 
-def _training_draws(sdf: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams, config: TrainingConfig
-                    ) -> tuple[np.random.Generator, np.ndarray, np.ndarray, FusedRolloutCost]:
-    """The run's generator (advanced past these draws), the VAE's patch positions (N, 3), the goal
-    pool (G, 3) [core NED] and the rollout cost: one stream, so a monitor-only run draws what training drew."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrainingDraws:
+    """What a training run draws from its numpy stream, in order: one stream, so a monitor-only run
+    and ``fly_hops.py`` draw what training drew."""
+
+    patch_positions: np.ndarray
+    """The VAE's patch positions (N, 3) [m; core NED]."""
+    goal_pool: np.ndarray
+    """Every training goal (G, 3) [m; core NED]."""
+    synthetic_states: np.ndarray
+    """States (S, 12) of the synthetic contexts [core NED]."""
+    synthetic_goals: np.ndarray
+    """Their goals (S, 3) [m; core NED]."""
+    hops: list[tuple[np.ndarray, np.ndarray]]
+    """The training episodes' (start, goal) pairs [m; core NED], flown in rounds in this order."""
+    rollout_cost: FusedRolloutCost
+    """The trajectory cost, with the goal pool's detour fields."""
+
+
+def training_draws(sdf: SignedDistanceField, quadrotor: QuadrotorParams, cost_params: CostParams,
+                   config: TrainingConfig) -> TrainingDraws:
+    """The draws of a training run with ``config`` on ``sdf`` (see :class:`TrainingDraws`)."""
     rng = np.random.default_rng([config.seed, 17])
     positions = sample_free_positions(sdf, config.vae_patches, rng, quadrotor.radius)
     goal_pool = sample_free_positions(sdf, config.goal_pool, rng, 2.0 * quadrotor.radius)
-    return rng, positions, goal_pool, FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
-
-
-def _hop_tasks_of(sdf: SignedDistanceField, goal_pool: np.ndarray, rollout_cost: FusedRolloutCost,
-                  rng: np.random.Generator, quadrotor: QuadrotorParams, config: TrainingConfig,
-                  cost_params: CostParams) -> list[tuple[np.ndarray, np.ndarray]]:
+    rollout_cost = FusedRolloutCost(sdf, quadrotor, cost_params, detour_capacity=config.goal_pool)
+    states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
     detours = rollout_cost.detours or GoalDetourCache(sdf, quadrotor.radius, cost_params.geodesic_stride, config.goal_pool)
-    return hop_tasks(sdf, goal_pool, detours, config.episodes, rng, quadrotor.radius, config.hop_min_m, config.hop_max_m)
+    hops = hop_tasks(sdf, goal_pool, detours, config.episodes, rng, quadrotor.radius, config.hop_min_m, config.hop_max_m)
+    return TrainingDraws(positions, goal_pool, states, goals, hops, rollout_cost)
 
 
 def monitor_contexts(
@@ -602,14 +621,12 @@ def monitor_contexts(
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     torch_sdf = TorchSdf(sdf, torch.float32)
-    rng, _, goal_pool, rollout_cost = _training_draws(sdf, quadrotor, cost_params, config)
-    states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
-    all_states = [torch.as_tensor(states, dtype=torch.float32)]
-    all_goals = [torch.as_tensor(goals, dtype=torch.float32)]
-    tasks = _hop_tasks_of(sdf, goal_pool, rollout_cost, rng, quadrotor, config, cost_params)
-    bar = progress(len(tasks), "episodes")
-    flown = _fly_round(models, torch_sdf, sdf, quadrotor, rollout_cost, config, tasks, _torch_generator(config.seed, 100),
-                       bar)
+    draws = training_draws(sdf, quadrotor, cost_params, config)
+    all_states = [torch.as_tensor(draws.synthetic_states, dtype=torch.float32)]
+    all_goals = [torch.as_tensor(draws.synthetic_goals, dtype=torch.float32)]
+    bar = progress(len(draws.hops), "episodes")
+    flown = _fly_round(models, torch_sdf, sdf, quadrotor, draws.rollout_cost, config, draws.hops,
+                       _torch_generator(config.seed, 100), bar)
     bar.close()
     states_t = torch.cat(all_states + flown.states)
     goals_t = torch.cat(all_goals + flown.goals)
@@ -639,8 +656,9 @@ def train_models(
     torch_sdf = TorchSdf(sdf, torch.float32)
     timings: dict[str, float] = {}
 
-    rng, drawn_positions, goal_pool, rollout_cost = _training_draws(sdf, quadrotor, cost_params, config)
-    positions = torch.as_tensor(drawn_positions, dtype=torch.float32)
+    draws = training_draws(sdf, quadrotor, cost_params, config)
+    rollout_cost = draws.rollout_cost
+    positions = torch.as_tensor(draws.patch_positions, dtype=torch.float32)
     features = patch_features(torch_sdf, positions)
     split = int(round(len(features) * (1.0 - config.holdout_fraction)))
     vae, vae_curve, vae_metrics = train_vae(features[:split], features[split:], vae_params, config, progress)
@@ -651,11 +669,11 @@ def train_models(
     flow = ControlFlow(flow_params, quadrotor.u_min, quadrotor.u_max, quadrotor.hover_command)
     optimizer = torch.optim.Adam(flow.parameters(), lr=config.flow_learning_rate)
     targets = ContextTargets(flow.features, vae_params.latent_size)
-    states, goals = synthetic_contexts(sdf, config.synthetic_contexts, rng, quadrotor.radius, goal_pool)
-    states_t = torch.as_tensor(states, dtype=torch.float32)
-    targets.add(_encode(vae, torch_sdf, states_t[:, 0:3]), states_t, torch.as_tensor(goals, dtype=torch.float32))
+    states_t = torch.as_tensor(draws.synthetic_states, dtype=torch.float32)
+    targets.add(_encode(vae, torch_sdf, states_t[:, 0:3]), states_t, torch.as_tensor(draws.synthetic_goals, dtype=torch.float32))
     holdout_rng = np.random.default_rng([config.seed, 29])
-    holdout_states, holdout_goals = synthetic_contexts(sdf, config.holdout_contexts, holdout_rng, quadrotor.radius, goal_pool)
+    holdout_states, holdout_goals = synthetic_contexts(sdf, config.holdout_contexts, holdout_rng, quadrotor.radius,
+                                                      draws.goal_pool)
     holdout_states_t = torch.as_tensor(holdout_states, dtype=torch.float32)
     holdout_goals_t = torch.as_tensor(holdout_goals, dtype=torch.float32)
     holdout_contexts = context_vector(_encode(vae, torch_sdf, holdout_states_t[:, 0:3]), holdout_states_t, holdout_goals_t)
@@ -676,7 +694,7 @@ def train_models(
     flow_bar = progress(total_flow_steps, "control flow")
     _flow_steps(flow, optimizer, targets, config.flow_pretrain_steps, config, rollout_cost, generator, flow_bar, flow_curve)
 
-    tasks = _hop_tasks_of(sdf, goal_pool, rollout_cost, rng, quadrotor, config, cost_params)
+    tasks = draws.hops
     episode_bar = progress(config.episodes, "episodes")
     outcomes: dict[str, int] = {}
     round_success: list[float] = []
