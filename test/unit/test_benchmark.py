@@ -210,3 +210,16 @@ def test_a_method_with_its_own_k_flies_with_that_many_samples(monkeypatch):
                            resolution=0.2, threads=1)
         record = runner.run_episode(spec)
         assert flown.pop("samples") == expected and record["error_kind"] == "crash"
+
+
+@pytest.mark.slow
+def test_worlds_flies_only_those_and_the_table_keeps_the_rest_as_stored(tmp_path, capsys):
+    code, first = _run(capsys, [*TINY, "--out", str(tmp_path), "--worlds", "pillars"])
+    assert code == 0 and first["flown"] == 1
+    rows = {row["world"]: row for row in first["rows"]}
+    assert rows["pillars"]["episodes"] == 1 and rows.get("block", {}).get("episodes", 0) == 0
+    code, second = _run(capsys, [*TINY, "--out", str(tmp_path), "--worlds", "block"])
+    assert code == 0 and second["flown"] == 1
+    assert {row["world"]: row["episodes"] for row in second["rows"]} == {"block": 1, "pillars": 1}
+    with pytest.raises(InputError, match="--worlds tunnels"):
+        benchmark.main([*TINY, "--out", str(tmp_path), "--worlds", "tunnels"])

@@ -46,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), metavar="METHOD",
                         help=f"methods to fly, of {', '.join(METHODS)} or an installed controller plugin "
                              "(default: the paper's four)")
+    parser.add_argument("--worlds", nargs="+", metavar="WORLD",
+                        help="fly only these of the suites' worlds (default: all); the table shows the others' "
+                             "cells from what is stored")
     parser.add_argument("--episodes", type=int, default=100, help="tasks per world: the first N stored ones (default 100)")
     parser.add_argument("--workers", type=int, default=1, help="local worker processes (default 1: this process)")
     parser.add_argument("--ray", metavar="ADDRESS",
@@ -226,7 +229,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     models = None
     if any(get_method(name).learned for name in args.methods):
         models = {world: model_identity(world, args.models, suite.trained_on) for suite in suites for world in suite.worlds}
-    specs = plan_episodes(suites, args.methods, args.episodes, settings, models)
+    specs = planned = plan_episodes(suites, args.methods, args.episodes, settings, models)
+    if args.worlds is not None:
+        unknown = sorted(set(args.worlds) - set(worlds))
+        if unknown:
+            raise InputError(f"--worlds {' '.join(unknown)}: the suite's worlds are {', '.join(worlds)}")
+        specs = [spec for spec in specs if spec.world in args.worlds]
     store = ResultStore(args.out)
 
     method_errors = {} if args.report_only else _probe_methods(specs)
@@ -237,7 +245,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     episode_errors = [] if args.report_only else _fly(missing, store, len(runnable), args)
 
     records_by_cell: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for spec in runnable:
+    for spec in planned:  # the table has every world's cells: what --worlds left out, as stored
+        if spec.method in method_errors:
+            continue
         record = store.get(spec)
         if record is not None:
             records_by_cell.setdefault(spec.cell, []).append(record)
