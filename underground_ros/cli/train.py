@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -33,6 +34,7 @@ LOG = logging.getLogger("train")
 def plot_history(history: dict[str, list[float]], path: Path) -> None:
     """Loss curves of the three phases, one panel each (the flow's cost on a second axis)."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -47,6 +49,10 @@ def plot_history(history: dict[str, list[float]], path: Path) -> None:
         axis.set_xlabel("step")
         if key == "vae_loss" and values and min(values) > 0:
             axis.set_yscale("log")
+        finite = [value for value in values if math.isfinite(value)]
+        if key == "flow_loss" and len(finite) > 10:  # one bad batch must not flatten the curve
+            low, high = np.percentile(finite, [0.5, 99.5])
+            axis.set_ylim(low - 0.05 * (high - low), high + 0.05 * (high - low))
     if history.get("flow_target_cost"):
         twin = axes[2].twinx()
         twin.plot(history["flow_target_cost"], lw=0.6, color="tab:orange", alpha=0.6)

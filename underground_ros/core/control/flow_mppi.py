@@ -86,7 +86,7 @@ class FlowMppiParams:
     """K: sequences per step."""
     temperature: float = 20.0
     """lambda: weights are softmax(-(C - min C) / lambda)."""
-    warm_std: float = 1.0
+    warm_std: float = 0.5
     """sigma_w: spread of the samples about the warm start, in flow coordinates (logits)."""
     proposal_fraction: float = 0.5
     """Share of the K samples drawn from the flow's own distribution (z ~ N(0, I)); the rest

@@ -51,8 +51,12 @@ The control flow is trained in the variational-inference MPC setting (Okada and 
    points (so the geodesic goal term needs one search per pool goal), then grown with the
    states of the training episodes. The episodes are a curriculum of short hops (a start
    ``hop_min_m`` to ``hop_max_m`` from a pool goal, reachable without a long detour), flown in
-   rounds with the current flow (FlowMPPI with ``collection_samples`` samples), so that they
-   do reach their goals and their states are the ones the learned controller meets. The
+   rounds with the current flow (FlowMPPI with ``collection_samples`` samples and
+   :class:`FlowMppiParams`' defaults: half of them from the flow, half about the warm start with
+   spread ``warm_std``), so that they do reach their goals and their states are the ones the
+   learned controller meets. ``fly_hops.py`` flies the same hops with any controller setting:
+   of the first 16 Block hops, 9 held their goal with ``warm_std`` 0.5 and 5 with 1.0
+   (README, FlowMPPI). The
    dynamics are known, so the model-based RL loop needs no model fitting.
 
    Reported, on ``holdout_contexts`` contexts drawn with another seed: the mean J of K flow
