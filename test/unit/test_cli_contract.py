@@ -71,3 +71,17 @@ def test_fly_refuses_a_sample_count_it_cannot_use(args, message):
 def test_fly_hops_refuses_bad_settings_in_one_line(args, message):
     result = run(str(REPO / "scripts" / "fly_hops.py"), "--world", "block", *args)
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_set_overrides_take_the_fields_type_and_refuse_unknown_keys():
+    from underground_ros.cli.common import field_overrides
+    from underground_ros.core.control.flow_mppi import FlowMppiParams
+    from underground_ros.core.errors import InputError
+    from underground_ros.core.learning.training import TrainingConfig
+
+    assert field_overrides(TrainingConfig, ["episodes=12", "target_std=0.3"]) == {"episodes": 12, "target_std": 0.3}
+    assert type(field_overrides(TrainingConfig, ["episodes=12"])["episodes"]) is int
+    assert field_overrides(FlowMppiParams, ["sampling_dtype=float32"]) == {"sampling_dtype": "float32"}
+    for items, excluded in ((["nosuch=1"], ()), (["samples=64"], ("samples",)), (["episodes="], ()), (["episodes=x"], ())):
+        with pytest.raises(InputError, match="--set"):
+            field_overrides(FlowMppiParams if "samples" in items[0] else TrainingConfig, items, excluded)

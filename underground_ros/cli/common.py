@@ -19,8 +19,8 @@ import numpy as np
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
-__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main",
-           "checked_namespace"]
+__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main", "field_overrides",
+           "checked_namespace", "field_overrides"]
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -80,6 +80,31 @@ def add_time_limit_argument(parser: argparse.ArgumentParser) -> None:
     limit = configured_rules().time_limit_s
     parser.add_argument("--time-limit", type=float, default=limit,
                         help=f"sim-time limit of a flight [s] (default {limit:g}: config/simulator.yaml, rules)")
+
+
+def field_overrides(cls: type, items: Sequence[str], excluded: Sequence[str] = ()) -> dict[str, Any]:
+    """``--set KEY=VALUE`` items as overrides of the dataclass ``cls``'s fields (numbers converted
+    to the field default's type, anything else kept as text).
+
+    Raises:
+        InputError: an unknown or ``excluded`` key, an empty value, or a number that does not parse.
+    """
+    import dataclasses
+
+    from underground_ros.core.errors import InputError
+
+    fields = {field.name: field for field in dataclasses.fields(cls) if field.name not in excluded}
+    overrides: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in fields or not value:
+            raise InputError(f"--set {item}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        default = fields[key].default
+        try:
+            overrides[key] = type(default)(float(value)) if isinstance(default, (int, float)) else value
+        except ValueError as error:
+            raise InputError(f"--set {item}: {error}") from None
+    return overrides
 
 
 def checked_namespace(name: str | None) -> str:

@@ -21,29 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from underground_ros.cli.common import EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.cli.common import (
+    EXIT_OK,
+    add_world_arguments,
+    emit,
+    field_overrides,
+    load_world_from_args,
+)
 from underground_ros.core.errors import InputError
 
 __all__ = ["main"]
-
-
-def _flow_mppi_overrides(items: Sequence[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` items as FlowMppiParams fields."""
-    from underground_ros.core.control.flow_mppi import FlowMppiParams
-
-    fields = {field.name: field for field in dataclasses.fields(FlowMppiParams)}
-    overrides: dict[str, Any] = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        if key not in fields or key == "samples" or not value:
-            raise InputError(f"--set {item}: expected KEY=VALUE with KEY one of "
-                             f"{', '.join(name for name in fields if name != 'samples')}")
-        default = fields[key].default
-        try:
-            overrides[key] = type(default)(float(value)) if isinstance(default, (int, float)) else value
-        except ValueError as error:
-            raise InputError(f"--set {item}: {error}") from None
-    return overrides
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -76,7 +63,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(f"--hops: training flies {config.episodes} episodes, got {args.hops}")
     if args.controller == "mppi" and (args.set or args.model):
         raise InputError("--set and --model apply to flowmppi only")
-    overrides = _flow_mppi_overrides(args.set)
+    from underground_ros.core.control.flow_mppi import FlowMppiParams
+
+    overrides = field_overrides(FlowMppiParams, args.set, excluded=("samples",))
     torch.set_num_threads(args.threads)
 
     world = load_world_from_args(args)
@@ -85,13 +74,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     draws = training_draws(world.sdf, quadrotor, cost, config)
     generator = torch.Generator().manual_seed(args.seed)
     if args.controller == "mppi":
-        from underground_ros.core.control.mppi import MppiController, MppiParams
+        from underground_ros.core.control.factory import build_controller, set_samples
 
-        mppi = dataclasses.replace(load_params(MppiParams, "mppi", CONFIG_DIR / "mppi.yaml"), samples=samples)
-        controller: Any = MppiController(world.sdf, quadrotor, mppi, cost, generator)
-        settings: dict[str, Any] = dataclasses.asdict(mppi)
+        controller: Any = build_controller("mppi", world.sdf, quadrotor, seed=args.seed)
+        set_samples(controller, samples)
+        settings: dict[str, Any] = dataclasses.asdict(controller.params)
     else:
-        from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
+        from underground_ros.core.control.flow_mppi import FlowMppiController
         from underground_ros.core.learning.models import default_model_dir, load_models
 
         models = load_models(args.model or default_model_dir(world.name), quadrotor)

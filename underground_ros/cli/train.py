@@ -23,7 +23,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from underground_ros.cli.common import EXIT_OK, add_world_arguments, emit, load_world_from_args
+from underground_ros.cli.common import (
+    EXIT_OK,
+    add_world_arguments,
+    emit,
+    field_overrides,
+    load_world_from_args,
+)
 from underground_ros.core.errors import InputError
 
 __all__ = ["main", "plot_history"]
@@ -87,12 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     overrides: dict[str, object] = dict(QUICK_OVERRIDES) if args.quick else {}
-    fields = {field.name: field for field in dataclasses.fields(TrainingConfig)}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        if key not in fields or not value:
-            raise InputError(f"--set {item}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
-        overrides[key] = type(fields[key].default)(float(value)) if fields[key].type in ("int", "float") else value
+    overrides.update(field_overrides(TrainingConfig, args.set))
     if args.episodes is not None:
         if args.episodes < 0:
             raise InputError("--episodes must be non-negative")
