@@ -24,6 +24,8 @@
       angular_rate_weight: 0.15 # w_rate [s^2/rad^2] per step, near the goal
       yaw_rate_weight: 0.0      # w_yaw [s^2/rad^2] per step on (|w_z| - w_free)^2, everywhere: 0 = off
       yaw_rate_free: 1.0        # w_free [rad/s]
+      tilt_weight: 0.0          # w_tilt [-] per step on (cos theta_max - cos tilt)^2, everywhere: 0 = off
+      tilt_limit: 1.0           # theta_max [rad]
       # The goal term and the speed terms. The cost before the geodesic goal and the braking
       # term, for measuring what each change does: goal_term: euclidean, max_speed: 2.0,
       # brake_weight: 0.0 (docs/RESULTS.md says which results were flown with which).
@@ -34,6 +36,7 @@
       brake_weight: 50.0        # w_brk [1/m^2] per step, on the shortfall of room to stop (0 = off)
       brake_acceleration: 4.0   # a_brk [m/s^2]: a quarter of full thrust's 16 m/s^2, leaving attitude authority
       reaction_time: 0.2        # t_react [s]: tilting to brake takes about this long
+      brake_lookahead: false    # also charge rock at the stopping point straight ahead
       collision_cost: 3000.0  # W_col per step with sdf <= r
       barrier_margin: 0.3       # delta [m] of clearance beyond r
       barrier_weight: 60.0     # w_bar per step at contact

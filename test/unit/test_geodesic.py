@@ -131,12 +131,13 @@ def _finite_difference_check(cost: TrajectoryCost, states: torch.Tensor, control
         np.testing.assert_allclose(states.grad[..., i].numpy(), numeric.numpy(), rtol=1e-5, atol=1e-6, err_msg=f"state {i}")
 
 
-def test_the_braking_and_detour_terms_have_the_gradient_finite_differences_give() -> None:
+@pytest.mark.parametrize("lookahead", [False, True])
+def test_the_braking_and_detour_terms_have_the_gradient_finite_differences_give(lookahead: bool) -> None:
     occupied = boxed((41, 41, 9))
     occupied[20, :30, :] = True
     field = field_of(occupied)
     goal = torch.tensor([2.5, 2.5, 1.0], dtype=torch.float64)
-    params = dataclasses.replace(CostParams(), control_weight=0.0)
+    params = dataclasses.replace(CostParams(brake_lookahead=lookahead), control_weight=0.0)
     cost = TrajectoryCost(TorchSdf(field, torch.float64), QUAD, params)
     detour = TorchSdf(goal_detour_field(field, goal.numpy(), RADIUS, stride=1), torch.float64)
     rng = np.random.default_rng(2)
@@ -168,3 +169,84 @@ def test_braking_charges_flying_at_rock_and_spares_flying_along_it() -> None:
     # v_n = 4 m/s: 0.8 m reacting + 2 m braking against 0.625 m of room.
     shortfall = 4.0 * 0.2 + 16.0 / 8.0 - (0.875 - RADIUS)
     assert float(toward - no_brake[0]) == pytest.approx(50.0 * shortfall**2, rel=0.02)
+
+
+def test_the_look_ahead_charges_the_rock_ahead_that_is_not_the_nearest() -> None:
+    """Down a corridor at a wall 3 m ahead: the nearest rock is the side wall, which the plain
+    braking term spares; the look-ahead charges the stopping point's depth in the end wall."""
+    occupied = boxed((41, 41, 41))
+    field = field_of(occupied)  # walls at 0.125 and 9.875 m along each axis (0.25 m cells)
+    state = torch.zeros((1, 12), dtype=torch.float64)
+    state[0, 0:3] = torch.tensor([1.0, 6.875, 5.0])  # 0.875 m from the side wall, 3 m from the end wall
+    state[0, 7] = 6.0  # towards the end wall at y = 9.875
+    controls = torch.full((1, 4), QUAD.hover_command, dtype=torch.float64)
+    goal = torch.tensor([1.0, 1.0, 5.0], dtype=torch.float64)
+
+    def braking(lookahead: bool) -> float:
+        with_brake = TrajectoryCost(TorchSdf(field, torch.float64), QUAD, CostParams(brake_lookahead=lookahead))
+        without = TrajectoryCost(with_brake.sdf, QUAD, CostParams(brake_weight=0.0))
+        return float(with_brake.running(state, controls, goal) - without.running(state, controls, goal))
+
+    assert braking(False) == pytest.approx(0.0)
+    # Stopping from 6 m/s takes 1.2 m reacting + 4.5 m braking: 2.7 m into the wall, plus r.
+    assert braking(True) == pytest.approx(50.0 * (5.7 - 3.0 + RADIUS) ** 2, rel=0.02)
+
+
+def test_head_on_at_a_flat_wall_the_look_ahead_equals_the_plain_braking_term() -> None:
+    field = field_of(boxed((41, 41, 41)))
+    state = torch.zeros((3, 12), dtype=torch.float64)
+    state[:, 0:3] = torch.tensor([5.0, 5.0, 2.0])  # 1.875 m above the floor at z = 0.125
+    state[:, 8] = -torch.tensor([4.0, 5.0, 6.0])  # head-on at it; the stopping points lie beyond the grid (rock)
+    controls = torch.full((3, 4), QUAD.hover_command, dtype=torch.float64)
+    goal = torch.tensor([5.0, 5.0, 5.0], dtype=torch.float64)
+    plain, ahead = (TrajectoryCost(TorchSdf(field, torch.float64), QUAD, CostParams(brake_lookahead=flag))
+                    .running(state, controls, goal) for flag in (False, True))
+    assert (plain > 10.0).all()
+    np.testing.assert_allclose(ahead.numpy(), plain.numpy(), rtol=1e-6)
+
+
+def test_attitude_terms_are_periodic_in_roll_and_pitch_and_quadratic_near_upright() -> None:
+    """The Euler angles are not wrapped: after a full roll an upright vehicle costs what it did before."""
+    field = field_of(boxed((41, 41, 41)))
+    params = CostParams(tilt_weight=200.0, tilt_limit=0.5)
+    cost = TrajectoryCost(TorchSdf(field, torch.float64), QUAD, params)
+    goal = torch.tensor([5.0, 5.0, 5.0], dtype=torch.float64)
+    rng = np.random.default_rng(4)
+    states = torch.zeros((32, 12), dtype=torch.float64)
+    states[:, 0:3] = goal + torch.as_tensor(rng.uniform(-0.5, 0.5, size=(32, 3)))  # inside R_stop
+    states[:, 4:6] = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(32, 2)))
+    controls = torch.full((32, 4), QUAD.hover_command, dtype=torch.float64)
+    turns = torch.as_tensor(rng.integers(-3, 4, size=(32, 2)) * 2.0 * np.pi)
+    flipped = states.clone()
+    flipped[:, 4:6] += turns
+    np.testing.assert_allclose(cost.running(flipped, controls, goal).numpy(), cost.running(states, controls, goal).numpy(),
+                               rtol=1e-9)
+    # Near upright the attitude part is w_att (r_x^2 + r_y^2), as before it was made periodic.
+    level = states.clone()
+    level[:, 4:6] = 0.0
+    small = level.clone()
+    small[:, 4:6] = torch.as_tensor(rng.uniform(-0.01, 0.01, size=(32, 2)))
+    smoothed_distance = torch.sqrt((level[:, 0:3] - goal).square().sum(-1) + params.goal_smoothing**2)
+    gate = torch.clamp(1.0 - smoothed_distance / params.stop_radius, min=0.0)
+    difference = cost.running(small, controls, goal) - cost.running(level, controls, goal)
+    np.testing.assert_allclose(difference.numpy(), (gate * small[:, 4:6].square().sum(-1) * params.attitude_weight).numpy(),
+                               rtol=1e-3, atol=1e-12)
+
+
+def test_the_tilt_term_charges_only_beyond_the_limit_with_the_gradient_finite_differences_give() -> None:
+    field = field_of(boxed((41, 41, 41)))
+    params = dataclasses.replace(CostParams(tilt_weight=200.0, tilt_limit=0.6), control_weight=0.0)
+    cost = TrajectoryCost(TorchSdf(field, torch.float64), QUAD, params)
+    untilted = TrajectoryCost(cost.sdf, QUAD, dataclasses.replace(params, tilt_weight=0.0))
+    goal = torch.tensor([5.0, 5.0, 5.0], dtype=torch.float64)
+    states = torch.zeros((64, 12), dtype=torch.float64)
+    states[:, 0:3] = torch.tensor([2.0, 2.0, 2.0])  # far from the goal: no stop terms
+    rng = np.random.default_rng(7)
+    states[:, 4:6] = torch.as_tensor(rng.uniform(-2.0, 2.0, size=(64, 2)))
+    controls = torch.full((64, 4), QUAD.hover_command, dtype=torch.float64)
+    tilt = torch.arccos(torch.cos(states[:, 4]) * torch.cos(states[:, 5]))
+    charged = cost.running(states, controls, goal) - untilted.running(states, controls, goal)
+    expected = 200.0 * torch.clamp(np.cos(0.6) - torch.cos(tilt), min=0.0).square()
+    np.testing.assert_allclose(charged.numpy(), expected.numpy(), rtol=1e-9, atol=1e-12)
+    assert (charged[tilt < 0.6] == 0).all() and (charged[tilt > 0.7] > 0).all()
+    _finite_difference_check(cost, states, controls, goal, None, [4, 5])

@@ -77,15 +77,17 @@ def test_fused_costs_equal_the_torch_reference_on_random_maps(seed: int) -> None
     rng = np.random.default_rng(seed)
     field = random_field(rng)
     cost_params = CostParams(yaw_rate_weight=float(rng.choice([0.0, 5.0])), goal_term=str(rng.choice(["geodesic", "euclidean"])),
-                             brake_weight=float(rng.choice([0.0, 50.0])))
+                             brake_weight=float(rng.choice([0.0, 50.0])), brake_lookahead=seed % 2 == 1,
+                             tilt_weight=200.0 if seed % 3 == 0 else 0.0)
     starts, controls, goals = random_problem(rng, field, contexts=4, count=256, horizon=int(rng.integers(5, 51)))
     costs, clearances = FusedRolloutCost(field, QUAD, cost_params).costs_and_clearances(starts, controls, goals)
     # The kernel computes in float64: against the float64 reference it agrees to rounding; the
     # float32 reference carries its own rounding (positions off by up to 1e-5 m after 50 steps,
     # which the steep barrier turns into relative cost errors of a few 1e-5; the braking term
     # reads the field's gradient, which jumps at cell faces, so a rollout that grazes a face
-    # within that rounding may differ by a few 1e-4).
-    float32_tolerance = 1e-3 if cost_params.brake_weight > 0 else 1e-4
+    # within that rounding may differ by a few 1e-4, and by up to about 1e-3 with the look-ahead,
+    # which reads the field a second away along the velocity).
+    float32_tolerance = (2e-3 if cost_params.brake_lookahead else 1e-3) if cost_params.brake_weight > 0 else 1e-4
     for dtype, tolerance in ((torch.float64, 1e-8), (torch.float32, float32_tolerance)):
         expected, expected_clearance, closest = reference(field, cost_params, starts, controls, goals, dtype)
         # The collision term is a step function of the clearance: a rollout that passes within
@@ -96,6 +98,20 @@ def test_fused_costs_equal_the_torch_reference_on_random_maps(seed: int) -> None
         if dtype == torch.float64:
             np.testing.assert_allclose(clearances, expected_clearance, rtol=tolerance, atol=tolerance)
     assert np.median(np.abs(costs[decided] / expected[decided] - 1.0)) < 1e-5  # float32: typically far below
+
+
+def test_costs_are_periodic_in_roll_and_pitch() -> None:
+    """The Euler angles are not wrapped (a vehicle that looped has r_x near 2 pi): the same rollout costs the same."""
+    rng = np.random.default_rng(12)
+    field = random_field(rng)
+    starts, controls, goals = random_problem(rng, field, contexts=4, count=256, horizon=30)
+    looped = starts.copy()
+    looped[:, 4:6] += rng.integers(-2, 3, size=(4, 2)) * 2.0 * np.pi
+    fused = FusedRolloutCost(field, QUAD, CostParams(tilt_weight=200.0, tilt_limit=0.3, brake_lookahead=True))
+    costs, looped_costs = fused(starts, controls, goals), fused(looped, controls, goals)
+    finite = np.isfinite(costs)
+    assert finite.mean() > 0.9 and (np.isfinite(looped_costs) == finite).all()
+    np.testing.assert_allclose(looped_costs[finite], costs[finite], rtol=1e-6)
 
 
 def test_float64_controls_give_the_same_costs_as_float32_ones() -> None:
@@ -132,7 +148,7 @@ def test_each_weight_reaches_the_kernel() -> None:
     rng = np.random.default_rng(8)
     field = random_field(rng)
     starts, controls, goals = random_problem(rng, field, contexts=2, count=32, horizon=25)
-    base = CostParams(yaw_rate_weight=1.0)
+    base = CostParams(yaw_rate_weight=1.0, tilt_weight=1.0, brake_lookahead=True)
     for name in [field.name for field in dataclasses.fields(CostParams) if field.type == "float"]:
         changed = dataclasses.replace(base, **{name: 2.0 * getattr(base, name)})
         costs = FusedRolloutCost(field, QUAD, changed)(starts, controls, goals)

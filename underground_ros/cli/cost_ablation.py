@@ -38,6 +38,8 @@ COST_VARIANTS: dict[str, dict[str, Any]] = {
     "no-braking": {"brake_weight": 0.0},
     "before": {"goal_term": "euclidean", "brake_weight": 0.0, "max_speed": 2.0},
     "yaw-rate-5": {"yaw_rate_weight": 5.0},
+    "brake-lookahead": {"brake_lookahead": True},
+    "tilt-limit-1": {"tilt_weight": 200.0, "tilt_limit": 1.0},
 }
 """Name -> the cost fields that differ from config/mppi.yaml's (``before``: the cost before the
 geodesic goal term and the braking term)."""

@@ -5,7 +5,7 @@ not charged: no sample can change it), the cost of one trajectory is
 
     C = sum_{h=1}^{H} c(s_h, u_h)
 
-    c(s, u) = c_goal + c_stop + c_yaw + c_speed + c_brake + c_collision + c_barrier + c_control  [-]
+    c(s, u) = c_goal + c_stop + c_yaw + c_tilt + c_speed + c_brake + c_collision + c_barrier + c_control  [-]
 
 with p = s[0:3] the position [m; core NED], d = |p - g| the distance to the goal g [m],
 v = s[6:9] [m/s], (r_y, r_x) = s[4], s[5] pitch and roll [rad], w = s[9:12] [rad/s], phi(p)
@@ -17,15 +17,22 @@ the signed distance field [m] and r the vehicle radius [m]:
                   on the way, from :mod:`underground_ros.core.planning.geodesic`: the sum is the
                   distance through free space, with no local minimum behind a wall; with
                   ``goal_term: euclidean`` E_g = 0)
-    c_stop      = beta(d) (w_vel |v|^2 + w_att (r_x^2 + r_y^2) + w_rate |w|^2)
+    c_stop      = beta(d) (w_vel |v|^2 + w_att 2 (1 - cos r_x cos r_y) + w_rate |w|^2)
                   w_vel [s^2/m^2], w_att [1/rad^2], w_rate [s^2/rad^2],
                   beta(d) = clip(1 - d / R_stop, 0, 1) [-]
                   (fades in within R_stop [m] of the goal so the vehicle can come to rest there,
-                  and leaves it free to fly fast and tilt on the way)
+                  and leaves it free to fly fast and tilt on the way; cos r_x cos r_y is the
+                  cosine of the tilt, so the attitude part is r_x^2 + r_y^2 to second order and
+                  periodic: the Euler angles are not wrapped, and after a full roll r_x = 2 pi
+                  would otherwise charge an upright hover 39 w_att per step, a ring at R_stop
+                  that the vehicle hovered on until the time limit)
     c_yaw       = w_yaw max(0, |w_z| - w_free)^2                    w_yaw [s^2/rad^2], w_free [rad/s]
                   (nothing else in c charges yaw, so the samples' random yaw torques add up
                   and the vehicle spins up to 10 rad/s; off (w_yaw = 0) in config/mppi.yaml,
                   which the results in docs/RESULTS.md were flown with, see there)
+    c_tilt      = w_tilt max(0, cos theta_max - cos r_x cos r_y)^2        w_tilt [-], theta_max [rad]
+                  (everywhere: a tilt beyond theta_max spends thrust on turning instead of on
+                  braking and holding height; without it the vehicle flipped at 6-8 m/s)
     c_speed     = w_spd max(0, |v| - v_max)^2                       w_spd [s^2/m^2], v_max [m/s]
                   (a plain speed limit)
     c_brake     = w_brk max(0, v_n t_react + v_n^2 / (2 a_brk) - (phi(p) - r))^2    w_brk [1/m^2]
@@ -34,6 +41,11 @@ the signed distance field [m] and r the vehicle radius [m]:
                   (the room to stop: charges a state that could not stop before rock even if
                   the rollout ends before it gets there, and leaves speed along a wall free,
                   so the vehicle may fly fast down a corridor and slows near rock)
+                  With ``brake_lookahead``, the shortfall is the larger of that and
+                  max(0, r - phi(p + v (t_react + |v| / (2 a_brk)))), the depth in rock of the
+                  point where the vehicle would stop braking straight ahead: the nearest rock
+                  is not always the rock ahead (a wall at the end of a corridor, beyond a
+                  block passed close by). Head-on at a flat wall the two shortfalls are equal.
     c_collision = W_col [phi(p) <= r]                               W_col [-]
                   (the task's collision rule; a step spent inside rock costs W_col)
     c_barrier   = w_bar (max(0, 1 - (phi(p) - r) / delta))^2        w_bar [-], delta [m]
@@ -49,6 +61,7 @@ The cost is dimensionless; its scale matters only relative to the MPPI temperatu
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -81,6 +94,10 @@ class CostParams:
     """w_yaw: cost of the squared excess of |w_z| over w_free, everywhere, per step [s^2/rad^2] (0: off)."""
     yaw_rate_free: float = 1.0
     """w_free: the yaw rate below which c_yaw is 0 [rad/s]."""
+    tilt_weight: float = 0.0
+    """w_tilt: cost of the squared excess of the tilt's cosine below cos theta_max, everywhere, per step [-] (0: off)."""
+    tilt_limit: float = 1.0
+    """theta_max: the tilt from upright below which c_tilt is 0 [rad]."""
     goal_term: str = "geodesic"
     """``geodesic`` (Euclidean distance plus the detour through free space) or ``euclidean``."""
     geodesic_stride: int = 2
@@ -95,6 +112,8 @@ class CostParams:
     """a_brk: deceleration the stopping distance assumes [m/s^2]."""
     reaction_time: float = 0.2
     """t_react: time before the braking starts (tilting takes time) [s]."""
+    brake_lookahead: bool = False
+    """Whether c_brake also charges rock at the stopping point straight ahead (see the module docstring)."""
     collision_cost: float = 3000.0
     """W_col: cost of one step with phi(p) <= r [-]."""
     barrier_margin: float = 0.3
@@ -163,19 +182,31 @@ class TrajectoryCost:
         excess = torch.clamp(torch.sqrt(speed_sq + 1e-12) - p.max_speed, min=0.0)
         total = total + excess.square() * p.speed_weight
         stop = speed_sq * p.velocity_weight
-        stop = stop + states[..., 4:6].square().sum(-1) * p.attitude_weight
+        tilt_cosine = torch.cos(states[..., 4]) * torch.cos(states[..., 5])
+        stop = stop + (1.0 - tilt_cosine) * (2.0 * p.attitude_weight)
         stop = stop + states[..., 9:12].square().sum(-1) * p.angular_rate_weight
         total = total + gate * stop
         if p.yaw_rate_weight > 0.0:  # off: not even a 0 * inf = nan from a diverged rollout
             excess_yaw_rate = torch.clamp(states[..., 11].abs() - p.yaw_rate_free, min=0.0)
             total = total + excess_yaw_rate.square() * p.yaw_rate_weight
+        if p.tilt_weight > 0.0:
+            excess_tilt = torch.clamp(math.cos(p.tilt_limit) - tilt_cosine, min=0.0)
+            total = total + excess_tilt.square() * p.tilt_weight
 
         distance_to_rock, normal = self.sdf.query_with_gradient(position)
         clearance = distance_to_rock.to(states.dtype) - self._radius
         if p.brake_weight > 0.0:
-            approach = torch.clamp(-(states[..., 6:9] * normal.to(states.dtype)).sum(-1), min=0.0)
+            velocity = states[..., 6:9]
+            approach = torch.clamp(-(velocity * normal.to(states.dtype)).sum(-1), min=0.0)
             stopping = approach * p.reaction_time + approach.square() / (2.0 * p.brake_acceleration)
-            total = total + torch.clamp(stopping - clearance, min=0.0).square() * p.brake_weight
+            shortfall = torch.clamp(stopping - clearance, min=0.0)
+            if p.brake_lookahead:
+                # The stopping point p + v (t_react + |v| / (2 a_brk)): |v| t_react + |v|^2 / (2 a_brk) ahead.
+                reach = p.reaction_time + torch.sqrt(speed_sq + 1e-12) / (2.0 * p.brake_acceleration)
+                stop_point = position + velocity * reach.unsqueeze(-1)
+                overshoot = torch.clamp(self._radius - self.sdf.query(stop_point).to(states.dtype), min=0.0)
+                shortfall = torch.maximum(shortfall, overshoot)
+            total = total + shortfall.square() * p.brake_weight
         total = total + (clearance <= 0).to(states.dtype) * p.collision_cost
         total = total + torch.clamp(1.0 - clearance / p.barrier_margin, min=0.0).square() * p.barrier_weight
 

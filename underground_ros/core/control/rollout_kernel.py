@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from underground_ros.core.control.costs import CostParams
 from underground_ros.core.errors import InputError
-from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at
+from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at, distance_at
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at, goal_detour_field
 from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
@@ -53,13 +53,14 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 
 def cost_weights_vector(params: CostParams, quadrotor: QuadrotorParams) -> NDArray[np.float64]:
-    """The cost's weights, r and the hover command, then the braking term's: (19,) in the kernel's order."""
+    """The cost's weights, r and the hover command, then the tilt term's and the look-ahead switch: (22,) in the kernel's order."""
     return np.array([
         params.goal_weight, params.goal_smoothing, params.stop_radius, params.velocity_weight,
         params.attitude_weight, params.angular_rate_weight, params.yaw_rate_weight, params.yaw_rate_free,
         params.max_speed, params.speed_weight, params.collision_cost, params.barrier_margin,
         params.barrier_weight, params.control_weight, quadrotor.radius, quadrotor.hover_command,
         params.brake_weight, params.reaction_time, 1.0 / (2.0 * params.brake_acceleration),
+        params.tilt_weight, math.cos(params.tilt_limit), 1.0 if params.brake_lookahead else 0.0,
     ], dtype=np.float64)
 
 
@@ -80,6 +81,7 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
     v_max, w_spd, w_col, margin = weights[8], weights[9], weights[10], weights[11]
     w_bar, w_u, radius, hover = weights[12], weights[13], weights[14], weights[15]
     w_brake, reaction, half_inverse_decel = weights[16], weights[17], weights[18]
+    w_tilt, tilt_limit_cosine, lookahead = weights[19], weights[20], weights[21] > 0.0
     contexts = starts.shape[0]
     horizon = controls.shape[1]
     # Each sequence's state and rate live in its own rows of one buffer allocated here: numba
@@ -118,12 +120,16 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
             speed_sq = state[6] * state[6] + state[7] * state[7] + state[8] * state[8]
             excess = max(math.sqrt(speed_sq + 1e-12) - v_max, 0.0)
             step_cost += excess * excess * w_spd
-            stop = speed_sq * w_vel + (state[4] * state[4] + state[5] * state[5]) * w_att
+            tilt_cosine = math.cos(state[4]) * math.cos(state[5])
+            stop = speed_sq * w_vel + (1.0 - tilt_cosine) * (2.0 * w_att)
             stop += (state[9] * state[9] + state[10] * state[10] + state[11] * state[11]) * w_rate
             step_cost += gate * stop
             if w_yaw > 0.0:
                 excess_yaw = max(abs(state[11]) - yaw_free, 0.0)
                 step_cost += excess_yaw * excess_yaw * w_yaw
+            if w_tilt > 0.0:
+                excess_tilt = max(tilt_limit_cosine - tilt_cosine, 0.0)
+                step_cost += excess_tilt * excess_tilt * w_tilt
             rock, normal_x, normal_y, normal_z = distance_and_gradient_at(
                 values, origin, inverse_resolution, state[0], state[1], state[2])
             clearance = rock - radius
@@ -131,6 +137,11 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
             if w_brake > 0.0:
                 approach = max(-(state[6] * normal_x + state[7] * normal_y + state[8] * normal_z), 0.0)
                 shortfall = max(approach * reaction + approach * approach * half_inverse_decel - clearance, 0.0)
+                if lookahead:
+                    reach = reaction + math.sqrt(speed_sq + 1e-12) * half_inverse_decel
+                    ahead = distance_at(values, origin, inverse_resolution, state[0] + state[6] * reach,
+                                        state[1] + state[7] * reach, state[2] + state[8] * reach)
+                    shortfall = max(shortfall, radius - ahead)
                 step_cost += shortfall * shortfall * w_brake
             if clearance <= 0.0:
                 step_cost += w_col
