@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import pytest
@@ -11,6 +13,8 @@ import underground_ros  # noqa: F401 - first, so its MKL setting is in place bef
 
 _CACHE = tempfile.mkdtemp(prefix="underground_ros_test_cache_")
 os.environ.setdefault("UNDERGROUND_ROS_CACHE", _CACHE)
+# The session's maps (about 80 MB) go with it; the graphs the tests start have ended by then.
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 
 @pytest.fixture
