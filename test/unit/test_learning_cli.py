@@ -97,6 +97,14 @@ def test_ood_report_prints_the_separation_figures_and_draws_histograms(quick_mod
     regions = report["per_region"]["block"]
     assert set(regions) >= {"all", "fast", "near_rock", "open"} and regions["all"]["count"] == 200
     assert (tmp_path / "ood_scores_block.png").stat().st_size > 0
+    assert report["model"] == str(quick_model)  # outside the data root: as given
+
+
+def test_ood_report_records_a_shipped_model_relative_to_the_data_root():
+    from underground_ros.cli.ood_report import _shown
+    from underground_ros.core.paths import MODELS_DIR
+
+    assert _shown(MODELS_DIR / "tunnels") == "models/tunnels"
 
 
 @pytest.mark.parametrize("controller", ["flowmppi", "combined"])

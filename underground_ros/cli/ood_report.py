@@ -74,6 +74,15 @@ def plot_histograms(scores: dict[str, np.ndarray], threshold: float, train_world
     plt.close(figure)
 
 
+def _shown(path: Path) -> str:
+    """``path`` as a record shows it: relative to the data root (``models/tunnels``) when it lies
+    under it, so a committed record names no directory of the machine that wrote it."""
+    from underground_ros.core.paths import REPO_ROOT
+
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(REPO_ROOT)) if resolved.is_relative_to(REPO_ROOT) else str(path)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Score every world's patches and print the separation figures."""
     from underground_ros.core.learning.models import default_model_dir, load_models
@@ -131,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     pooled = np.concatenate(list(others.values()))
     result = {
         "train_world": args.train_world,
-        "model": str(model_dir),
+        "model": _shown(model_dir),
         "contexts_per_world": args.patches,
         "threshold": threshold,
         "auroc": round(auroc(ind, pooled), 4),
