@@ -313,3 +313,29 @@ def test_compiled_closed_loop_rollout_equals_the_step_loop(params: QuadrotorPara
         np.testing.assert_allclose(states[t], expected_state, rtol=1e-12, atol=1e-12)
         expected_state = step(expected_state, control, params)
     np.testing.assert_allclose(states[-1], expected_state, rtol=1e-12, atol=1e-12)
+
+
+def _rotation(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """Rz(yaw) Ry(pitch) Rx(roll), (..., 3, 3)."""
+    cz, sz, cy, sy, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    return np.stack([
+        np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], -1),
+        np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], -1),
+        np.stack([-sy, cy * sx, cy * cx], -1),
+    ], -2)
+
+
+def test_canonical_attitude_is_the_same_rotation_in_the_canonical_ranges():
+    rng = np.random.default_rng(3)
+    states = rng.normal(size=(500, 12))
+    states[:, 3:6] = rng.uniform(-20.0, 20.0, size=(500, 3))  # several turns of each angle
+    states[:4, 4:6] = [[-np.pi, -np.pi], [np.pi, 0.0], [2 * np.pi, 2 * np.pi], [0.5 * np.pi - 1e-3, np.pi]]
+    canonical = dynamics.canonical_attitude(states)
+    np.testing.assert_allclose(_rotation(*canonical[:, 3:6].T), _rotation(*states[:, 3:6].T), atol=1e-12)
+    assert np.all(np.abs(canonical[:, 4]) <= 0.5 * np.pi) and np.all((canonical[:, 5] >= -np.pi) & (canonical[:, 5] < np.pi))
+    half_turns = (canonical[:, 3] - states[:, 3]) / np.pi
+    np.testing.assert_allclose(half_turns, np.round(half_turns), atol=1e-12)
+    assert set(np.round(half_turns).astype(int)) <= {0, 1}  # the yaw keeps its whole turns
+    np.testing.assert_array_equal(np.delete(canonical, [3, 4, 5], axis=1), np.delete(states, [3, 4, 5], axis=1))
+    np.testing.assert_allclose(canonical[0, 3:6], [states[0, 3] + np.pi, 0.0, 0.0], atol=1e-12)  # a looped upright vehicle
+    np.testing.assert_array_equal(dynamics.canonical_attitude(canonical), canonical)  # already canonical: unchanged

@@ -65,3 +65,23 @@ def test_commands_stay_within_the_rotor_bounds_and_release_reengages():
     hold.release()
     hold.command(dynamics.hover_state([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(hold.reference[0:3], [1.0, 2.0, 3.0])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_vehicle_that_looped_is_held_as_the_same_attitude_named_canonically(seed):
+    """The simulated angles are not wrapped: upright after a loop reads roll = pitch = -pi (with
+    the heading a half turn off), or roll = 2 pi. The hold sees the same attitude either way."""
+    state = disturbed_state(np.random.default_rng(seed))
+    rolled_once, looped = state.copy(), state.copy()
+    rolled_once[5] += 2 * np.pi
+    looped[3:6] = state[3] - np.pi, np.pi - state[4] - 2 * np.pi, state[5] - np.pi  # the other Z-Y-X triple
+    commands = []
+    for start in (state, rolled_once, looped):
+        hold = HoverHold(QUAD, FAILSAFE)
+        commands.append(hold.command(start))
+    np.testing.assert_allclose(commands[1], commands[0], atol=1e-9)
+    np.testing.assert_allclose(commands[2], commands[0], atol=1e-9)
+    hold = HoverHold(QUAD, FAILSAFE)
+    final = fly(hold.command, looped, 12.0)[-1]
+    assert np.linalg.norm(final[6:9]) < 0.05 and np.abs(final[9:12]).max() < 0.02
+    assert np.linalg.norm(final[0:3] - looped[0:3]) < 4.0

@@ -112,6 +112,21 @@ def test_a_wrapped_yaw_gets_the_command_of_the_same_heading(short_plan, block):
     np.testing.assert_allclose(commands[2], commands[0], atol=1e-9)
 
 
+def test_an_upright_vehicle_that_looped_gets_the_command_of_the_same_attitude(short_plan, block):
+    """After a loop the simulated roll and pitch are both near -pi for an upright vehicle (and the
+    heading a half turn off): the tracker must not read that as errors of pi."""
+    _, _, start, goal = short_plan
+    upright = dynamics.hover_state(start, yaw=0.3 + np.pi)
+    looped = dynamics.hover_state(start, yaw=0.3)
+    looped[4:6] = -np.pi
+    commands = []
+    for state in (upright, looped):
+        controller = _controller(block.sdf)
+        controller.reset(state, goal)
+        commands.append(controller.command(0.0, state))
+    np.testing.assert_allclose(commands[1], commands[0], atol=1e-9)
+
+
 def test_a_flight_through_the_half_turn_flies_as_with_the_unwrapped_yaw(short_plan, block):
     _, _, start, goal = short_plan
     heading = np.pi  # [rad] the plan turns from it to the goal's heading 0, through the wrap at pi

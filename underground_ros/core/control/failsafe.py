@@ -72,7 +72,7 @@ class HoverHold:
 
     def engage(self, state: ArrayLike) -> None:
         """Hold the position and yaw of ``state`` (12,) [core NED], at rest and level, from now on."""
-        state = np.asarray(state, dtype=np.float64)
+        state = dynamics.canonical_attitude(state)
         yaw = float(state[3])
         self.reference = dynamics.hover_state(state[0:3], yaw=yaw)
         self.gain = self._gain(yaw)
@@ -84,7 +84,7 @@ class HoverHold:
 
     def command(self, state: ArrayLike) -> NDArray[np.float64]:
         """Rotor commands (4,) in [u_min, u_max] that hold the hold point; engages at ``state`` if not engaged."""
-        state = np.asarray(state, dtype=np.float64)
+        state = dynamics.canonical_attitude(state)  # roll and pitch errors within the hold's reach
         if not self.engaged:
             self.engage(state)
         error = state - self.reference

@@ -161,7 +161,7 @@ class SafetyController:
         self._step = 0
         self.status = "idle"
         self._failed_plans = 0
-        self._replan(np.asarray(state, dtype=np.float64), raise_errors=True)
+        self._replan(dynamics.canonical_attitude(state), raise_errors=True)
 
     def request_replan(self) -> None:
         """Re-plan from the current state at the next control step (e.g. on takeover)."""
@@ -264,7 +264,9 @@ class SafetyController:
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``; ``None``
         while the plan this step needs is pending (ask again for the same step when it is in)."""
-        state = np.asarray(state, dtype=np.float64)
+        # A looped vehicle's angles (roll and pitch near -pi when upright) would be errors of pi
+        # to the plan and the tracker.
+        state = dynamics.canonical_attitude(state)
         settled = False  # this step's plan question is answered: no re-plan trigger applies
         if self.pending_plan is not None:  # the plan this step asked for: in by now?
             asked_from, requested = self.pending_plan[0], self._replan_requested

@@ -69,6 +69,7 @@ __all__ = [
     "hover_control",
     "hover_state",
     "yaw_turns",
+    "canonical_attitude",
 ]
 
 STATE_DIM = 12
@@ -406,3 +407,25 @@ def yaw_turns(yaw: float, toward: float = 0.0) -> float:
     exactly 0.0 when they are already within pi, so subtracting it changes nothing then.
     """
     return 2.0 * math.pi * round((float(yaw) - float(toward)) / (2.0 * math.pi))
+
+
+def canonical_attitude(state: ArrayLike) -> NDArray[np.float64]:
+    """A copy of ``state`` (..., 12) whose Euler angles name the same attitude canonically.
+
+    The model integrates the Euler angles without wrapping them, so a vehicle that looped may
+    be upright with roll and pitch both near -pi: the same rotation as roll = pitch = 0 with the
+    heading turned by pi (Z-Y-X angles (r_z, r_y, r_x) and (r_z + pi, pi - r_y, r_x + pi) are one
+    rotation). A controller that compares angles (a tracker's error, an LQR hold) must see
+    the canonical pair: pitch in [-pi/2, pi/2] and roll in [-pi, pi), as a quaternion read
+    gives them. Yaw keeps its whole turns (only the half turn of the other pair is added), and
+    position, velocity (world) and body rates are unchanged.
+    """
+    result = np.array(state, dtype=np.float64, copy=True)
+    pitch = (result[..., 4] + math.pi) % (2.0 * math.pi) - math.pi
+    roll = (result[..., 5] + math.pi) % (2.0 * math.pi) - math.pi
+    flipped = np.abs(pitch) > 0.5 * math.pi
+    result[..., 3] = np.where(flipped, result[..., 3] + math.pi, result[..., 3])
+    result[..., 4] = np.where(flipped, np.copysign(math.pi, pitch) - pitch, pitch)
+    result[..., 5] = np.where(flipped, (roll + 2.0 * math.pi) % (2.0 * math.pi) - math.pi, roll)
+    return result
+
