@@ -82,6 +82,11 @@ def test_set_overrides_take_the_fields_type_and_refuse_unknown_keys():
     assert field_overrides(TrainingConfig, ["episodes=12", "target_std=0.3"]) == {"episodes": 12, "target_std": 0.3}
     assert type(field_overrides(TrainingConfig, ["episodes=12"])["episodes"]) is int
     assert field_overrides(FlowMppiParams, ["sampling_dtype=float32"]) == {"sampling_dtype": "float32"}
+    from underground_ros.core.control.costs import CostParams
+
+    assert field_overrides(CostParams, ["brake_lookahead=true", "tilt_weight=2"]) == {"brake_lookahead": True, "tilt_weight": 2.0}
+    with pytest.raises(InputError, match="true or false"):
+        field_overrides(CostParams, ["brake_lookahead=1"])
     for items, excluded in ((["nosuch=1"], ()), (["samples=64"], ("samples",)), (["episodes="], ()), (["episodes=x"], ())):
         with pytest.raises(InputError, match="--set"):
             field_overrides(FlowMppiParams if "samples" in items[0] else TrainingConfig, items, excluded)

@@ -19,7 +19,7 @@ import numpy as np
 from underground_ros.core.errors import InputError
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
-__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main", "field_overrides",
+__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "add_world_arguments", "load_world_from_args", "emit", "run_main",
            "checked_namespace", "field_overrides"]
 
 EXIT_OK = 0
@@ -84,14 +84,12 @@ def add_time_limit_argument(parser: argparse.ArgumentParser) -> None:
 
 def field_overrides(cls: type, items: Sequence[str], excluded: Sequence[str] = ()) -> dict[str, Any]:
     """``--set KEY=VALUE`` items as overrides of the dataclass ``cls``'s fields (numbers converted
-    to the field default's type, anything else kept as text).
+    to the field default's type, ``true``/``false`` for a flag, anything else kept as text).
 
     Raises:
-        InputError: an unknown or ``excluded`` key, an empty value, or a number that does not parse.
+        InputError: an unknown or ``excluded`` key, an empty value, or a number or flag that does not parse.
     """
     import dataclasses
-
-    from underground_ros.core.errors import InputError
 
     fields = {field.name: field for field in dataclasses.fields(cls) if field.name not in excluded}
     overrides: dict[str, Any] = {}
@@ -100,6 +98,11 @@ def field_overrides(cls: type, items: Sequence[str], excluded: Sequence[str] = (
         if key not in fields or not value:
             raise InputError(f"--set {item}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
         default = fields[key].default
+        if isinstance(default, bool):  # before int: bool is one
+            if value not in ("true", "false"):
+                raise InputError(f"--set {item}: expected true or false")
+            overrides[key] = value == "true"
+            continue
         try:
             overrides[key] = type(default)(float(value)) if isinstance(default, (int, float)) else value
         except ValueError as error:

@@ -72,7 +72,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     quadrotor = load_params(QuadrotorParams, "quadrotor")
     cost = load_params(CostParams, "cost", CONFIG_DIR / "mppi.yaml")
     draws = training_draws(world.sdf, quadrotor, cost, config)
-    generator = torch.Generator().manual_seed(args.seed)
     if args.controller == "mppi":
         from underground_ros.core.control.factory import build_controller, set_samples
 
@@ -85,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         models = load_models(args.model or default_model_dir(world.name), quadrotor)
         params = FlowMppiParams(samples=samples, temperature=config.temperature, **overrides)
-        controller = FlowMppiController(world.sdf, quadrotor, params, cost, models, generator)
+        controller = FlowMppiController(world.sdf, quadrotor, params, cost, models, torch.Generator().manual_seed(args.seed))
         controller.rollout_cost = draws.rollout_cost  # the goal pool's detour fields, computed once
         settings = dataclasses.asdict(params)
 
