@@ -28,6 +28,7 @@ def test_a_params_file_and_p_values_reach_the_nodes(tmp_path):
     domain = 1 + (os.getpid() * 23) % 100
     result = _bringup("--world", "block", "--task", "0", "--controller", "safety", "--exit-on-done",
                       "--record", str(bag), "--params-file", str(own), "-p", "rules.time_limit_s:=0.5",
+                      "-p", "executor:=single_threaded",  # the other executor flies too (the default is events)
                       "--domain-id", str(domain))
     assert result.returncode == 1, result.stderr[-3000:]  # it flew, and timed out as -p said
     report = json.loads(result.stdout.strip().splitlines()[-1])

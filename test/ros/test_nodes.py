@@ -466,7 +466,8 @@ def test_the_recorder_counts_what_overflowed_its_history_and_bringup_can_read_it
     from underground_ros.ros.bag import bag_lost_messages, bag_topics
     from underground_ros.ros.nodes.recorder import RecorderNode
 
-    recorder = graph.add(RecorderNode, path=str(tmp_path / "bag"))
+    # Its own /diagnostics, recorded too, would come every second and keep it from a second's idle.
+    recorder = graph.add(RecorderNode, path=str(tmp_path / "bag"), diagnostics_period_s=60.0)
     graph.spin_for(0.5)
     graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(0)))
     assert graph.spin_until(lambda: recorder.writer.topics[topics.ODOM].count == 1)

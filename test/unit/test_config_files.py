@@ -159,6 +159,13 @@ def test_impossible_values_are_refused_in_every_section():
             from_mapping(cls, {field: float("nan")})
 
 
+def test_a_node_executor_is_one_of_the_two_known():
+    for kind in ("events", "single_threaded"):
+        assert from_mapping(NodeSettings, {"executor": kind}).executor == kind
+    with pytest.raises(InputError, match="executor"):
+        from_mapping(NodeSettings, {"executor": "multi_threaded"})
+
+
 SCRIPT_READERS = {
     "quadrotor.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "mppi"),
     "mppi.yaml": ("fly.py", "--world", "block", "--task", "0", "--controller", "mppi"),

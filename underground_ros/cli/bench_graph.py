@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from underground_ros.cli.common import EXIT_OK, emit
+from underground_ros.ros.settings import EXECUTORS
 
 __all__ = ["bench_graph", "add_graph_arguments", "main", "MODES"]
 
@@ -27,7 +28,8 @@ _DEFAULT_GOAL = (25.7, 23.5, 2.1)  # 3 m from block's default start
 
 
 def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
-    """--graph-world, --graph-goal, --graph-task, --graph-modes, --graph-timeout, --graph-model."""
+    """--graph-world, --graph-goal, --graph-task, --graph-modes, --graph-timeout, --graph-model,
+    --graph-realtime, --graph-executors."""
     parser.add_argument("--graph-world", default="block", help="world of the graph section's flight")
     parser.add_argument("--graph-goal", type=float, nargs=3, default=list(_DEFAULT_GOAL), metavar=("X", "Y", "Z"),
                         help="goal of the graph flight [m; map frame] from the world's default start")
@@ -37,13 +39,17 @@ def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graph-model", help="trained model directory for the learned modes (default: the shipped one)")
     parser.add_argument("--graph-realtime", action="store_true",
                         help="fly on the wall clock (bringup --realtime) and report the steps flown with a stale command")
+    parser.add_argument("--graph-executors", nargs="+", choices=EXECUTORS, default=["events"],
+                        help="the nodes' executors to fly each mode with (bringup -p executor:=...); the first is "
+                             "reported under the mode's name, each other under MODE_with_EXECUTOR, with the ratio "
+                             "of the wall time per step")
 
 
-def _fly(mode: str, args: argparse.Namespace, domain_id: int) -> dict[str, Any]:
+def _fly(mode: str, args: argparse.Namespace, domain_id: int, executor: str) -> dict[str, Any]:
     flight = ["--task", str(args.graph_task)] if args.graph_task is not None else ["--goal", *map(str, args.graph_goal)]
     command = [sys.executable, "-m", "underground_ros.cli.bringup", "--world", args.graph_world,
                "--controller", mode, *flight, "--exit-on-done", "--timeout", str(args.graph_timeout),
-               "--domain-id", str(domain_id)]
+               "--domain-id", str(domain_id), "-p", f"executor:={executor}"]
     if args.graph_realtime:
         command.append("--realtime")
     if args.graph_model and mode in ("flowmppi", "combined"):
@@ -72,9 +78,18 @@ def bench_graph(args: argparse.Namespace) -> dict[str, Any]:
               else f"goal {list(args.graph_goal)} from the default start")
     out: dict[str, Any] = {"world": args.graph_world, "flight": flight, "lock_step": not args.graph_realtime,
                            "cpus": os.cpu_count(), "load_average_before": [round(v, 2) for v in os.getloadavg()]}
-    for index, mode in enumerate(args.graph_modes):
-        domain_id = 1 + (os.getpid() * 7 + index) % 100
-        out[mode] = _fly(mode, args, domain_id)
+    first, *others = args.graph_executors
+    out["executor"] = first
+    index = 0
+    for mode in args.graph_modes:
+        for executor in args.graph_executors:
+            domain_id = 1 + (os.getpid() * 7 + index) % 100
+            index += 1
+            out[mode if executor == first else f"{mode}_with_{executor}"] = _fly(mode, args, domain_id, executor)
+        for executor in others:
+            mine, theirs = out[mode].get("wall_ms_per_step"), out[f"{mode}_with_{executor}"].get("wall_ms_per_step")
+            if mine and theirs:
+                out[mode][f"wall_per_step_over_{executor}"] = round(mine / theirs, 3)
     return out
 
 

@@ -25,7 +25,7 @@ from underground_ros.cli.bench_controllers import bench_controllers
 from underground_ros.cli.bench_graph import add_graph_arguments, bench_graph
 from underground_ros.cli.common import EXIT_OK, emit
 
-__all__ = ["main", "median_seconds", "SECTIONS"]
+__all__ = ["main", "machine_description", "median_seconds", "SECTIONS"]
 
 CONTROL_PERIOD_S = 0.025
 
@@ -173,11 +173,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     chosen = args.only or list(SECTIONS)
-    result: dict[str, Any] = {"machine": {"cpus": os.cpu_count()}}
+    result: dict[str, Any] = {"machine": machine_description()}
     for name in chosen:
         result[name] = SECTIONS[name](args)
     emit(result, args.json)
     return EXIT_OK
+
+
+_REPORTED_CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+"""The vector and matrix extensions that decide the kernels' and the flow's speed."""
+
+
+def machine_description(cpuinfo: str = "/proc/cpuinfo") -> dict[str, Any]:
+    """The CPU count, model name and which of ``_REPORTED_CPU_FLAGS`` it has (Linux; model and
+    flags are left out where ``cpuinfo`` cannot be read): the figures depend on them, so a run
+    says what it ran on."""
+    machine: dict[str, Any] = {"cpus": os.cpu_count()}
+    try:
+        with open(cpuinfo, encoding="utf-8") as stream:
+            text = stream.read()
+    except OSError:
+        return machine
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    if "model name" in fields:
+        machine["cpu_model"] = fields["model name"]
+    flags = set(fields.get("flags", "").split())
+    machine["cpu_flags"] = {flag: flag in flags for flag in _REPORTED_CPU_FLAGS}
+    return machine
 
 
 def run() -> None:

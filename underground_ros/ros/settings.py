@@ -19,6 +19,7 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.params import DEFAULT_RESOLUTION_M, check_numbers
 
 __all__ = [
+    "EXECUTORS",
     "NodeSettings",
     "MapServerSettings",
     "SimulatorSettings",
@@ -33,6 +34,10 @@ __all__ = [
 ]
 
 
+EXECUTORS = ("events", "single_threaded")
+"""The executors a node can spin (``NodeSettings.executor``)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class NodeSettings:
     """What every node of the graph has (``config/nodes.yaml``)."""
@@ -42,9 +47,16 @@ class NodeSettings:
     run_id: str = ""
     """This graph's run token: rotor commands are taken only with header.frame_id equal to it
     ('' = any). bringup sets a fresh one per run."""
+    executor: str = "events"
+    """How the node takes its messages: 'events' (rclpy's C++ EventsExecutor: a lock-step step of
+    the safety graph took 0.70x the wall time, ``bench_speed.py --graph-executors``) or
+    'single_threaded' (rclpy's Python SingleThreadedExecutor; the recorder always uses this one,
+    as its raw subscriptions need it)."""
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("diagnostics_period_s",))
+        if self.executor not in EXECUTORS:
+            raise InputError(f"executor must be one of {', '.join(EXECUTORS)}, not {self.executor!r}")
 
 
 @dataclasses.dataclass(frozen=True)

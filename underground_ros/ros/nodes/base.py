@@ -23,6 +23,7 @@ import rclpy.signals
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
@@ -170,6 +171,8 @@ def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
+    # Always rclpy's Python executor: the recorder subscribes raw (serialised) messages, which the
+    # EventsExecutor of this rclpy fails on ("SystemError: null argument to internal routine").
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     while not stopping:
@@ -177,6 +180,28 @@ def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
     while time.monotonic() - stopping[0] < drain_s and node.idle_s() < DRAIN_IDLE_S:
         executor.spin_once(timeout_sec=0.05)
     executor.remove_node(node)
+
+
+def make_executor(kind: str) -> rclpy.executors.Executor:
+    """A new executor of ``kind`` (``NodeSettings.executor``: 'events' or 'single_threaded')."""
+    if kind == "events":
+        return EventsExecutor()
+    return rclpy.executors.SingleThreadedExecutor()
+
+
+def _spin(node: GraphNode) -> None:
+    """Spin ``node`` in its own executor until the context shuts down (SIGINT, SIGTERM).
+
+    ``spin_once`` with a timeout rather than ``spin``: with the EventsExecutor of this rclpy, the
+    node's wall-clock timers never fired under ``spin`` (its /diagnostics went silent).
+    """
+    executor = make_executor(node.node_settings.executor)
+    executor.add_node(node)
+    try:
+        while rclpy.ok(context=node.context):
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        executor.remove_node(node)
 
 
 def freeze_heap() -> None:
@@ -210,7 +235,7 @@ def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = Non
         if drain_s > 0.0:
             _spin_then_drain(node, drain_s)
         else:
-            rclpy.spin(node)
+            _spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except InputError as error:  # bad configuration: bringup does not respawn a node that exits 2
