@@ -6,12 +6,13 @@ chamber, towards a goal 10 m away: MPPI and FlowMPPI through the fused kernel
 (:class:`QuadrotorTorch`, :class:`TrajectoryCost`, float32), as a user of that library would
 write them. Each figure is the median of ``--repeats`` x 10 control steps after warm-up.
 FlowMPPI uses the shipped tunnels model (chamber's partner) when it is present, else untrained
-networks of the same size (same cost per step), with the flow's matrix products in the
-precision ``sampling_dtype: auto`` picks on this CPU (``shipped``), and in float32 and
-bfloat16. Parts of a step are timed alone: the fused rollout-and-cost pass against the eager
-torch rollout and cost, and the flow's sampling pass as run in the step
-(:class:`DenseFlowSampler`) against the flow's own gather-based layers and zuko's RealNVP of
-the same size.
+networks of the same size (same cost per step), with the flow's matrix products in the precision
+``sampling_dtype: auto`` picks on this CPU (``shipped``), in float32 (and, for comparison, in
+float32 with the dense form of the flow) and bfloat16. Parts of a step are timed alone: the fused
+rollout-and-cost pass against the eager torch rollout and cost, and the flow's sampling pass of all
+K samples in its two forms: dense matrix products (:class:`DenseFlowSampler`, float32 and bfloat16;
+the step's form in bfloat16) and the flow's own gather-based layers (float32; the step's form in
+float32), with zuko's RealNVP of the same size beside them.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.control.mppi import MppiController, MppiParams
     from underground_ros.core.control.rollout_kernel import FusedRolloutCost
     from underground_ros.core.evaluation.tasks import load_tasks
-    from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams
+    from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams, DenseFlowSampler
     from underground_ros.core.learning.models import (
         LearnedModels,
         ModelError,
@@ -86,9 +87,12 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         report["flowmppi_model"] = "untrained (no shipped model)"
     step_ms: dict[str, float] = {}
     controllers: dict[str, FlowMppiController] = {}
-    for precision in ("auto", "float32", "bfloat16"):
-        controller = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples, sampling_dtype=precision),
+    for precision in ("auto", "float32", "float32-dense", "bfloat16"):
+        dtype = precision.removesuffix("-dense")
+        controller = FlowMppiController(field, quadrotor, FlowMppiParams(samples=samples, sampling_dtype=dtype),
                                         cost_params, models, torch.Generator().manual_seed(0))
+        if precision == "float32-dense":  # the step with the dense form in float32, which it does not ship with
+            controller.sampler = DenseFlowSampler(controller.flow.flow, torch.float32)
         controller.reset(state, goal)
         step_ms[precision] = _median_step_s(lambda controller=controller: controller.command(0.0, state), args.repeats)
         controllers[precision] = controller
@@ -102,8 +106,10 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     embedding = torch.zeros(flow.params.embedding_size)
     with torch.inference_mode():
         flow_embedding = flow.embedding(context)
-        dense_ms = {precision: _median_step_s(lambda c=controllers[precision]: c.sampler.sample(noise, flow_embedding),
-                                              args.repeats) for precision in ("float32", "bfloat16")}
+        dense = {precision: DenseFlowSampler(flow.flow, dtype) for precision, dtype in
+                 (("float32", torch.float32), ("bfloat16", torch.bfloat16))}
+        dense_ms = {precision: _median_step_s(lambda sampler=sampler: sampler.sample(noise, flow_embedding), args.repeats)
+                    for precision, sampler in dense.items()}
         gather_s = _median_step_s(lambda: flow.sample(context, noise), args.repeats)
         zuko_s = _median_step_s(lambda: reference(embedding).transform.inv(noise), args.repeats)
 
@@ -136,12 +142,13 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         "mppi_step_ms": round(ours_s * 1e3, 2),
         "flowmppi_step_ms": round(flow_s * 1e3, 2),
         "flowmppi_float32_step_ms": round(step_ms["float32"] * 1e3, 2),
+        "flowmppi_float32_dense_step_ms": round(step_ms["float32-dense"] * 1e3, 2),
         "flowmppi_bfloat16_step_ms": round(step_ms["bfloat16"] * 1e3, 2),
         "pytorch_mppi_step_ms": round(pytorch_mppi_s * 1e3, 2),
         "fused_rollout_cost_ms": round(fused_s * 1e3, 2),
         "eager_torch_rollout_cost_ms": round(eager_s * 1e3, 2),
-        "flow_sampling_float32_ms": round(dense_ms["float32"] * 1e3, 2),
-        "flow_sampling_bfloat16_ms": round(dense_ms["bfloat16"] * 1e3, 2),
+        "flow_sampling_dense_float32_ms": round(dense_ms["float32"] * 1e3, 2),
+        "flow_sampling_dense_bfloat16_ms": round(dense_ms["bfloat16"] * 1e3, 2),
         "flow_sampling_gather_layers_float32_ms": round(gather_s * 1e3, 2),
         "zuko_realnvp_sampling_ms": round(zuko_s * 1e3, 2),
         "mppi_over_pytorch_mppi": round(ours_s / pytorch_mppi_s, 3),
@@ -149,6 +156,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         "flowmppi_over_control_period": round(flow_s / CONTROL_PERIOD_S, 3),
         "flowmppi_float32_over_control_period": round(step_ms["float32"] / CONTROL_PERIOD_S, 3),
         "flowmppi_bfloat16_over_control_period": round(step_ms["bfloat16"] / CONTROL_PERIOD_S, 3),
+        "flowmppi_float32_over_float32_dense_step": round(step_ms["float32"] / step_ms["float32-dense"], 3),
         "fused_over_eager_rollout_cost": round(fused_s / eager_s, 3),
         "dense_over_gather_sampling_float32": round(dense_ms["float32"] / gather_s, 3),
         "zuko_over_dense_sampling_float32": round(zuko_s / dense_ms["float32"], 2),

@@ -28,8 +28,9 @@ Every control step, from the current state s_1 with goal g:
    every step. Update ("P* <- update" of Algorithm 1): Y_w becomes Y* shifted one step, zeros
    (hover) appended.
 
-The flow's sampling pass runs as dense matrix products (:class:`DenseFlowSampler`), in
-bfloat16 where the CPU has AMX tiles and float32 elsewhere (``sampling_dtype: auto``); the
+The flow's sampling pass runs in bfloat16 as dense matrix products (:class:`DenseFlowSampler`)
+where the CPU has AMX tiles, and in float32 through the flow's own coupling layers elsewhere
+(``sampling_dtype: auto``); the
 rollouts, costs and weights are float64 and belong to the commands actually evaluated, so
 the precision of the proposal never biases the weighting.
 
@@ -53,7 +54,7 @@ from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.mppi import SampledSequenceController
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.errors import InputError
-from underground_ros.core.learning.flows import DenseFlowSampler, context_vector
+from underground_ros.core.learning.flows import CouplingFlow, DenseFlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -134,8 +135,14 @@ class FlowMppiController(SampledSequenceController):
         self.flow = models.control_flow
         self.sampling_dtype = resolve_sampling_dtype(params.sampling_dtype)
         """The dtype the flow's matrix products run in (``params.sampling_dtype`` resolved)."""
-        self.sampler = DenseFlowSampler(self.flow.flow, self.sampling_dtype)
-        """The flow's sampling pass in that precision."""
+        # The dense form pays off only where its wider products run on bfloat16 tiles. In float32
+        # the flow's own gather layers were faster on both CPUs measured: the sampling pass took
+        # 0.89x the dense form's time on a Xeon with AMX, and on an AMD EPYC the whole step took
+        # 0.93x (bench_speed.py --only controllers).
+        self.sampler: DenseFlowSampler | CouplingFlow = (
+            DenseFlowSampler(self.flow.flow, self.sampling_dtype) if self.sampling_dtype == torch.bfloat16
+            else self.flow.flow)
+        """The flow's sampling pass in that precision: ``sample(noise (N, D), embedding (E,)) -> (N, D)``."""
         self.horizon = self.flow.params.horizon
         self.rollout_cost = FusedRolloutCost(self.sdf.field, quadrotor, cost_params)
         self.generator = generator
