@@ -40,7 +40,9 @@ class Flight:
                                          "--domain-id", str(domain() if domain_id is None else domain_id)],
                                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
-        threading.Thread(target=lambda: self.lines.extend(iter(self.process.stderr.readline, "")), daemon=True).start()
+        self._reader = threading.Thread(target=lambda: self.lines.extend(iter(self.process.stderr.readline, "")),
+                                        daemon=True)
+        self._reader.start()
 
     def wait_for(self, text: str, timeout: float = 300.0) -> float:
         deadline = time.monotonic() + timeout
@@ -56,7 +58,12 @@ class Flight:
         return int(line[len(prefix):].split(")")[0])
 
     def report(self, timeout: float = 600.0) -> tuple[int, dict]:
-        out, _ = self.process.communicate(timeout=timeout)
+        """Exit code and JSON report; afterwards ``lines`` holds all of stderr (not ``communicate``,
+        which would read stderr too, racing the reader for its lines). stdout is one JSON line, too
+        little to fill its pipe while bringup runs."""
+        self.process.wait(timeout=timeout)
+        out = self.process.stdout.read()
+        self._reader.join(timeout=30)
         return self.process.returncode, json.loads(out.strip().splitlines()[-1])
 
 
@@ -146,6 +153,47 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
     for path in bag.glob("*.mcap"):
         with path.open("rb") as stream:
             assert sum(1 for _ in make_reader(stream).iter_messages()) > 0
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("fault", ["kill", "stop"])
+@pytest.mark.parametrize("mode", ["lock-step", "realtime"])
+def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(mode, fault):
+    """One node after another, a second apart: SIGKILL of the map server, planner, tracker and
+    supervisor (each is restarted), or SIGSTOP of the tracker and then the supervisor for 3 s each.
+    In realtime the failsafe hold flies while no command comes; in lock-step sim time waits."""
+    flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), "--time-limit", "60",
+                    *(["--realtime"] if mode == "realtime" else []))
+    flight.wait_for("flying to")
+    victims = ("map_server", "planner", "tracker", "supervisor") if fault == "kill" else ("tracker", "supervisor")
+    for node in victims:
+        time.sleep(1.0)
+        assert flight.process.poll() is None, "".join(flight.lines)[-3000:]
+        pid = flight.pid_of(node)
+        if fault == "kill":
+            os.kill(pid, signal.SIGKILL)
+        else:
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(3.0)
+            os.kill(pid, signal.SIGCONT)
+    code, report = flight.report()
+    log = "".join(flight.lines)
+    assert not report["collision"], (report, log[-3000:])
+    # Lock-step flies the same flight as without the faults; in realtime the held steps may, on
+    # a slow machine, leave too little of the 60 s (all four runs here succeeded in 8-21 s).
+    expected = ("succeeded",) if mode == "lock-step" else ("succeeded", "timed_out")
+    assert report["outcome"] in expected and code == (0 if report["outcome"] == "succeeded" else 1), (report, log[-3000:])
+    if fault == "kill":
+        assert all(f"restarting {node} (1/3)" in log for node in victims), log[-3000:]
+    started = [int(line.split("(pid ")[1].split(")")[0]) for line in flight.lines if line.startswith("[launch] started ")]
+    assert started and not any(_alive(pid) for pid in started)  # every node, first start or restart, is gone
 
 
 def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
