@@ -30,9 +30,8 @@ Every control step, from the current state s_1 with goal g:
 
 The flow's sampling pass runs in bfloat16 as dense matrix products (:class:`DenseFlowSampler`)
 where the CPU has AMX tiles, and in float32 through the flow's own coupling layers elsewhere
-(``sampling_dtype: auto``); the
-rollouts, costs and weights are float64 and belong to the commands actually evaluated, so
-the precision of the proposal never biases the weighting.
+(``sampling_dtype: auto``); the rollouts, costs and weights are float64 and belong to the
+commands actually evaluated, so the precision of the proposal never biases the weighting.
 
 The flow was trained offline with the variational-inference MPC objective
 (:mod:`underground_ros.core.learning.training`) to approximate the optimal control

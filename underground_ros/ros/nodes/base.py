@@ -182,7 +182,7 @@ def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
     executor.remove_node(node)
 
 
-def make_executor(kind: str) -> rclpy.executors.Executor:
+def _make_executor(kind: str) -> rclpy.executors.Executor:
     """A new executor of ``kind`` (``NodeSettings.executor``: 'events' or 'single_threaded')."""
     if kind == "events":
         return EventsExecutor()
@@ -195,7 +195,7 @@ def _spin(node: GraphNode) -> None:
     ``spin_once`` with a timeout rather than ``spin``: with the EventsExecutor of this rclpy, the
     node's wall-clock timers never fired under ``spin`` (its /diagnostics went silent).
     """
-    executor = make_executor(node.node_settings.executor)
+    executor = _make_executor(node.node_settings.executor)
     executor.add_node(node)
     try:
         while rclpy.ok(context=node.context):
