@@ -159,9 +159,25 @@ def _die_with_parent() -> None:
         die_with_parent(int(parent))
 
 
-def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
-    """Spin until SIGINT or SIGTERM, then keep taking what is already queued until the node has been
-    idle for ``DRAIN_IDLE_S`` (at most ``drain_s`` [s]), so nothing sent before the stop is lost."""
+def _make_executor(kind: str) -> rclpy.executors.Executor:
+    """A new executor of ``kind`` (``NodeSettings.executor``: 'events' or 'single_threaded')."""
+    if kind == "events":
+        return EventsExecutor()
+    return rclpy.executors.SingleThreadedExecutor()
+
+
+def _spin_until_signalled(node: GraphNode, drain_s: float) -> None:
+    """Spin until SIGINT or SIGTERM; with ``drain_s`` > 0, then keep taking what is already queued
+    until the node has been idle for ``DRAIN_IDLE_S`` (at most ``drain_s`` [s]), so nothing sent
+    before the stop is lost.
+
+    The signals only set a flag (rclpy's own handlers are off, ``run_node``): a callback running
+    when the stop comes finishes, where rclpy's handler would raise KeyboardInterrupt inside it
+    (the EventsExecutor then logs the callback as failed, e.g. the simulator's wait for the
+    readers of its final status). ``spin_once`` with a timeout rather than ``spin``: with the
+    EventsExecutor of this rclpy, the node's wall-clock timers never fired under ``spin`` (its
+    /diagnostics went silent).
+    """
     stopping: list[float] = []
 
     def stop(signum: int, frame: object) -> None:
@@ -171,35 +187,15 @@ def _spin_then_drain(node: GraphNode, drain_s: float) -> None:
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
-    # Always rclpy's Python executor: the recorder subscribes raw (serialised) messages, which the
+    # The recorder (the one node that drains) subscribes raw (serialised) messages, which the
     # EventsExecutor of this rclpy fails on ("SystemError: null argument to internal routine").
-    executor = rclpy.executors.SingleThreadedExecutor()
-    executor.add_node(node)
-    while not stopping:
-        executor.spin_once(timeout_sec=0.1)
-    while time.monotonic() - stopping[0] < drain_s and node.idle_s() < DRAIN_IDLE_S:
-        executor.spin_once(timeout_sec=0.05)
-    executor.remove_node(node)
-
-
-def _make_executor(kind: str) -> rclpy.executors.Executor:
-    """A new executor of ``kind`` (``NodeSettings.executor``: 'events' or 'single_threaded')."""
-    if kind == "events":
-        return EventsExecutor()
-    return rclpy.executors.SingleThreadedExecutor()
-
-
-def _spin(node: GraphNode) -> None:
-    """Spin ``node`` in its own executor until the context shuts down (SIGINT, SIGTERM).
-
-    ``spin_once`` with a timeout rather than ``spin``: with the EventsExecutor of this rclpy, the
-    node's wall-clock timers never fired under ``spin`` (its /diagnostics went silent).
-    """
-    executor = _make_executor(node.node_settings.executor)
+    executor = _make_executor("single_threaded" if drain_s > 0.0 else node.node_settings.executor)
     executor.add_node(node)
     try:
-        while rclpy.ok(context=node.context):
+        while not stopping:
             executor.spin_once(timeout_sec=0.1)
+        while time.monotonic() - stopping[0] < drain_s and node.idle_s() < DRAIN_IDLE_S:
+            executor.spin_once(timeout_sec=0.05)
     finally:
         executor.remove_node(node)
 
@@ -224,18 +220,14 @@ def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = Non
     """
     _die_with_parent()
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
-    if drain_s > 0.0:
-        rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    else:
-        rclpy.init(args=args)
+    # No rclpy signal handlers: the node's own stop flag (_spin_until_signalled) ends the spin.
+    # Before it spins, SIGINT is Python's KeyboardInterrupt and SIGTERM ends the process.
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = factory()
-        if drain_s > 0.0:
-            _spin_then_drain(node, drain_s)
-        else:
-            _spin(node)
+        _spin_until_signalled(node, drain_s)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except InputError as error:  # bad configuration: bringup does not respawn a node that exits 2
