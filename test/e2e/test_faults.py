@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from graph_processes import starts, wait_gone
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.faults]
 
@@ -53,9 +54,8 @@ class Flight:
         return time.monotonic()
 
     def pid_of(self, node: str) -> int:
-        prefix = f"[launch] started {node} (pid "
-        line = next(line for line in self.lines if line.startswith(prefix))
-        return int(line[len(prefix):].split(")")[0])
+        """The pid of ``node``'s first start."""
+        return next(pid for name, pid in starts("".join(self.lines)) if name == node)
 
     def report(self, timeout: float = 600.0) -> tuple[int, dict]:
         """Exit code and JSON report; afterwards ``lines`` holds all of stderr (not ``communicate``,
@@ -155,14 +155,6 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
             assert sum(1 for _ in make_reader(stream).iter_messages()) > 0
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 @pytest.mark.parametrize("fault", ["kill", "stop"])
 @pytest.mark.parametrize("mode", ["lock-step", "realtime"])
 def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(mode, fault):
@@ -192,8 +184,8 @@ def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(mode, fau
     assert report["outcome"] in expected and code == (0 if report["outcome"] == "succeeded" else 1), (report, log[-3000:])
     if fault == "kill":
         assert all(f"restarting {node} (1/3)" in log for node in victims), log[-3000:]
-    started = [int(line.split("(pid ")[1].split(")")[0]) for line in flight.lines if line.startswith("[launch] started ")]
-    assert started and not any(_alive(pid) for pid in started)  # every node, first start or restart, is gone
+    started = [pid for _, pid in starts(log)]
+    assert started and not wait_gone(started, 5.0)  # every node, first start or restart, is gone
 
 
 def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):

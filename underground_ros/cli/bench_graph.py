@@ -11,6 +11,7 @@ A learned mode without a trained model is reported as unavailable. Used by
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -80,16 +81,13 @@ def bench_graph(args: argparse.Namespace) -> dict[str, Any]:
                            "cpus": os.cpu_count(), "load_average_before": [round(v, 2) for v in os.getloadavg()]}
     first, *others = args.graph_executors
     out["executor"] = first
-    index = 0
-    for mode in args.graph_modes:
-        for executor in args.graph_executors:
-            domain_id = 1 + (os.getpid() * 7 + index) % 100
-            index += 1
-            out[mode if executor == first else f"{mode}_with_{executor}"] = _fly(mode, args, domain_id, executor)
-        for executor in others:
-            mine, theirs = out[mode].get("wall_ms_per_step"), out[f"{mode}_with_{executor}"].get("wall_ms_per_step")
-            if mine and theirs:
-                out[mode][f"wall_per_step_over_{executor}"] = round(mine / theirs, 3)
+    for index, (mode, executor) in enumerate(itertools.product(args.graph_modes, args.graph_executors)):
+        domain_id = 1 + (os.getpid() * 7 + index) % 100
+        out[mode if executor == first else f"{mode}_with_{executor}"] = _fly(mode, args, domain_id, executor)
+    for mode, executor in itertools.product(args.graph_modes, others):
+        mine, theirs = out[mode].get("wall_ms_per_step"), out[f"{mode}_with_{executor}"].get("wall_ms_per_step")
+        if mine and theirs:
+            out[mode][f"wall_per_step_over_{executor}"] = round(mine / theirs, 3)
     return out
 
 

@@ -55,6 +55,11 @@ class GraphNode(Node):
         **kwargs: passed to :class:`rclpy.node.Node` (``context``, ``parameter_overrides`` in tests).
     """
 
+    takes_raw_messages = False
+    """The node subscribes raw (serialised) messages: it spins rclpy's Python executor whatever
+    its ``executor`` setting says, as the EventsExecutor of this rclpy fails on them
+    ("SystemError: null argument to internal routine")."""
+
     def __init__(self, name: str, **kwargs: Any):
         super().__init__(name, **kwargs)  # its TimeSource subscribes /clock through create_subscription below
         self.steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
@@ -187,9 +192,7 @@ def _spin_until_signalled(node: GraphNode, drain_s: float) -> None:
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
-    # The recorder (the one node that drains) subscribes raw (serialised) messages, which the
-    # EventsExecutor of this rclpy fails on ("SystemError: null argument to internal routine").
-    executor = _make_executor("single_threaded" if drain_s > 0.0 else node.node_settings.executor)
+    executor = _make_executor("single_threaded" if node.takes_raw_messages else node.node_settings.executor)
     executor.add_node(node)
     try:
         while not stopping:

@@ -106,6 +106,8 @@ def _recording_qos(durability: DurabilityPolicy, reliability: ReliabilityPolicy)
 class RecorderNode(GraphNode):
     """Writes every topic to a bag; see the module docstring."""
 
+    takes_raw_messages = True
+
     def __init__(self, **kwargs):
         super().__init__("recorder", **kwargs)
         settings = declare_dataclass(self, "", RecorderSettings)
