@@ -49,7 +49,8 @@ class NodeSettings:
     ('' = any). bringup sets a fresh one per run."""
     executor: str = "events"
     """How the node takes its messages: 'events' (rclpy's C++ EventsExecutor: a lock-step step of
-    the safety graph took 0.70x the wall time, ``bench_speed.py --graph-executors``) or
+    the safety graph took 0.60-0.80x the wall time in five of six runs of ``bench_speed.py
+    --graph-executors``, 1.15x in one) or
     'single_threaded' (rclpy's Python SingleThreadedExecutor; the recorder always uses this one,
     as its raw subscriptions need it)."""
 
