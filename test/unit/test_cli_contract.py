@@ -65,6 +65,7 @@ def test_fly_refuses_a_sample_count_it_cannot_use(args, message):
 
 @pytest.mark.parametrize("args, message", [
     (("--controller", "mppi", "--set", "warm_std=0.5"), "flowmppi only"),
+    (("--controller", "mppi", "--together"), "flowmppi only"),
     (("--set", "samples=64"), "expected KEY=VALUE"),
     (("--hops", "0"), "at least 1"),
 ])

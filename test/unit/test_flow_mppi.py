@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from underground_ros.core.control.costs import CostParams
-from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
+from underground_ros.core.control.flow_mppi import FlowMppiBatch, FlowMppiController, FlowMppiParams
 from underground_ros.core.control.learned import CombinedController, CombinedSettings
 from underground_ros.core.control.supervisor import Supervisor, SupervisorParams
-from underground_ros.core.evaluation.episode import EpisodeRules, fly_episode
+from underground_ros.core.evaluation.episode import EpisodeRules, Outcome, fly_episode
 from underground_ros.core.learning.flows import ContextPriorParams, ControlFlowParams
 from underground_ros.core.learning.models import (
     LearnedModels,
@@ -119,6 +119,72 @@ def test_the_weighted_sequence_of_equal_samples_about_hover_does_not_sag(room, m
     controller.params = params
     commands = np.array([controller.command(0.025 * i, state) for i in range(20)])
     assert abs(commands.mean() - QUAD.hover_command) < 0.05
+
+
+def _batch_commands(room, models, starts, goals, steps, seed=5):
+    """Fly ``starts`` (B, 12) towards ``goals`` (B, 3) together for ``steps`` steps; commands (steps, B, 4)."""
+    controller = _controller(room, models)  # for its encoder and rollout cost
+    params = FlowMppiParams(samples=64, sampling_dtype="float32")
+    batch = FlowMppiBatch(models.control_flow, params, controller.rollout_cost, goals, torch.Generator().manual_seed(seed))
+    states, rows, flown = np.array(starts, dtype=np.float64), np.arange(len(starts)), []
+    for _ in range(steps):
+        latents = torch.stack([controller.encode(state[0:3]) for state in states])
+        commands = batch.commands(rows, states, latents)
+        flown.append(commands)
+        states = dynamics.step(states, commands, QUAD)
+    return np.array(flown)
+
+
+def test_a_batch_of_one_flight_flies_as_the_controller_does(room, models):
+    """FlowMppiBatch (training's episodes) is FlowMPPI's step: with one flight and the same seed,
+    the same commands as FlowMppiController in float32."""
+    start, goal = dynamics.hover_state([0.5, -0.5, 0.0]), np.array([2.0, 1.0, -0.5])
+    controller = FlowMppiController(room, QUAD, FlowMppiParams(samples=64, sampling_dtype="float32"), COST, models,
+                                    torch.Generator().manual_seed(5))
+    controller.reset(start, goal)
+    state, expected = start, []
+    for index in range(6):
+        expected.append(controller.command(0.025 * index, state))
+        state = dynamics.step(state, expected[-1], QUAD)
+    flown = _batch_commands(room, models, start[None], goal[None], 6)
+    np.testing.assert_allclose(flown[:, 0], np.array(expected), rtol=0, atol=1e-5)
+
+
+def test_a_flight_in_a_batch_does_not_depend_on_the_other_flights(room, models):
+    """Each flight's proposal, weights and warm start are its own: changing the other flights'
+    states and goals changes none of flight 0's commands (the noise is drawn in the same order)."""
+    rng = np.random.default_rng(4)
+    starts = np.array([dynamics.hover_state(point) for point in rng.uniform(-2.0, 2.0, (3, 3))])
+    goals = rng.uniform(-2.0, 2.0, (3, 3))
+    other_starts = np.array([starts[0], *[dynamics.hover_state(point) for point in rng.uniform(-2.0, 2.0, (2, 3))]])
+    other_goals = np.array([goals[0], *rng.uniform(-2.0, 2.0, (2, 3))])
+    first = _batch_commands(room, models, starts, goals, 5)
+    second = _batch_commands(room, models, other_starts, other_goals, 5)
+    np.testing.assert_array_equal(first[:, 0], second[:, 0])
+    assert not np.allclose(first[:, 1:], second[:, 1:])
+
+
+def test_training_flies_a_hop_together_as_one_flight_flies_it(room, models):
+    """fly_hops_together (training's rounds) with one hop is fly_hop with FlowMppiController in
+    float32: the same states, outcome and flow weight; with three hops each ends by the same rules."""
+    from underground_ros.core.learning.training import fly_hop, fly_hops_together
+    from underground_ros.core.mapping.sdf_torch import TorchSdf
+
+    params = FlowMppiParams(samples=64, sampling_dtype="float32")
+    controller = FlowMppiController(room, QUAD, params, COST, models, torch.Generator().manual_seed(7))
+    start, goal = np.array([0.5, -0.5, 0.0]), np.array([1.5, 0.5, -0.3])
+    states, outcome, flow_weight = fly_hop(controller, start, goal, room, QUAD, 40)
+    torch_sdf = TorchSdf(room, torch.float32)
+    [(together, together_outcome, together_weight)] = fly_hops_together(
+        models, torch_sdf, QUAD, controller.rollout_cost, params, [(start, goal)], 40, torch.Generator().manual_seed(7))
+    np.testing.assert_allclose(together, states, rtol=0, atol=1e-6)
+    assert together_outcome == outcome and together_weight == pytest.approx(flow_weight, abs=1e-6)
+    done = []
+    tasks = [(start, goal), (np.array([-1.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0])), (goal, start)]
+    flights = fly_hops_together(models, torch_sdf, QUAD, controller.rollout_cost, params, tasks, 40,
+                                torch.Generator().manual_seed(7), lambda: done.append(1))
+    assert len(done) == 3 and all(outcome != Outcome.FLYING for _, outcome, _ in flights)
+    assert all(len(path) <= 41 and np.array_equal(path[0, 0:3], task[0]) for (path, _, _), task in zip(flights, tasks, strict=True))
 
 
 def test_bad_proposal_settings_are_refused():

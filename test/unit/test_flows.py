@@ -16,6 +16,7 @@ from underground_ros.core.learning.flows import (
     ControlFlowParams,
     CouplingFlow,
     DenseFlowSampler,
+    canonical_angles,
     context_vector,
     control_masks,
 )
@@ -139,6 +140,32 @@ def test_context_is_vehicle_centred_and_clips_far_goals():
     batch = context_vector(latent, state.expand(4, 12), goal.expand(4, 3))
     assert batch.shape == (4, 152) and torch.allclose(batch[2], context)
     assert math.isfinite(float(context_vector(latent, state, state[0:3]).abs().sum()))
+
+
+def test_context_angles_name_the_same_attitude_canonically():
+    """Unwrapped angles (a heading that turned many times, a loop) give the context the canonical
+    triple of the same rotation: the model's attitude, as scipy reads Z-Y-X angles, is unchanged."""
+    from scipy.spatial.transform import Rotation
+
+    from underground_ros.core.vehicle.dynamics import canonical_attitude
+
+    angles = np.random.default_rng(3).uniform(-20.0, 20.0, (500, 3))
+    canonical = canonical_angles(torch.as_tensor(angles)).numpy()
+    assert np.all(np.abs(canonical[:, 1]) <= 0.5 * math.pi + 1e-12)
+    assert np.all((canonical[:, [0, 2]] >= -math.pi) & (canonical[:, [0, 2]] < math.pi))
+    np.testing.assert_allclose(Rotation.from_euler("ZYX", canonical).as_matrix(), Rotation.from_euler("ZYX", angles).as_matrix(),
+                               atol=1e-9)
+    states = np.zeros((500, 12))
+    states[:, 3:6] = angles
+    reference = canonical_attitude(states)[:, 3:6]
+    np.testing.assert_allclose(canonical[:, 1:], reference[:, 1:], atol=1e-9)
+    np.testing.assert_allclose(np.cos(canonical[:, 0] - reference[:, 0]), 1.0, atol=1e-9)
+    state = torch.zeros(12)
+    turned = state.clone()
+    turned[3] = 4.0 * math.pi + 0.3
+    state[3] = 0.3
+    latent, goal = torch.randn(128), torch.tensor([1.0, 2.0, 0.0])
+    assert torch.allclose(context_vector(latent, turned, goal), context_vector(latent, state, goal), atol=1e-5)
 
 
 @pytest.mark.parametrize("conditional", [True, False])

@@ -36,7 +36,7 @@ def test_quick_training_writes_a_complete_verified_model(quick_model):
     assert manifest["architecture"]["vae"]["latent_size"] == 128
     assert manifest["training_config"]["episodes"] == 4 and manifest["seed"] == 0
     metrics = manifest["metrics"]
-    assert manifest["format_version"] == 2 and manifest["architecture"]["ood_prior"]["features"] == 140
+    assert manifest["format_version"] == 3 and manifest["architecture"]["ood_prior"]["features"] == 140
     assert 0.0 <= metrics["monitor_holdout_false_alarm_rate"] <= 1.0
     assert metrics["monitor_stated_false_alarm_rate"] == pytest.approx(0.000904, abs=1e-5)
     assert sum(metrics["monitor_contexts"].values()) == metrics["contexts_synthetic"] + metrics["contexts_from_episodes"]
@@ -54,8 +54,9 @@ def test_training_is_repeatable_for_a_seed(tmp_path):
     assert hashes[0] == hashes[1]
 
 
-def test_monitor_only_retrains_the_monitor_of_an_older_model_and_keeps_its_flow(quick_model, tmp_path):
-    """A format-1 model (latent-only monitor) is refused with the way out, which then works."""
+def test_monitor_only_retrains_the_monitor_and_keeps_the_flow_and_an_older_model_is_refused(quick_model, tmp_path):
+    """A format-2 model (raw Euler angles in its contexts) is refused with the way out; --monitor-only
+    retrains a current model's monitor, from its stored contexts, and keeps its VAE and flow."""
     import shutil
 
     import torch
@@ -65,24 +66,26 @@ def test_monitor_only_retrains_the_monitor_of_an_older_model_and_keeps_its_flow(
     old = tmp_path / "old"
     shutil.copytree(quick_model, old)
     manifest = json.loads((old / "manifest.json").read_text())
-    manifest["format_version"] = 1
-    manifest["architecture"]["ood_prior"]["features"] = 128
-    manifest["ood_normalization"] = {"nll_mean": -200.0, "nll_std": 30.0, "threshold": 3.12}
+    manifest["format_version"] = 2
     (old / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelError, match="--monitor-only"):
+    with pytest.raises(ModelError, match="retrain it with train.py"):
         load_models(old)
-    result = _run("train.py", "--world", "block", "--out", str(old), "--monitor-only", "--quick", "--json")
+    refused = _run("train.py", "--world", "block", "--out", str(old), "--monitor-only", "--quick")
+    assert refused.returncode == 2 and "retrain it with train.py" in refused.stderr
+    again = tmp_path / "again"
+    shutil.copytree(quick_model, again)
+    result = _run("train.py", "--world", "block", "--out", str(again), "--monitor-only", "--quick", "--json")
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.loads(result.stdout)
     assert report["monitor_only"] is True and 0.0 <= report["monitor_holdout_false_alarm_rate"] <= 1.0
-    retrained, original = load_models(old), load_models(quick_model)
-    assert retrained.manifest["format_version"] == 2 and "monitor_training" in retrained.manifest
+    retrained, original = load_models(again), load_models(quick_model)
+    assert retrained.manifest["format_version"] == 3 and "monitor_training" in retrained.manifest
     assert retrained.manifest["metrics"]["flow_over_prior_cost_ratio"] == original.manifest["metrics"]["flow_over_prior_cost_ratio"]
     patches = torch.randn(3, 864)
     assert torch.equal(retrained.vae.embed(patches), original.vae.embed(patches))
     for mine, theirs in zip(retrained.control_flow.parameters(), original.control_flow.parameters(), strict=True):
         assert torch.equal(mine, theirs)
-    wrong_world = _run("train.py", "--world", "tunnels", "--out", str(old), "--monitor-only", "--quick")
+    wrong_world = _run("train.py", "--world", "tunnels", "--out", str(again), "--monitor-only", "--quick")
     assert wrong_world.returncode == 2 and "trained on 'block'" in wrong_world.stderr
 
 

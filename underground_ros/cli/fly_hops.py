@@ -1,4 +1,4 @@
-"""``fly_hops.py --world W [--controller mppi|flowmppi] [--samples K] [--hops N] [--model DIR] [--set KEY=VALUE ...] --json``.
+"""``fly_hops.py --world W [--controller mppi|flowmppi] [--samples K] [--hops N] [--together] [--model DIR] [--set KEY=VALUE ...] --json``.
 
 Flies the first N training episodes that ``train.py --world W`` flies (the same hops of 4 to
 12 m to the same goal pool, drawn from the same seed; each episode ends at success, collision
@@ -6,7 +6,9 @@ or ``TrainingConfig.episode_steps``), with MPPI or FlowMPPI at K samples. It mea
 decides the training episodes' success rate, a figure every model's manifest reports: for
 example FlowMPPI's spread about its warm start (``--set warm_std=0.5``) or its share of flow
 samples (``--set proposal_fraction=0``). Prints each hop's outcome, its length, how near it came
-to the goal and when it first came within r/2 of it, and a summary.
+to the goal and when it first came within r/2 of it, and a summary. ``--together`` flies the
+FlowMPPI hops as training's rounds do, all at once (``training.fly_hops_together``): one flow and
+one rollout call per step for all of them, in float32, from one generator.
 """
 
 from __future__ import annotations
@@ -38,7 +40,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     from underground_ros.core.control.costs import CostParams
-    from underground_ros.core.learning.training import TrainingConfig, fly_hop, training_draws
+    from underground_ros.core.learning.training import (
+        TrainingConfig,
+        fly_hop,
+        fly_hops_together,
+        training_draws,
+    )
     from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.paths import CONFIG_DIR
 
@@ -51,6 +58,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, help="trained model directory for flowmppi (default: the world's shipped one)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="override FlowMppiParams fields (warm_std, proposal_fraction, ...)")
+    parser.add_argument("--together", action="store_true",
+                        help="flowmppi: fly the hops all at once, as training's rounds do")
     parser.add_argument("--seed", type=int, default=0, help="seed of the controller's generator")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -61,8 +70,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError("--samples, --hops and --threads must be at least 1")
     if args.hops > config.episodes:
         raise InputError(f"--hops: training flies {config.episodes} episodes, got {args.hops}")
-    if args.controller == "mppi" and (args.set or args.model):
-        raise InputError("--set and --model apply to flowmppi only")
+    if args.controller == "mppi" and (args.set or args.model or args.together):
+        raise InputError("--set, --model and --together apply to flowmppi only")
     from underground_ros.core.control.flow_mppi import FlowMppiParams
 
     overrides = field_overrides(FlowMppiParams, args.set, excluded=("samples",))
@@ -89,9 +98,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         settings = dataclasses.asdict(params)
 
     started = time.perf_counter()
+    tasks = draws.hops[:args.hops]
+    if args.together:
+        from underground_ros.core.mapping.sdf_torch import TorchSdf
+
+        flights = fly_hops_together(models, TorchSdf(world.sdf, torch.float32), quadrotor, draws.rollout_cost, params,
+                                    tasks, config.episode_steps, torch.Generator().manual_seed(args.seed))
+    else:
+        flights = [fly_hop(controller, start, goal, world.sdf, quadrotor, config.episode_steps) for start, goal in tasks]
     hops = []
-    for index, (start, goal) in enumerate(draws.hops[:args.hops]):
-        states, outcome, flow_weight = fly_hop(controller, start, goal, world.sdf, quadrotor, config.episode_steps)
+    for index, ((_, goal), (states, outcome, flow_weight)) in enumerate(zip(tasks, flights, strict=True)):
         distance = np.linalg.norm(states[:, 0:3] - goal, axis=1)
         inside = np.flatnonzero(distance <= quadrotor.radius / 2)
         hops.append({
@@ -106,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     reached = [hop["first_within_goal_s"] for hop in hops if hop["first_within_goal_s"] is not None]
     emit({
         "world": world.name, "controller": args.controller, "samples": samples, "settings": settings,
-        "hops": len(hops), "outcomes": outcomes,
+        "together": args.together, "hops": len(hops), "outcomes": outcomes,
         "success_rate": round(outcomes.get("succeeded", 0) / len(hops), 4),
         "reached_rate": round(len(reached) / len(hops), 4),
         "episode_limit_s": config.episode_steps * quadrotor.dt,

@@ -5,10 +5,10 @@ Trains the VAE, FlowMPPI's control flow and the OOD monitor on one in-distributi
 manifest, ``train.log``, ``history.json`` and loss curves (``loss_curves.png``). Seeded and
 repeatable: the same arguments on the same machine give the same weights.
 
-``--monitor-only`` retrains only the OOD monitor of the trained model in ``--out`` (also one
-of an older format, whose monitor scored the map patch alone), on contexts drawn as training
-draws them, with the model's own flow flying the episodes; the VAE and the flow are kept, and
-the manifest records both runs (``monitor_training``).
+``--monitor-only`` retrains only the OOD monitor of the trained model in ``--out``, on the
+contexts its training stored (``contexts.npz``; without them, drawn as training draws them,
+with the model's own flow flying the episodes); the VAE and the flow are kept, and the
+manifest records both runs (``monitor_training``).
 """
 
 from __future__ import annotations
@@ -203,10 +203,6 @@ def load_contexts(directory: Path):
     return torch.as_tensor(states, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32), description, figures
 
 
-_MONITOR_METRICS_OF_FORMAT_1 = ("prior_holdout_nll_mean", "prior_holdout_nll_std", "prior_train_nll_mean",
-                                "holdout_false_alarm_rate", "holdout_score_quantiles")
-
-
 def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) -> dict:
     """``--monitor-only``: the monitor of the model in ``directory`` trained again; returns its metrics."""
     import torch
@@ -225,7 +221,7 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
     )  # the motion flow's architecture: this code's default
     started = time.perf_counter()
     stored = load_contexts(directory)
-    if stored is None:  # a model of an older format: draw them as training does, and keep them
+    if stored is None:  # contexts.npz removed: draw them as training does, and keep them
         latents, states, goals, drawn = monitor_contexts(models, world.sdf, quadrotor, cost, config, progress)
         source = (f"{config.synthetic_contexts} drawn over free space + every {config.context_stride}th state of "
                   f"{config.episodes} hop episodes flown with this model's flow (seed {config.seed})")
@@ -240,7 +236,7 @@ def _retrain_monitor(directory: Path, world, quadrotor, cost, config, progress) 
     kept = {key: value for key, value in manifest.items()
             if key not in ("format_version", "architecture", "quadrotor", "ood_normalization", "sha256", "metrics")}
     old_metrics = {key: value for key, value in manifest.get("metrics", {}).items()
-                   if key not in _MONITOR_METRICS_OF_FORMAT_1 and not key.startswith("monitor_")}
+                   if not key.startswith("monitor_")}
     kept["monitor_training"] = {
         "training_config": dataclasses.asdict(config), "torch_version": torch.__version__,
         "contexts": f"{source} ({CONTEXTS_FILE})",

@@ -50,17 +50,17 @@ import torch
 from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams
-from underground_ros.core.control.mppi import SampledSequenceController
+from underground_ros.core.control.mppi import SampledSequenceController, sample_weights
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.errors import InputError
-from underground_ros.core.learning.flows import CouplingFlow, DenseFlowSampler, context_vector
+from underground_ros.core.learning.flows import ControlFlow, CouplingFlow, DenseFlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
 
-__all__ = ["FlowMppiParams", "FlowMppiController", "resolve_sampling_dtype"]
+__all__ = ["FlowMppiParams", "FlowMppiController", "FlowMppiBatch", "propose", "resolve_sampling_dtype", "warm_sample_count"]
 
 _SAMPLING_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -100,6 +100,35 @@ class FlowMppiParams:
         if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
             raise InputError(f"FlowMppiParams.sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}, "
                              f"got {self.sampling_dtype!r}")
+
+
+def warm_sample_count(params: FlowMppiParams) -> int:
+    """How many of the K samples are drawn about the warm start: K - round(K * proposal_fraction)."""
+    return params.samples - int(round(params.samples * params.proposal_fraction))
+
+
+def propose(
+    sampler: DenseFlowSampler | CouplingFlow, params: FlowMppiParams, warm_y: torch.Tensor,
+    embedding: torch.Tensor | None, noise: torch.Tensor,
+) -> torch.Tensor:
+    """Step 2 of the module docstring: the K proposals y (K, ..., D) in flow coordinates.
+
+    Args:
+        sampler: the flow's sampling pass (``sample(noise, embedding)``).
+        params: the share of flow samples and the warm start's spread.
+        warm_y: warm start (..., D), one per flight.
+        embedding: the flights' context embeddings (..., E); None only when no sample comes from the flow.
+        noise: base noise (K, ..., D): its first :func:`warm_sample_count` rows are spread about
+            the warm start (row 0 is the warm start itself), the rest go through the flow.
+    """
+    warm_count = warm_sample_count(params)
+    y = torch.empty_like(noise)
+    if warm_count:
+        torch.addcmul(warm_y, noise[:warm_count], torch.tensor(params.warm_std, dtype=noise.dtype), out=y[:warm_count])
+        y[0] = warm_y
+    if warm_count < len(noise):
+        y[warm_count:] = sampler.sample(noise[warm_count:], embedding)
+    return y
 
 
 class FlowMppiController(SampledSequenceController):
@@ -183,20 +212,69 @@ class FlowMppiController(SampledSequenceController):
         ``latent``: this state's :meth:`encode`, when the caller has it.
         """
         count = self.params.samples
-        warm_count = count - int(round(count * self.params.proposal_fraction))
+        warm_count = warm_sample_count(self.params)
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
-        y = torch.empty_like(noise)
-        if warm_count:
-            torch.addcmul(self._warm_y, noise[:warm_count], torch.tensor(self.params.warm_std, dtype=self.dtype), out=y[:warm_count])
-            y[0] = self._warm_y
+        embedding = None
         if warm_count < count:  # only the flow's samples need the map patch and the context
             if latent is None:
                 latent = self.encode(state[0:3])
             context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype),
                                      torch.as_tensor(self._goal_numpy, dtype=self.dtype))
-            y[warm_count:] = self.sampler.sample(noise[warm_count:], self.flow.embedding(context))
+            embedding = self.flow.embedding(context)
+        y = propose(self.sampler, self.params, self._warm_y, embedding, noise)
         weights = torch.from_numpy(self.weigh(state, self.flow.to_controls(y)))
         self.last_flow_weight = float(weights[warm_count:].sum())
         weighted_y = weights @ y
         self._warm_y = torch.cat((weighted_y[4:], torch.zeros(4, dtype=self.dtype)))
         return self.flow.to_controls(weighted_y)
+
+
+class FlowMppiBatch:
+    """B FlowMPPI flights stepped together: training's episodes (:mod:`underground_ros.core.learning.training`).
+
+    Each flight takes the step of :meth:`FlowMppiController.optimize` (its own proposal, weights
+    and warm start), but the flow's sampling pass, the rollouts and the contexts of all the
+    flights still flying run as one call each: at training's K = 128 a single flight's step is
+    mostly per-call overhead. The flow samples in float32 through its own coupling layers, the
+    precision it is trained in.
+
+    Args:
+        flow: the control flow.
+        params: K, lambda and the warm start (``sampling_dtype`` is not used).
+        rollout_cost: the trajectory cost (with the goals' detour fields for ``goal_term: geodesic``).
+        goals: the flights' goals (B, 3) [m; core NED].
+        generator: source of all the noise.
+    """
+
+    def __init__(self, flow: ControlFlow, params: FlowMppiParams, rollout_cost: FusedRolloutCost,
+                 goals: NDArray[np.float64], generator: torch.Generator) -> None:
+        self.flow = flow
+        self.params = params
+        self.rollout_cost = rollout_cost
+        self.goals = np.asarray(goals, dtype=np.float64).reshape(-1, 3)
+        self.generator = generator
+        self._warm_y = torch.zeros((len(self.goals), flow.features))
+        """Warm starts (B, H*4) in flow coordinates (0 = hover)."""
+        self.last_flow_weights = np.full(len(self.goals), np.nan)
+        """Share of each flight's last weight on the flow's own samples (B,) [0, 1]."""
+
+    def commands(self, rows: NDArray[np.int64], states: NDArray[np.float64], latents: torch.Tensor) -> NDArray[np.float64]:
+        """Rotor commands (n, 4) for flights ``rows`` (n,) in ``states`` (n, 12) [core NED], whose map
+        patches encode to ``latents`` (n, L); updates those flights' warm starts."""
+        count, flights, horizon = self.params.samples, len(rows), self.flow.params.horizon
+        warm_count = warm_sample_count(self.params)
+        goals = self.goals[rows]
+        with torch.no_grad():
+            noise = torch.randn((count, flights, self.flow.features), generator=self.generator)
+            contexts = context_vector(latents, torch.as_tensor(states, dtype=torch.float32),
+                                      torch.as_tensor(goals, dtype=torch.float32))
+            y = propose(self.flow.flow, self.params, self._warm_y[rows], self.flow.embedding(contexts), noise)
+            # Sample-major, as the kernel pairs them: sequence k n + j starts from flight j.
+            controls = self.flow.to_controls(y).reshape(count * flights, horizon, 4).numpy()
+            costs = self.rollout_cost(states, controls, goals).reshape(count, flights)
+            weights = np.stack([sample_weights(costs[:, j], self.params.temperature) for j in range(flights)], axis=1)
+            weighted_y = torch.einsum("kn,knd->nd", torch.from_numpy(weights.astype(np.float32)), y)
+            self.last_flow_weights[rows] = weights[warm_count:].sum(axis=0)
+            self._warm_y[rows] = torch.cat((weighted_y[:, 4:], torch.zeros((flights, 4))), dim=1)
+            first = self.flow.to_controls(weighted_y)[:, 0].double().numpy()
+        return first

@@ -56,6 +56,7 @@ __all__ = [
     "ContextPrior",
     "CONTEXT_SIZE",
     "STATE_GOAL_FEATURES",
+    "canonical_angles",
     "context_vector",
     "monitor_features",
     "control_masks",
@@ -245,14 +246,37 @@ class DenseFlowSampler:
         return x
 
 
+def _wrapped(angle: torch.Tensor) -> torch.Tensor:
+    """``angle`` [rad] wrapped to [-pi, pi)."""
+    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+
+
+def canonical_angles(angles: torch.Tensor) -> torch.Tensor:
+    """Z-Y-X Euler angles (..., 3) (yaw, pitch, roll) [rad] of the same attitude, canonically:
+    pitch in [-pi/2, pi/2], roll and yaw in [-pi, pi).
+
+    The model integrates the angles without wrapping them, and with the yaw rate free in the
+    cost a flight's heading turns many times (training episodes' yaw reached 33 rad): the same
+    attitude must give the same context. As ``dynamics.canonical_attitude``, with yaw wrapped too.
+    """
+    yaw, pitch, roll = angles[..., 0], _wrapped(angles[..., 1]), _wrapped(angles[..., 2])
+    flipped = pitch.abs() > 0.5 * math.pi
+    yaw = _wrapped(torch.where(flipped, yaw + math.pi, yaw))
+    pitch = torch.where(flipped, torch.copysign(torch.full_like(pitch, math.pi), pitch) - pitch, pitch)
+    roll = torch.where(flipped, _wrapped(roll + math.pi), roll)
+    return torch.stack((yaw, pitch, roll), dim=-1)
+
+
 def _vehicle_frame(state: torch.Tensor, goal: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """The state's varying entries (..., 9) (yaw, pitch, roll [rad], velocity / 3 m/s, body rates /
-    3 rad/s) and the goal offset (..., 3) from the vehicle, shortened to at most 6 m, / 6 m."""
+    """The state's varying entries (..., 9) (yaw, pitch, roll [rad] as :func:`canonical_angles`,
+    velocity / 3 m/s, body rates / 3 rad/s) and the goal offset (..., 3) from the vehicle,
+    shortened to at most 6 m, / 6 m."""
     state = state.to(dtype)
     offset = goal.to(dtype) - state[..., 0:3]
     distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)
     offset = offset * torch.clamp(_GOAL_CLIP_M / torch.clamp(distance, min=1e-9), max=1.0) / _GOAL_CLIP_M
-    motion = torch.cat((state[..., 3:6], state[..., 6:9] / _SPEED_SCALE, state[..., 9:12] / _RATE_SCALE), dim=-1)
+    motion = torch.cat((canonical_angles(state[..., 3:6]), state[..., 6:9] / _SPEED_SCALE,
+                        state[..., 9:12] / _RATE_SCALE), dim=-1)
     return motion, offset
 
 
@@ -265,8 +289,8 @@ def context_vector(latent: torch.Tensor, state: torch.Tensor, goal: torch.Tensor
         goal: goal position (..., 3) [m; core NED].
 
     The start state is the vehicle's state with its position at the origin of the
-    vehicle-centred frame (so its position entries are 0): yaw, pitch, roll [rad], velocity /
-    3 m/s, body rates / 3 rad/s. The goal state is the goal at rest and level: its position
+    vehicle-centred frame (so its position entries are 0): yaw, pitch, roll [rad] (canonical,
+    :func:`canonical_angles`), velocity / 3 m/s, body rates / 3 rad/s. The goal state is the goal at rest and level: its position
     relative to the vehicle, shortened to at most 6 m and divided by 6 m, then nine zeros.
     Centring on the vehicle, like the patch, makes the context independent of where the
     world's origin is.

@@ -57,8 +57,9 @@ __all__ = [
     "IN_DISTRIBUTION_PARTNER",
 ]
 
-FORMAT_VERSION = 2
-"""2: the monitor is a prior over latent, state and goal with quantile normalisation (1: latent only, z-score)."""
+FORMAT_VERSION = 3
+"""3: the contexts' attitude is canonical, yaw wrapped (2: raw Euler angles; 2 and 1: the monitor
+a prior over latent, state and goal with quantile normalisation; 1: latent only, z-score)."""
 WEIGHT_FILES = {"vae": "vae.pt", "control_flow": "control_flow.pt", "ood_prior": "ood_prior.pt"}
 MANIFEST = "manifest.json"
 IN_DISTRIBUTION_PARTNER = {"block": "block", "pillars": "block", "tunnels": "tunnels", "chamber": "tunnels"}
@@ -321,8 +322,8 @@ def load_models(directory: Path, quadrotor: QuadrotorParams | None = None, witho
         directory: the model directory.
         quadrotor: if given, must equal the vehicle the model was trained for.
         without_monitor: load only the VAE and the control flow, for retraining the monitor
-            (``train.py --monitor-only``): any format from 1 on, with an untrained
-            :class:`ContextPrior` and no normalisation.
+            (``train.py --monitor-only``), with an untrained :class:`ContextPrior` and no
+            normalisation.
 
     Raises:
         ModelError: one line naming the file and the problem.
@@ -337,10 +338,9 @@ def load_models(directory: Path, quadrotor: QuadrotorParams | None = None, witho
         manifest = json.loads(manifest_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ModelError(f"{manifest_path} is not valid JSON ({error.__class__.__name__})") from None
-    accepted = range(1, FORMAT_VERSION + 1) if without_monitor else (FORMAT_VERSION,)
-    if not isinstance(manifest, dict) or manifest.get("format_version") not in accepted:
+    if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
         found = manifest.get("format_version") if isinstance(manifest, dict) else None
-        hint = " (a latent-only monitor: retrain it with train.py --monitor-only)" if found == 1 else ""
+        hint = " (its networks saw raw Euler angles in their contexts: retrain it with train.py)" if found in (1, 2) else ""
         raise ModelError(f"{manifest_path}: unsupported format {found} (expected format_version {FORMAT_VERSION}){hint}")
     try:
         hashes = manifest["sha256"]

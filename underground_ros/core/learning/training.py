@@ -54,7 +54,8 @@ The control flow is trained in the variational-inference MPC setting (Okada and 
    rounds with the current flow (FlowMPPI with ``collection_samples`` samples and
    :class:`FlowMppiParams`' defaults: half of them from the flow, half about the warm start with
    spread ``warm_std``), so that they do reach their goals and their states are the ones the
-   learned controller meets. ``fly_hops.py`` flies the same hops with any controller setting:
+   learned controller meets. A round's episodes fly together (:func:`fly_hops_together`), one
+   flow and one rollout call per step for all of them. ``fly_hops.py`` flies the same hops with any controller setting:
    of the first 16 Block hops, 9 held their goal with ``warm_std`` 0.5 and 5 with 1.0
    (README, FlowMPPI). The
    dynamics are known, so the model-based RL loop needs no model fitting.
@@ -79,7 +80,7 @@ import numpy as np
 import torch
 
 from underground_ros.core.control.costs import CostParams
-from underground_ros.core.control.flow_mppi import FlowMppiController, FlowMppiParams
+from underground_ros.core.control.flow_mppi import FlowMppiBatch, FlowMppiParams
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.episode import EpisodeRules, Outcome, TaskJudge
@@ -103,7 +104,7 @@ from underground_ros.core.vehicle import dynamics
 
 __all__ = [
     "ContextTargets", "QUICK_OVERRIDES", "TrainingConfig", "TrainingDraws", "TrainingResult", "flow_evaluation",
-    "fly_hop", "hop_tasks", "training_draws", "encode_contexts", "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
+    "fly_hop", "fly_hops_together", "hop_tasks", "training_draws", "encode_contexts", "monitor_contexts", "refine_targets", "synthetic_contexts", "target_likelihood_loss", "train_models", "train_monitor",
 ]
 
 LOG = logging.getLogger(__name__)
@@ -325,7 +326,8 @@ def synthetic_contexts(sdf: SignedDistanceField, count: int, rng: np.random.Gene
     """States (count, 12) and goals (count, 3) [core NED] spread over the free space.
 
     Positions with at least 1.5 r clearance; speed uniform in [0, 2.5] m/s in a random
-    direction; yaw, pitch, roll ~ N(0, 0.15) rad; body rates ~ N(0, 0.3) rad/s. Goals from
+    direction; yaw uniform in [-pi, pi), pitch and roll ~ N(0, 0.15) rad (within 0.5); body
+    rates ~ N(0, 0.3) rad/s. Goals from
     ``goal_pool`` (G, 3): with probability 0.5 the one nearest the state (stopping and holding
     and short hops), else any.
     """
@@ -333,6 +335,7 @@ def synthetic_contexts(sdf: SignedDistanceField, count: int, rng: np.random.Gene
     states = np.zeros((count, 12))
     states[:, 0:3] = positions
     states[:, 3:6] = np.clip(rng.normal(0.0, 0.15, (count, 3)), -0.5, 0.5)
+    states[:, 3] = rng.uniform(-math.pi, math.pi, count)  # any heading: the episodes' yaw turns freely
     direction = rng.normal(size=(count, 3))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     states[:, 6:9] = direction * rng.uniform(0.0, 2.5, (count, 1))
@@ -551,31 +554,73 @@ class _FlownRound:
     flow_weight: float = 0.0
 
 
+def fly_hops_together(
+    models: LearnedModels, torch_sdf: TorchSdf, quadrotor: QuadrotorParams, rollout_cost: FusedRolloutCost,
+    params: FlowMppiParams, tasks: list[tuple[np.ndarray, np.ndarray]], steps: int, generator: torch.Generator,
+    on_done: Callable[[], None] = lambda: None,
+) -> list[tuple[np.ndarray, str, float]]:
+    """Fly ``tasks`` (start, goal) [m; core NED] together with FlowMPPI on the models' flow, each by
+    the rules of :func:`fly_hop` (from hover, until success, collision or ``steps``).
+
+    :class:`FlowMppiBatch` steps every flight still flying in one encoding, flow and rollout call:
+    at training's K = 128 a single flight's step is mostly per-call overhead. ``on_done()`` is
+    called as each flight ends (a progress bar's update).
+
+    Returns:
+        Per task, as :func:`fly_hop`: the states (n, 12), the outcome and the mean share of each
+        step's weight on the flow's own samples.
+    """
+    if not tasks:
+        return []
+    sdf = torch_sdf.field
+    goals = np.array([goal for _, goal in tasks], dtype=np.float64)
+    batch = FlowMppiBatch(models.control_flow, params, rollout_cost, goals, generator)
+    rules = EpisodeRules(time_limit_s=steps * quadrotor.dt)
+    judges = [TaskJudge(sdf, goal, quadrotor, rules) for goal in goals]
+    states = np.array([dynamics.hover_state(start) for start, _ in tasks])
+    visited = [[state.copy()] for state in states]
+    outcomes = [Outcome.FLYING] * len(tasks)
+    flow_weight = np.zeros(len(tasks))
+    flying = np.arange(len(tasks))
+    for index in range(steps):
+        latents = _encode(models.vae, torch_sdf, torch.as_tensor(states[flying, 0:3], dtype=torch.float32))
+        commands = batch.commands(flying, states[flying], latents)
+        flow_weight[flying] += batch.last_flow_weights[flying]
+        states[flying] = dynamics.step(states[flying], np.clip(commands, quadrotor.u_min, quadrotor.u_max), quadrotor)
+        for row in flying:
+            visited[row].append(states[row].copy())
+            outcomes[row] = judges[row].judge(index + 1, states[row])
+            if outcomes[row] != Outcome.FLYING:
+                on_done()
+        flying = np.array([row for row in flying if outcomes[row] == Outcome.FLYING], dtype=np.int64)
+        if not len(flying):
+            break
+    return [(np.array(path), outcome, float(flow_weight[row] / (len(path) - 1)))
+            for row, (path, outcome) in enumerate(zip(visited, outcomes, strict=True))]
+
+
 def _fly_round(
     models: LearnedModels, torch_sdf: TorchSdf, sdf: SignedDistanceField, quadrotor: QuadrotorParams,
     rollout_cost: FusedRolloutCost, config: TrainingConfig, tasks: list[tuple[np.ndarray, np.ndarray]],
     generator: torch.Generator, bar: Any,
 ) -> _FlownRound:
-    """Fly ``tasks`` (start, goal) with FlowMPPI on the models' current flow; keep every
-    ``context_stride``-th trainable state (:func:`_trainable_states`) with its goal."""
-    controller = FlowMppiController(
-        torch_sdf, quadrotor, FlowMppiParams(samples=config.collection_samples, temperature=config.temperature),
-        rollout_cost.cost_params, models, generator,
-    )
-    controller.rollout_cost = rollout_cost  # the same cost, with the goal pool's detour fields already computed
+    """Fly ``tasks`` (start, goal) together (:func:`fly_hops_together`) with FlowMPPI at
+    ``collection_samples`` on the models' current flow; keep every ``context_stride``-th trainable
+    state (:func:`_trainable_states`) with its goal."""
+    params = FlowMppiParams(samples=config.collection_samples, temperature=config.temperature)
+    flights = fly_hops_together(models, torch_sdf, quadrotor, rollout_cost, params, tasks, config.episode_steps,
+                                generator, lambda: bar.update(1))
     flown = _FlownRound()
-    for start, goal in tasks:
-        visited, outcome, episode_flow_weight = fly_hop(controller, start, goal, sdf, quadrotor, config.episode_steps)
-        flown.flow_weight += episode_flow_weight
+    for (_, goal), (path, outcome, flow_weight) in zip(tasks, flights, strict=True):
+        flown.flow_weight += flow_weight
         flown.outcomes[outcome] = flown.outcomes.get(outcome, 0) + 1
         flown.succeeded += outcome == Outcome.SUCCEEDED
-        kept = torch.as_tensor(visited[:: config.context_stride], dtype=torch.float32)
+        kept = torch.as_tensor(path[:: config.context_stride], dtype=torch.float32)
         kept = kept[_trainable_states(kept, sdf, quadrotor.radius)]
         if len(kept):
             flown.states.append(kept)
             flown.goals.append(torch.as_tensor(goal, dtype=torch.float32).expand(len(kept), 3))
-        bar.update(1)
-        bar.set_postfix(**flown.outcomes)
+    bar.set_postfix(**flown.outcomes)
     return flown
 
 
