@@ -346,12 +346,7 @@ def load_models(directory: Path, quadrotor: QuadrotorParams | None = None, witho
         hashes = manifest["sha256"]
         trained_for = QuadrotorParams(**manifest["quadrotor"])
         architecture = dict(manifest["architecture"])
-        if without_monitor:
-            latent_size = int(architecture["vae"]["latent_size"])
-            architecture["ood_prior"] = {**architecture["ood_prior"], "features": latent_size + STATE_GOAL_FEATURES}
-            normalization = None
-        else:
-            normalization = OodNormalization(**manifest["ood_normalization"])
+        normalization = None if without_monitor else OodNormalization(**manifest["ood_normalization"])
         modules = build_modules(architecture, trained_for)
     except (KeyError, TypeError, ValueError) as error:
         raise ModelError(f"{manifest_path}: incomplete or invalid manifest ({error})") from None
