@@ -11,5 +11,7 @@
       warm_std: 0.5      # not in the paper: samples about the warm start are N(Y_w, warm_std^2) in flow coordinates (logits).
                          # 1.0 before: train.py's first 16 Block hops at K = 128 (fly_hops.py) held their goal 9 times with 0.5, 5 with 1.0
       proposal_fraction: 0.5  # not in the paper: share of the K samples drawn from the flow itself (z ~ N(0, I)); the rest about the warm start
+      warm_only_radius: 1.0    # not in the paper: within this distance of the goal [m] every sample is drawn about the warm start;
+                               # the flow's samples held a vehicle 0.2 m above a Chamber goal (outside r/2) until the time limit
       sampling_dtype: auto     # auto (bfloat16 where the CPU has AMX tiles, else float32), float32 or bfloat16:
                                # the precision of the flow's matrix products only (see flow_mppi.py)

@@ -440,6 +440,11 @@ def test_mppi_node_answers_each_step_once_like_the_seeded_controller(graph):
     np.testing.assert_array_equal(got[0], got[1])
     np.testing.assert_allclose(got[0], expected[0], atol=1e-6)
     np.testing.assert_allclose(got[2], expected[1], atol=1e-5)
+    # Its /diagnostics time the two computed answers, not the repeated one.
+    values = node.diagnostic_values()
+    assert node.step_times.count == 2
+    assert 0.0 < float(values["step_ms_mean"]) <= float(values["step_ms_max"])
+    assert float(values["step_ms_last"]) <= float(values["step_ms_max"])
 
 
 # -- recorder ----------------------------------------------------------------------------------

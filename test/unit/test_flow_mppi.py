@@ -135,10 +135,11 @@ def _batch_commands(room, models, starts, goals, steps, seed=5):
     return np.array(flown)
 
 
-def test_a_batch_of_one_flight_flies_as_the_controller_does(room, models):
+@pytest.mark.parametrize("goal", [[2.0, 1.0, -0.5], [0.8, -0.2, -0.3]], ids=["far", "within-warm-only-radius"])
+def test_a_batch_of_one_flight_flies_as_the_controller_does(room, models, goal):
     """FlowMppiBatch (training's episodes) is FlowMPPI's step: with one flight and the same seed,
-    the same commands as FlowMppiController in float32."""
-    start, goal = dynamics.hover_state([0.5, -0.5, 0.0]), np.array([2.0, 1.0, -0.5])
+    the same commands as FlowMppiController in float32, near the goal (no flow samples) too."""
+    start, goal = dynamics.hover_state([0.5, -0.5, 0.0]), np.array(goal)
     controller = FlowMppiController(room, QUAD, FlowMppiParams(samples=64, sampling_dtype="float32"), COST, models,
                                     torch.Generator().manual_seed(5))
     controller.reset(start, goal)
@@ -148,6 +149,54 @@ def test_a_batch_of_one_flight_flies_as_the_controller_does(room, models):
         state = dynamics.step(state, expected[-1], QUAD)
     flown = _batch_commands(room, models, start[None], goal[None], 6)
     np.testing.assert_allclose(flown[:, 0], np.array(expected), rtol=0, atol=1e-5)
+
+
+class _LeaningSampler:
+    """A proposal that leans: every sample's commands sit above hover (logits + 1), as a flow
+    trained on climbing contexts may propose at a hover."""
+
+    def sample(self, noise: torch.Tensor, embedding: torch.Tensor | None) -> torch.Tensor:
+        return 0.3 * noise + 1.0
+
+
+def _hover_offsets(room, models, warm_only_radius: float) -> np.ndarray:
+    """Distance from the goal [m] over the last 3 s of 8 s of FlowMPPI hovering at it, leaning proposal."""
+    params = FlowMppiParams(samples=256, sampling_dtype="float32", warm_only_radius=warm_only_radius)
+    controller = FlowMppiController(room, QUAD, params, COST, models, torch.Generator().manual_seed(1))
+    controller.sampler = _LeaningSampler()
+    goal = np.array([0.0, 0.0, 0.0])
+    state = dynamics.hover_state(goal)
+    controller.reset(state, goal)
+    offsets = []
+    for index in range(320):
+        state = dynamics.step(state, controller.command(0.025 * index, state), QUAD)
+        offsets.append(np.linalg.norm(state[0:3] - goal))
+    return np.array(offsets[200:])
+
+
+def test_near_the_goal_a_leaning_proposal_does_not_hold_the_vehicle_off_it(room, models):
+    """The weights are the costs' alone, so a leaning flow pulls the hover off the goal, out of
+    the r/2 success radius; within warm_only_radius the samples are the warm start's and it settles."""
+    tolerance = 0.5 * QUAD.radius
+    assert _hover_offsets(room, models, warm_only_radius=0.0).mean() > tolerance
+    held = _hover_offsets(room, models, warm_only_radius=1.0)
+    assert held.max() < tolerance
+
+
+def test_only_the_flights_near_their_goal_skip_the_flow():
+    """propose with warm_only: those flights' rows are all about their warm start, the others' as before."""
+    from underground_ros.core.control.flow_mppi import propose
+
+    params = FlowMppiParams(samples=8, proposal_fraction=0.5, warm_std=0.5)
+    noise = torch.randn((8, 3, 5), generator=torch.Generator().manual_seed(0))
+    warm = torch.randn((3, 5), generator=torch.Generator().manual_seed(1))
+    embedding = torch.zeros((3, 2))
+    y = propose(_LeaningSampler(), params, warm, embedding, noise, torch.tensor([False, True, False]))
+    plain = propose(_LeaningSampler(), params, warm, embedding, noise)
+    torch.testing.assert_close(y[:, [0, 2]], plain[:, [0, 2]])
+    torch.testing.assert_close(y[1:, 1], warm[1] + 0.5 * noise[1:, 1])
+    torch.testing.assert_close(y[0, 1], warm[1])
+    torch.testing.assert_close(plain[4:, 1], 0.3 * noise[4:, 1] + 1.0)
 
 
 def test_a_flight_in_a_batch_does_not_depend_on_the_other_flights(room, models):

@@ -16,6 +16,11 @@ Every control step, from the current state s_1 with goal g:
      warm-started Gaussian, as generative predictive control does, rather than the warm start
      taken through the flow: a trained coupling flow mixes time steps, so neither a shifted
      latent nor the latent of a shifted sequence stays where the flow was trained.)
+   - within ``warm_only_radius`` of the goal every sample is drawn about the warm start (not in
+     the paper). The weights are the costs' alone (Algorithm 1), so a proposal that leans one
+     way pulls the weighted average that way: measured, the Tunnels model's flow samples held
+     a vehicle hovering 0.2 m above a Chamber goal (task 4), outside the r/2 success radius,
+     until the time limit; about the warm start alone it settled within 0.04 m.
    Every y^k is squashed to commands U^k = u_min + (u_max - u_min) sigmoid(y^k + y_hover) in
    R^{H x 4}; all noise is drawn with the controller's own generator.
 3. Rollout with the true model and cost C^k = sum_h c(s_h, U^k_h) (the cost of
@@ -60,7 +65,7 @@ from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
 
-__all__ = ["FlowMppiParams", "FlowMppiController", "FlowMppiBatch", "propose", "resolve_sampling_dtype", "warm_sample_count"]
+__all__ = ["FlowMppiParams", "FlowMppiController", "FlowMppiBatch", "near_goal", "propose", "resolve_sampling_dtype", "warm_sample_count"]
 
 _SAMPLING_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -91,12 +96,17 @@ class FlowMppiParams:
     proposal_fraction: float = 0.5
     """Share of the K samples drawn from the flow's own distribution (z ~ N(0, I)); the rest
     are drawn about the warm start. 0 makes the step MPPI in the flow's coordinates."""
+    warm_only_radius: float = 1.0
+    """Within this distance of the goal [m] all K samples are drawn about the warm start (the flow
+    is not sampled): the terminal hover is where a leaning proposal costs a task (module
+    docstring, step 2). 0 samples the flow everywhere, as the paper does."""
     sampling_dtype: str = "auto"
     """``auto``, ``float32`` or ``bfloat16``: precision of the flow's matrix products only (the
     samples, rollouts, costs and weights stay float32/float64). ``auto`` picks bfloat16 on CPUs
     with AMX-BF16 tiles, where it is several times faster, and float32 elsewhere."""
     def __post_init__(self) -> None:
-        check_numbers(self, positive=("samples", "temperature", "warm_std"), unit_interval=("proposal_fraction",))
+        check_numbers(self, positive=("samples", "temperature", "warm_std"), non_negative=("warm_only_radius",),
+                      unit_interval=("proposal_fraction",))
         if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
             raise InputError(f"FlowMppiParams.sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}, "
                              f"got {self.sampling_dtype!r}")
@@ -109,7 +119,7 @@ def warm_sample_count(params: FlowMppiParams) -> int:
 
 def propose(
     sampler: DenseFlowSampler | CouplingFlow, params: FlowMppiParams, warm_y: torch.Tensor,
-    embedding: torch.Tensor | None, noise: torch.Tensor,
+    embedding: torch.Tensor | None, noise: torch.Tensor, warm_only: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Step 2 of the module docstring: the K proposals y (K, ..., D) in flow coordinates.
 
@@ -117,18 +127,32 @@ def propose(
         sampler: the flow's sampling pass (``sample(noise, embedding)``).
         params: the share of flow samples and the warm start's spread.
         warm_y: warm start (..., D), one per flight.
-        embedding: the flights' context embeddings (..., E); None only when no sample comes from the flow.
+        embedding: the flights' context embeddings (..., E); None: no sample comes from the flow.
         noise: base noise (K, ..., D): its first :func:`warm_sample_count` rows are spread about
             the warm start (row 0 is the warm start itself), the rest go through the flow.
+        warm_only: (...,) bool, the flights near their goal (``warm_only_radius``): all their
+            rows are spread about the warm start; None: none is.
     """
     warm_count = warm_sample_count(params)
+    from_flow = embedding is not None and warm_count < len(noise)
+    std = torch.tensor(params.warm_std, dtype=noise.dtype)
     y = torch.empty_like(noise)
-    if warm_count:
-        torch.addcmul(warm_y, noise[:warm_count], torch.tensor(params.warm_std, dtype=noise.dtype), out=y[:warm_count])
+    torch.addcmul(warm_y, noise[:warm_count] if from_flow else noise, std, out=y[:warm_count] if from_flow else y)
+    if warm_count or not from_flow:
         y[0] = warm_y
-    if warm_count < len(noise):
+    if from_flow:
         y[warm_count:] = sampler.sample(noise[warm_count:], embedding)
+        if warm_only is not None and bool(warm_only.any()):
+            about_warm = torch.addcmul(warm_y, noise[warm_count:], std)
+            y[warm_count:] = torch.where(warm_only[..., None], about_warm, y[warm_count:])
+            if not warm_count:
+                y[0] = torch.where(warm_only[..., None], warm_y, y[0])
     return y
+
+
+def near_goal(params: FlowMppiParams, positions: NDArray[np.float64], goals: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Which flights (...,) are within ``params.warm_only_radius`` of their goal (positions, goals (..., 3) [m])."""
+    return np.linalg.norm(np.asarray(positions) - np.asarray(goals), axis=-1) < params.warm_only_radius
 
 
 class FlowMppiController(SampledSequenceController):
@@ -215,7 +239,8 @@ class FlowMppiController(SampledSequenceController):
         warm_count = warm_sample_count(self.params)
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
         embedding = None
-        if warm_count < count:  # only the flow's samples need the map patch and the context
+        warm_only = bool(near_goal(self.params, state[0:3], self._goal_numpy))
+        if warm_count < count and not warm_only:  # only the flow's samples need the map patch and the context
             if latent is None:
                 latent = self.encode(state[0:3])
             context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype),
@@ -223,7 +248,7 @@ class FlowMppiController(SampledSequenceController):
             embedding = self.flow.embedding(context)
         y = propose(self.sampler, self.params, self._warm_y, embedding, noise)
         weights = torch.from_numpy(self.weigh(state, self.flow.to_controls(y)))
-        self.last_flow_weight = float(weights[warm_count:].sum())
+        self.last_flow_weight = 0.0 if embedding is None else float(weights[warm_count:].sum())
         weighted_y = weights @ y
         self._warm_y = torch.cat((weighted_y[4:], torch.zeros(4, dtype=self.dtype)))
         return self.flow.to_controls(weighted_y)
@@ -268,13 +293,15 @@ class FlowMppiBatch:
             noise = torch.randn((count, flights, self.flow.features), generator=self.generator)
             contexts = context_vector(latents, torch.as_tensor(states, dtype=torch.float32),
                                       torch.as_tensor(goals, dtype=torch.float32))
-            y = propose(self.flow.flow, self.params, self._warm_y[rows], self.flow.embedding(contexts), noise)
+            warm_only = near_goal(self.params, states[:, 0:3], goals)
+            y = propose(self.flow.flow, self.params, self._warm_y[rows], self.flow.embedding(contexts), noise,
+                        torch.from_numpy(warm_only))
             # Sample-major, as the kernel pairs them: sequence k n + j starts from flight j.
             controls = self.flow.to_controls(y).reshape(count * flights, horizon, 4).numpy()
             costs = self.rollout_cost(states, controls, goals).reshape(count, flights)
             weights = np.stack([sample_weights(costs[:, j], self.params.temperature) for j in range(flights)], axis=1)
             weighted_y = torch.einsum("kn,knd->nd", torch.from_numpy(weights.astype(np.float32)), y)
-            self.last_flow_weights[rows] = weights[warm_count:].sum(axis=0)
+            self.last_flow_weights[rows] = np.where(warm_only, 0.0, weights[warm_count:].sum(axis=0))
             self._warm_y[rows] = torch.cat((weighted_y[:, 4:], torch.zeros((flights, 4))), dim=1)
             first = self.flow.to_controls(weighted_y)[:, 0].double().numpy()
         return first

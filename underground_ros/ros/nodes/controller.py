@@ -23,6 +23,7 @@ are the same with or without them.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
@@ -46,7 +47,7 @@ from underground_ros.ros.nodes.base import OK, GraphNode, stamp_ns
 from underground_ros.ros.params import declare_dataclass
 from underground_ros.ros.rollout_markers import RolloutMarkers
 
-__all__ = ["ControllerNode", "command_message", "ROLLOUT_COUNT", "ROLLOUT_EVERY"]
+__all__ = ["ControllerNode", "StepTimes", "command_message", "ROLLOUT_COUNT", "ROLLOUT_EVERY"]
 
 ROLLOUT_COUNT = 16
 """Sampled rollouts shown per publication (evenly spaced over the K samples)."""
@@ -64,6 +65,30 @@ def command_message(command: NDArray[np.float64], stamp) -> JointState:
     msg.name = list(ROTOR_NAMES)
     msg.velocity = [float(v) for v in command[:4]] + [math.nan] * max(0, 4 - command.size)
     return msg
+
+
+class StepTimes:
+    """Wall time of a node's computed answers [s]: the last, the mean and the largest since start."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.total_s = 0.0
+        self.last_s = math.nan
+        self.max_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        """Count one answer that took ``seconds`` of wall time."""
+        self.count += 1
+        self.total_s += seconds
+        self.last_s = seconds
+        self.max_s = max(self.max_s, seconds)
+
+    def diagnostic_values(self) -> dict[str, str]:
+        """``step_ms_last``, ``step_ms_mean``, ``step_ms_max`` [ms], once an answer was computed."""
+        if self.count == 0:
+            return {}
+        return {"step_ms_last": f"{1e3 * self.last_s:.2f}", "step_ms_mean": f"{1e3 * self.total_s / self.count:.2f}",
+                "step_ms_max": f"{1e3 * self.max_s:.2f}"}
 
 
 class ControllerNode(GraphNode):
@@ -88,6 +113,8 @@ class ControllerNode(GraphNode):
         self.needs_reset = False
         self.last_answer: tuple[int, JointState] | None = None
         self.answers = 0
+        self.step_times = StepTimes()
+        """Wall time of each computed answer (not of a repeated one)."""
         self._cmd = self.create_publisher(JointState, topics.controller_cmd(self.namespace),
                                           topics.publisher_qos(topics.controller_cmd(self.namespace)))
         self._rollouts = None
@@ -152,7 +179,9 @@ class ControllerNode(GraphNode):
         except ValueError as error:
             self.get_logger().warning(f"ignored request: {error}")
             return
+        start = time.perf_counter()
         self.answer(msg, state)
+        self.step_times.add(time.perf_counter() - start)
 
     def time_in_flight(self, msg: Odometry) -> float:
         """Time since the flight started [s] (what the episode runner passes to ``command``)."""
@@ -193,7 +222,8 @@ class ControllerNode(GraphNode):
         self.rollouts_published += 1
 
     def diagnostic_values(self) -> dict[str, str]:
-        values = {"answers": str(self.answers), "mode": str(getattr(self.controller, "mode", ""))}
+        values = {"answers": str(self.answers), "mode": str(getattr(self.controller, "mode", "")),
+                  **self.step_times.diagnostic_values()}
         if self._rollouts is not None:
             values["rollouts_published"] = str(self.rollouts_published)
         return values
