@@ -26,3 +26,4 @@
       min_replan_interval_s: 1.0       # at most one tracking-error re-plan per this interval [s]
       hover_retry_interval_s: 2.0      # after a failed plan, hover here and plan again after this long [s]
       hover_retry_max_interval_s: 16.0 # the wait doubles after each failed retry, up to this [s]
+      brake_deceleration: 4.0          # a hover taken up at speed brakes straight ahead at this deceleration [m/s^2]

@@ -359,3 +359,82 @@ def test_a_handover_far_from_the_old_plan_hovers_where_the_vehicle_is_until_the_
     assert np.linalg.norm(state[6:9]) < 0.2  # braked into a hover
     assert np.linalg.norm(state[:3] - elsewhere[:3]) < 1.5  # near the handover, not back on the old plan
     assert np.linalg.norm(state[:3] - start) > 2.0
+
+
+# -- the hover after a failed plan, taken up at speed -------------------------------------------
+
+
+def _open_room(wall_x: float | None = None):
+    """A 20 m room of free space centred on the origin (core frame), with a wall across x >= wall_x."""
+    from underground_ros.core.mapping.sdf import SignedDistanceField
+    from underground_ros.core.mapping.voxels import VoxelGrid
+
+    resolution, lower = 0.2, np.full(3, -10.0)
+    occupied = np.ones((100, 100, 100), dtype=bool)
+    occupied[5:95, 5:95, 5:95] = False
+    if wall_x is not None:
+        occupied[int(round((wall_x - lower[0]) / resolution)):, :, :] = True
+    return SignedDistanceField.from_grid(VoxelGrid(occupied, lower, resolution))
+
+
+def test_a_braking_reference_stops_straight_ahead_at_the_deceleration():
+    """Against the closed form: from v = 7 m/s at a = 4 m/s^2 it stops v^2 / 2a = 6.125 m on, in v / a = 1.75 s,
+    level and at the heading; its positions move at its velocities; at rest it is the hover where the vehicle is."""
+    from underground_ros.core.control.safety import braking_reference
+
+    state = dynamics.hover_state(np.array([1.0, 2.0, -3.0]), yaw=0.7)
+    direction = np.array([0.6, 0.8, 0.0])
+    state[6:9] = 7.0 * direction
+    state[4:6] = (0.3, -0.2)
+    states = braking_reference(state, 4.0, QUAD.dt)
+    np.testing.assert_allclose(states[0, 0:3], state[0:3])
+    np.testing.assert_allclose(states[0, 6:9], state[6:9])
+    np.testing.assert_allclose(states[-1, 0:3], state[0:3] + 6.125 * direction, atol=1e-9)
+    np.testing.assert_allclose(states[-1, 6:12], 0.0, atol=1e-9)
+    assert len(states) == int(np.ceil(1.75 / QUAD.dt)) + 1
+    assert np.all(states[:, 3] == 0.7) and np.all(states[:, 4:6] == 0.0)
+    midpoint_velocity = 0.5 * (states[1:, 6:9] + states[:-1, 6:9])
+    np.testing.assert_allclose(np.diff(states[:, 0:3], axis=0), midpoint_velocity * QUAD.dt, atol=1e-9)
+    speeds = np.linalg.norm(states[:, 6:9], axis=1)
+    assert np.all(np.diff(speeds) <= 1e-12) and np.all(-np.diff(speeds) <= 4.0 * QUAD.dt + 1e-9)
+    at_rest = braking_reference(dynamics.hover_state(np.zeros(3), yaw=0.2), 4.0, QUAD.dt)
+    np.testing.assert_allclose(at_rest, dynamics.hover_state(np.zeros(3), yaw=0.2)[None, :])
+
+
+def _fly_failed_handover(field, speed: float, seconds: float = 4.0) -> np.ndarray:
+    """Take over a vehicle flying +x at ``speed`` [m/s] with a planner whose plans never converge;
+    the states (N, 12) of ``seconds`` of flight."""
+    failing = SafetyPlanner(field, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0))
+    controller = SafetyController(QUAD, TRACKER, REPLANNING, failing, field=field)
+    state = dynamics.hover_state(np.array([-6.0, 0.0, 0.0]))
+    state[6] = speed
+    controller.reset(state, np.array([-6.0, 6.0, 0.0]))
+    assert controller.status.startswith("hover")
+    states = [state]
+    for step in range(int(round(seconds / QUAD.dt))):
+        states.append(dynamics.step(states[-1], controller.command(step * QUAD.dt, states[-1]), QUAD))
+    return np.array(states)
+
+
+def test_a_hover_taken_up_at_speed_brakes_ahead_and_stays_upright():
+    """A handover at 7 m/s whose plan fails: the vehicle brakes to rest about v^2 / 2a ahead with
+    moderate tilt. Holding the point where the hover began instead pitched vehicles through 90
+    degrees and into the floor (Pillars task 6, Tunnels tasks 8 and 12 of the benchmark)."""
+    field = _open_room()
+    states = _fly_failed_handover(field, 7.0)
+    tilt = np.arccos(np.clip(np.cos(states[:, 4]) * np.cos(states[:, 5]), -1.0, 1.0))
+    assert tilt.max() < 0.8
+    assert field.query(states[:, 0:3]).min() > QUAD.radius
+    assert np.linalg.norm(states[-1, 6:9]) < 0.3
+    stop = -6.0 + 7.0**2 / (2 * REPLANNING.brake_deceleration)
+    assert abs(states[-1, 0] - stop) < 1.0 and np.abs(states[-1, 1:3]).max() < 0.5
+
+
+def test_a_braking_line_into_rock_brakes_harder_and_stops_before_it():
+    """A wall 4.5 m ahead of a 7 m/s handover, inside the 6.1 m the configured deceleration needs:
+    the line taken is a harder one that stops clear of it."""
+    field = _open_room(wall_x=-1.5)
+    states = _fly_failed_handover(field, 7.0)
+    assert field.query(states[:, 0:3]).min() > QUAD.radius
+    assert states[:, 0].max() < -1.5 - QUAD.radius
+    assert np.linalg.norm(states[-1, 6:9]) < 0.3

@@ -37,7 +37,7 @@ def build_safety_controller(sdf: SignedDistanceField, quadrotor: QuadrotorParams
     scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
     tracker = load_params(TrackerParams, "tracker")
     replanning = load_params(SafetySettings, "replanning", CONFIG_DIR / "tracker.yaml")
-    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp))
+    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp), field=sdf)
 
 
 def build_controller(

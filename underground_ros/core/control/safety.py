@@ -4,7 +4,8 @@ It plans on ``reset`` and re-plans from wherever the vehicle is when asked
 (:meth:`SafetyController.request_replan`, e.g. when it takes over from the learned controller),
 when the goal changes, and when the position tracking error grows past a bound. A plan whose
 SCP did not converge, or that comes too close to rock, is never flown: the controller then
-holds a hover at the current position, says so in :attr:`SafetyController.status`, and plans
+holds a hover (where the vehicle is, or, moving, where it comes to rest braking straight ahead:
+:func:`braking_reference`), says so in :attr:`SafetyController.status`, and plans
 again from where it is after ``hover_retry_interval_s``, doubling the wait after each failed
 retry up to ``hover_retry_max_interval_s`` (a plan from a fast state that failed usually
 converges once the vehicle has slowed into the hover; one that fails from rest fails alike
@@ -43,11 +44,12 @@ from numpy.typing import NDArray
 
 from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
 from underground_ros.core.errors import InputError
+from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, TrackerParams, check_numbers
 from underground_ros.core.planning.planner import SafetyPlan, plan_rejection
 from underground_ros.core.vehicle import dynamics
 
-__all__ = ["PlanSource", "SafetyController", "SafetySettings"]
+__all__ = ["PlanSource", "SafetyController", "SafetySettings", "braking_reference"]
 
 LOG = logging.getLogger(__name__)
 
@@ -64,10 +66,46 @@ class SafetySettings:
     """While holding a hover after a failed plan, plan again from the current state after this long [s]."""
     hover_retry_max_interval_s: float = 16.0
     """The wait doubles after each failed retry up to this [s]."""
+    brake_deceleration: float = 4.0
+    """A hover taken up at speed is reached by braking straight along the velocity at this
+    deceleration [m/s^2] (about 22 degrees of tilt), not by tracking the point where it began;
+    where that line comes within the vehicle radius of rock (with the map known), at 1.5, 2 or
+    3 times it (the first whose line is clear; the last if none is)."""
 
     def __post_init__(self) -> None:
-        check_numbers(self, positive=("replan_error_m", "hover_retry_interval_s", "hover_retry_max_interval_s"),
+        check_numbers(self, positive=("replan_error_m", "hover_retry_interval_s", "hover_retry_max_interval_s",
+                                      "brake_deceleration"),
                       non_negative=("min_replan_interval_s",))
+
+
+BRAKE_MIN_SPEED = 0.05
+"""Below this speed [m/s] a hover is held where the vehicle is (no braking reference)."""
+
+
+def braking_reference(state: NDArray[np.float64], deceleration: float, dt: float) -> NDArray[np.float64]:
+    """Reference states (N, 12) [core NED] from ``state`` (12,) to rest: braking straight along
+    its velocity at ``deceleration`` [m/s^2], level, at its heading, then a hover where it stops.
+
+    The position after t [s] is p + v_hat (|v| t - a t^2 / 2) until t = |v| / a, so a vehicle handed
+    over at 7 m/s stops 6.1 m further on in 1.75 s (a = 4) instead of being pulled back to where the
+    hover began: that manoeuvre pitched the vehicle through 90 degrees (the Euler model's
+    singularity) and into the floor (Pillars task 6, Tunnels tasks 8 and 12).
+    """
+    state = np.asarray(state, dtype=np.float64)
+    velocity = state[6:9]
+    speed = float(np.linalg.norm(velocity))
+    hover = dynamics.hover_state(state[:3], yaw=float(state[3]))
+    if speed < BRAKE_MIN_SPEED:
+        return hover[None, :]
+    direction = velocity / speed
+    stop_s = speed / deceleration
+    times = np.arange(int(np.ceil(stop_s / dt)) + 1) * dt
+    times = np.minimum(times, stop_s)
+    travelled = speed * times - 0.5 * deceleration * times**2
+    states = np.tile(hover, (len(times), 1))
+    states[:, 0:3] = state[:3] + travelled[:, None] * direction
+    states[:, 6:9] = (speed - deceleration * times)[:, None] * direction
+    return states
 
 
 class PlanSource(Protocol):
@@ -82,6 +120,10 @@ class PlanSource(Protocol):
         """
 
 
+BRAKE_FACTORS = (1.0, 1.5, 2.0, 3.0)
+"""Multiples of ``brake_deceleration`` tried, in order, for a braking line clear of rock."""
+
+
 class SafetyController:
     """Plans and tracks; implements the episode runner's controller interface.
 
@@ -92,13 +134,16 @@ class SafetyController:
         planner: where plans come from.
         fly_while_planning: command every step while a plan is pending (see the module
             docstring); ``False``: a step whose plan is pending gets ``None``.
+        field: the map, for a braking line clear of rock (``brake_deceleration``); None: the
+            configured deceleration always.
     """
 
     mode = "safety"
 
     def __init__(self, quadrotor: QuadrotorParams, tracker: TrackerParams, settings: SafetySettings,
-                 planner: PlanSource, fly_while_planning: bool = False):
+                 planner: PlanSource, fly_while_planning: bool = False, field: SignedDistanceField | None = None):
         self.fly_while_planning = fly_while_planning
+        self.field = field
         self.quadrotor = quadrotor
         self.tracker_params = tracker
         self.settings = settings
@@ -174,11 +219,20 @@ class SafetyController:
         self._replan(np.asarray(state, dtype=np.float64), raise_errors=False)
 
     def _track_hover_at(self, state: NDArray[np.float64]) -> None:
-        """Make a hover at ``state``'s position and heading the reference."""
-        self._reference_states = dynamics.hover_state(state[:3], yaw=float(state[3]))[None, :]
-        self._reference_controls = np.zeros((0, 4))
+        """Make a hover at ``state``'s heading the reference: where the vehicle is, or, moving,
+        where it stops braking straight ahead (:func:`braking_reference`)."""
+        self._reference_states = self._braking_line(state)
+        self._reference_controls = np.zeros((0, 4))  # hover commands throughout (the window pads with them)
         self._plan_step = self._step
         self._previous = None
+
+    def _braking_line(self, state: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:func:`braking_reference` at the gentlest of :data:`BRAKE_FACTORS` whose line stays clear of rock."""
+        for factor in BRAKE_FACTORS:
+            states = braking_reference(state, factor * self.settings.brake_deceleration, self.quadrotor.dt)
+            if self.field is None or len(states) == 1 or float(self.field.query(states[:, :3]).min()) > self.quadrotor.radius:
+                break
+        return states
 
     def _hold_here(self, state: NDArray[np.float64], reason: str) -> None:
         self._track_hover_at(state)

@@ -135,7 +135,7 @@ class TrackerNode(ControllerNode):
 
     def build(self, sdf: SignedDistanceField) -> SafetyController:
         return SafetyController(self.quadrotor, self.tracker, self.replanning, self.remote,
-                                fly_while_planning=self.settings.realtime)
+                                fly_while_planning=self.settings.realtime, field=sdf)
 
     def prepare(self) -> None:
         """Load the tracker's compiled kernels before reporting ready (``SafetyController.compile``)."""
