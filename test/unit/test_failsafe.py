@@ -85,3 +85,24 @@ def test_a_vehicle_that_looped_is_held_as_the_same_attitude_named_canonically(se
     final = fly(hold.command, looped, 12.0)[-1]
     assert np.linalg.norm(final[6:9]) < 0.05 and np.abs(final[9:12]).max() < 0.02
     assert np.linalg.norm(final[0:3] - looped[0:3]) < 4.0
+
+
+def test_a_hold_engaged_at_speed_stops_ahead_upright():
+    """Engaged at 7 m/s in open space, the hold brakes to rest v^2 / 2a ahead with moderate tilt and
+    a small loss of height; holding the engage point itself (brake_deceleration 0) turns the
+    vehicle back through 91 degrees of tilt and loses 5.7 m."""
+    import dataclasses
+
+    state = dynamics.hover_state(np.zeros(3), yaw=0.3)
+    state[6:9] = 7.0 * np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    hold = HoverHold(QUAD, FAILSAFE)
+    states = fly(hold.command, state, 8.0)
+    tilt = np.arccos(np.clip(np.cos(states[:, 4]) * np.cos(states[:, 5]), -1.0, 1.0))
+    stop = state[0:3] + 49.0 / (2.0 * FAILSAFE.brake_deceleration) * state[6:9] / 7.0
+    assert tilt.max() < 1.0 and np.abs(states[:, 2]).max() < 2.0
+    assert np.linalg.norm(states[-1, 0:3] - stop) < 0.5 and np.linalg.norm(states[-1, 6:9]) < 0.3
+    old = HoverHold(QUAD, dataclasses.replace(FAILSAFE, brake_deceleration=0.0))
+    turned_back = fly(old.command, state, 8.0)
+    np.testing.assert_allclose(old.reference[0:3], 0.0)
+    old_tilt = np.arccos(np.clip(np.cos(turned_back[:, 4]) * np.cos(turned_back[:, 5]), -1.0, 1.0))
+    assert old_tilt.max() > 1.4

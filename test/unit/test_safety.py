@@ -380,7 +380,7 @@ def _open_room(wall_x: float | None = None):
 def test_a_braking_reference_stops_straight_ahead_at_the_deceleration():
     """Against the closed form: from v = 7 m/s at a = 4 m/s^2 it stops v^2 / 2a = 6.125 m on, in v / a = 1.75 s,
     level and at the heading; its positions move at its velocities; at rest it is the hover where the vehicle is."""
-    from underground_ros.core.control.safety import braking_reference
+    from underground_ros.core.control.braking import braking_reference
 
     state = dynamics.hover_state(np.array([1.0, 2.0, -3.0]), yaw=0.7)
     direction = np.array([0.6, 0.8, 0.0])

@@ -22,7 +22,7 @@ A controller whose answer is not finite, that does not answer (lock-step: within
 whose node is gone, or whose node sent no ``/diagnostics`` heartbeat for ``heartbeat_timeout_s``
 of wall time (killed, or hung: SIGSTOP, a blocked call) is dropped for ``retry_after_s`` of sim time: the other one flies, and
 with neither the vehicle flies the failsafe hold (:class:`HoverHold`: attitude and position held
-about where the hover began).
+where the vehicle stops braking straight ahead from where the hover began).
 """
 
 from __future__ import annotations
