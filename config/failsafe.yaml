@@ -1,6 +1,7 @@
 # The failsafe hover hold (underground_ros/core/control/failsafe.py; not in the paper): an LQR
 # about hover that holds attitude and position where the vehicle stops braking straight ahead
-# from where it engaged. It flies the supervisor's hover mode and the realtime simulator's steps without a fresh command; bag analysis replays it.
+# from where it engaged. It flies the supervisor's hover mode and the realtime simulator's steps
+# without a fresh command; bag analysis replays it.
 /**:
   ros__parameters:
     failsafe:

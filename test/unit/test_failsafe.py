@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -91,8 +93,6 @@ def test_a_hold_engaged_at_speed_stops_ahead_upright():
     """Engaged at 7 m/s in open space, the hold brakes to rest v^2 / 2a ahead with moderate tilt and
     a small loss of height; holding the engage point itself (brake_deceleration 0) turns the
     vehicle back through 91 degrees of tilt and loses 5.7 m."""
-    import dataclasses
-
     state = dynamics.hover_state(np.zeros(3), yaw=0.3)
     state[6:9] = 7.0 * np.array([np.cos(0.3), np.sin(0.3), 0.0])
     hold = HoverHold(QUAD, FAILSAFE)

@@ -134,19 +134,13 @@ def propose(
             rows are spread about the warm start; None: none is.
     """
     warm_count = warm_sample_count(params)
-    from_flow = embedding is not None and warm_count < len(noise)
-    std = torch.tensor(params.warm_std, dtype=noise.dtype)
-    y = torch.empty_like(noise)
-    torch.addcmul(warm_y, noise[:warm_count] if from_flow else noise, std, out=y[:warm_count] if from_flow else y)
-    if warm_count or not from_flow:
-        y[0] = warm_y
-    if from_flow:
-        y[warm_count:] = sampler.sample(noise[warm_count:], embedding)
-        if warm_only is not None and bool(warm_only.any()):
-            about_warm = torch.addcmul(warm_y, noise[warm_count:], std)
-            y[warm_count:] = torch.where(warm_only[..., None], about_warm, y[warm_count:])
-            if not warm_count:
-                y[0] = torch.where(warm_only[..., None], warm_y, y[0])
+    y = torch.addcmul(warm_y, noise, torch.tensor(params.warm_std, dtype=noise.dtype))  # every row about the warm start
+    y[0] = warm_y
+    if embedding is not None and warm_count < len(noise):
+        flow_y = sampler.sample(noise[warm_count:], embedding)
+        if warm_only is not None:  # those flights keep their rows about the warm start
+            flow_y = torch.where(warm_only[..., None], y[warm_count:], flow_y)
+        y[warm_count:] = flow_y
     return y
 
 
