@@ -11,6 +11,8 @@
       horizon: 50              # H (Table II): 1.25 s at dt = 0.025 s
       temperature: 20.0        # lambda (Table II), used as softmax(-(C - min C) / lambda) (see mppi.py)
       variance_fraction: 0.25  # proposal variance = (u_max - u_min) / 4 (III-A)
+      settle_radius: 0.5       # not in the paper: within this distance of the goal [m] the variance is
+      settle_variance_fraction: 0.02  # this fraction (sigma 0.28): at sigma 1 a hover on a goal 2r from rock settled 0.32 m off it
     # Not in the paper (it gives no cost weights). Scale chosen for lambda = 20: being 1 m closer
     # to the goal for the whole horizon is worth 500, a step in rock 3000. Weaker goal weights
     # (1-3 per m) left the averaged sequence too flat to beat the downward bias of clamping
@@ -39,5 +41,6 @@
       brake_lookahead: false    # also charge rock at the stopping point straight ahead
       collision_cost: 3000.0  # W_col per step with sdf <= r
       barrier_margin: 0.3       # delta [m] of clearance beyond r
+      goal_relative_barrier: true  # the margin is at most the goal's clearance beyond r (at least 0.05 m), so the goal's hover costs no barrier
       barrier_weight: 60.0     # w_bar per step at contact
       control_weight: 0.03     # w_u per rotor and step, on (u - u_hover)^2

@@ -199,6 +199,19 @@ def test_only_the_flights_near_their_goal_skip_the_flow():
     torch.testing.assert_close(plain[4:, 1], 0.3 * noise[4:, 1] + 1.0)
 
 
+def test_the_flights_settling_on_their_goal_spread_less_about_the_warm_start():
+    """propose with settling: those flights' warm-start rows spread settle_warm_std, the others' warm_std."""
+    from underground_ros.core.control.flow_mppi import propose
+
+    params = FlowMppiParams(samples=8, proposal_fraction=0.5, warm_std=0.5, settle_warm_std=0.2)
+    noise = torch.randn((8, 3, 5), generator=torch.Generator().manual_seed(0))
+    warm = torch.randn((3, 5), generator=torch.Generator().manual_seed(1))
+    y = propose(_LeaningSampler(), params, warm, torch.zeros((3, 2)), noise, settling=torch.tensor([False, True, False]))
+    torch.testing.assert_close(y[1:4, [0, 2]], warm[[0, 2]] + 0.5 * noise[1:4, [0, 2]])
+    torch.testing.assert_close(y[1:4, 1], warm[1] + 0.2 * noise[1:4, 1])
+    torch.testing.assert_close(y[4:], 0.3 * noise[4:] + 1.0)  # the flow's rows are the flow's
+
+
 def test_a_flight_in_a_batch_does_not_depend_on_the_other_flights(room, models):
     """Each flight's proposal, weights and warm start are its own: changing the other flights'
     states and goals changes none of flight 0's commands (the noise is drawn in the same order)."""

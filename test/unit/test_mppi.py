@@ -159,3 +159,47 @@ def test_with_the_yaw_rate_term_mppi_flies_the_hop_without_spinning(room):
     result = fly_episode(controller, start, goal, room, QUAD, EpisodeRules(time_limit_s=20.0))
     assert result.success and not result.collision, result.metrics()
     assert np.abs(result.states[:, 11]).max() < 2.0  # [rad/s]
+
+
+# A goal in a corner of the room, 2r from both walls as stored tasks' goals may be (the walls' faces
+# are 0.5125 m away by the field's interpolant).
+CORNER_GOAL = np.array([4.45, 4.45, 0.0])
+
+
+def test_the_hover_cost_is_lowest_at_a_goal_near_rock(room):
+    """With the goal-relative barrier the cost of hovering has its minimum at the goal itself; a plain
+    barrier margin puts the minimum away from the walls (the mutation check)."""
+    base = load_params(CostParams, "cost", CONFIG)
+    offsets = np.linspace(-0.2, 0.2, 41)
+    grid_x, grid_y = (axis.ravel() for axis in np.meshgrid(offsets, offsets, indexing="ij"))
+    states = torch.zeros(len(grid_x), 1, 12, dtype=torch.float64)
+    states[:, 0, 0] = torch.as_tensor(CORNER_GOAL[0] + grid_x)
+    states[:, 0, 1] = torch.as_tensor(CORNER_GOAL[1] + grid_y)
+    hover = torch.full((len(grid_x), 1, 4), QUAD.hover_command, dtype=torch.float64)
+    lowest = {}
+    for relative in (True, False):
+        cost = TrajectoryCost(TorchSdf(room, torch.float64), QUAD, dataclasses.replace(base, goal_relative_barrier=relative))
+        best = int(cost(states, hover, torch.as_tensor(CORNER_GOAL)).argmin())
+        lowest[relative] = np.hypot(grid_x[best], grid_y[best])
+    assert lowest[True] == pytest.approx(0.0, abs=1e-9)
+    assert lowest[False] > 0.03
+
+
+def _settled_fraction(room, settle_radius: float) -> float:
+    """The share of the last 3 s of a 6 s hover on CORNER_GOAL spent within the r/2 success radius."""
+    params = MppiParams(samples=256, horizon=50, settle_radius=settle_radius)
+    controller = MppiController(room, QUAD, params, load_params(CostParams, "cost", CONFIG), torch.Generator().manual_seed(0))
+    state = dynamics.hover_state(CORNER_GOAL)
+    controller.reset(state, CORNER_GOAL)
+    distances = []
+    for step in range(240):
+        state = dynamics.step(state, controller.command(step * QUAD.dt, state), QUAD)
+        distances.append(np.linalg.norm(state[0:3] - CORNER_GOAL))
+    return float((np.array(distances[120:]) <= 0.5 * QUAD.radius).mean())
+
+
+def test_mppi_settles_on_a_goal_near_rock_with_its_settling_variance(room):
+    """Within settle_radius the proposal narrows; at the paper's sigma = 1 throughout, the samples that reach
+    the walls weigh the hover away from them (the mutation check)."""
+    assert _settled_fraction(room, settle_radius=0.5) > 0.95
+    assert _settled_fraction(room, settle_radius=0.0) < 0.8

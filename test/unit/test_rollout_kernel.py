@@ -57,7 +57,9 @@ def reference(field: SignedDistanceField, cost_params: CostParams, starts: np.nd
             clearance.abs().min(-1).values.double().numpy())
 
 
-def random_problem(rng: np.random.Generator, field: SignedDistanceField, contexts: int, count: int, horizon: int):
+def random_problem(rng: np.random.Generator, field: SignedDistanceField, contexts: int, count: int, horizon: int,
+                   goal_distance: float = 2.0 * QUAD.radius):
+    """Random starts, commands and goals whose distance to rock exceeds ``goal_distance`` [m] (2r: geodesic goals must be free)."""
     low, high = field.lower, field.upper
     span = high - low
     # Starts anywhere in the box and up to 10% beyond it (the field outside the grid is rock).
@@ -66,7 +68,7 @@ def random_problem(rng: np.random.Generator, field: SignedDistanceField, context
     starts[:, 6:9] = rng.normal(0.0, 2.0, size=(contexts, 3))
     starts[:, 9:12] = rng.normal(0.0, 0.5, size=(contexts, 3))
     candidates = rng.uniform(low, high, size=(200 * contexts, 3))
-    goals = candidates[field.query(candidates) > 2.0 * QUAD.radius][:contexts]  # geodesic goals must be free
+    goals = candidates[field.query(candidates) > goal_distance][:contexts]
     assert len(goals) == contexts
     controls = np.clip(QUAD.hover_command + rng.normal(0.0, 0.4, size=(count, horizon, 4)), QUAD.u_min, QUAD.u_max)
     return starts, controls.astype(np.float32), goals
@@ -78,8 +80,12 @@ def test_fused_costs_equal_the_torch_reference_on_random_maps(seed: int) -> None
     field = random_field(rng)
     cost_params = CostParams(yaw_rate_weight=float(rng.choice([0.0, 5.0])), goal_term=str(rng.choice(["geodesic", "euclidean"])),
                              brake_weight=float(rng.choice([0.0, 50.0])), brake_lookahead=seed % 2 == 1,
-                             tilt_weight=200.0 if seed % 3 == 0 else 0.0)
-    starts, controls, goals = random_problem(rng, field, contexts=4, count=256, horizon=int(rng.integers(5, 51)))
+                             tilt_weight=200.0 if seed % 3 == 0 else 0.0, goal_relative_barrier=seed % 3 != 1)
+    # Euclidean goals may lie closer to rock than the barrier's margin, where the goal-relative
+    # barrier narrows it, down to its floor.
+    goal_distance = 2.0 * QUAD.radius if cost_params.geodesic else QUAD.radius + 0.02
+    starts, controls, goals = random_problem(rng, field, contexts=4, count=256, horizon=int(rng.integers(5, 51)),
+                                             goal_distance=goal_distance)
     costs, clearances = FusedRolloutCost(field, QUAD, cost_params).costs_and_clearances(starts, controls, goals)
     # The kernel computes in float64: against the float64 reference it agrees to rounding; the
     # float32 reference carries its own rounding (positions off by up to 1e-5 m after 50 steps,

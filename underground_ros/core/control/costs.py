@@ -49,9 +49,16 @@ the signed distance field [m] and r the vehicle radius [m]:
                   block passed close by). Head-on at a flat wall the two shortfalls are equal.
     c_collision = W_col [phi(p) <= r]                               W_col [-]
                   (the task's collision rule; a step spent inside rock costs W_col)
-    c_barrier   = w_bar (max(0, 1 - (phi(p) - r) / delta))^2        w_bar [-], delta [m]
-                  (soft barrier from delta metres of clearance down to contact; it gives the
-                  differentiable training loss a gradient where the indicator has none)
+    c_barrier   = w_bar (max(0, 1 - (phi(p) - r) / delta_g))^2      w_bar [-], delta [m]
+                  (soft barrier from delta_g metres of clearance down to contact; it gives the
+                  differentiable training loss a gradient where the indicator has none).
+                  With ``goal_relative_barrier``, delta_g = clip(phi(g) - r, delta_min, delta),
+                  delta_min = 0.05 m: the barrier starts at the goal's own clearance where that
+                  is less than r + delta, so hovering at the goal costs no barrier and the cost
+                  is lowest there. Stored tasks have goals 2r from rock; with a plain delta the
+                  barrier's push outweighed the goal term's pull, and a hover settled 0.13 m
+                  away from such a goal (Pillars task 16), outside the r/2 success radius.
+                  Otherwise delta_g = delta.
     c_control   = w_u |u - u_hover|^2                               w_u [-]
                   (effort as deviation from the hover command u_hover = m g / (4 k))
 
@@ -64,15 +71,18 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import torch
 
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
 
-__all__ = ["CostParams", "TrajectoryCost", "GOAL_TERMS"]
+__all__ = ["CostParams", "TrajectoryCost", "GOAL_TERMS", "MIN_BARRIER_MARGIN", "barrier_margin_at"]
 
 GOAL_TERMS = ("geodesic", "euclidean")
+MIN_BARRIER_MARGIN = 0.05
+"""delta_min: the goal-relative barrier's narrowest margin [m] (a goal closer than r + delta_min to rock)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +129,9 @@ class CostParams:
     """W_col: cost of one step with phi(p) <= r [-]."""
     barrier_margin: float = 0.3
     """delta: clearance beyond r over which the soft barrier rises from 0 [m]."""
+    goal_relative_barrier: bool = True
+    """Whether the barrier's margin is at most the goal's own clearance, so hovering at the goal
+    costs no barrier (delta_g in the module docstring); False: the margin is delta everywhere."""
     barrier_weight: float = 60.0
     """w_bar: soft-barrier cost at contact (phi(p) = r), per step [-]."""
     control_weight: float = 0.03
@@ -135,6 +148,20 @@ class CostParams:
     def geodesic(self) -> bool:
         """Whether the goal term adds the detour through free space."""
         return self.goal_term == "geodesic"
+
+
+def barrier_margin_at(params: CostParams, goal_clearance):
+    """delta_g [m] for a goal whose clearance phi(g) - r is ``goal_clearance`` [m] (float, array or tensor, any shape).
+
+    ``params.barrier_margin`` when ``goal_relative_barrier`` is off, else the clearance clipped
+    to [MIN_BARRIER_MARGIN, barrier_margin]; arrays and tensors keep their type and shape.
+    """
+    if not params.goal_relative_barrier:
+        return goal_clearance * 0.0 + params.barrier_margin
+    low, high = min(MIN_BARRIER_MARGIN, params.barrier_margin), params.barrier_margin
+    if isinstance(goal_clearance, torch.Tensor):
+        return torch.clamp(goal_clearance, min=low, max=high)
+    return np.clip(goal_clearance, low, high)
 
 
 class TrajectoryCost:
@@ -209,7 +236,8 @@ class TrajectoryCost:
                 shortfall = torch.maximum(shortfall, overshoot)
             total = total + shortfall.square() * p.brake_weight
         total = total + (clearance <= 0).to(states.dtype) * p.collision_cost
-        total = total + torch.clamp(1.0 - clearance / p.barrier_margin, min=0.0).square() * p.barrier_weight
+        margin = barrier_margin_at(p, self.sdf.query(goal).to(states.dtype) - self._radius)
+        total = total + torch.clamp(1.0 - clearance / margin, min=0.0).square() * p.barrier_weight
 
         total = total + (controls - self._hover).square().sum(-1) * p.control_weight
         return total

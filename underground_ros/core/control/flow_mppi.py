@@ -21,6 +21,10 @@ Every control step, from the current state s_1 with goal g:
      way pulls the weighted average that way: measured, the Tunnels model's flow samples held
      a vehicle hovering 0.2 m above a Chamber goal (task 4), outside the r/2 success radius,
      until the time limit; about the warm start alone it settled within 0.04 m.
+   - within ``settle_radius`` of the goal the spread about the warm start is
+     ``settle_warm_std`` (0.3, about 0.28 in commands, as MPPI's settling sigma; not in the
+     paper): a vehicle held on Tunnels task 5's goal, 0.25 m of clearance beyond r, settled
+     0.13 m off it with 0.5 and 0.08 m with 0.3 and the cost's goal-relative barrier.
    Every y^k is squashed to commands U^k = u_min + (u_max - u_min) sigmoid(y^k + y_hover) in
    R^{H x 4}; all noise is drawn with the controller's own generator.
 3. Rollout with the true model and cost C^k = sum_h c(s_h, U^k_h) (the cost of
@@ -55,7 +59,7 @@ import torch
 from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams
-from underground_ros.core.control.mppi import SampledSequenceController, sample_weights
+from underground_ros.core.control.mppi import SampledSequenceController, sample_weights, within_radius
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.errors import InputError
 from underground_ros.core.learning.flows import ControlFlow, CouplingFlow, DenseFlowSampler, context_vector
@@ -100,12 +104,18 @@ class FlowMppiParams:
     """Within this distance of the goal [m] all K samples are drawn about the warm start (the flow
     is not sampled): the terminal hover is where a leaning proposal costs a task (module
     docstring, step 2). 0 samples the flow everywhere, as the paper does."""
+    settle_radius: float = 0.5
+    """Within this distance of the goal [m] the samples about the warm start spread
+    ``settle_warm_std`` (not in the paper; 0: never), as MPPI's ``settle_radius``."""
+    settle_warm_std: float = 0.3
+    """sigma_w within ``settle_radius`` of the goal, in flow coordinates (logits)."""
     sampling_dtype: str = "auto"
     """``auto``, ``float32`` or ``bfloat16``: precision of the flow's matrix products only (the
     samples, rollouts, costs and weights stay float32/float64). ``auto`` picks bfloat16 on CPUs
     with AMX-BF16 tiles, where it is several times faster, and float32 elsewhere."""
     def __post_init__(self) -> None:
-        check_numbers(self, positive=("samples", "temperature", "warm_std"), non_negative=("warm_only_radius",),
+        check_numbers(self, positive=("samples", "temperature", "warm_std", "settle_warm_std"),
+                      non_negative=("warm_only_radius", "settle_radius"),
                       unit_interval=("proposal_fraction",))
         if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
             raise InputError(f"FlowMppiParams.sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}, "
@@ -120,6 +130,7 @@ def warm_sample_count(params: FlowMppiParams) -> int:
 def propose(
     sampler: DenseFlowSampler | CouplingFlow, params: FlowMppiParams, warm_y: torch.Tensor,
     embedding: torch.Tensor | None, noise: torch.Tensor, warm_only: torch.Tensor | None = None,
+    settling: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Step 2 of the module docstring: the K proposals y (K, ..., D) in flow coordinates.
 
@@ -132,9 +143,14 @@ def propose(
             the warm start (row 0 is the warm start itself), the rest go through the flow.
         warm_only: (...,) bool, the flights near their goal (``warm_only_radius``): all their
             rows are spread about the warm start; None: none is.
+        settling: (...,) bool, the flights within ``settle_radius`` of their goal: their spread
+            about the warm start is ``settle_warm_std``; None: none is.
     """
     warm_count = warm_sample_count(params)
-    y = torch.addcmul(warm_y, noise, torch.tensor(params.warm_std, dtype=noise.dtype))  # every row about the warm start
+    spread = torch.tensor(params.warm_std, dtype=noise.dtype)
+    if settling is not None:
+        spread = torch.where(settling[..., None], torch.tensor(params.settle_warm_std, dtype=noise.dtype), spread)
+    y = torch.addcmul(warm_y, noise, spread)  # every row about the warm start
     y[0] = warm_y
     if embedding is not None and warm_count < len(noise):
         flow_y = sampler.sample(noise[warm_count:], embedding)
@@ -146,7 +162,7 @@ def propose(
 
 def near_goal(params: FlowMppiParams, positions: NDArray[np.float64], goals: NDArray[np.float64]) -> NDArray[np.bool_]:
     """Which flights (...,) are within ``params.warm_only_radius`` of their goal (positions, goals (..., 3) [m])."""
-    return np.linalg.norm(np.asarray(positions) - np.asarray(goals), axis=-1) < params.warm_only_radius
+    return within_radius(params.warm_only_radius, positions, goals)
 
 
 class FlowMppiController(SampledSequenceController):
@@ -234,13 +250,14 @@ class FlowMppiController(SampledSequenceController):
         noise = torch.randn((count, self.flow.features), generator=self.generator, dtype=self.dtype)
         embedding = None
         warm_only = bool(near_goal(self.params, state[0:3], self._goal_numpy))
+        settling = torch.tensor(bool(within_radius(self.params.settle_radius, state[0:3], self._goal_numpy)))
         if warm_count < count and not warm_only:  # only the flow's samples need the map patch and the context
             if latent is None:
                 latent = self.encode(state[0:3])
             context = context_vector(latent, torch.as_tensor(state, dtype=self.dtype),
                                      torch.as_tensor(self._goal_numpy, dtype=self.dtype))
             embedding = self.flow.embedding(context)
-        y = propose(self.sampler, self.params, self._warm_y, embedding, noise)
+        y = propose(self.sampler, self.params, self._warm_y, embedding, noise, settling=settling)
         weights = torch.from_numpy(self.weigh(state, self.flow.to_controls(y)))
         self.last_flow_weight = 0.0 if embedding is None else float(weights[warm_count:].sum())
         weighted_y = weights @ y
@@ -288,8 +305,9 @@ class FlowMppiBatch:
             contexts = context_vector(latents, torch.as_tensor(states, dtype=torch.float32),
                                       torch.as_tensor(goals, dtype=torch.float32))
             warm_only = near_goal(self.params, states[:, 0:3], goals)
+            settling = within_radius(self.params.settle_radius, states[:, 0:3], goals)
             y = propose(self.flow.flow, self.params, self._warm_y[rows], self.flow.embedding(contexts), noise,
-                        torch.from_numpy(warm_only))
+                        torch.from_numpy(warm_only), torch.from_numpy(settling))
             # Sample-major, as the kernel pairs them: sequence k n + j starts from flight j.
             controls = self.flow.to_controls(y).reshape(count * flights, horizon, 4).numpy()
             costs = self.rollout_cost(states, controls, goals).reshape(count, flights)

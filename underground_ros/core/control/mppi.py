@@ -8,6 +8,11 @@ Every control step, from the current state s_1:
    M is all hover). The variance is a quarter of the command range (III-A and Table II text):
    sigma^2 = (u_max - u_min) / 4 = 1 for u in [0, 4], so sigma = 1.
    Sample 0 is M itself (no noise), so the previous plan always competes.
+   Not in the paper: within ``settle_radius`` (0.5 m) of the goal the variance is
+   ``settle_variance_fraction`` (0.02: sigma = 0.28). Stored goals lie as close as 2r to rock;
+   at sigma = 1 the samples that reach the rock there weigh the average away from it, and a
+   vehicle held on Tunnels task 5's goal settled 0.32 m off it (outside the r/2 success radius,
+   never succeeding); at sigma = 0.28, with the goal-relative barrier of the cost, 0.05 m.
 2. Rollout and 3. Cost, fused. s^k_{h+1} = F(s^k_h, U^k_h) with the true model and
    C^k = sum_h c(s^k_{h+1}, U^k_h) (the cost of :class:`TrajectoryCost`), all K sequences in one
    compiled pass (:class:`FusedRolloutCost`, float64 arithmetic).
@@ -43,7 +48,7 @@ from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
 from underground_ros.core.vehicle.dynamics import rollout
 
-__all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights"]
+__all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights", "within_radius"]
 
 
 def sample_weights(costs: NDArray[np.float64], temperature: float) -> NDArray[np.float64]:
@@ -74,8 +79,20 @@ class MppiParams:
     """lambda: weights are softmax(-(C - min C) / lambda) [same units as the cost]."""
     variance_fraction: float = 0.25
     """Per-command proposal variance as a fraction of (u_max - u_min) (the paper's one quarter)."""
+    settle_radius: float = 0.5
+    """Within this distance of the goal [m] the proposal variance is ``settle_variance_fraction``
+    (not in the paper; 0: never). See the module docstring, step 1."""
+    settle_variance_fraction: float = 0.02
+    """The proposal variance fraction within ``settle_radius`` of the goal."""
+
     def __post_init__(self) -> None:
-        check_numbers(self, positive=("samples", "horizon", "temperature", "variance_fraction"))
+        check_numbers(self, positive=("samples", "horizon", "temperature", "variance_fraction", "settle_variance_fraction"),
+                      non_negative=("settle_radius",))
+
+
+def within_radius(radius: float, position: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether positions (..., 3) are closer than ``radius`` [m] to their goals (..., 3) [m; core NED]: (...)."""
+    return np.linalg.norm(np.asarray(position) - np.asarray(goal), axis=-1) < radius
 
 
 class SampledSequenceController:
@@ -182,8 +199,11 @@ class MppiController(SampledSequenceController):
         self.temperature = mppi_params.temperature
         self.rollout_cost = FusedRolloutCost(self.field, quadrotor, cost_params)
         self.generator = generator
-        self.sigma = float(np.sqrt(mppi_params.variance_fraction * (quadrotor.u_max - quadrotor.u_min)))
+        command_range = quadrotor.u_max - quadrotor.u_min
+        self.sigma = float(np.sqrt(mppi_params.variance_fraction * command_range))
         """Proposal standard deviation per command [-]."""
+        self.settle_sigma = float(np.sqrt(mppi_params.settle_variance_fraction * command_range))
+        """Proposal standard deviation within ``settle_radius`` of the goal [-]."""
         self._hover = torch.full((4,), quadrotor.hover_command, dtype=self.dtype)
         self._mean = self._hover.expand(mppi_params.horizon, 4).clone()
         self._goal_numpy = np.zeros(3)
@@ -212,7 +232,8 @@ class MppiController(SampledSequenceController):
         # would wake for each of these small operations and compete with the kernel's threads.
         samples = noise.numpy()
         mean = self._mean.numpy()
-        np.multiply(samples, np.float32(self.sigma), out=samples)
+        settling = within_radius(self.params.settle_radius, state[0:3], self._goal_numpy)
+        np.multiply(samples, np.float32(self.settle_sigma if settling else self.sigma), out=samples)
         np.add(samples, mean, out=samples)
         np.clip(samples, u_min, u_max, out=samples)
         samples[0] = mean

@@ -33,7 +33,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from underground_ros.core.control.costs import CostParams
+from underground_ros.core.control.costs import CostParams, barrier_margin_at
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at, distance_at
 from underground_ros.core.params import QuadrotorParams
@@ -69,16 +69,17 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
                    model: NDArray[np.float64], weights: NDArray[np.float64], values: NDArray[np.float32],
                    origin: NDArray[np.float64], inverse_resolution: float,
                    detours: NDArray[np.float32], detour_origin: NDArray[np.float64], detour_inverse_resolution: float,
-                   detour_rows: NDArray[np.int64],
+                   detour_rows: NDArray[np.int64], margins: NDArray[np.float64],
                    costs: NDArray[np.float64], clearances: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
     """Fill ``costs`` (N,) and ``clearances`` (N,) (min over h of phi(p_h) - r [m]) for ``controls`` (N, H, 4).
 
     ``detours`` (G, gx, gy, gz) are goal detour fields on one node grid; context s uses row
-    ``detour_rows[s]``, or none (E_g = 0) where that is negative.
+    ``detour_rows[s]``, or none (E_g = 0) where that is negative. ``margins`` (S,) are the
+    contexts' barrier margins delta_g [m].
     """
     w_goal, eps, stop_radius, w_vel = weights[0], weights[1], weights[2], weights[3]
     w_att, w_rate, w_yaw, yaw_free = weights[4], weights[5], weights[6], weights[7]
-    v_max, w_spd, w_col, margin = weights[8], weights[9], weights[10], weights[11]
+    v_max, w_spd, w_col = weights[8], weights[9], weights[10]
     w_bar, w_u, radius, hover = weights[12], weights[13], weights[14], weights[15]
     w_brake, reaction, half_inverse_decel = weights[16], weights[17], weights[18]
     w_tilt, tilt_limit_cosine, lookahead = weights[19], weights[20], weights[21] > 0.0
@@ -95,6 +96,7 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
         state[:] = starts[context]
         gx, gy, gz = goals[context, 0], goals[context, 1], goals[context, 2]
         detour_row = detour_rows[context]
+        margin = margins[context]
         total = 0.0
         lowest = np.inf
         for h in range(horizon):
@@ -229,9 +231,11 @@ class FusedRolloutCost:
         else:
             detours, rows = self._no_detour, np.full(len(goals), -1, dtype=np.int64)
             detour_origin, detour_inverse_resolution = self._origin, 1.0
+        margins = np.ascontiguousarray(
+            barrier_margin_at(self.cost_params, self.field.query(goals) - self.quadrotor.radius), dtype=np.float64)
         _rollout_costs(starts, goals, controls, float(self.quadrotor.dt), self._model, self._weights,
                        self._values, self._origin, self._inverse_resolution,
-                       detours, detour_origin, detour_inverse_resolution, rows, costs, clearances)
+                       detours, detour_origin, detour_inverse_resolution, rows, margins, costs, clearances)
         return costs, clearances
 
     def compile(self) -> None:
@@ -251,7 +255,7 @@ class FusedRolloutCost:
         controls = np.zeros((1, 1, CONTROL_DIM), dtype=np.float32)
         _rollout_costs(starts, goals, controls, float(self.quadrotor.dt), self._model, self._weights,
                        self._values, self._origin, self._inverse_resolution, self._no_detour, self._origin,
-                       1.0, np.full(1, -1, dtype=np.int64), np.empty(1), np.empty(1))
+                       1.0, np.full(1, -1, dtype=np.int64), np.ones(1), np.empty(1), np.empty(1))
 
     def __call__(self, starts: ArrayLike, controls: NDArray, goals: ArrayLike) -> NDArray[np.float64]:
         """Costs C^n (N,) of (N, H, 4) sequences; see :meth:`costs_and_clearances`."""
