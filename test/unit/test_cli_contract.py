@@ -74,6 +74,31 @@ def test_fly_hops_refuses_bad_settings_in_one_line(args, message):
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
 
 
+@pytest.mark.parametrize("args, message", [
+    (("--tasks", "999"), "has tasks 0-"),
+    (("--tasks", "5", "--set", "warm_std=0.3"), "expected KEY=VALUE"),  # a FlowMPPI field, for MPPI
+    (("--tasks", "5", "--set", "goal_term=euclidean"), "expected KEY=VALUE"),  # fixed once the cost is built
+    (("--tasks", "5", "--model", "models/block"), "flowmppi only"),
+    (("--tasks", "5", "--seconds", "0"), "--seconds"),
+])
+def test_hold_goal_refuses_bad_settings_in_one_line(args, message):
+    result = run(str(REPO / "scripts" / "hold_goal.py"), "--world", "tunnels", *args)
+    assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_hold_goal_holds_a_goal_near_rock_only_with_the_settling_rules():
+    """Tunnels task 5's goal lies 2r from rock: MPPI holds it with the shipped settings, and not with
+    the plain barrier and the paper's sigma = 1 up to the goal (the mutation check)."""
+    shown = {}
+    for name, settings in (("shipped", ()), ("old", ("--set", "settle_radius=0", "goal_relative_barrier=false"))):
+        result = run(str(REPO / "scripts" / "hold_goal.py"), "--world", "tunnels", "--tasks", "5", "--seconds", "5",
+                     "--json", *settings)
+        assert result.returncode == 0, result.stderr[-2000:]
+        shown[name] = json.loads(result.stdout)["tasks"][0]
+    assert shown["shipped"]["held_3s"] and shown["shipped"]["mean_distance_m"] < 0.1
+    assert not shown["old"]["held_3s"] and shown["old"]["mean_distance_m"] > 0.2
+
+
 def test_set_overrides_take_the_fields_type_and_refuse_unknown_keys():
     from underground_ros.cli.common import field_overrides
     from underground_ros.core.control.flow_mppi import FlowMppiParams
