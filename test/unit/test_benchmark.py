@@ -193,7 +193,8 @@ def test_stopping_the_benchmark_stops_its_worker_processes(tmp_path, signal_name
             os.kill(pid, 9)
 
 
-def test_a_method_with_its_own_k_flies_with_that_many_samples(monkeypatch):
+def test_a_method_with_its_own_k_and_flow_share_flies_with_them(monkeypatch):
+    from underground_ros.core.control.flow_mppi import warm_sample_count
     from underground_ros.core.evaluation import episode, runner
     from underground_ros.core.evaluation.spec import EpisodeSpec
 
@@ -201,15 +202,30 @@ def test_a_method_with_its_own_k_flies_with_that_many_samples(monkeypatch):
 
     def fly(controller, *args, **kwargs):
         flown["samples"] = controller.params.samples
+        flown["warm"] = warm_sample_count(controller.params)
         raise RuntimeError("flown no further")
 
     monkeypatch.setattr(episode, "fly_episode", fly)
     assert METHODS["flowmppi-k128"].samples == 128 and METHODS["flowmppi"].samples is None
-    for method, expected in (("flowmppi-k128", 128), ("flowmppi", 1024)):
+    # (K, samples about the warm start): the configured half from the flow, or none at all
+    for method, expected in (("flowmppi-k128", (128, 64)), ("flowmppi", (1024, 512)), ("flowmppi-k128-no-flow", (128, 128))):
         spec = EpisodeSpec(method=method, controller="flowmppi", world="block", task=0, seed=0, time_limit_s=1.0,
                            resolution=0.2, threads=1)
         record = runner.run_episode(spec)
-        assert flown.pop("samples") == expected and record["error_kind"] == "crash"
+        assert (flown.pop("samples"), flown.pop("warm")) == expected and record["error_kind"] == "crash"
+
+
+def test_a_flow_share_applies_to_flow_controllers_only_and_within_0_and_1():
+    from underground_ros.core.control.factory import build_controller, set_proposal_fraction
+    from underground_ros.core.mapping.world import load_world
+    from underground_ros.core.params import QuadrotorParams, load_params
+
+    world = load_world("block")
+    mppi = build_controller("mppi", world.sdf, load_params(QuadrotorParams, "quadrotor"), world_name="block")
+    with pytest.raises(InputError, match="flow share applies"):
+        set_proposal_fraction(mppi, 0.0)
+    with pytest.raises(InputError, match=r"in \[0, 1\]"):
+        set_proposal_fraction(mppi, 1.5)
 
 
 @pytest.mark.slow

@@ -16,7 +16,7 @@ from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 
-__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller", "set_samples"]
+__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller", "set_proposal_fraction", "set_samples"]
 
 
 
@@ -99,3 +99,20 @@ def set_samples(controller, samples: int) -> None:
     if not hasattr(sampler, "params") or not hasattr(sampler.params, "samples"):
         raise InputError(f"a sample count applies to mppi, flowmppi and the combined controllers, not {type(controller).__name__}")
     sampler.params = dataclasses.replace(sampler.params, samples=samples)
+
+
+def set_proposal_fraction(controller, fraction: float) -> None:
+    """Give FlowMPPI (or a combined controller's FlowMPPI) ``fraction`` of its samples from the flow
+    in place of its configured share (0: every sample about the warm start).
+
+    Raises:
+        InputError: ``fraction`` outside [0, 1], or a controller without a flow proposal.
+    """
+    import dataclasses
+
+    if not 0.0 <= fraction <= 1.0:
+        raise InputError(f"the flow's share of the samples must be in [0, 1], got {fraction}")
+    sampler = getattr(controller, "learned", controller)
+    if not hasattr(sampler, "params") or not hasattr(sampler.params, "proposal_fraction"):
+        raise InputError(f"a flow share applies to flowmppi and the combined controllers, not {type(controller).__name__}")
+    sampler.params = dataclasses.replace(sampler.params, proposal_fraction=fraction)

@@ -35,6 +35,8 @@ class Method:
         in_paper: whether Table I has a row for it.
         learned: whether its controller loads a trained model (the suite's training world's).
         samples: K of a sampling controller in place of its configured one (None: as configured).
+        proposal_fraction: FlowMPPI's share of samples drawn from the flow, in place of the
+            configured one (None: as configured; 0: every sample about the warm start, no flow).
     """
 
     name: str
@@ -43,6 +45,7 @@ class Method:
     in_paper: bool
     learned: bool = False
     samples: int | None = None
+    proposal_fraction: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +81,10 @@ _METHOD_LIST = (
     # Beyond the paper: FlowMPPI with an eighth of MPPI's samples, the test of whether the
     # learned proposal is worth its cost (it should match MPPI at K = 1024).
     Method("flowmppi-k128", "flowmppi", "FlowMPPI, K = 128", False, learned=True, samples=128),
+    # Its ablation: the same controller with no sample from the flow (all about the warm start),
+    # so the flow's own contribution at K = 128 is measured, not assumed.
+    Method("flowmppi-k128-no-flow", "flowmppi", "FlowMPPI, K = 128, no flow samples", False, learned=True, samples=128,
+           proposal_fraction=0.0),
 )
 
 METHODS: dict[str, Method] = {method.name: method for method in _METHOD_LIST}

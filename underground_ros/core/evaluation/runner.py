@@ -57,11 +57,13 @@ def _set_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _method_samples(method: str) -> int | None:
-    """The K a benchmark method sets (None: the configured one, or not a built-in method)."""
+def _method_settings(method: str) -> tuple[int | None, float | None]:
+    """The K and FlowMPPI flow share a benchmark method sets (None: the configured one, or not a
+    built-in method)."""
     from underground_ros.core.evaluation.methods import METHODS
 
-    return METHODS[method].samples if method in METHODS else None
+    chosen = METHODS.get(method)
+    return (None, None) if chosen is None else (chosen.samples, chosen.proposal_fraction)
 
 
 def _build(controller: str, world, seed: int, model_dir: str | None = None):
@@ -104,7 +106,7 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
         episode raised (crash). Errors are returned, not raised, so every backend handles them
         the same way.
     """
-    from underground_ros.core.control.factory import set_samples
+    from underground_ros.core.control.factory import set_proposal_fraction, set_samples
     from underground_ros.core.evaluation.episode import configured_rules, fly_episode
 
     record: dict[str, Any] = {"spec": spec.as_dict()}
@@ -116,9 +118,11 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
             raise InputError(f"task {spec.task} does not exist: {spec.world} has tasks 0..{len(tasks) - 1}")
         task = tasks[spec.task]
         controller = _build(spec.controller, world, spec.seed, spec.model_dir)
-        samples = _method_samples(spec.method)
+        samples, proposal_fraction = _method_settings(spec.method)
         if samples is not None:
             set_samples(controller, samples)
+        if proposal_fraction is not None:
+            set_proposal_fraction(controller, proposal_fraction)
         result = fly_episode(controller, task.start, task.goal, world.sdf, _quadrotor(),
                              configured_rules(spec.time_limit_s))
     except InputError as error:
