@@ -95,7 +95,7 @@ def test_hold_goal_holds_a_goal_near_rock_only_with_the_settling_rules():
                      "--json", *settings)
         assert result.returncode == 0, result.stderr[-2000:]
         shown[name] = json.loads(result.stdout)["tasks"][0]
-    assert shown["shipped"]["held_3s"] and shown["shipped"]["mean_distance_m"] < 0.1
+    assert shown["shipped"]["held_3s"] and shown["shipped"]["mean_distance_m"] < 0.1 and not shown["shipped"]["collided"]
     assert not shown["old"]["held_3s"] and shown["old"]["mean_distance_m"] > 0.2
 
 

@@ -6,9 +6,10 @@ seconds (default 10): how well a sampling controller holds a goal, which is what
 barrier and the spread of the proposal both push a hover off the goal. Prints, per task, the
 goal's clearance beyond r, the mean offset from the goal over the second half of the flight
 (core NED: z is down) and its mean length, the share of that half within r/2, and whether the
-flight held r/2 for 3 s in a row (a task's success rule). ``--set`` overrides fields of the
-controller's parameters (``MppiParams`` or ``FlowMppiParams``, e.g. ``settle_radius=0``) or of
-the cost (``CostParams``, e.g. ``goal_relative_barrier=false``).
+flight held r/2 for 3 s in a row or touched rock (a task's rules, judged by ``TaskJudge``).
+``--set`` overrides fields of the controller's parameters (``MppiParams`` or
+``FlowMppiParams``, e.g. ``settle_radius=0``) or of the cost (``CostParams``, e.g.
+``goal_relative_barrier=false``).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from underground_ros.core.control.flow_mppi import FlowMppiParams
     from underground_ros.core.control.mppi import MppiParams
     from underground_ros.core.control.rollout_kernel import FusedRolloutCost
-    from underground_ros.core.evaluation.episode import configured_rules
+    from underground_ros.core.evaluation.episode import Outcome, TaskJudge, configured_rules
     from underground_ros.core.evaluation.tasks import load_tasks
     from underground_ros.core.params import QuadrotorParams, load_params
     from underground_ros.core.vehicle import dynamics
@@ -78,8 +79,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(not 0 <= index < len(tasks) for index in args.tasks):
         raise InputError(f"--tasks: {world.name} has tasks 0-{len(tasks) - 1}")
     quadrotor = load_params(QuadrotorParams, "quadrotor")
-    hold_steps = int(round(configured_rules().hold_s / quadrotor.dt))
-    tolerance = 0.5 * quadrotor.radius
+    rules = configured_rules(args.seconds)
+    tolerance = rules.goal_tolerance_radii * quadrotor.radius
     steps = int(round(args.seconds / quadrotor.dt))
     started = time.perf_counter()
     held = []
@@ -101,20 +102,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         goal = tasks[index].goal
         state = dynamics.hover_state(goal)
         controller.reset(state, goal)
+        judge = TaskJudge(world.sdf, goal, quadrotor, rules)  # a task's success and collision rules
+        outcomes = set()
         offsets = np.empty((steps, 3))
         for step in range(steps):
             state = dynamics.step(state, controller.command(step * quadrotor.dt, state), quadrotor)
             offsets[step] = state[0:3] - goal
+            outcomes.add(judge.judge(step + 1, state))
         distances = np.linalg.norm(offsets, axis=1)
         inside = distances <= tolerance
-        runs = np.convolve(inside.astype(np.int64), np.ones(hold_steps, dtype=np.int64), mode="valid") if steps >= hold_steps else np.zeros(1)
         late = slice(steps // 2, None)
         held.append({
             "task": index, "goal_clearance_m": round(float(world.sdf.query(goal)) - quadrotor.radius, 3),
             "mean_offset_m": np.round(offsets[late].mean(axis=0), 3).tolist(),
             "mean_distance_m": round(float(distances[late].mean()), 3),
             "within_tolerance_share": round(float(inside[late].mean()), 3),
-            "held_3s": bool((runs >= hold_steps).any()),
+            "held_3s": Outcome.SUCCEEDED in outcomes,
+            "collided": Outcome.COLLIDED in outcomes,
         })
     emit({
         "world": world.name, "controller": args.controller, "seconds": args.seconds, "tolerance_m": tolerance,

@@ -53,12 +53,15 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 
 def cost_weights_vector(params: CostParams, quadrotor: QuadrotorParams) -> NDArray[np.float64]:
-    """The cost's weights, r and the hover command, then the tilt term's and the look-ahead switch: (22,) in the kernel's order."""
+    """The cost's weights, r and the hover command, then the tilt term's and the look-ahead switch: (21,) in the kernel's order.
+
+    The barrier's margin is not among them: it depends on each context's goal (``margins``).
+    """
     return np.array([
         params.goal_weight, params.goal_smoothing, params.stop_radius, params.velocity_weight,
         params.attitude_weight, params.angular_rate_weight, params.yaw_rate_weight, params.yaw_rate_free,
-        params.max_speed, params.speed_weight, params.collision_cost, params.barrier_margin,
-        params.barrier_weight, params.control_weight, quadrotor.radius, quadrotor.hover_command,
+        params.max_speed, params.speed_weight, params.collision_cost, params.barrier_weight,
+        params.control_weight, quadrotor.radius, quadrotor.hover_command,
         params.brake_weight, params.reaction_time, 1.0 / (2.0 * params.brake_acceleration),
         params.tilt_weight, math.cos(params.tilt_limit), 1.0 if params.brake_lookahead else 0.0,
     ], dtype=np.float64)
@@ -80,9 +83,9 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
     w_goal, eps, stop_radius, w_vel = weights[0], weights[1], weights[2], weights[3]
     w_att, w_rate, w_yaw, yaw_free = weights[4], weights[5], weights[6], weights[7]
     v_max, w_spd, w_col = weights[8], weights[9], weights[10]
-    w_bar, w_u, radius, hover = weights[12], weights[13], weights[14], weights[15]
-    w_brake, reaction, half_inverse_decel = weights[16], weights[17], weights[18]
-    w_tilt, tilt_limit_cosine, lookahead = weights[19], weights[20], weights[21] > 0.0
+    w_bar, w_u, radius, hover = weights[11], weights[12], weights[13], weights[14]
+    w_brake, reaction, half_inverse_decel = weights[15], weights[16], weights[17]
+    w_tilt, tilt_limit_cosine, lookahead = weights[18], weights[19], weights[20] > 0.0
     contexts = starts.shape[0]
     horizon = controls.shape[1]
     # Each sequence's state and rate live in its own rows of one buffer allocated here: numba
