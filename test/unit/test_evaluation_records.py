@@ -126,6 +126,10 @@ def test_tables_show_ours_with_intervals_beside_the_paper(tmp_path):
     text = markdown_table(cells)
     assert "| *MPPI (paper)* | *100* | *98* | *34.58* |" in text
     assert "flowmppi: not run (not available: no model)" in text and "*FlowMPPI (paper)*" in text
+    # Failures split per cell: every failure of these records is a collision.
+    failed = {world: 10 - next(r["successes"] for r in rows if r["world"] == world) for world in ("block", "pillars")}
+    assert failed["block"] > 0 and f"| MPPI | {failed['block']} | 0 |  | {failed['pillars']} | 0 |  |" in text
+    assert "| FlowMPPI | — | — |  | — | — |  |" in text
 
     table = list(csv.DictReader(io.StringIO(csv_table(cells, SUITES["small"]))))
     assert [(line["method"], line["source"]) for line in table] == [("mppi", "ours"), ("mppi", "paper"),
@@ -202,3 +206,17 @@ def test_wall_time_rows_sum_each_cell_and_each_method(tmp_path):
     write_tables(_cells(), tmp_path, wall_time=rows)
     assert "### Wall time on this machine" in (tmp_path / "table.md").read_text()
     assert json.loads((tmp_path / "table.json").read_text())["wall_time"] == rows
+
+
+def test_the_failures_table_splits_time_outs_and_gives_the_modes_where_two_flew():
+    suites = get_suite("small")
+    specs = [spec for spec in plan_episodes(suites, ["combined"], 4, RunSettings()) if spec.world == "block"]
+    metrics = []
+    for index, spec in enumerate(specs):
+        record = _record(spec, success=index < 3)["metrics"]
+        record.update(collision=False, outcome="succeeded" if index < 3 else "timed_out",
+                      mode_fractions={"learned": 0.75, "safety": 0.25} if index % 2 else {"learned": 1.0})
+        metrics.append(record)
+    text = markdown_table(build_cells(suites, ["combined"], {("combined", "block"): metrics}, {}, resamples=50))
+    # The mean of the per-flight shares (learned 0.875, safety 0.125), largest first.
+    assert "| Combined | 0 | 1 | learned 88, safety 12 | — | — |  |" in text

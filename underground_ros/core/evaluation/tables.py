@@ -156,6 +156,31 @@ def _blocks(cells: Sequence[Cell]) -> list[tuple[Suite, list[str], dict[tuple[st
     return list(blocks.values())
 
 
+def _modes(fractions: Mapping[str, float]) -> str:
+    """A flight's share of steps per controller mode, where more than one flew (``learned 94, safety 6``)."""
+    if len(fractions) < 2:
+        return ""
+    return ", ".join(f"{mode} {100.0 * share:.0f}" for mode, share in sorted(fractions.items(), key=lambda item: -item[1]))
+
+
+def _failures_markdown(worlds: Sequence[str], methods: Sequence[str], by_key: Mapping[tuple[str, str], Cell]) -> str:
+    """Our failures split into collisions and time-outs per cell, and the combined controllers'
+    modes (the paper gives neither)."""
+    header = ["Method"]
+    for world in worlds:
+        header += [f"{world.capitalize()} collisions", "time-outs", "steps per mode (%)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for method_name in methods:
+        row = [get_method(method_name).label]
+        for world in worlds:
+            cell = by_key.get((method_name, world))
+            stats = cell.stats if cell is not None else None
+            row += ["—", "—", ""] if stats is None else \
+                [str(stats.collisions), str(stats.timeouts), _modes(stats.mode_fractions)]
+        lines.append("| " + " | ".join(row) + " |")
+    return "Failures:\n\n" + "\n".join(lines) + "\n\n"
+
+
 def markdown_table(cells: Sequence[Cell]) -> str:
     """The table in markdown: one block per suite; under each of our rows, the paper's.
 
@@ -200,6 +225,7 @@ def markdown_table(cells: Sequence[Cell]) -> str:
             if method.in_paper:
                 out.write("| " + " | ".join(paper_row) + " |\n")
         out.write("\n")
+        out.write(_failures_markdown(worlds, methods, by_key))
         for method_name, error in notes:
             out.write(f"- {method_name}: not run ({error})\n")
         if notes:
