@@ -188,6 +188,35 @@ def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(mode, fau
     assert started and not wait_gone(started, 5.0)  # every node, first start or restart, is gone
 
 
+@pytest.mark.parametrize("fault", ["kill", "stop"])
+@pytest.mark.parametrize("mode", ["lock-step", "realtime"])
+def test_the_learned_node_killed_or_stopped_mid_flight_ends_it_without_a_collision(mode, fault):
+    """The combined controller's FlowMPPI node SIGKILLed (and restarted) or SIGSTOPped for 3 s a
+    second into the flight: the supervisor drops it (a dead node's link, a stale answer in
+    realtime, the heartbeat in lock-step) and the safety controller or the failsafe flies on."""
+    flight = Flight("--world", "block", "--controller", "combined", "--goal", *map(str, GOAL), "--time-limit", "60",
+                    *(["--realtime"] if mode == "realtime" else []))
+    flight.wait_for("flying to")
+    time.sleep(1.0)
+    assert flight.process.poll() is None, "".join(flight.lines)[-3000:]
+    pid = flight.pid_of("flow_mppi")
+    if fault == "kill":
+        os.kill(pid, signal.SIGKILL)
+    else:
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(pid, signal.SIGCONT)
+    code, report = flight.report()
+    log = "".join(flight.lines)
+    assert not report["collision"], (report, log[-3000:])
+    expected = ("succeeded",) if mode == "lock-step" else ("succeeded", "timed_out")
+    assert report["outcome"] in expected and code == (0 if report["outcome"] == "succeeded" else 1), (report, log[-3000:])
+    if fault == "kill":
+        assert "restarting flow_mppi (1/3)" in log, log[-3000:]
+    started = [pid for _, pid in starts(log)]
+    assert started and not wait_gone(started, 5.0)
+
+
 def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
     same = str(domain())
     first = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), "--world", "block", "--controller", "safety",
