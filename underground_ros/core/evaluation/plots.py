@@ -13,9 +13,6 @@ from underground_ros.core.evaluation.tables import Cell
 
 __all__ = ["plot_sr_vs_t_done", "plot_completion_times", "write_plots"]
 
-_MARKERS = ("o", "s", "^", "D")
-
-
 def _pyplot():
     import matplotlib
 
@@ -34,39 +31,54 @@ def _worlds(cells: Sequence[Cell]) -> list[str]:
     return list(dict.fromkeys(cell.world for cell in cells))
 
 
+def _label_lines(method: str, width: int = 14) -> str:
+    """A method's label wrapped to lines of about ``width`` characters, for tick labels."""
+    import textwrap
+
+    return "\n".join(textwrap.wrap(get_method(method).label, width))
+
+
 def plot_sr_vs_t_done(cells: Sequence[Cell], path: Path) -> Path:
-    """SR [%] against T_done [s] per method (colour) and world (marker), 95% intervals as bars;
-    Table I's cells as hollow markers joined to ours by a thin line."""
+    """SR [%] against T_done [s]: one panel per world, one colour per method, 95% intervals as bars;
+    Table I's cells as hollow markers of the same colour, joined to ours by a thin line."""
     plt = _pyplot()
     colours = _colours()
     worlds = _worlds(cells)
-    figure, axes = plt.subplots(figsize=(7.5, 5.0))
-    for cell in cells:
-        if cell.stats is None or cell.stats.t_done_s is None:
-            continue
-        stats = cell.stats
-        colour = colours[cell.method]
-        marker = _MARKERS[worlds.index(cell.world) % len(_MARKERS)]
-        low, high = stats.t_done_s_ci
-        axes.errorbar(stats.t_done_s, stats.sr,
-                      xerr=[[stats.t_done_s - low], [high - stats.t_done_s]],
-                      yerr=[[stats.sr - stats.sr_ci[0]], [stats.sr_ci[1] - stats.sr]],
-                      fmt=marker, color=colour, capsize=3, markersize=7)
-        paper = paper_figures(cell.method, cell.world)
-        if paper is not None:
-            axes.plot([stats.t_done_s, paper.t_done_s], [stats.sr, paper.sr], color=colour, linewidth=0.6, alpha=0.5)
-            axes.plot(paper.t_done_s, paper.sr, marker, markerfacecolor="none", color=colour, markersize=7)
-    for method in dict.fromkeys(cell.method for cell in cells if cell.stats is not None):
-        axes.plot([], [], "s", color=colours[method], label=get_method(method).label)
-    for index, world in enumerate(worlds):
-        axes.plot([], [], _MARKERS[index % len(_MARKERS)], color="0.3", label=world.capitalize())
-    axes.plot([], [], "o", markerfacecolor="none", color="0.3", label="paper (Table I)")
-    axes.set_xlabel("T_done, successful episodes [s]")
-    axes.set_ylabel("success rate [%]")
-    axes.set_title("Success rate against completion time (95% intervals)")
-    axes.grid(alpha=0.3)
-    axes.legend(fontsize=8, loc="best")
-    figure.tight_layout()
+    columns = min(len(worlds), 2) or 1
+    rows = max(1, -(-len(worlds) // columns))
+    figure, axes = plt.subplots(rows, columns, figsize=(5.2 * columns + 2.6, 4.0 * rows), squeeze=False)
+    for panel, world in zip(axes.flat, worlds, strict=False):
+        for cell in (cell for cell in cells if cell.world == world):
+            if cell.stats is None or cell.stats.t_done_s is None:
+                continue
+            stats = cell.stats
+            colour = colours[cell.method]
+            low, high = stats.t_done_s_ci
+            panel.errorbar(stats.t_done_s, stats.sr,
+                           xerr=[[stats.t_done_s - low], [high - stats.t_done_s]],
+                           yerr=[[stats.sr - stats.sr_ci[0]], [stats.sr_ci[1] - stats.sr]],
+                           fmt="o", color=colour, capsize=3, markersize=6)
+            paper = paper_figures(cell.method, cell.world)
+            if paper is not None:
+                panel.plot([stats.t_done_s, paper.t_done_s], [stats.sr, paper.sr], color=colour, linewidth=0.6, alpha=0.5)
+                panel.plot(paper.t_done_s, paper.sr, "o", markerfacecolor="none", color=colour, markersize=8)
+        panel.set_title(world.capitalize())
+        # Log time: ours lie within 10-20 s, the paper's reach 145 s; a linear axis stacks ours.
+        panel.set_xscale("log")
+        panel.xaxis.set_major_formatter(plt.matplotlib.ticker.ScalarFormatter())
+        panel.set_xticks([5, 10, 20, 50, 100, 200])
+        panel.set_xlim(left=min(5.0, panel.get_xlim()[0]))
+        panel.set_xlabel("T_done, successful episodes [s] (log)")
+        panel.set_ylabel("success rate [%]")
+        panel.grid(alpha=0.3)
+    for panel in list(axes.flat)[len(worlds):]:
+        panel.set_visible(False)
+    handles = [axes.flat[0].plot([], [], "o", color=colours[method], label=get_method(method).label)[0]
+               for method in dict.fromkeys(cell.method for cell in cells if cell.stats is not None)]
+    handles.append(axes.flat[0].plot([], [], "o", markerfacecolor="none", color="0.3", label="paper (Table I)")[0])
+    figure.legend(handles=handles, loc="center right", fontsize=8, frameon=False)
+    figure.suptitle("Success rate against completion time (filled: ours, 95% intervals; hollow: the paper's)", fontsize=10)
+    figure.tight_layout(rect=(0.0, 0.0, 1.0 - 2.6 / (5.2 * columns + 2.6), 1.0))
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -79,13 +91,13 @@ def plot_completion_times(cells: Sequence[Cell], path: Path) -> Path:
     plt = _pyplot()
     colours = _colours()
     worlds = _worlds(cells)
-    figure, axes = plt.subplots(1, max(len(worlds), 1), figsize=(3.6 * max(len(worlds), 1), 4.2), squeeze=False)
+    figure, axes = plt.subplots(1, max(len(worlds), 1), figsize=(4.4 * max(len(worlds), 1), 4.8), squeeze=False)
     jitter = np.random.default_rng(0)  # dot placement only
     for panel, world in zip(axes[0], worlds, strict=False):
         world_cells = [cell for cell in cells if cell.world == world]
         labels = []
         for position, cell in enumerate(world_cells, start=1):
-            labels.append(get_method(cell.method).label.split(",")[0] + ("*" if "-" in cell.method else ""))
+            labels.append(_label_lines(cell.method) + ("" if get_method(cell.method).in_paper else " *"))
             times = np.asarray(cell.stats.completion_times_s if cell.stats is not None else (), dtype=float)
             colour = colours[cell.method]
             if times.size:
@@ -95,7 +107,7 @@ def plot_completion_times(cells: Sequence[Cell], path: Path) -> Path:
             paper = paper_figures(cell.method, world)
             if paper is not None:
                 panel.plot(position, paper.t_done_s, "x", color="black", markersize=7)
-        panel.set_xticks(range(1, len(labels) + 1), labels, rotation=30, fontsize=8)
+        panel.set_xticks(range(1, len(labels) + 1), labels, rotation=90, fontsize=7)
         panel.set_title(world.capitalize())
         panel.set_ylabel("T_done [s]")
         panel.grid(alpha=0.3, axis="y")

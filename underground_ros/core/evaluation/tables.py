@@ -156,9 +156,9 @@ def _blocks(cells: Sequence[Cell]) -> list[tuple[Suite, list[str], dict[tuple[st
     return list(blocks.values())
 
 
-def _modes(fractions: Mapping[str, float]) -> str:
-    """A flight's share of steps per controller mode, where more than one flew (``learned 94, safety 6``)."""
-    if len(fractions) < 2:
+def _modes(method: str, fractions: Mapping[str, float]) -> str:
+    """A combined controller's share of steps per mode (``learned 94, safety 6``); "" for a method of one mode."""
+    if not get_method(method).controller.startswith("combined"):
         return ""
     return ", ".join(f"{mode} {100.0 * share:.0f}" for mode, share in sorted(fractions.items(), key=lambda item: -item[1]))
 
@@ -176,7 +176,7 @@ def _failures_markdown(worlds: Sequence[str], methods: Sequence[str], by_key: Ma
             cell = by_key.get((method_name, world))
             stats = cell.stats if cell is not None else None
             row += ["—", "—", ""] if stats is None else \
-                [str(stats.collisions), str(stats.timeouts), _modes(stats.mode_fractions)]
+                [str(stats.collisions), str(stats.timeouts), _modes(method_name, stats.mode_fractions)]
         lines.append("| " + " | ".join(row) + " |")
     return "Failures:\n\n" + "\n".join(lines) + "\n\n"
 
