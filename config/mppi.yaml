@@ -30,7 +30,7 @@
       tilt_limit: 1.0           # theta_max [rad]
       # The goal term and the speed terms. The cost before the geodesic goal and the braking
       # term, for measuring what each change does: goal_term: euclidean, max_speed: 2.0,
-      # brake_weight: 0.0 (docs/RESULTS.md says which results were flown with which).
+      # brake_weight: 0.0 (docs/EXPERIMENTS.md says which results were flown with which).
       goal_term: geodesic       # geodesic (Euclidean + the detour through free space) or euclidean
       geodesic_stride: 2        # nodes of the geodesic search every 2 voxels (0.4 m on a 0.2 m map)
       max_speed: 6.0            # v_max [m/s]: a plain limit, the paper's fastest mean speed was 6.6 m/s

@@ -29,11 +29,11 @@ the signed distance field [m] and r the vehicle radius [m]:
     c_yaw       = w_yaw max(0, |w_z| - w_free)^2                    w_yaw [s^2/rad^2], w_free [rad/s]
                   (nothing else in c charges yaw, so the samples' random yaw torques add up
                   and the vehicle spins up to 10 rad/s; off (w_yaw = 0) in config/mppi.yaml,
-                  which the results in docs/RESULTS.md were flown with, see there)
+                  which the results in docs/EXPERIMENTS.md were flown with, see there)
     c_tilt      = w_tilt max(0, cos theta_max - cos r_x cos r_y)^2        w_tilt [-], theta_max [rad]
                   (everywhere: the sampling controllers tilt the vehicle past 90 degrees at
                   6-8 m/s; off (w_tilt = 0) in config/mppi.yaml: on Block it slowed the flights
-                  and did not remove the collisions at speed, see docs/RESULTS.md)
+                  and did not remove the collisions at speed, see docs/EXPERIMENTS.md)
     c_speed     = w_spd max(0, |v| - v_max)^2                       w_spd [s^2/m^2], v_max [m/s]
                   (a plain speed limit)
     c_brake     = w_brk max(0, v_n t_react + v_n^2 / (2 a_brk) - (phi(p) - r))^2    w_brk [1/m^2]
