@@ -155,16 +155,28 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
             assert sum(1 for _ in make_reader(stream).iter_messages()) > 0
 
 
+# (controller, the nodes SIGKILLed one after another, the nodes SIGSTOPped one after another)
+VICTIMS = {
+    "safety": ("safety", ("map_server", "planner", "tracker", "supervisor"), ("tracker", "supervisor")),
+    "learned": ("combined", ("flow_mppi",), ("flow_mppi",)),
+}
+
+
 @pytest.mark.parametrize("fault", ["kill", "stop"])
 @pytest.mark.parametrize("mode", ["lock-step", "realtime"])
-def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(mode, fault):
-    """One node after another, a second apart: SIGKILL of the map server, planner, tracker and
-    supervisor (each is restarted), or SIGSTOP of the tracker and then the supervisor for 3 s each.
-    In realtime the failsafe hold flies while no command comes; in lock-step sim time waits."""
-    flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), "--time-limit", "60",
+@pytest.mark.parametrize("graph", sorted(VICTIMS))
+def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(graph, mode, fault):
+    """One node after another, a second apart, each SIGKILLed (and restarted) or SIGSTOPped for
+    3 s: with the safety controller the map server, planner, tracker and supervisor (stopped: the
+    tracker and the supervisor); with the combined controller its FlowMPPI node, which the
+    supervisor drops (realtime: a stale answer; lock-step: a node gone or its heartbeat) while the
+    safety controller flies. In realtime the failsafe hold flies while no command comes; in
+    lock-step sim time waits."""
+    controller, killed, stopped = VICTIMS[graph]
+    flight = Flight("--world", "block", "--controller", controller, "--goal", *map(str, GOAL), "--time-limit", "60",
                     *(["--realtime"] if mode == "realtime" else []))
     flight.wait_for("flying to")
-    victims = ("map_server", "planner", "tracker", "supervisor") if fault == "kill" else ("tracker", "supervisor")
+    victims = killed if fault == "kill" else stopped
     for node in victims:
         time.sleep(1.0)
         assert flight.process.poll() is None, "".join(flight.lines)[-3000:]
@@ -179,42 +191,13 @@ def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(mode, fau
     log = "".join(flight.lines)
     assert not report["collision"], (report, log[-3000:])
     # Lock-step flies the same flight as without the faults; in realtime the held steps may, on
-    # a slow machine, leave too little of the 60 s (all four runs here succeeded in 8-21 s).
+    # a slow machine, leave too little of the 60 s (all four safety runs here succeeded in 8-21 s).
     expected = ("succeeded",) if mode == "lock-step" else ("succeeded", "timed_out")
     assert report["outcome"] in expected and code == (0 if report["outcome"] == "succeeded" else 1), (report, log[-3000:])
     if fault == "kill":
         assert all(f"restarting {node} (1/3)" in log for node in victims), log[-3000:]
     started = [pid for _, pid in starts(log)]
     assert started and not wait_gone(started, 5.0)  # every node, first start or restart, is gone
-
-
-@pytest.mark.parametrize("fault", ["kill", "stop"])
-@pytest.mark.parametrize("mode", ["lock-step", "realtime"])
-def test_the_learned_node_killed_or_stopped_mid_flight_ends_it_without_a_collision(mode, fault):
-    """The combined controller's FlowMPPI node SIGKILLed (and restarted) or SIGSTOPped for 3 s a
-    second into the flight: the supervisor drops it (a dead node's link, a stale answer in
-    realtime, the heartbeat in lock-step) and the safety controller or the failsafe flies on."""
-    flight = Flight("--world", "block", "--controller", "combined", "--goal", *map(str, GOAL), "--time-limit", "60",
-                    *(["--realtime"] if mode == "realtime" else []))
-    flight.wait_for("flying to")
-    time.sleep(1.0)
-    assert flight.process.poll() is None, "".join(flight.lines)[-3000:]
-    pid = flight.pid_of("flow_mppi")
-    if fault == "kill":
-        os.kill(pid, signal.SIGKILL)
-    else:
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(3.0)
-        os.kill(pid, signal.SIGCONT)
-    code, report = flight.report()
-    log = "".join(flight.lines)
-    assert not report["collision"], (report, log[-3000:])
-    expected = ("succeeded",) if mode == "lock-step" else ("succeeded", "timed_out")
-    assert report["outcome"] in expected and code == (0 if report["outcome"] == "succeeded" else 1), (report, log[-3000:])
-    if fault == "kill":
-        assert "restarting flow_mppi (1/3)" in log, log[-3000:]
-    started = [pid for _, pid in starts(log)]
-    assert started and not wait_gone(started, 5.0)
 
 
 def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
