@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from underground_ros.core.evaluation.paper import paper_figures
 from underground_ros.core.evaluation.tables import Cell
 
 __all__ = ["plot_sr_vs_t_done", "plot_completion_times", "write_plots"]
+
 
 def _pyplot():
     import matplotlib
@@ -33,8 +35,6 @@ def _worlds(cells: Sequence[Cell]) -> list[str]:
 
 def _label_lines(method: str, width: int = 14) -> str:
     """A method's label wrapped to lines of about ``width`` characters, for tick labels."""
-    import textwrap
-
     return "\n".join(textwrap.wrap(get_method(method).label, width))
 
 
@@ -42,6 +42,8 @@ def plot_sr_vs_t_done(cells: Sequence[Cell], path: Path) -> Path:
     """SR [%] against T_done [s]: one panel per world, one colour per method, 95% intervals as bars;
     Table I's cells as hollow markers of the same colour, joined to ours by a thin line."""
     plt = _pyplot()
+    from matplotlib.ticker import ScalarFormatter
+
     colours = _colours()
     worlds = _worlds(cells)
     columns = min(len(worlds), 2) or 1
@@ -65,7 +67,7 @@ def plot_sr_vs_t_done(cells: Sequence[Cell], path: Path) -> Path:
         panel.set_title(world.capitalize())
         # Log time: ours lie within 10-20 s, the paper's reach 145 s; a linear axis stacks ours.
         panel.set_xscale("log")
-        panel.xaxis.set_major_formatter(plt.matplotlib.ticker.ScalarFormatter())
+        panel.xaxis.set_major_formatter(ScalarFormatter())
         panel.set_xticks([5, 10, 20, 50, 100, 200])
         panel.set_xlim(left=min(5.0, panel.get_xlim()[0]))
         panel.set_xlabel("T_done, successful episodes [s] (log)")
