@@ -38,6 +38,9 @@ def test_wilson_published_values_and_closed_form_edges():
     assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=5e-5)
     # k = 0: the upper bound is z^2 / (n + z^2).
     assert wilson_interval(0, 10) == pytest.approx((0.0, Z95**2 / (10 + Z95**2)))
+    # Every success (none): the interval holds k / n itself, not a rounding below (above) it.
+    for trials in range(1, 201):
+        assert wilson_interval(trials, trials)[1] == 1.0 and wilson_interval(0, trials)[0] == 0.0
 
 
 def test_wilson_is_symmetric_narrows_with_n_and_rejects_bad_counts():

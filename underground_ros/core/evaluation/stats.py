@@ -49,7 +49,11 @@ def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tu
     z2 = z * z
     centre = (successes + z2 / 2.0) / (trials + z2)
     half = z / (trials + z2) * math.sqrt(successes * (trials - successes) / trials + z2 / 4.0)
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # At k = 0 (k = n) the bound is exactly 0 (1); in floating point it can land a rounding off
+    # it, on the wrong side of k / n (39 of 39 gave 0.9999999999999999).
+    lower = 0.0 if successes == 0 else max(0.0, centre - half)
+    upper = 1.0 if successes == trials else min(1.0, centre + half)
+    return lower, upper
 
 
 def bootstrap_mean_interval(
