@@ -6,6 +6,7 @@ same controller for the same name and seed.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -84,6 +85,19 @@ def build_controller(
     return plugin.build(sdf, quadrotor, seed)
 
 
+def _replace_sampler_param(controller, name: str, value, applies_to: str) -> None:
+    """Set field ``name`` of the sampling controller's parameters (a combined controller's
+    FlowMPPI for a combined one) to ``value``.
+
+    Raises:
+        InputError: a controller whose parameters have no such field (``applies_to`` says which do).
+    """
+    sampler = getattr(controller, "learned", controller)  # the combined controller's FlowMPPI
+    if not hasattr(sampler, "params") or not hasattr(sampler.params, name):
+        raise InputError(f"{applies_to}, not {type(controller).__name__}")
+    sampler.params = dataclasses.replace(sampler.params, **{name: value})
+
+
 def set_samples(controller, samples: int) -> None:
     """Give a sampling controller (MPPI, FlowMPPI, or a combined controller's FlowMPPI) ``samples``
     sequences per step (K) in place of its configured number.
@@ -91,14 +105,10 @@ def set_samples(controller, samples: int) -> None:
     Raises:
         InputError: ``samples`` below 1, or a controller that does not sample.
     """
-    import dataclasses
-
     if samples < 1:
         raise InputError(f"K must be at least 1, got {samples}")
-    sampler = getattr(controller, "learned", controller)  # the combined controller's FlowMPPI
-    if not hasattr(sampler, "params") or not hasattr(sampler.params, "samples"):
-        raise InputError(f"a sample count applies to mppi, flowmppi and the combined controllers, not {type(controller).__name__}")
-    sampler.params = dataclasses.replace(sampler.params, samples=samples)
+    _replace_sampler_param(controller, "samples", samples,
+                           "a sample count applies to mppi, flowmppi and the combined controllers")
 
 
 def set_proposal_fraction(controller, fraction: float) -> None:
@@ -108,11 +118,7 @@ def set_proposal_fraction(controller, fraction: float) -> None:
     Raises:
         InputError: ``fraction`` outside [0, 1], or a controller without a flow proposal.
     """
-    import dataclasses
-
     if not 0.0 <= fraction <= 1.0:
         raise InputError(f"the flow's share of the samples must be in [0, 1], got {fraction}")
-    sampler = getattr(controller, "learned", controller)
-    if not hasattr(sampler, "params") or not hasattr(sampler.params, "proposal_fraction"):
-        raise InputError(f"a flow share applies to flowmppi and the combined controllers, not {type(controller).__name__}")
-    sampler.params = dataclasses.replace(sampler.params, proposal_fraction=fraction)
+    _replace_sampler_param(controller, "proposal_fraction", fraction,
+                           "a flow share applies to flowmppi and the combined controllers")
