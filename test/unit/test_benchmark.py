@@ -216,7 +216,7 @@ def test_a_method_with_its_own_k_and_flow_share_flies_with_them(monkeypatch):
 
 
 def test_a_flow_share_applies_to_flow_controllers_only_and_within_0_and_1():
-    from underground_ros.core.control.factory import build_controller, set_proposal_fraction
+    from underground_ros.core.control.factory import build_controller, set_proposal_fraction, set_samples
     from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, load_params
 
@@ -226,6 +226,10 @@ def test_a_flow_share_applies_to_flow_controllers_only_and_within_0_and_1():
         set_proposal_fraction(mppi, 0.0)
     with pytest.raises(InputError, match=r"in \[0, 1\]"):
         set_proposal_fraction(mppi, 1.5)
+    with pytest.raises(InputError, match="sample count applies to mppi, flowmppi and the combined controllers, not object"):
+        set_samples(object(), 128)
+    set_samples(mppi, 64)  # the field of MPPI's own parameters
+    assert mppi.params.samples == 64
 
 
 @pytest.mark.slow
