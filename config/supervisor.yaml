@@ -29,3 +29,5 @@
                             # a busy step blocks its node's heartbeat too (3 s dropped MPPI in the e2e flight)
     resend_after_s: 2.0     # lock-step: ask again after this long [s, wall]
     retry_after_s: 1.0      # try a dropped controller again after this long [s, sim]
+    retry_after_max_s: 16.0 # realtime: a controller dropped for stale commands waits twice as long after each such drop
+                            # in a row, up to this, and is asked beside the flying one until it answers in time [s, sim]

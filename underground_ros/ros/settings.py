@@ -170,7 +170,9 @@ class SupervisorNodeSettings:
     The supervisor is the one layer that retries a controller: it re-asks after
     ``resend_after_s`` (a controller answers a repeated request with the same command, and the
     tracker re-sends its plan request), drops a controller after ``answer_timeout_s`` or
-    ``heartbeat_timeout_s``, and tries a dropped one again after ``retry_after_s``.
+    ``heartbeat_timeout_s``, and tries a dropped one again after ``retry_after_s``. In realtime
+    a controller dropped for stale commands waits twice as long after each such drop in a row, up
+    to ``retry_after_max_s``, and is tried beside the one that flies until it answers in time.
     """
 
     policy: str = "combined"
@@ -196,10 +198,17 @@ class SupervisorNodeSettings:
     """Lock-step: ask again after this long without an answer [s, wall]."""
     retry_after_s: float = 1.0
     """A dropped controller is tried again after this long [s, sim]."""
+    retry_after_max_s: float = 16.0
+    """Realtime: the longest wait before a controller dropped for stale commands is tried again
+    [s, sim]; the wait doubles from ``retry_after_s`` with each stale drop in a row."""
 
     def __post_init__(self) -> None:
-        check_numbers(self, positive=("answer_timeout_s", "heartbeat_timeout_s", "resend_after_s", "retry_after_s"),
+        check_numbers(self, positive=("answer_timeout_s", "heartbeat_timeout_s", "resend_after_s", "retry_after_s",
+                                      "retry_after_max_s"),
                       non_negative=("torch_threads",))
+        if self.retry_after_max_s < self.retry_after_s:
+            raise InputError(f"retry_after_max_s ({self.retry_after_max_s}) must be at least retry_after_s "
+                             f"({self.retry_after_s})")
 
 
 @dataclasses.dataclass(frozen=True)

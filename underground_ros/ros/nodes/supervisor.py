@@ -23,6 +23,13 @@ whose node is gone, or whose node sent no ``/diagnostics`` heartbeat for ``heart
 of wall time (killed, or hung: SIGSTOP, a blocked call) is dropped for ``retry_after_s`` of sim time: the other one flies, and
 with neither the vehicle flies the failsafe hold (:class:`HoverHold`: attitude and position held
 where the vehicle stops braking straight ahead from where the hover began).
+
+In realtime a controller too slow for the period would otherwise take the vehicle back every
+``retry_after_s``, go stale within ``stale_after_s`` and hand it over again, each handover a new
+safety plan. So a controller dropped for stale commands is tried again on probation: it is asked
+beside the controller that flies, and may fly only once it answers in time; each stale drop in a
+row doubles the wait before the next try, up to ``retry_after_max_s``, and the wait falls back to
+``retry_after_s`` once the controller has flown as long as it last waited.
 """
 
 from __future__ import annotations
@@ -94,29 +101,59 @@ class ControllerLink:
                                  topics.subscriber_qos(topics.controller_cmd(namespace)))
         self.answers: dict[int, NDArray[np.float64] | None] = {}
         self.requested: dict[int, tuple[Odometry, bool, int]] = {}  # stamp -> (msg, replan, first wall ns)
-        self.dropped_until_ns = -1
         self.drops = 0
-        self.run_start: int | None = None
-        self.last_answer_stamp: int | None = None
+        self.reset()
 
     def reset(self) -> None:
-        """A new flight: forget answers, requests and drops."""
+        """A new flight: forget answers, requests, drops and probation."""
         self.answers.clear()
         self.requested.clear()
         self.dropped_until_ns = -1
-        self.run_start = None
-        self.last_answer_stamp = None
+        self.run_start: int | None = None
+        self.last_answer_stamp: int | None = None
+        self.stale_drops = 0
+        """Realtime: drops for stale commands in a row; each doubles the wait before the next try."""
+        self.wait_ns = 0
+        """The wait of the last drop [ns, sim]."""
+        self.on_probation = False
+        """Realtime, after a stale drop: asked beside the flying controller, not flown until it answers in time."""
+        self.flown_since: int | None = None
+        """Stamp of the first step flown since this controller last came back (None: not flying)."""
+
+    def alive(self) -> bool:
+        """Its node is there (subscribed to its requests) and sends heartbeats."""
+        return self.node.count_subscribers(self.request_topic) > 0 and self.node.heartbeat_ok(self.node_name)
 
     def ok(self, stamp: int) -> bool:
-        """May this controller fly step ``stamp``? (not dropped, its node is there and alive)."""
-        return (stamp >= self.dropped_until_ns and self.node.count_subscribers(self.request_topic) > 0
-                and self.node.heartbeat_ok(self.node_name))
+        """May this controller fly step ``stamp``? (not dropped nor on probation, its node alive)."""
+        return stamp >= self.dropped_until_ns and not self.on_probation and self.alive()
 
-    def drop(self, stamp: int, retry_after_ns: int, why: str) -> None:
-        """Do not use this controller until ``stamp + retry_after_ns``."""
-        self.dropped_until_ns = stamp + retry_after_ns
+    def probe_due(self, stamp: int) -> bool:
+        """Realtime: is this controller on probation and to be asked for step ``stamp``?"""
+        return self.on_probation and stamp >= self.dropped_until_ns and self.alive()
+
+    def drop(self, stamp: int, why: str, stale: bool = False) -> None:
+        """Do not use this controller for a while: ``retry_after_s``, or after a stale drop
+        (``stale``) twice the last stale drop's wait, at most ``retry_after_max_s``, on probation."""
+        settings = self.node.settings
+        self.wait_ns = seconds_to_ns(settings.retry_after_s)
+        if stale:
+            self.wait_ns = min(self.wait_ns * 2 ** min(self.stale_drops, 30), seconds_to_ns(settings.retry_after_max_s))
+            self.stale_drops += 1
+            self.on_probation = True
+        self.dropped_until_ns = stamp + self.wait_ns
+        self.flown_since = None
+        self.run_start = None  # not stale before it is asked again
         self.drops += 1
-        self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {ns_to_seconds(stamp):.3f} s: {why}")
+        self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {ns_to_seconds(stamp):.3f} s: {why}"
+                                       + (f"; next try in {ns_to_seconds(self.wait_ns):.1f} s" if stale else ""))
+
+    def flew(self, stamp: int) -> None:
+        """Its command flew step ``stamp``: once it has flown as long as it last waited, stale drops count from 0."""
+        if self.flown_since is None:
+            self.flown_since = stamp
+        elif self.stale_drops and stamp - self.flown_since >= self.wait_ns:
+            self.stale_drops = 0
 
     def request(self, msg: Odometry, replan: bool = False) -> None:
         """Ask for the command of ``msg``'s step (``replan``: re-plan from it first)."""
@@ -157,6 +194,10 @@ class ControllerLink:
             command = None  # not finite (or malformed): this controller is dropped when it is asked
         self.answers = {stamp: command}
         self.last_answer_stamp = stamp
+        current = self.node.step_stamp
+        if (self.on_probation and command is not None and current is not None and self.run_start is not None
+                and stamp >= self.run_start and current - stamp <= seconds_to_ns(self.node.params.stale_after_s)):
+            self.on_probation = False  # it answered a probe in time: it may fly from the next step
         self._on_answer(self, stamp)
 
 
@@ -177,7 +218,6 @@ class SupervisorNode(GraphNode):
         self.failsafe = HoverHold(self.quadrotor, declare_dataclass(self, "failsafe", FailsafeParams))
         """Hover mode's commands: attitude and position held about where it began (core/control/failsafe.py)."""
         self.dt_ns = seconds_to_ns(self.quadrotor.dt)
-        self.retry_after_ns = seconds_to_ns(self.settings.retry_after_s)
         self.supervisor = Supervisor(self.params, self.policy)
         self.monitor = None
         self.flying = False
@@ -286,6 +326,8 @@ class SupervisorNode(GraphNode):
         early = self._link(self.supervisor.mode)
         if early is not None and early.ok(stamp):
             early.request(msg)  # overlap the controller's work with the score
+        if self.settings.realtime:
+            self._probe(stamp, msg)
         self.score = None
         if self.monitor is not None:
             state = odometry_to_state(msg)
@@ -306,11 +348,22 @@ class SupervisorNode(GraphNode):
         self.waiting = link
         if self.settings.realtime:
             if link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
-                link.drop(stamp, self.retry_after_ns, f"no fresh command for {self.params.stale_after_s} s")
+                link.drop(stamp, f"no fresh command for {self.params.stale_after_s} s", stale=True)
                 self._decide()
             return
         if stamp in link.answers:
             self._on_answer(link, stamp)
+
+    def _probe(self, stamp: int, msg: Odometry) -> None:
+        """Realtime: ask a controller on probation for this step beside the one that flies; drop it
+        again (a longer wait) when it has not answered in time."""
+        for link in self._links():
+            if not link.probe_due(stamp):
+                continue
+            if link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
+                link.drop(stamp, f"on probation, no fresh command for {self.params.stale_after_s} s", stale=True)
+            else:
+                link.request(msg)
 
     def _on_answer(self, link: ControllerLink, stamp: int) -> None:
         if self.settings.realtime:
@@ -320,7 +373,7 @@ class SupervisorNode(GraphNode):
             return
         command = link.answers.get(stamp)
         if command is None:
-            link.drop(stamp, self.retry_after_ns, "its command is not finite")
+            link.drop(stamp, "its command is not finite")
             self._decide()
             return
         self._forward(self.supervisor.mode, command)
@@ -330,7 +383,7 @@ class SupervisorNode(GraphNode):
             return
         command = link.answers.get(stamp)
         if command is None:
-            link.drop(self.step_stamp, self.retry_after_ns, "its command is not finite")
+            link.drop(self.step_stamp, "its command is not finite")
             self._decide()
         elif self.step_stamp - stamp <= seconds_to_ns(self.params.stale_after_s):
             self._forward(self.supervisor.mode, command, stamp)
@@ -338,6 +391,9 @@ class SupervisorNode(GraphNode):
     def _forward(self, mode: str, command: NDArray[np.float64], stamp: int | None = None) -> None:
         stamp = self.step_stamp if stamp is None else stamp
         self.waiting = None if not self.settings.realtime else self.waiting
+        link = self._link(mode)
+        if link is not None:
+            link.flew(self.step_stamp)
         self.mode_counts[mode] = self.mode_counts.get(mode, 0) + 1
         self.steps += 1
         self._mode.publish(String(data=mode))
@@ -373,16 +429,16 @@ class SupervisorNode(GraphNode):
         if self.settings.realtime:
             return  # staleness is judged on the next odometry (sim time)
         if link.node.count_subscribers(link.request_topic) == 0:
-            link.drop(stamp, self.retry_after_ns, "its node is gone")
+            link.drop(stamp, "its node is gone")
             self._decide()
             return
         if not self.heartbeat_ok(link.node_name):
-            link.drop(stamp, self.retry_after_ns, f"no heartbeat from {link.node_name} in {self.settings.heartbeat_timeout_s} s")
+            link.drop(stamp, f"no heartbeat from {link.node_name} in {self.settings.heartbeat_timeout_s} s")
             self._decide()
             return
         waited = link.waited_s(stamp)
         if waited >= self.settings.answer_timeout_s:
-            link.drop(stamp, self.retry_after_ns, f"no answer in {waited:.0f} s")
+            link.drop(stamp, f"no answer in {waited:.0f} s")
             self._decide()
         elif waited >= self.settings.resend_after_s and int(waited / self.settings.resend_after_s) > int((waited - 0.1) / self.settings.resend_after_s):
             link.resend(stamp)
