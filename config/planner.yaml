@@ -25,6 +25,8 @@
       horizon_quantum: 25            # T rounded up to a multiple, so compiled problems are re-used
       astar_margin: 0.2              # [m] extra A* clearance beyond r where the map allows (else none)
       corridor_buffer: 0.05          # [m] spheres stop short of the dilated rock (smooth-max tolerance)
+      refused_plan_retries: 2        # a refused plan (not converged, or within r of rock) is solved again, up to this many times,
+      refused_plan_buffer_step: 0.05 # [m] each time in a corridor this much further from the rock
       dynamics_tolerance: 0.05       # largest true knot defect of a converged plan (state units)
       max_speed: 3.0                 # [m/s] bound on each velocity component of the plan
       max_tilt_rad: 0.5              # [rad] bound on roll and pitch of the plan

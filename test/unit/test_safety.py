@@ -178,8 +178,29 @@ def test_unconverged_plan_is_never_flown_the_controller_hovers(short_plan, block
     result = fly_episode(controller, start, goal, block.sdf, QUAD, EpisodeRules(time_limit_s=20.0))
     assert controller.status.startswith("hover")
     assert np.max(np.linalg.norm(result.states[:, :3] - start, axis=1)) < 0.1
-    # It planned at the start and retried after 2, 6 and 14 s (the wait doubles), none flown.
+    # It planned at the start and retried after 2, 6 and 14 s (the wait doubles), none flown,
+    # each plan solved in every corridor the planner tries.
     assert len(controller.plans) == 4 and not any(plan.converged for plan in controller.plans)
+    assert all(plan.attempts == SCP.refused_plan_retries + 1 for plan in controller.plans)
+
+
+def test_a_refused_plan_is_solved_again_in_a_narrower_corridor_and_a_passing_one_is_kept(short_plan):
+    """Pillars task 1 from rest: SCP does not converge in the paper-like corridor (so a hovering
+    vehicle would ask for the same refused plan all flight); 0.05 m further from the rock it does."""
+    from underground_ros.core.evaluation.tasks import load_tasks
+    from underground_ros.core.planning.planner import plan_rejection
+
+    _, plan, _, _ = short_plan
+    assert plan.attempts == 1 and plan.corridor_buffer_m == SCP.corridor_buffer  # a plan that passes is not redone
+    pillars = load_world("pillars")
+    task = load_tasks("pillars")[1]
+    start = dynamics.hover_state(task.start)
+    once = SafetyPlanner(pillars.sdf, QUAD, dataclasses.replace(SCP, refused_plan_retries=0)).plan(start, task.goal)
+    assert plan_rejection(once, QUAD.radius) and once.attempts == 1
+    retried = SafetyPlanner(pillars.sdf, QUAD, SCP).plan(start, task.goal)
+    assert not plan_rejection(retried, QUAD.radius) and retried.min_clearance_m >= QUAD.radius
+    assert retried.attempts == 2 and retried.corridor_buffer_m == pytest.approx(SCP.corridor_buffer + SCP.refused_plan_buffer_step)
+    assert retried.plan_s > once.plan_s - once.astar_s  # both solves are in its time
 
 
 class _FailsFirst:

@@ -171,6 +171,11 @@ class ScpParams:
     corridor_buffer: float = 0.05
     """Corridor spheres stop this far short of the radius-dilated rock [m], covering the smooth-max
     tolerance log(V_local)/sigma of the navigation constraint (not in the paper)."""
+    refused_plan_retries: int = 2
+    """A refused plan (not converged, or within r of rock) is solved again this many times, each in
+    a narrower corridor (not in the paper)."""
+    refused_plan_buffer_step: float = 0.05
+    """Each retry's corridor stops this much further short of the dilated rock [m] (not in the paper)."""
     max_speed: float = 3.0
     """Bound on each velocity component of the plan [m/s] (not in the paper)."""
     max_tilt_rad: float = 0.5
@@ -187,7 +192,8 @@ class ScpParams:
                       "max_iterations", "cruise_speed", "knot_substeps", "min_knots", "max_knots",
                       "horizon_quantum", "max_speed", "max_tilt_rad", "dynamics_tolerance"),
             non_negative=("min_improvement", "weight_distance", "weight_control", "weight_navigation",
-                          "weight_dynamics", "astar_margin", "corridor_buffer", "limit_relax_knots"),
+                          "weight_dynamics", "astar_margin", "corridor_buffer", "limit_relax_knots",
+                          "refused_plan_retries", "refused_plan_buffer_step"),
             unit_interval=("state_trust_decay", "control_trust_decay", "max_dynamics_slack_decay"),
         )
         if self.min_knots > self.max_knots:

@@ -37,6 +37,10 @@ class SafetyPlan:
         dt: model step [s].
         astar_s, corridor_s, scp_s: wall time of each stage [s].
         astar_margin_m: the extra clearance A* kept beyond the vehicle radius [m].
+        min_clearance_m: the plan's least distance to rock [m].
+        attempts: SCP solves it took (more than one: the first plans were refused and the
+            corridor was narrowed, :attr:`ScpParams.refused_plan_retries`).
+        corridor_buffer_m: how far the corridor's spheres stop short of the dilated rock [m].
     """
 
     astar: AstarResult
@@ -50,6 +54,8 @@ class SafetyPlan:
     scp_s: float
     astar_margin_m: float
     min_clearance_m: float
+    attempts: int = 1
+    corridor_buffer_m: float = 0.0
 
     @property
     def converged(self) -> bool:
@@ -76,6 +82,8 @@ class SafetyPlan:
             "scp_solve_s_per_iteration": round(float(np.median(solve)), 4) if solve else None,
             "astar_length_m": round(self.astar.length_m, 3),
             "astar_margin_m": self.astar_margin_m,
+            "attempts": self.attempts,
+            "corridor_buffer_m": self.corridor_buffer_m,
             "n_spheres": len(self.corridor),
             "horizon_knots": self.scp.horizon,
             "duration_s": round((len(self.states) - 1) * self.dt, 3),
@@ -115,6 +123,15 @@ class SafetyPlanner:
     def plan(self, state: ArrayLike, goal: ArrayLike) -> SafetyPlan:
         """Plan from ``state`` (12,) to hover at ``goal`` (3,) [m; core NED].
 
+        A plan that :func:`plan_rejection` refuses (SCP did not converge, or the plan comes within
+        r of rock) is solved again in a narrower corridor, its spheres
+        ``refused_plan_buffer_step`` further from the rock each time, up to
+        ``refused_plan_retries`` times; the first plan that passes is returned, else the last.
+        The corridor's margin is what a refused plan lacks: SCP's smooth-max constraint
+        (tolerance log(V_local)/sigma) lets it cut into a corridor that hugs the rock, and a narrower
+        one converges in fewer iterations. A hovering vehicle asks for the same plan again and
+        again, so without the retries a plan refused from rest is refused for the rest of the flight.
+
         Raises:
             InputError: start or goal outside the map, in rock, or within r of rock.
             NoPathError: no collision-free path.
@@ -124,8 +141,24 @@ class SafetyPlanner:
         started = time.perf_counter()
         path, margin = self._search(state[:3], goal)
         astar_s = time.perf_counter() - started
+        params = self.scp_params
+        corridor_s = scp_s = 0.0
+        for attempt in range(1, params.refused_plan_retries + 2):
+            buffer = params.corridor_buffer + (attempt - 1) * params.refused_plan_buffer_step
+            plan = self._solve(state, goal, path, buffer)
+            corridor_s += plan.corridor_s
+            scp_s += plan.scp_s
+            if not plan_rejection(plan, self.quadrotor.radius):
+                break
+        return dataclasses.replace(plan, astar_s=astar_s, corridor_s=corridor_s, scp_s=scp_s, astar_margin_m=margin,
+                                   attempts=attempt)
+
+    def _solve(self, state: NDArray[np.float64], goal: NDArray[np.float64], path: AstarResult,
+               buffer: float) -> SafetyPlan:
+        """One SCP solve along ``path`` in a corridor ``buffer`` [m] short of the dilated rock
+        (timings of the corridor and SCP; the caller fills in A*'s)."""
         started = time.perf_counter()
-        corridor = sphere_corridor(self.sdf, path.positions, self.quadrotor.radius + self.scp_params.corridor_buffer)
+        corridor = sphere_corridor(self.sdf, path.positions, self.quadrotor.radius + buffer)
         corridor_s = time.perf_counter() - started
         started = time.perf_counter()
         knots = self._scp.horizon(path.length_m)
@@ -142,7 +175,8 @@ class SafetyPlanner:
         states[:, 3] += turns
         scp_s = time.perf_counter() - started
         clearance = float(self.sdf.query(states[:, :3]).min())
-        return SafetyPlan(path, corridor, result, states, controls, self.quadrotor.dt, astar_s, corridor_s, scp_s, margin, clearance)
+        return SafetyPlan(path, corridor, result, states, controls, self.quadrotor.dt, 0.0, corridor_s, scp_s, 0.0,
+                          clearance, corridor_buffer_m=buffer)
 
 
 def plan_rejection(plan: SafetyPlan, radius: float) -> str:
