@@ -30,4 +30,5 @@
     resend_after_s: 2.0     # lock-step: ask again after this long [s, wall]
     retry_after_s: 1.0      # try a dropped controller again after this long [s, sim]
     retry_after_max_s: 16.0 # realtime: a controller dropped for stale commands waits twice as long after each such drop
-                            # in a row, up to this, and is asked beside the flying one until it answers in time [s, sim]
+                            # in a row, up to this, and is asked beside the flying one until it keeps up [s, sim]
+    probation_steps: 8      # realtime: it keeps up when it has answered this many steps in a row, each within its step

@@ -356,10 +356,11 @@ def test_supervisor_with_a_run_token_ignores_foreign_answers_and_stamps_its_own(
 
 def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_waits(graph, supervisor_for):
     """In realtime a controller too slow for the period is not given the vehicle back every
-    retry: it is asked beside the flying one until it answers in time, each stale drop in a row
-    doubles the wait (0.25, 0.5, 1, then capped at 1 s here), and the wait falls back once it has
-    flown as long as it last waited. Stamps are sim time, so the steps are exact."""
-    supervisor_for("mppi", realtime=True, retry_after_s=0.25, retry_after_max_s=1.0)
+    retry: it is asked beside the flying one and flies only once it has answered 8 steps in a
+    row in time; each stale drop in a row doubles the wait (0.25, 0.5, then capped at 1 s here),
+    and the wait falls back once it has flown as long as it last waited. Stamps are sim time, so
+    the steps are exact."""
+    supervisor_for("mppi", realtime=True, retry_after_s=0.25, retry_after_max_s=1.0, probation_steps=8)
     learned = graph.listen(topics.controller_request("mppi"), Odometry)
     safety = graph.listen(topics.controller_request("safety"), Odometry)
     replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
@@ -367,12 +368,14 @@ def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_
     start_flight(graph)
     graph.spin_for(0.2)
     flown: dict[int, str] = {}
-    learned_answers = set(range(126, 170))  # the learned controller answers these steps only
+    # The learned controller answers every other step of its second probe (too slow to keep up),
+    # then every step from 110 to 189.
+    learned_answers = set(range(38, 70, 2)) | set(range(110, 190))
 
     def steps(messages) -> set[int]:
         return {stamp_ns(m.header.stamp) // 25_000_000 for m in messages}
 
-    for step in range(200):
+    for step in range(220):
         graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(step)))
         assert graph.spin_until(lambda k=step: k in steps(learned) | steps(safety) | steps(replans), timeout_s=5.0)
         graph.spin_for(0.02)  # both requests of a step go out in one callback
@@ -386,15 +389,15 @@ def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_
             assert graph.spin_until(lambda: len(modes) > len(flown), timeout_s=5.0)  # one mode per forward
             flown[step] = modes[-1].data
 
-    # Asked until stale at step 4 (0.1 s), then probed for 4 steps after waits of 10, 20, 40 and 40
-    # steps; it answers the probe at 126, flies from 127 until it stops answering after 169, and
+    # Stale at step 4 (0.1 s without an answer); probed after 10 steps, stale again at 18; probed
+    # after 20 steps, answering every other step, dropped after 32 steps (4 x 8) of not keeping
+    # up; probed after 40 (capped), it keeps up 110-117 and flies from 118; stale at 194, and
     # having flown longer than its last wait, waits 10 steps again.
-    probes = [range(14, 18), range(38, 42), range(82, 86), range(126, 127)]
-    expected = {*range(0, 5), *(k for window in probes for k in window), *range(127, 175), *range(184, 188)}
+    expected = {*range(0, 5), *range(14, 18), *range(38, 70), *range(110, 195), *range(204, 208)}
     assert steps(learned) == expected
-    assert steps(replans) == {4, 174}  # probes hand nothing over: the safety plan is not restarted
-    assert all(flown[k] == "safety" for k in range(4, 127)) and all(flown[k] == "learned" for k in range(127, 170))
-    assert all(flown[k] == "safety" for k in range(174, 200))
+    assert steps(replans) == {4, 194}  # probes hand nothing over: the safety plan is not restarted
+    assert all(flown[k] == "safety" for k in range(4, 118)) and all(flown[k] == "learned" for k in range(118, 190))
+    assert all(flown[k] == "safety" for k in range(194, 220))
 
 
 def test_supervisor_hovers_when_neither_controller_answers_finitely(graph, supervisor_for):

@@ -27,9 +27,10 @@ where the vehicle stops braking straight ahead from where the hover began).
 In realtime a controller too slow for the period would otherwise take the vehicle back every
 ``retry_after_s``, go stale within ``stale_after_s`` and hand it over again, each handover a new
 safety plan. So a controller dropped for stale commands is tried again on probation: it is asked
-beside the controller that flies, and may fly only once it answers in time; each stale drop in a
-row doubles the wait before the next try, up to ``retry_after_max_s``, and the wait falls back to
-``retry_after_s`` once the controller has flown as long as it last waited.
+beside the controller that flies, and may fly only once it has answered ``probation_steps``
+steps in a row, each before the next step came; each stale drop in a row doubles the wait before
+the next try, up to ``retry_after_max_s``, and the wait falls back to ``retry_after_s`` once the
+controller has flown as long as it last waited.
 """
 
 from __future__ import annotations
@@ -116,7 +117,9 @@ class ControllerLink:
         self.wait_ns = 0
         """The wait of the last drop [ns, sim]."""
         self.on_probation = False
-        """Realtime, after a stale drop: asked beside the flying controller, not flown until it answers in time."""
+        """Realtime, after a stale drop: asked beside the flying controller, not flown until it keeps up."""
+        self.probe_answers: set[int] = set()
+        """Stamps of the probed steps it answered (finitely) before the next step came."""
         self.flown_since: int | None = None
         """Stamp of the first step flown since this controller last came back (None: not flying)."""
 
@@ -144,6 +147,7 @@ class ControllerLink:
         self.dropped_until_ns = stamp + self.wait_ns
         self.flown_since = None
         self.run_start = None  # not stale before it is asked again
+        self.probe_answers.clear()
         self.drops += 1
         self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {ns_to_seconds(stamp):.3f} s: {why}"
                                        + (f"; next try in {ns_to_seconds(self.wait_ns):.1f} s" if stale else ""))
@@ -194,11 +198,14 @@ class ControllerLink:
             command = None  # not finite (or malformed): this controller is dropped when it is asked
         self.answers = {stamp: command}
         self.last_answer_stamp = stamp
-        current = self.node.step_stamp
-        if (self.on_probation and command is not None and current is not None and self.run_start is not None
-                and stamp >= self.run_start and current - stamp <= seconds_to_ns(self.node.params.stale_after_s)):
-            self.on_probation = False  # it answered a probe in time: it may fly from the next step
+        if self.on_probation and command is not None and stamp == self.node.step_stamp:
+            self.probe_answers.add(stamp)  # answered before the next step came
         self._on_answer(self, stamp)
+
+    def kept_up(self, stamp: int, steps: int) -> bool:
+        """On probation: did it answer each of the ``steps`` steps before ``stamp``, each in its own step?"""
+        dt = self.node.dt_ns
+        return all(stamp - k * dt in self.probe_answers for k in range(1, steps + 1))
 
 
 class SupervisorNode(GraphNode):
@@ -355,13 +362,22 @@ class SupervisorNode(GraphNode):
             self._on_answer(link, stamp)
 
     def _probe(self, stamp: int, msg: Odometry) -> None:
-        """Realtime: ask a controller on probation for this step beside the one that flies; drop it
-        again (a longer wait) when it has not answered in time."""
+        """Realtime: ask a controller on probation for this step beside the one that flies. It may fly
+        again once it has answered ``probation_steps`` steps in a row, each before the next step
+        came; it is dropped again (a longer wait) when its command goes stale or it has not kept up
+        within four times that many steps."""
+        steps = self.settings.probation_steps
         for link in self._links():
             if not link.probe_due(stamp):
                 continue
-            if link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
+            probed = 0 if link.run_start is None else (stamp - link.run_start) // self.dt_ns
+            if probed >= steps and link.kept_up(stamp, steps):
+                link.on_probation = False  # flies from this step on, if the rule picks it
+                link.probe_answers.clear()
+            elif link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
                 link.drop(stamp, f"on probation, no fresh command for {self.params.stale_after_s} s", stale=True)
+            elif probed >= 4 * steps:
+                link.drop(stamp, f"on probation, it did not answer {steps} steps in a row in time", stale=True)
             else:
                 link.request(msg)
 
