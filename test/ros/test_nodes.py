@@ -357,10 +357,10 @@ def test_supervisor_with_a_run_token_ignores_foreign_answers_and_stamps_its_own(
 def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_waits(graph, supervisor_for):
     """In realtime a controller too slow for the period is not given the vehicle back every
     retry: it is asked beside the flying one and flies only once it has answered 8 steps in a
-    row in time; each stale drop in a row doubles the wait (0.25, 0.5, then capped at 1 s here),
-    and the wait falls back once it has flown as long as it last waited. Stamps are sim time, so
-    the steps are exact."""
-    supervisor_for("mppi", realtime=True, retry_after_s=0.25, retry_after_max_s=1.0, probation_steps=8)
+    row, each before the next step came; each stale drop in a row doubles the wait (10, 20, 40
+    steps, then capped at 60), and the wait falls back once it has flown as long as it last
+    waited. Stamps are sim time, so the steps are exact."""
+    supervisor_for("mppi", realtime=True, retry_after_s=0.25, retry_after_max_s=1.5, probation_steps=8)
     learned = graph.listen(topics.controller_request("mppi"), Odometry)
     safety = graph.listen(topics.controller_request("safety"), Odometry)
     replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
@@ -368,36 +368,47 @@ def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_
     start_flight(graph)
     graph.spin_for(0.2)
     flown: dict[int, str] = {}
-    # The learned controller answers every other step of its second probe (too slow to keep up),
-    # then every step from 110 to 189.
-    learned_answers = set(range(38, 70, 2)) | set(range(110, 190))
+    # How the learned controller answers the steps it is asked for: in time, or late (after the
+    # next step's odometry). 38-69: every other step, in time; 110-141: every step, the odd ones late.
+    in_time = set(range(38, 70, 2)) | set(range(110, 142, 2)) | set(range(202, 220)) | set(range(284, 360))
+    late = set(range(111, 142, 2))
+    missed = set(range(120, 126))  # steps whose odometry the supervisor never gets
+    owed: int | None = None  # a late answer to send at the next step
 
     def steps(messages) -> set[int]:
         return {stamp_ns(m.header.stamp) // 25_000_000 for m in messages}
 
-    for step in range(220):
+    for step in sorted(set(range(385)) - missed):
         graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(step)))
         assert graph.spin_until(lambda k=step: k in steps(learned) | steps(safety) | steps(replans), timeout_s=5.0)
         graph.spin_for(0.02)  # both requests of a step go out in one callback
-        learned_answers_now = step in steps(learned) and step in learned_answers
-        safety_asked = step in steps(safety) | steps(replans)
-        if learned_answers_now:
+        asked = step in steps(learned)
+        if owed is not None:
+            answer(graph, "mppi", owed, [1.0] * 4)
+            graph.spin_for(0.05)  # taken before the next answer (the answers' queue holds one)
+        owed = step if asked and step in late else None
+        if asked and step in in_time:
             answer(graph, "mppi", step, [1.0] * 4)
+        safety_asked = step in steps(safety) | steps(replans)
         if safety_asked:
             answer(graph, "safety", step, [2.0] * 4)
-        if learned_answers_now or safety_asked:
+        if safety_asked or asked and step in in_time:
             assert graph.spin_until(lambda: len(modes) > len(flown), timeout_s=5.0)  # one mode per forward
             flown[step] = modes[-1].data
 
-    # Stale at step 4 (0.1 s without an answer); probed after 10 steps, stale again at 18; probed
-    # after 20 steps, answering every other step, dropped after 32 steps (4 x 8) of not keeping
-    # up; probed after 40 (capped), it keeps up 110-117 and flies from 118; stale at 194, and
-    # having flown longer than its last wait, waits 10 steps again.
-    expected = {*range(0, 5), *range(14, 18), *range(38, 70), *range(110, 195), *range(204, 208)}
+    # Stale at 4 (0.1 s without an answer). Probed after 10 steps: stale at 18. After 20: every
+    # other step answered, dropped at 70, 32 steps (4 x 8) without keeping up. After 40: every
+    # other answer late, six steps missed (not held against it), dropped at 142. After 60 (80, capped):
+    # keeps up 202-209, flies 210-219, stale at 224; having flown less than its wait, it waits
+    # 60 again (160, capped): keeps up 284-291, flies 292-359, stale at 364; having flown
+    # longer than its wait, it waits 10 again and is stale at 378.
+    expected = {*range(0, 5), *range(14, 18), *range(38, 70), *range(110, 120), *range(126, 142),
+                *range(202, 225), *range(284, 365), *range(374, 378)}
     assert steps(learned) == expected
-    assert steps(replans) == {4, 194}  # probes hand nothing over: the safety plan is not restarted
-    assert all(flown[k] == "safety" for k in range(4, 118)) and all(flown[k] == "learned" for k in range(118, 190))
-    assert all(flown[k] == "safety" for k in range(194, 220))
+    assert steps(replans) == {4, 224, 364}  # probes hand nothing over: the safety plan is not restarted
+    for first, last, mode in ((4, 209, "safety"), (210, 219, "learned"), (224, 291, "safety"),
+                              (292, 359, "learned"), (364, 384, "safety")):
+        assert {flown[k] for k in range(first, last + 1) if k not in missed} == {mode}, (first, last)
 
 
 def test_supervisor_hovers_when_neither_controller_answers_finitely(graph, supervisor_for):

@@ -159,12 +159,6 @@ def test_impossible_values_are_refused_in_every_section():
             from_mapping(cls, {field: float("nan")})
 
 
-def test_the_longest_retry_wait_is_not_shorter_than_the_first():
-    assert from_mapping(SupervisorNodeSettings, {"retry_after_s": 2.0, "retry_after_max_s": 2.0}).retry_after_max_s == 2.0
-    with pytest.raises(InputError, match="retry_after_max_s"):
-        from_mapping(SupervisorNodeSettings, {"retry_after_s": 2.0, "retry_after_max_s": 1.0})
-
-
 def test_a_node_executor_is_one_of_the_two_known():
     for kind in ("events", "single_threaded"):
         assert from_mapping(NodeSettings, {"executor": kind}).executor == kind

@@ -197,10 +197,19 @@ def test_a_refused_plan_is_solved_again_in_a_narrower_corridor_and_a_passing_one
     start = dynamics.hover_state(task.start)
     once = SafetyPlanner(pillars.sdf, QUAD, dataclasses.replace(SCP, refused_plan_retries=0)).plan(start, task.goal)
     assert plan_rejection(once, QUAD.radius) and once.attempts == 1
-    retried = SafetyPlanner(pillars.sdf, QUAD, SCP).plan(start, task.goal)
+    solves = []
+
+    class Recording(SafetyPlanner):
+        def _solve(self, *args):
+            solves.append(super()._solve(*args))
+            return solves[-1]
+
+    retried = Recording(pillars.sdf, QUAD, SCP).plan(start, task.goal)
     assert not plan_rejection(retried, QUAD.radius) and retried.min_clearance_m >= QUAD.radius
-    assert retried.attempts == 2 and retried.corridor_buffer_m == pytest.approx(SCP.corridor_buffer + SCP.refused_plan_buffer_step)
-    assert retried.plan_s > once.plan_s - once.astar_s  # both solves are in its time
+    assert retried.attempts == len(solves) == 2 and plan_rejection(solves[0], QUAD.radius)
+    assert retried.corridor_buffer_m == pytest.approx(SCP.corridor_buffer + SCP.refused_plan_buffer_step)
+    assert retried.scp_s == pytest.approx(sum(solve.scp_s for solve in solves))  # both solves are in its time
+    assert retried.corridor_s == pytest.approx(sum(solve.corridor_s for solve in solves))
 
 
 class _FailsFirst:

@@ -200,7 +200,7 @@ class SupervisorNodeSettings:
     """A dropped controller is tried again after this long [s, sim]."""
     retry_after_max_s: float = 16.0
     """Realtime: the longest wait before a controller dropped for stale commands is tried again
-    [s, sim]; the wait doubles from ``retry_after_s`` with each stale drop in a row."""
+    [s, sim; at least ``retry_after_s``]; the wait doubles from ``retry_after_s`` with each stale drop in a row."""
     probation_steps: int = 8
     """Realtime: a controller tried again after a stale drop flies only once it has answered this
     many steps in a row, each before the next step came (dropped again after four times as many)."""
@@ -209,9 +209,6 @@ class SupervisorNodeSettings:
         check_numbers(self, positive=("answer_timeout_s", "heartbeat_timeout_s", "resend_after_s", "retry_after_s",
                                       "retry_after_max_s", "probation_steps"),
                       non_negative=("torch_threads",))
-        if self.retry_after_max_s < self.retry_after_s:
-            raise InputError(f"retry_after_max_s ({self.retry_after_max_s}) must be at least retry_after_s "
-                             f"({self.retry_after_s})")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams
 from underground_ros.core.planning.astar import AstarPlanner, AstarResult, NoPathError
-from underground_ros.core.planning.corridor import Corridor, sphere_corridor
+from underground_ros.core.planning.corridor import Corridor, CorridorError, sphere_corridor
 from underground_ros.core.planning.scp import ScpPlanner, ScpResult, to_control_rate
 from underground_ros.core.vehicle import dynamics
 
@@ -39,7 +39,8 @@ class SafetyPlan:
         astar_margin_m: the extra clearance A* kept beyond the vehicle radius [m].
         min_clearance_m: the plan's least distance to rock [m].
         attempts: SCP solves it took (more than one: the first plans were refused and the
-            corridor was narrowed, :attr:`ScpParams.refused_plan_retries`).
+            corridor was narrowed, :attr:`ScpParams.refused_plan_retries`); ``scp`` and
+            ``corridor`` are the last solve's, ``corridor_s`` and ``scp_s`` the sums.
         corridor_buffer_m: how far the corridor's spheres stop short of the dilated rock [m].
     """
 
@@ -83,7 +84,7 @@ class SafetyPlan:
             "astar_length_m": round(self.astar.length_m, 3),
             "astar_margin_m": self.astar_margin_m,
             "attempts": self.attempts,
-            "corridor_buffer_m": self.corridor_buffer_m,
+            "corridor_buffer_m": round(self.corridor_buffer_m, 4),
             "n_spheres": len(self.corridor),
             "horizon_knots": self.scp.horizon,
             "duration_s": round((len(self.states) - 1) * self.dt, 3),
@@ -143,15 +144,22 @@ class SafetyPlanner:
         astar_s = time.perf_counter() - started
         params = self.scp_params
         corridor_s = scp_s = 0.0
+        plan, attempts = None, 0
         for attempt in range(1, params.refused_plan_retries + 2):
             buffer = params.corridor_buffer + (attempt - 1) * params.refused_plan_buffer_step
-            plan = self._solve(state, goal, path, buffer)
+            try:
+                solved = self._solve(state, goal, path, buffer)
+            except CorridorError:
+                if plan is None:
+                    raise
+                break  # a narrower corridor needs more spheres than allowed: keep the refused plan
+            plan, attempts = solved, attempt
             corridor_s += plan.corridor_s
             scp_s += plan.scp_s
             if not plan_rejection(plan, self.quadrotor.radius):
                 break
         return dataclasses.replace(plan, astar_s=astar_s, corridor_s=corridor_s, scp_s=scp_s, astar_margin_m=margin,
-                                   attempts=attempt)
+                                   attempts=attempts)
 
     def _solve(self, state: NDArray[np.float64], goal: NDArray[np.float64], path: AstarResult,
                buffer: float) -> SafetyPlan:

@@ -120,8 +120,10 @@ class ControllerLink:
         """Realtime, after a stale drop: asked beside the flying controller, not flown until it keeps up."""
         self.probe_answers: set[int] = set()
         """Stamps of the probed steps it answered (finitely) before the next step came."""
+        self.probation_start: int | None = None
+        """Stamp of the first probe since the last drop."""
         self.flown_since: int | None = None
-        """Stamp of the first step flown since this controller last came back (None: not flying)."""
+        """Stamp of the first step of its present run of flown steps (None: the last step was not its)."""
 
     def alive(self) -> bool:
         """Its node is there (subscribed to its requests) and sends heartbeats."""
@@ -141,20 +143,25 @@ class ControllerLink:
         settings = self.node.settings
         self.wait_ns = seconds_to_ns(settings.retry_after_s)
         if stale:
-            self.wait_ns = min(self.wait_ns * 2 ** min(self.stale_drops, 30), seconds_to_ns(settings.retry_after_max_s))
+            longest = seconds_to_ns(max(settings.retry_after_max_s, settings.retry_after_s))
+            self.wait_ns = min(self.wait_ns * 2 ** min(self.stale_drops, 30), longest)
             self.stale_drops += 1
             self.on_probation = True
         self.dropped_until_ns = stamp + self.wait_ns
         self.flown_since = None
         self.run_start = None  # not stale before it is asked again
         self.probe_answers.clear()
+        self.probation_start = None
         self.drops += 1
         self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {ns_to_seconds(stamp):.3f} s: {why}"
                                        + (f"; next try in {ns_to_seconds(self.wait_ns):.1f} s" if stale else ""))
 
-    def flew(self, stamp: int) -> None:
-        """Its command flew step ``stamp``: once it has flown as long as it last waited, stale drops count from 0."""
-        if self.flown_since is None:
+    def flew(self, stamp: int, flown: bool) -> None:
+        """Whether its command flew step ``stamp``: once it has flown as long as it last waited,
+        without a step of another's between, stale drops count from 0."""
+        if not flown:
+            self.flown_since = None
+        elif self.flown_since is None:
             self.flown_since = stamp
         elif self.stale_drops and stamp - self.flown_since >= self.wait_ns:
             self.stale_drops = 0
@@ -348,6 +355,7 @@ class SupervisorNode(GraphNode):
         decision = self.supervisor.update(ns_to_seconds(stamp), self.score, learned_ok, self.safety.ok(stamp))
         link = self._link(decision.mode)
         if link is None:
+            self.waiting = None  # a dropped controller's late answer must not fly as the hover's
             self._forward(decision.mode, self.failsafe.command(odometry_to_state(msg)))
             return
         self.failsafe.release()
@@ -370,10 +378,16 @@ class SupervisorNode(GraphNode):
         for link in self._links():
             if not link.probe_due(stamp):
                 continue
-            probed = 0 if link.run_start is None else (stamp - link.run_start) // self.dt_ns
-            if probed >= steps and link.kept_up(stamp, steps):
+            if link.probation_start is None:
+                link.probation_start = stamp
+            probed = (stamp - link.probation_start) // self.dt_ns
+            previous = next(iter(link.requested), None)
+            if previous is None or stamp - previous > self.dt_ns:
+                link.request(msg)  # the first probe, or the first after missed steps: not judged on the gap
+            elif probed >= steps and link.kept_up(stamp, steps):
                 link.on_probation = False  # flies from this step on, if the rule picks it
                 link.probe_answers.clear()
+                link.probation_start = None
             elif link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
                 link.drop(stamp, f"on probation, no fresh command for {self.params.stale_after_s} s", stale=True)
             elif probed >= 4 * steps:
@@ -407,9 +421,9 @@ class SupervisorNode(GraphNode):
     def _forward(self, mode: str, command: NDArray[np.float64], stamp: int | None = None) -> None:
         stamp = self.step_stamp if stamp is None else stamp
         self.waiting = None if not self.settings.realtime else self.waiting
-        link = self._link(mode)
-        if link is not None:
-            link.flew(self.step_stamp)
+        flying = self._link(mode)
+        for link in self._links():
+            link.flew(self.step_stamp, link is flying)
         self.mode_counts[mode] = self.mode_counts.get(mode, 0) + 1
         self.steps += 1
         self._mode.publish(String(data=mode))
