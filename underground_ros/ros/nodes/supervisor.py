@@ -146,15 +146,19 @@ class ControllerLink:
             longest = seconds_to_ns(max(settings.retry_after_max_s, settings.retry_after_s))
             self.wait_ns = min(self.wait_ns * 2 ** min(self.stale_drops, 30), longest)
             self.stale_drops += 1
-            self.on_probation = True
         self.dropped_until_ns = stamp + self.wait_ns
         self.flown_since = None
         self.run_start = None  # not stale before it is asked again
-        self.probe_answers.clear()
-        self.probation_start = None
+        self.end_probation(keep=stale)
         self.drops += 1
         self.node.get_logger().warning(f"dropped the {self.namespace} controller at t = {ns_to_seconds(stamp):.3f} s: {why}"
                                        + (f"; next try in {ns_to_seconds(self.wait_ns):.1f} s" if stale else ""))
+
+    def end_probation(self, keep: bool = False) -> None:
+        """Forget the probes; ``keep``: a new probation begins with the next probe."""
+        self.on_probation = keep
+        self.probe_answers.clear()
+        self.probation_start = None
 
     def flew(self, stamp: int, flown: bool) -> None:
         """Whether its command flew step ``stamp``: once it has flown as long as it last waited,
@@ -385,9 +389,7 @@ class SupervisorNode(GraphNode):
             if previous is None or stamp - previous > self.dt_ns:
                 link.request(msg)  # the first probe, or the first after missed steps: not judged on the gap
             elif probed >= steps and link.kept_up(stamp, steps):
-                link.on_probation = False  # flies from this step on, if the rule picks it
-                link.probe_answers.clear()
-                link.probation_start = None
+                link.end_probation()  # flies from this step on, if the rule picks it
             elif link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
                 link.drop(stamp, f"on probation, no fresh command for {self.params.stale_after_s} s", stale=True)
             elif probed >= 4 * steps:
