@@ -27,3 +27,5 @@
       hover_retry_interval_s: 2.0      # after a failed plan, hover here and plan again after this long [s]
       hover_retry_max_interval_s: 16.0 # the wait doubles after each failed retry, up to this [s]
       brake_deceleration: 4.0          # a hover taken up at speed brakes straight ahead at this deceleration [m/s^2]
+      hover_margin_m: 0.2              # the hover after a refused plan moves up the SDF's gradient to this far beyond r from rock [m]
+      hover_backoff_max_m: 1.0         # by at most this much [m] (0: it stays where it comes to rest)

@@ -468,3 +468,98 @@ def test_a_braking_line_into_rock_brakes_harder_and_stops_before_it():
     assert field.query(states[:, 0:3]).min() > QUAD.radius
     assert states[:, 0].max() < -1.5 - QUAD.radius
     assert np.linalg.norm(states[-1, 6:9]) < 0.3
+
+
+# -- the hover after a refused plan, close to rock ----------------------------------------------
+
+
+def _slot(half_width: float):
+    """Rock everywhere but a slot |x| < ``half_width`` [m] (core frame) inside a 20 m box."""
+    from underground_ros.core.mapping.sdf import SignedDistanceField
+    from underground_ros.core.mapping.voxels import VoxelGrid
+
+    resolution, lower = 0.1, np.full(3, -5.0)
+    occupied = np.ones((100, 100, 100), dtype=bool)
+    centres = lower[0] + (np.arange(100) + 0.5) * resolution
+    occupied[np.abs(centres) < half_width, 5:95, 5:95] = False
+    return SignedDistanceField.from_grid(VoxelGrid(occupied, lower, resolution))
+
+
+def test_a_backoff_reference_climbs_the_clearance_to_the_wanted_one_or_the_widest_point():
+    """Up the gradient at BACKOFF_SPEED with rising clearance, ending at rest: at the wanted clearance
+    where there is room, at the middle of a slot too narrow for it, at once where it is already met."""
+    from underground_ros.core.control.braking import BACKOFF_SPEED, backoff_reference
+
+    field = _open_room(wall_x=0.0)
+    hover = dynamics.hover_state(np.array([-0.3, 0.5, -1.0]), yaw=0.4)
+    wanted = float(field.query(hover[:3])) + 0.2
+    states = backoff_reference(hover, field, wanted, 1.0, QUAD.dt)
+    clearance = field.query(states[:, :3])
+    assert np.all(np.diff(clearance) > 0) and clearance[-1] >= wanted > clearance[-2]
+    steps = np.linalg.norm(np.diff(states[:, :3], axis=0), axis=1)
+    np.testing.assert_allclose(steps, BACKOFF_SPEED * QUAD.dt)
+    assert np.all(np.diff(states[:, 0]) < 0) and np.abs(states[:, 1:3] - hover[1:3]).max() < 1e-6  # straight off the wall
+    np.testing.assert_allclose(states[:-1, 6:9], np.diff(states[:, :3], axis=0) / QUAD.dt)
+    np.testing.assert_allclose(states[-1, 6:12], 0.0)
+    assert np.all(states[:, 3] == 0.4) and np.all(states[:, 4:6] == 0.0)
+    short = backoff_reference(hover, field, wanted, 0.05, QUAD.dt)  # the distance bound
+    assert len(short) == int(0.05 / (BACKOFF_SPEED * QUAD.dt)) + 1
+    np.testing.assert_allclose(backoff_reference(states[-1], field, wanted, 1.0, QUAD.dt), states[-1:])
+
+    slot = _slot(0.3)
+    in_slot = dynamics.hover_state(np.array([-0.2, 0.0, 0.0]))
+    stuck = backoff_reference(in_slot, slot, 0.45, 1.0, QUAD.dt)
+    across = np.stack([np.linspace(-0.3, 0.3, 61), np.zeros(61), np.zeros(61)], axis=1)
+    widest = float(slot.query(across).max())
+    assert widest < 0.45 and float(slot.query(stuck[-1, :3])) == pytest.approx(widest)  # it stops where it is widest
+    assert np.all(np.diff(slot.query(stuck[:, :3])) > 0)
+
+
+class _AskedFrom:
+    """A planner whose plans never converge, recording the states they were asked from."""
+
+    def __init__(self, field):
+        self.planner = SafetyPlanner(field, QUAD, dataclasses.replace(SCP, max_iterations=1, min_improvement=0.0,
+                                                                     refused_plan_retries=0))
+        self.states: list[np.ndarray] = []
+
+    def plan(self, state, goal):
+        self.states.append(state.copy())
+        return self.planner.plan(state, goal)
+
+
+def _hover_after_refusals(field, start, replanning=REPLANNING, seconds: float = 2.5):
+    """Fly ``seconds`` from rest at ``start`` with plans that are always refused; (states, asked-from states)."""
+    planner = _AskedFrom(field)
+    controller = SafetyController(QUAD, TRACKER, replanning, planner, field=field)
+    states = [dynamics.hover_state(start)]
+    controller.reset(states[0], start + np.array([-3.0, 3.0, 0.0]))
+    for step in range(int(round(seconds / QUAD.dt))):
+        states.append(dynamics.step(states[-1], controller.command(step * QUAD.dt, states[-1]), QUAD))
+    return np.array(states), planner.states
+
+
+def test_the_hover_after_a_refused_plan_near_rock_moves_clear_of_it_and_plans_again_from_there():
+    """At rest 0.06 m beyond the radius from a wall, the plan refused: the vehicle hovers its way
+    to the margin beyond the radius, straight off the wall and upright, and the retry after 2 s is
+    asked from there. Far from rock, or with the back-off turned off, it hovers where it is."""
+    field = _open_room(wall_x=0.0)
+    start = np.array([-0.35, 0.5, -1.0])
+    start[0] += float(field.query(start)) - (QUAD.radius + 0.06)  # 0.06 m beyond r
+    wanted = QUAD.radius + REPLANNING.hover_margin_m
+    states, asked = _hover_after_refusals(field, start)
+    assert len(asked) == 2  # the first plan and the retry after hover_retry_interval_s
+    assert float(field.query(asked[0][:3])) == pytest.approx(QUAD.radius + 0.06, abs=1e-6)
+    assert float(field.query(asked[1][:3])) > wanted - 0.03
+    assert np.linalg.norm(asked[1][6:9]) < 0.1
+    assert np.linalg.norm(asked[1][:3] - start) < REPLANNING.hover_margin_m + 0.05  # no further than it needed
+    assert np.abs(states[:, 1:3] - start[1:3]).max() < 0.03
+    assert field.query(states[:, :3]).min() > QUAD.radius
+    tilt = np.arccos(np.clip(np.cos(states[:, 4]) * np.cos(states[:, 5]), -1.0, 1.0))
+    assert tilt.max() < 0.15
+
+    kept, asked_kept = _hover_after_refusals(field, start, dataclasses.replace(REPLANNING, hover_backoff_max_m=0.0))
+    assert np.linalg.norm(asked_kept[1][:3] - start) < 0.02
+    far = np.array([-5.0, 0.5, -1.0])
+    states_far, asked_far = _hover_after_refusals(field, far)
+    assert np.linalg.norm(asked_far[1][:3] - far) < 0.02 and np.abs(states_far[:, :3] - far).max() < 0.02

@@ -5,7 +5,9 @@ It plans on ``reset`` and re-plans from wherever the vehicle is when asked
 when the goal changes, and when the position tracking error grows past a bound. A plan whose
 SCP did not converge, or that comes too close to rock, is never flown: the controller then
 holds a hover (where the vehicle is, or, moving, where it comes to rest braking straight ahead:
-:func:`braking_reference`), says so in :attr:`SafetyController.status`, and plans
+:func:`braking_reference`; where that is within ``hover_margin_m`` beyond the vehicle radius of
+rock, moved on up the distance field's gradient until it is not: :func:`backoff_reference`),
+says so in :attr:`SafetyController.status`, and plans
 again from where it is after ``hover_retry_interval_s``, doubling the wait after each failed
 retry up to ``hover_retry_max_interval_s`` (a plan from a fast state that failed usually
 converges once the vehicle has slowed into the hover; one that fails from rest fails alike
@@ -42,7 +44,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from underground_ros.core.control.braking import braking_reference
+from underground_ros.core.control.braking import backoff_reference, braking_reference
 from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -72,11 +74,18 @@ class SafetySettings:
     deceleration [m/s^2] (about 22 degrees of tilt), not by tracking the point where it began;
     where that line comes within the vehicle radius of rock (with the map known), at 1.5, 2 or
     3 times it (the first whose line is clear; the last if none is)."""
+    hover_margin_m: float = 0.2
+    """The hover held after a refused plan stands at least this far beyond the vehicle radius from
+    rock [m] (with the map known): where it would come to rest nearer, it moves on up the distance
+    field's gradient (:func:`backoff_reference`). From a hover 0.06 m beyond the radius every plan
+    came within the radius of rock (Pillars task 1), so the vehicle hovered there until its time ran out."""
+    hover_backoff_max_m: float = 1.0
+    """At most this far [m] (0: the hover stays where the vehicle comes to rest)."""
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("replan_error_m", "hover_retry_interval_s", "hover_retry_max_interval_s",
                                       "brake_deceleration"),
-                      non_negative=("min_replan_interval_s",))
+                      non_negative=("min_replan_interval_s", "hover_margin_m", "hover_backoff_max_m"))
 
 
 class PlanSource(Protocol):
@@ -189,10 +198,16 @@ class SafetyController:
         self._failed_plans = 0  # a new goal starts the back-off afresh
         self._replan(np.asarray(state, dtype=np.float64), raise_errors=False)
 
-    def _track_hover_at(self, state: NDArray[np.float64]) -> None:
+    def _track_hover_at(self, state: NDArray[np.float64], clear_of_rock: bool = False) -> None:
         """Make a hover at ``state``'s heading the reference: where the vehicle is, or, moving,
-        where it stops braking straight ahead (:func:`braking_reference`)."""
-        self._reference_states = self._braking_line(state)
+        where it stops braking straight ahead (:func:`braking_reference`); ``clear_of_rock`` (the
+        hover after a refused plan): then on to ``hover_margin_m`` beyond the radius from rock."""
+        states = self._braking_line(state)
+        if clear_of_rock and self.field is not None and self.settings.hover_backoff_max_m > 0:
+            backoff = backoff_reference(states[-1], self.field, self.quadrotor.radius + self.settings.hover_margin_m,
+                                        self.settings.hover_backoff_max_m, self.quadrotor.dt)
+            states = np.concatenate([states, backoff[1:]])
+        self._reference_states = states
         self._reference_controls = np.zeros((0, 4))  # hover commands throughout (the window pads with them)
         self._plan_step = self._step
         self._previous = None
@@ -206,7 +221,7 @@ class SafetyController:
         return states
 
     def _hold_here(self, state: NDArray[np.float64], reason: str) -> None:
-        self._track_hover_at(state)
+        self._track_hover_at(state, clear_of_rock=True)
         self._failed_plans += 1
         # One warning per reason: a retry that fails the same way again is not news.
         level = logging.DEBUG if self.status == f"hover: {reason}" else logging.WARNING
