@@ -558,7 +558,7 @@ def test_the_hover_after_a_refused_plan_near_rock_moves_clear_of_it_and_plans_ag
     tilt = np.arccos(np.clip(np.cos(states[:, 4]) * np.cos(states[:, 5]), -1.0, 1.0))
     assert tilt.max() < 0.15
 
-    kept, asked_kept = _hover_after_refusals(field, start, dataclasses.replace(REPLANNING, hover_backoff_max_m=0.0))
+    _, asked_kept = _hover_after_refusals(field, start, dataclasses.replace(REPLANNING, hover_backoff_max_m=0.0))
     assert np.linalg.norm(asked_kept[1][:3] - start) < 0.02
     far = np.array([-5.0, 0.5, -1.0])
     states_far, asked_far = _hover_after_refusals(field, far)
