@@ -20,8 +20,8 @@
     policy: combined        # combined, flowmppi, mppi, safety, or a controller plugin's name
     world: ""               # picks the OOD monitor's shipped model when model_dir is empty
     model_dir: ""
-    score_all_modes: true   # publish /ood/score in every policy when a model is available (lock-step only:
-                            # in realtime only the combined policy scores, the score costs the period)
+    score_all_modes: false  # true: publish /ood/score in every policy when a model is available (lock-step only;
+                            # combined always scores). It costs each step about 4 ms and torch in the supervisor
     realtime: false
     torch_threads: 1        # the OOD monitor's torch threads (one: the controllers need the cores)
     answer_timeout_s: 60.0  # lock-step: drop a controller silent this long [s, wall] (plans take seconds)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["STREAM_QOS", "GOAL_QOS", "LATCHED_QOS", "STATUS_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
+__all__ = ["STREAM_QOS", "GOAL_QOS", "LATCHED_QOS", "STATUS_QOS", "STATUS_WRITER_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
 
 STREAM_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -45,6 +45,15 @@ STATUS_QOS = QoSProfile(
 next flight's 'flying' go out back to back; with depth 1 a reader that had not taken the first
 would never see it. Late subscribers get the last ten, in order (readers match them by flight
 number and goal stamp)."""
+
+STATUS_WRITER_QOS = LATCHED_QOS
+"""The simulator's side of /task/status: reliable, transient local, depth 1 (readers keep
+:data:`STATUS_QOS`'s 10). The simulator waits for every reader's acknowledgement of a status
+before it goes on, and Fast DDS 2.14's writer asks for acknowledgements with each sample only
+while its history is full: with a history of 10 the first nine statuses were acknowledged only at
+its periodic heartbeat, up to the simulator's 2 s wait per status (measured 0.3-2.0 s, against
+6 ms at depth 1). Since the simulator waits for the acknowledgement of each status before the next,
+the writer's one sample is never replaced unread; a late subscriber gets the last status."""
 
 DEFAULT_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,

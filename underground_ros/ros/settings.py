@@ -181,9 +181,11 @@ class SupervisorNodeSettings:
     """World name: picks the OOD monitor's shipped model when model_dir is empty."""
     model_dir: str = ""
     """Trained model directory ('' = the world's shipped model)."""
-    score_all_modes: bool = True
-    """Publish the OOD score in every policy when a model is available (combined needs one); in lock-step
-    only: in realtime a policy that does not switch on it does not spend the period on it."""
+    score_all_modes: bool = False
+    """Publish the OOD score in every policy when a model is available, in lock-step (the combined
+    policy always scores; in realtime a policy that does not switch on the score never spends the
+    period on it). Off by default: the score is on each step's path (about 4 ms of the supervisor's
+    step on a 2-core machine) and loads torch into the supervisor."""
     realtime: bool = False
     """The simulator steps on the wall clock (else lock-step)."""
     torch_threads: int = 1

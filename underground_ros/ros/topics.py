@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, QoSProfile
 
-from underground_ros.ros.qos import LATCHED_QOS, STREAM_QOS, TOPIC_QOS
+from underground_ros.ros.qos import LATCHED_QOS, STATUS_WRITER_QOS, STREAM_QOS, TOPIC_QOS
 
 __all__ = [
     "CLOCK", "ODOM", "CMD", "GOAL_POSE", "TASK_GOAL", "TASK_STATUS", "MAP_SDF", "MAP_CLOUD",
@@ -130,7 +130,10 @@ def subscriber_qos(topic: str) -> QoSProfile:
 
 
 def publisher_qos(topic: str) -> QoSProfile:
-    """The profile a node publishes ``topic`` with: the topic's, with a deeper history when volatile."""
+    """The profile a node publishes ``topic`` with: the topic's, with a deeper history when volatile
+    (/task/status: :data:`~underground_ros.ros.qos.STATUS_WRITER_QOS`)."""
+    if topic == TASK_STATUS:
+        return STATUS_WRITER_QOS
     profile = _profile(topic)
     if profile.durability == DurabilityPolicy.TRANSIENT_LOCAL or profile.depth >= _PUBLISHER_DEPTH:
         return profile

@@ -179,8 +179,10 @@ class SimulatorNode(GraphNode):
 
     def _publish_state(self) -> None:
         stamp = self.stamp()
-        self._clock_pub.publish(Clock(clock=stamp))
+        # The odometry first: it is what the next step waits for (the supervisor asks a controller
+        # from it); /clock goes to every node and would delay it.
         self._odom.publish(state_to_odometry(self.state, stamp))
+        self._clock_pub.publish(Clock(clock=stamp))
         self._tf.publish(TFMessage(transforms=[state_to_transform(self.state, stamp)]))
         self.last_publish_ns = self.steady_clock.now().nanoseconds
 

@@ -428,11 +428,11 @@ class SupervisorNode(GraphNode):
             link.flew(self.step_stamp, link is flying)
         self.mode_counts[mode] = self.mode_counts.get(mode, 0) + 1
         self.steps += 1
-        self._mode.publish(String(data=mode))
         self.forwarded = controls_to_joint_state(command, self.odom.header.stamp if stamp == self.step_stamp
                                                  else ns_to_stamp(stamp))
         self.forwarded.header.frame_id = self.run_id  # the simulator takes only this graph's commands
-        self._cmd.publish(self.forwarded)
+        self._cmd.publish(self.forwarded)  # first: the simulator's next step waits for it
+        self._mode.publish(String(data=mode))
 
     def _set_rule(self, params: SupervisorParams) -> None:
         """A changed switching rule, in effect from the next step (the monitor's threshold too)."""
