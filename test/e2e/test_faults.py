@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from graph_processes import starts, wait_gone
+from graph_processes import fresh_domain, starts, wait_gone
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.faults]
 
@@ -25,7 +26,7 @@ GOAL = [22.7, 23.5, 2.1]  # [m; map frame] 6 m from block's default start: a fli
 
 
 def domain() -> int:
-    return 1 + (os.getpid() * 17 + int(time.monotonic() * 1000)) % 100
+    return fresh_domain()
 
 
 def run_script(name: str, *args: str, timeout: float = 600.0) -> subprocess.CompletedProcess:
@@ -256,3 +257,7 @@ def test_commands_from_outside_the_graph_never_reach_the_rotors(tmp_path):
     assert sent > 100
     assert code == 0 and report["outcome"] == "succeeded" and not report["collision"], report
     assert report["foreign_commands"] > 0  # the simulator saw them and refused them
+    # The real command of each step was not pushed out of a reader's queue by the flood (at depth 1
+    # it was: the step waited for the simulator's re-publication, 2 s later).
+    resent = [int(m.group(1)) for m in map(re.compile(r"no command for step (\d+)").search, flight.lines) if m]
+    assert not [step for step in resent if step >= 20], "".join(flight.lines)[-3000:]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["STREAM_QOS", "GOAL_QOS", "LATCHED_QOS", "STATUS_QOS", "STATUS_WRITER_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
+__all__ = ["STREAM_QOS", "COMMAND_QOS", "GOAL_QOS", "LATCHED_QOS", "STATUS_QOS", "STATUS_WRITER_QOS", "DEFAULT_QOS", "TOPIC_QOS"]
 
 STREAM_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -17,7 +17,18 @@ STREAM_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
 )
-"""Reliable, volatile, depth 1: the lock-step streams (/clock, odometry, rotor commands, OOD score)."""
+"""Reliable, volatile, depth 1: the lock-step streams (/clock, odometry, requests, OOD score)."""
+
+COMMAND_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+)
+"""Reliable, volatile, depth 100: the rotor commands (/quadrotor/cmd, /controller/<ns>/cmd). A reader
+drops commands without the graph's run token as it takes them; at depth 1, a flood of them
+(840 messages a second) pushed the step's one real command out of the queue before it was
+taken, and the lock-step flight waited for the simulator's re-publication (2 s) at each such step."""
 
 GOAL_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -66,10 +77,10 @@ DEFAULT_QOS = QoSProfile(
 TOPIC_QOS: dict[str, QoSProfile] = {
     "/clock": STREAM_QOS,
     "/quadrotor/odom": STREAM_QOS,
-    "/quadrotor/cmd": STREAM_QOS,
-    "/controller/safety/cmd": STREAM_QOS,
-    "/controller/learned/cmd": STREAM_QOS,
-    "/controller/mppi/cmd": STREAM_QOS,
+    "/quadrotor/cmd": COMMAND_QOS,
+    "/controller/safety/cmd": COMMAND_QOS,
+    "/controller/learned/cmd": COMMAND_QOS,
+    "/controller/mppi/cmd": COMMAND_QOS,
     "/goal_pose": GOAL_QOS,
     "/map/sdf": LATCHED_QOS,
     "/map/cloud": LATCHED_QOS,
