@@ -2,11 +2,26 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import time
 from collections.abc import Iterable
 from pathlib import Path
+
+_DOMAIN_CALLS = itertools.count()
+
+
+def fresh_domain() -> int:
+    """A ROS domain (1..100) that no earlier call in this test process returned, for the first 99
+    calls, and not the in-process node tests' (30 + pid % 60): a graph that has just stopped can
+    linger in discovery for a while, and bringup refuses a domain where it sees another graph's nodes."""
+    harness = 30 + os.getpid() % 60
+    while True:
+        domain = 1 + (os.getpid() * 13 + next(_DOMAIN_CALLS) * 37) % 100  # 37 is prime to 100: all 100 in turn
+        if domain != harness:
+            return domain
+
 
 _STARTED = re.compile(r"\[launch\] started (\w+) \(pid (\d+)\)")
 

@@ -7,7 +7,6 @@ Each run gets its own ROS domain; discovery stays on this host.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from graph_processes import node_pids, wait_gone
+from graph_processes import fresh_domain, node_pids, wait_gone
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -25,12 +24,9 @@ SCRIPTS = REPO / "scripts"
 GOAL = [25.7, 23.5, 2.1]  # [m; map frame] 3 m from block's default start (28.7, 23.5, 2.1)
 ROCK = [15.0, 15.0, 15.0]  # inside block's central cube
 FIGURES = ("success", "collision", "outcome", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n", "steps")
-_counter = iter(range(1000))
-
-
 def domain() -> int:
-    """A ROS domain for one run of this test process (0..101)."""
-    return 1 + (os.getpid() * 13 + next(_counter)) % 100
+    """A ROS domain for one run of this test process."""
+    return fresh_domain()
 
 
 def run_script(name: str, *args: str, timeout: float = 900.0) -> subprocess.CompletedProcess:

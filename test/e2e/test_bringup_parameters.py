@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from graph_processes import fresh_domain
 
 REPO = Path(__file__).resolve().parents[2]
 BRINGUP = REPO / "scripts" / "bringup.py"
@@ -25,7 +25,7 @@ def test_a_params_file_and_p_values_reach_the_nodes(tmp_path):
     own = tmp_path / "mine.yaml"
     own.write_text("/**:\n  ros__parameters:\n    compression: lz4\n")  # the recorder's
     bag = tmp_path / "bag"
-    domain = 1 + (os.getpid() * 23) % 100
+    domain = fresh_domain()
     result = _bringup("--world", "block", "--task", "0", "--controller", "safety", "--exit-on-done",
                       "--record", str(bag), "--params-file", str(own), "-p", "rules.time_limit_s:=0.5",
                       "-p", "executor:=single_threaded",  # the other executor flies too (the default is events)

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from graph_processes import fresh_domain
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -81,7 +82,7 @@ def test_world_info_fly_and_bringup_run_from_another_directory(installed):
     assert flight.returncode == 1, flight.stderr[-2000:]  # it ran, and timed out as asked
     assert json.loads(flight.stdout)["outcome"] == "timed_out"
 
-    domain = 1 + (os.getpid() * 17) % 100
+    domain = fresh_domain()
     graph = _command(prefix, environment, "bringup", "--world", "block", "--task", "0", "--controller", "safety",
                      "--exit-on-done", "--time-limit", "0.5", "--domain-id", str(domain), "--json", timeout=300)
     assert graph.returncode == 1, graph.stderr[-2000:]

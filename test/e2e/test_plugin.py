@@ -15,6 +15,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from graph_processes import fresh_domain
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPTS = REPO / "scripts"
@@ -78,7 +79,7 @@ def test_the_plugin_flies_in_process_and_through_the_graph_alike(plugin_environm
     reference = json.loads(in_process.stdout)
     assert reference["success"]
 
-    domain = 1 + (os.getpid() * 19) % 100
+    domain = fresh_domain()
     graph = _script(plugin_environment, "bringup.py", "--world", "block", "--controller", "tiny_mppi",
                     "--goal", *GOAL, "--record", str(tmp_path / "bag"), "--exit-on-done", "--timeout", "600",
                     "--domain-id", str(domain))
