@@ -28,9 +28,17 @@ MODES = ("safety", "mppi", "flowmppi", "combined")
 _DEFAULT_GOAL = (25.7, 23.5, 2.1)  # 3 m from block's default start
 
 
+def _parameter(text: str) -> str:
+    """A ``NAME:=VALUE`` argument (bringup's -p form)."""
+    name, separator, _ = text.partition(":=")
+    if not separator or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME:=VALUE, got '{text}'")
+    return text
+
+
 def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     """--graph-world, --graph-goal, --graph-task, --graph-modes, --graph-timeout, --graph-model,
-    --graph-realtime, --graph-executors."""
+    --graph-realtime, --graph-param, --graph-executors."""
     parser.add_argument("--graph-world", default="block", help="world of the graph section's flight")
     parser.add_argument("--graph-goal", type=float, nargs=3, default=list(_DEFAULT_GOAL), metavar=("X", "Y", "Z"),
                         help="goal of the graph flight [m; map frame] from the world's default start")
@@ -40,6 +48,9 @@ def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graph-model", help="trained model directory for the learned modes (default: the shipped one)")
     parser.add_argument("--graph-realtime", action="store_true",
                         help="fly on the wall clock (bringup --realtime) and report the steps flown with a stale command")
+    parser.add_argument("--graph-param", action="append", default=[], type=_parameter, metavar="NAME:=VALUE",
+                        help="a parameter for every node of each flight (bringup -p; repeatable), e.g. "
+                             "score_all_modes:=true")
     parser.add_argument("--graph-executors", nargs="+", choices=EXECUTORS, default=["events"],
                         help="the nodes' executors to fly each mode with (bringup -p executor:=...); the first is "
                              "reported under the mode's name, each other under MODE_with_EXECUTOR, with the ratio "
@@ -51,6 +62,8 @@ def _fly(mode: str, args: argparse.Namespace, domain_id: int, executor: str) -> 
     command = [sys.executable, "-m", "underground_ros.cli.bringup", "--world", args.graph_world,
                "--controller", mode, *flight, "--exit-on-done", "--timeout", str(args.graph_timeout),
                "--domain-id", str(domain_id), "-p", f"executor:={executor}"]
+    for param in args.graph_param:
+        command += ["-p", param]
     if args.graph_realtime:
         command.append("--realtime")
     if args.graph_model and mode in ("flowmppi", "combined"):
@@ -78,7 +91,8 @@ def bench_graph(args: argparse.Namespace) -> dict[str, Any]:
     flight = (f"task {args.graph_task}" if args.graph_task is not None
               else f"goal {list(args.graph_goal)} from the default start")
     out: dict[str, Any] = {"world": args.graph_world, "flight": flight, "lock_step": not args.graph_realtime,
-                           "cpus": os.cpu_count(), "load_average_before": [round(v, 2) for v in os.getloadavg()]}
+                           "cpus": os.cpu_count(), "load_average_before": [round(v, 2) for v in os.getloadavg()],
+                           "params": list(args.graph_param)}
     first, *others = args.graph_executors
     out["executor"] = first
     for index, (mode, executor) in enumerate(itertools.product(args.graph_modes, args.graph_executors)):
