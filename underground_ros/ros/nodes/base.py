@@ -241,5 +241,11 @@ def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = Non
             node.close()
             node.destroy_node()
         rclpy.try_shutdown()
-    if code:
-        sys.exit(code)
+    # End without the C++ static destructors: Fast DDS 2.14's participant factory can busy-wait
+    # forever in them (seen once: a simulator orphaned by a SIGKILLed bringup spun a core for 30
+    # minutes in DomainParticipantImpl::disable -> set_listener, after Python had finished and
+    # with it faulthandler's watchdog). The node and rclpy are shut down; only flushing is left.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
