@@ -19,7 +19,9 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from underground_ros.cli.bringup import parameter_override
 from underground_ros.cli.common import EXIT_OK, emit
+from underground_ros.core.errors import InputError
 from underground_ros.ros.settings import EXECUTORS
 
 __all__ = ["bench_graph", "add_graph_arguments", "main", "MODES"]
@@ -29,10 +31,11 @@ _DEFAULT_GOAL = (25.7, 23.5, 2.1)  # 3 m from block's default start
 
 
 def _parameter(text: str) -> str:
-    """A ``NAME:=VALUE`` argument (bringup's -p form)."""
-    name, separator, _ = text.partition(":=")
-    if not separator or not name:
-        raise argparse.ArgumentTypeError(f"expected NAME:=VALUE, got '{text}'")
+    """A ``NAME:=VALUE`` argument, checked as bringup's -p checks it."""
+    try:
+        parameter_override(text)
+    except InputError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
     return text
 
 

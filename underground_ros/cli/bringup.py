@@ -41,7 +41,7 @@ from underground_ros.cli.common import (
 )
 from underground_ros.core.errors import InputError
 
-__all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "graph_controllers"]
+__all__ = ["main", "graph_specs", "resolve_flight", "GraphMonitor", "graph_controllers", "parameter_override"]
 
 
 def graph_controllers() -> tuple[str, ...]:
@@ -150,7 +150,7 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
                           (("policy", string_value(args.controller)), ("world", string_value(_world_key(world))), *model, ("realtime", realtime))))
     # The user's own files and -p values come last, so they win over config/ and bringup's own.
     extra_files = tuple(str(Path(path).resolve()) for path in args.params_file)
-    extra_values = tuple(_parameter_override(text) for text in args.param)
+    extra_values = tuple(parameter_override(text) for text in args.param)
     if extra_files or extra_values:
         specs = [dataclasses.replace(spec, params_files=(*spec.params_files, *extra_files),
                                      parameters=(*spec.parameters, *extra_values)) for spec in specs]
@@ -181,7 +181,7 @@ def _check_params_file(path: Path) -> None:
         raise InputError(f"--params-file {path}: expected NODE: {{ros__parameters: {{...}}}} sections")
 
 
-def _parameter_override(text: str) -> tuple[str, str]:
+def parameter_override(text: str) -> tuple[str, str]:
     """``NAME:=VALUE`` (as ``ros2 run ... -p``) as a (name, value) pair.
 
     Raises:
@@ -379,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for path in args.params_file:
         _check_params_file(Path(path))
     for text in args.param:
-        _parameter_override(text)
+        parameter_override(text)
     start, goal, task = resolve_flight(args)
     _check_models(args.controller, args.world, args.model)
     return _run(args, start, goal, task)
