@@ -202,9 +202,16 @@ def test_nodes_killed_or_stopped_mid_flight_end_it_without_a_collision(graph, mo
 
 
 def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
+    """The second graph's nodes come up and are stopped before their run starts: nothing of theirs
+    (map, clock, odometry, static transform, diagnostics) reaches the first graph, whose bag holds
+    only its own."""
+    from underground_ros.ros import topics
+    from underground_ros.ros.bag import read_messages
+
     same = str(domain())
     first = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), "--world", "block", "--controller", "safety",
-                              "--domain-id", same], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              "--domain-id", same, "--record", str(tmp_path / "bag")],
+                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(iter(first.stderr.readline, "")), daemon=True).start()
     try:
@@ -215,14 +222,25 @@ def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
         second = run_script("bringup.py", "--world", "pillars", "--controller", "safety", "--domain-id", same,
                             "--exit-on-done", "--goal", "1", "2", "3", timeout=120)
         assert second.returncode == 2
-        # Found before its nodes start, or while they come up when discovery is slow: the one error line either way.
         errors = [line for line in second.stderr.splitlines() if line.startswith("error: ")]
         assert errors and errors[0].startswith(f"error: another graph runs on ROS domain {same} (nodes "), second.stderr[-2000:]
+        assert "[launch] started map_server" in second.stderr  # its nodes did come up
         assert "flying to" not in second.stderr  # it never flew
         assert first.poll() is None  # the first graph is still up
     finally:
         first.send_signal(signal.SIGTERM)
         first.wait(timeout=120)
+    counts: dict[str, int] = {}
+    tokens: set[str] = set()
+    for topic, _, msg, _ in read_messages(tmp_path / "bag", [topics.MAP_SDF, topics.TF_STATIC, topics.ODOM,
+                                                             topics.CLOCK, topics.DIAGNOSTICS, topics.TASK_STATUS]):
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == topics.DIAGNOSTICS:
+            tokens |= {value.value for status in msg.status for value in status.values if value.key == "run_id"}
+            assert all(any(value.key == "run_id" for value in status.values) for status in msg.status)
+    # The first graph's idle state once: one map, one static transform, the start's odometry and clock.
+    assert [counts.get(topic) for topic in (topics.MAP_SDF, topics.TF_STATIC, topics.ODOM, topics.CLOCK)] == [1] * 4, counts
+    assert len(tokens) == 1 and counts.get(topics.TASK_STATUS) == 1, (tokens, counts)
 
 
 def test_commands_from_outside_the_graph_never_reach_the_rotors(tmp_path):

@@ -44,15 +44,29 @@ class Harness:
         self.nodes: list[Node] = []
         self._publishers = {}
 
-    def add(self, factory: Callable[..., Node], **overrides) -> Node:
-        """Create a node of the graph in this context with parameter overrides."""
+    def add(self, factory: Callable[..., Node], start_run: bool = True, **overrides) -> Node:
+        """Create a node of the graph in this context with parameter overrides and, with
+        ``start_run``, start its run as ``run_node`` does (with a ``run_id`` override, after
+        publishing that token as bringup does); without, the caller starts it."""
         from rclpy.parameter import Parameter
+        from std_msgs.msg import String
 
         node = factory(context=self.context,
                        parameter_overrides=[Parameter(name, value=value) for name, value in overrides.items()])
         self.nodes.append(node)
-        self.executor.add_node(node)
+        if start_run:
+            if overrides.get("run_id"):
+                self.publish(topics.RUN_START, String(data=overrides["run_id"]))
+            self.start(node)
         return node
+
+    def start(self, node: Node) -> None:
+        """Start ``node``'s run (``GraphNode.start_run``: it may wait for its token), then spin it with the graph."""
+        from underground_ros.ros.nodes.base import GraphNode
+
+        if isinstance(node, GraphNode):
+            node.start_run()
+        self.executor.add_node(node)
 
     def listen(self, topic: str, msg_type) -> list:
         """Collect every message on ``topic`` from now on (with the graph's QoS)."""

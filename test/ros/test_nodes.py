@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from graph_harness import Harness, box_field
 from nav_msgs.msg import Odometry
@@ -191,6 +192,34 @@ def test_a_simulator_with_a_run_token_takes_only_commands_that_carry_it(graph):
     graph.publish(topics.CMD, ours)
     assert graph.spin_until(lambda: stamp_ns(odometry[-1].header.stamp) == 25_000_000)
     np.testing.assert_allclose(odometry_to_state(odometry[-1]), dynamics.hover_state(START), atol=1e-9)
+
+
+def test_a_node_of_a_run_waits_for_its_run_token_and_publishes_nothing_before(graph):
+    """A second graph that discovery reveals late must not have spoken: a node started with a run
+    token publishes nothing of the graph's and runs no callback until bringup's start carries that
+    token; another run's, latched on the same topic, does not start it."""
+    from std_msgs.msg import String
+
+    from underground_ros.ros.nodes.simulator import SimulatorNode
+
+    graph.publish_map(box_field())
+    graph.publish(topics.RUN_START, String(data="another-run"))  # latched, as a second graph's bringup leaves it
+    diagnostics = graph.listen(topics.DIAGNOSTICS, DiagnosticArray)
+    odometry = graph.listen(topics.ODOM, Odometry)
+    node = graph.add(SimulatorNode, start_run=False, start=core_to_map_points(START).tolist(), run_id="3f9a")
+    graph.spin_for(1.0)  # the probe listens; the node neither spins nor speaks
+    assert not diagnostics and not odometry
+    waited: list[float] = []
+    timer = threading.Timer(0.5, graph.publish, (topics.RUN_START, String(data="3f9a")))
+    began = time.monotonic()
+    timer.start()
+    graph.start(node)
+    waited.append(time.monotonic() - began)
+    timer.join()
+    assert waited[0] >= 0.5  # not started by the other run's token
+    assert graph.spin_until(lambda: node.ready and odometry)
+    ours = [status for array in diagnostics for status in array.status if status.name == "simulator"]
+    assert ours and all(KeyValue(key="run_id", value="3f9a") in status.values for status in ours)
 
 
 def test_simulator_judges_a_collision_by_the_paper_rule(graph, simulator):

@@ -52,9 +52,9 @@ def graph_controllers() -> tuple[str, ...]:
     return (*POLICIES, *controller_plugins())
 
 _DISCOVERY_S = 2.0
-"""How long bringup listens for another graph on its domain before starting its own [s]; one
-found later, while its own nodes come up, still ends the run (discovery can be slower than this
-on a loaded machine)."""
+"""How long bringup listens for another graph on its domain at least before its nodes start
+their run [s] (``--discovery-wait``): they come up meanwhile, but publish nothing until then.
+Another graph found later still ends the run (discovery can be slower on a loaded machine)."""
 _POLL_S = 0.05
 _VIEWER_PORT = 8765
 """The viewer's port without --viewer-port (``config/viewer.yaml``'s)."""
@@ -200,9 +200,14 @@ class GraphMonitor:
         names: the node names to wait for.
         learned_name: what the supervisor's ``learned`` mode is called in the figures (mppi, flowmppi).
         namespace: the graph's namespace (``""``: none).
+        run_id: the graph's run token: readiness comes only from nodes that carry it in their
+            /diagnostics, and :meth:`start_run` gives it to them on /_run/start (``""``: nodes
+            started without one, which neither wait nor carry it).
+        context: the rclpy context of its node (default: the global one).
     """
 
-    def __init__(self, names: Sequence[str], learned_name: str, namespace: str = ""):
+    def __init__(self, names: Sequence[str], learned_name: str, namespace: str = "", run_id: str = "",
+                 context: Any = None):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
         from rclpy.node import Node
@@ -213,9 +218,12 @@ class GraphMonitor:
 
         from underground_ros.ros import topics
 
-        self.node = Node("bringup", namespace="/" + namespace)
+        self.node = Node("bringup", namespace="/" + namespace, context=context)
         self.namespace = self.node.get_namespace()
         self.names = set(names)
+        self.run_id = run_id
+        self.run_started = False
+        """The run token has gone out on /_run/start."""
         self.learned_name = learned_name
         self.ready: set[str] = set()
         self.recorder_failure: str | None = None
@@ -234,11 +242,15 @@ class GraphMonitor:
         self.node.create_subscription(Clock, relative(topics.CLOCK), self._on_clock, topics.subscriber_qos(topics.CLOCK))
         self.goal_publisher = self.node.create_publisher(PoseStamped, relative(topics.GOAL_POSE),
                                                          topics.publisher_qos(topics.GOAL_POSE))
+        self.start_publisher = self.node.create_publisher(String, relative(topics.RUN_START),
+                                                          topics.publisher_qos(topics.RUN_START))
 
     def _on_diagnostics(self, msg) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
 
         for status in msg.status:
+            if self.run_id and not any(v.key == "run_id" and v.value == self.run_id for v in status.values):
+                continue  # another run's node of the same name
             if status.name in self.names and status.level == DiagnosticStatus.OK:
                 self.ready.add(status.name)
             if status.name == "recorder" and status.level == DiagnosticStatus.ERROR:
@@ -260,24 +272,29 @@ class GraphMonitor:
         """The names of the nodes discovery shows in this graph's namespace (ours among them)."""
         return [name for name, namespace in self.node.get_node_names_and_namespaces() if namespace == self.namespace]
 
-    def other_graph(self, seconds: float) -> list[str]:
-        """The names of graph nodes already in this domain and namespace, after ``seconds`` of
-        discovery (before ours start). A graph in another namespace is not in the way."""
-        deadline = time.monotonic() + seconds
-        found: set[str] = set()
-        while time.monotonic() < deadline:
-            self.spin(0.1)
-            names = self._names_here()  # our own "bringup" among them
-            found |= {name for name in names if name in self.names}
-            if names.count("bringup") > 1:
-                found.add("bringup")
-        return sorted(found)
-
     def named_twice(self) -> list[str]:
         """Graph node names (ours, and "bringup") that discovery now shows more than once in this
         namespace: a second graph."""
         names = self._names_here()
         return sorted(name for name in self.names | {"bringup"} if names.count(name) > 1)
+
+    def run_up(self) -> bool:
+        """Discovery shows each of this graph's nodes (and bringup) exactly once in this namespace,
+        and each as a member of this run (``topics.run_members``): what it sees is not another
+        graph's node of the same name before its own has come up."""
+        from underground_ros.ros import topics
+
+        names = self._names_here()
+        members = {info.node_name for info in self.node.get_publishers_info_by_topic(
+            topics.relative(topics.run_members(self.run_id))) if info.node_namespace == self.namespace}
+        return names.count("bringup") == 1 and all(names.count(name) == 1 and name in members for name in self.names)
+
+    def start_run(self) -> None:
+        """Give the run token to the graph's waiting nodes (latched: a respawned node takes it too)."""
+        from std_msgs.msg import String
+
+        self.start_publisher.publish(String(data=self.run_id))
+        self.run_started = True
 
     def spin(self, seconds: float) -> None:
         import rclpy
@@ -352,6 +369,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, help="give up after this many wall seconds (exit 1)")
     parser.add_argument("--startup-timeout", type=float, default=300.0, help="wall seconds for the graph to come up")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the graph (0-101)")
+    parser.add_argument("--discovery-wait", type=float, default=_DISCOVERY_S, metavar="S",
+                        help="seconds to listen for another graph on the domain, at least, before this one's "
+                             "nodes start their run (they come up meanwhile, but publish nothing)")
     parser.add_argument("--namespace", metavar="NAME",
                         help="put every node and topic in /NAME (/NAME/quadrotor/odom, /NAME/clock, ...), "
                              "so several vehicles fly on one domain")
@@ -416,14 +436,9 @@ def _run(args: argparse.Namespace, start: list[float], goal: list[float] | None,
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     monitor = None
     try:
-        monitor = GraphMonitor([spec.name for spec in specs], learned_name, args.namespace)
-        others = monitor.other_graph(_DISCOVERY_S)
-        if others:
-            domain = os.environ.get("ROS_DOMAIN_ID", "0")
-            raise InputError(f"another graph runs on ROS domain {domain} (nodes {', '.join(others)}): "
-                             f"give this one its own --domain-id or --namespace")
-        group.start()
-        code, message = _wait_until_up(monitor, group, stop, args.startup_timeout, launched, args.timeout)
+        monitor = GraphMonitor([spec.name for spec in specs], learned_name, args.namespace, run_id)
+        group.start()  # the nodes prepare, but wait for the run's start (_wait_until_up) to do anything
+        code, message = _wait_until_up(monitor, group, stop, args, launched)
         report["startup_s"] = round(time.monotonic() - launched, 2)
         if code == EXIT_OK and args.viewer:
             print(f"[launch] viewer: open {report['viewer']} in Foxglove (Open connection, Foxglove WebSocket)",
@@ -479,8 +494,12 @@ def _bag_losses(path: Path) -> dict[str, int] | None:
         return None
 
 
-def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float, timeout: float | None) -> tuple[int, str]:
-    deadline = launched + startup_timeout
+def _wait_until_up(monitor, group, stop, args: argparse.Namespace, launched: float) -> tuple[int, str]:
+    """Start the run once discovery has had ``--discovery-wait`` seconds and shows each of our
+    nodes once, as ours; refuse when a node name shows twice (another graph); then wait until every
+    node reports itself ready. An exit code and an error message ("" when up)."""
+    deadline = launched + args.startup_timeout
+    timeout = args.timeout
     while True:
         if stop:
             return EXIT_FAILED, "interrupted before the graph came up"
@@ -491,9 +510,11 @@ def _wait_until_up(monitor, group, stop, startup_timeout: float, launched: float
                 return EXIT_BAD_INPUT, f"{node.name}: {node.last_error or 'bad configuration'}"
             return EXIT_FAILED, f"{node.name} exited with code {node.exit_code}"
         twice = monitor.named_twice()
-        if twice:  # another graph found late, while ours came up
+        if twice:  # another graph: ours have published nothing yet (or, found after the start, will stop)
             return EXIT_BAD_INPUT, (f"another graph runs on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')} "
                                     f"(nodes {', '.join(twice)} twice): give this one its own --domain-id or --namespace")
+        if not monitor.run_started and time.monotonic() - launched >= args.discovery_wait and monitor.run_up():
+            monitor.start_run()
         if monitor.ready >= monitor.names:
             time.sleep(0.5)  # let the last subscriptions match before the first odometry
             return EXIT_OK, ""

@@ -10,6 +10,10 @@ The shared topics (``ros/qos.py``) plus the graph's internal ones:
   to plan from and the goal).
 * ``/controller/<name>/rollouts``: a few of a sampling controller's sampled rollouts (for viewers),
   published only while something other than the recorder listens.
+* ``/_run/start`` (hidden, latched ``std_msgs/String``): bringup's run token, once discovery shows
+  each of its nodes once, and each as its own; a node started with a ``run_id`` waits for it
+  before it does anything. ``/_run/members_<run_id>``: where each node of the run shows itself
+  (a publisher that never publishes).
 
 Namespaces: the names here are absolute, as they read in a graph without a namespace and in
 every bag. Nodes hand them to rclpy through :func:`relative` (``GraphNode`` does it for its
@@ -32,7 +36,7 @@ from underground_ros.ros.qos import LATCHED_QOS, STATUS_WRITER_QOS, STREAM_QOS, 
 __all__ = [
     "CLOCK", "ODOM", "CMD", "GOAL_POSE", "TASK_GOAL", "TASK_STATUS", "MAP_SDF", "MAP_CLOUD",
     "PLANNER_REQUEST", "PLANNER_TRAJECTORY", "PLANNER_PATH", "PLANNER_CORRIDOR", "OOD_SCORE",
-    "SUPERVISOR_MODE", "DIAGNOSTICS", "TF", "TF_STATIC", "FLY_TO_GOAL", "FLY_TO_GOAL_STATUS", "controller_cmd", "controller_request", "controller_rollouts", "SAFETY_REPLAN",
+    "SUPERVISOR_MODE", "DIAGNOSTICS", "RUN_START", "run_members", "TF", "TF_STATIC", "FLY_TO_GOAL", "FLY_TO_GOAL_STATUS", "controller_cmd", "controller_request", "controller_rollouts", "SAFETY_REPLAN",
     "LEARNED_CONTROLLERS", "learned_namespace", "relative", "in_namespace", "GRAPH_QOS", "publisher_qos", "subscriber_qos", "RECORDER_DEPTH",
 ]
 
@@ -59,6 +63,15 @@ FLY_TO_GOAL_STATUS = f"{FLY_TO_GOAL}/_action/status"
 """The action's status topic (its goal, result and cancel travel as services, which bags do not hold; its
 feedback topic is left out of bags: see the recorder)."""
 SAFETY_REPLAN = "/controller/safety/replan"
+RUN_START = "/_run/start"
+"""Bringup's run token (``std_msgs/String``, latched): the go of every node started with that
+``run_id`` (hidden from ``ros2 topic list``, not recorded)."""
+
+
+def run_members(run_id: str) -> str:
+    """``/_run/members_<run_id>``: every node of the run holds a publisher here that never
+    publishes (``std_msgs/Empty``), so discovery tells bringup which node of a name is its own."""
+    return f"/_run/members_{run_id}"
 
 LEARNED_CONTROLLERS = {"combined": "learned", "flowmppi": "learned", "mppi": "mppi"}
 """Controller policy -> the topic namespace of its learned controller (``/controller/<ns>/...``);
@@ -109,6 +122,7 @@ GRAPH_QOS: dict[str, QoSProfile] = {
     TASK_GOAL: LATCHED_QOS,
     PLANNER_REQUEST: LATCHED_QOS,  # a restarted planner still answers the pending request
     SAFETY_REPLAN: STREAM_QOS,
+    RUN_START: LATCHED_QOS,
     FLY_TO_GOAL_STATUS: LATCHED_QOS,  # rclpy's action status profile: reliable, transient local, depth 1
     **{controller_request(ns): STREAM_QOS for ns in ("safety", "learned", "mppi")},
     **{controller_rollouts(ns): STREAM_QOS for ns in ("learned", "mppi")},

@@ -25,6 +25,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from std_msgs.msg import Empty, String
 from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.errors import InputError
@@ -43,6 +44,8 @@ ERROR = DiagnosticStatus.ERROR
 PARENT_PID_ENV = "UNDERGROUND_ROS_PARENT_PID"
 """Set by bringup: the node dies with that process (PR_SET_PDEATHSIG), even when it is SIGKILLed."""
 EXIT_BAD_INPUT = 2
+_START_POLL_S = 0.02
+"""How often a node waiting for its run's start looks for it [s, wall]."""
 DRAIN_IDLE_S = 0.3
 """A draining node stops once it has taken no message for this long [s, wall]."""
 
@@ -71,10 +74,50 @@ class GraphNode(Node):
         self.node_settings = declare_dataclass(self, "", NodeSettings)
         """What every node has (``config/nodes.yaml``)."""
         self.run_id = self.node_settings.run_id
+        self._run_started = not self.run_id
+        if self.run_id:  # shows bringup, through discovery alone, that this node is of its run
+            self._member = self.create_publisher(Empty, topics.run_members(self.run_id), 1)
         self.foreign_commands = 0
         """Commands refused because they did not carry this graph's run token."""
         self.create_timer(self.node_settings.diagnostics_period_s, self.publish_diagnostics, clock=self.steady_clock)
         self._map_subscription = None
+
+    def start_run(self) -> None:
+        """Wait until bringup starts this node's run, then :meth:`on_run_started` and the first
+        /diagnostics; called once, after the constructor and before the node spins (``run_node``).
+
+        With a ``run_id``, the run starts with that token on the latched /_run/start, which
+        bringup gives once discovery shows each of its nodes once, each as a member of its run
+        (``topics.run_members``), and no second graph's node of the same name. Until then
+        the node has published nothing of the graph's (constructors only prepare: load models,
+        create publishers and subscriptions; their /diagnostics are held back) and taken nothing
+        (its callbacks run only when it spins), so a second graph that discovery reveals late ends
+        without its map, clock, odometry or diagnostics ever reaching the first graph. Another
+        run's token, latched on the same topic, is skipped; a respawned node finds its run's at
+        once. SIGTERM ends the wait (bringup stopping). Without a ``run_id`` it starts at once.
+        """
+        if self.run_id:
+            subscription = self.create_subscription(String, topics.RUN_START, lambda _: None,
+                                                    topics.subscriber_qos(topics.RUN_START))
+            try:
+                while self.context.ok():
+                    # Taken straight from the subscription (as rclpy's wait_for_message does): an
+                    # executor would also run the node's other callbacks, which must wait.
+                    with subscription.handle:
+                        taken = subscription.handle.take_message(String, False)
+                    if taken is None:
+                        time.sleep(_START_POLL_S)
+                    elif taken[0].data == self.run_id:
+                        break
+            finally:
+                self.destroy_subscription(subscription)
+        self._run_started = True
+        self.on_run_started()
+        self.publish_diagnostics()
+
+    def on_run_started(self) -> None:
+        """Publish what the node publishes of itself once its run has started (override: the map
+        server's map, the simulator's static transform)."""
 
     # -- diagnostics -------------------------------------------------------------------------
 
@@ -97,13 +140,17 @@ class GraphNode(Node):
         return {}
 
     def publish_diagnostics(self) -> None:
-        """Publish this node's status on /diagnostics."""
+        """Publish this node's status on /diagnostics (from the start of its run: :meth:`start_run`)."""
+        if not self._run_started:
+            return
         status = DiagnosticStatus(level=self._level, name=self.get_name(), message=self._message,
                                   hardware_id="underground_ros")
         try:
             values = self.diagnostic_values()
         except AttributeError:  # reported while the subclass is still being constructed
             values = {}
+        if self.run_id:  # bringup takes readiness only from its own run's nodes
+            values = {"run_id": self.run_id, **values}
         status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
@@ -230,6 +277,7 @@ def run_node(factory: Callable[..., GraphNode], args: Sequence[str] | None = Non
     code = 0
     try:
         node = factory()
+        node.start_run()
         _spin_until_signalled(node, drain_s)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

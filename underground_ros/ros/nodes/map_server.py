@@ -56,6 +56,8 @@ class MapServerNode(GraphNode):
         self.world: World | None = None
         self.points = None
         self.load_s = 0.0
+        self._loaded: World | None = None
+        """The world loaded before the run started, until it is published."""
         self._sdf_publisher = self.create_publisher(SdfMessage, topics.MAP_SDF, topics.publisher_qos(topics.MAP_SDF))
         self._cloud_publisher = self.create_publisher(PointCloud2, topics.MAP_CLOUD, topics.publisher_qos(topics.MAP_CLOUD))
         if settings.cloud_topic:
@@ -67,9 +69,16 @@ class MapServerNode(GraphNode):
             self.set_status(WARN, f"waiting for a PointCloud2 on {settings.cloud_topic}")
             return
         started = time.perf_counter()
-        self._publish(load_world(settings.world, resolution=settings.resolution,
-                                 free_point=parse_free_point(settings.free_point), up_axis=settings.up_axis,
-                                 use_cache=settings.use_cache), started)
+        self._loaded = load_world(settings.world, resolution=settings.resolution,
+                                  free_point=parse_free_point(settings.free_point), up_axis=settings.up_axis,
+                                  use_cache=settings.use_cache)
+        self.load_s = time.perf_counter() - started
+
+    def on_run_started(self) -> None:
+        """Publish the world loaded in the constructor (a cloud-built map waits for its cloud)."""
+        if self._loaded is not None:
+            self._publish(self._loaded)
+            self._loaded = None
 
     def _on_scan(self, msg: PointCloud2) -> None:
         """The first usable cloud becomes the map (a bad one is reported and the next one awaited)."""
@@ -87,11 +96,11 @@ class MapServerNode(GraphNode):
             self.set_status(WARN, f"bad cloud on {self.settings.cloud_topic}: {error}")
             return
         self.destroy_subscription(self._scan)
-        self._publish(world, started)
-
-    def _publish(self, world: World, started: float) -> None:
-        self.world = world
         self.load_s = time.perf_counter() - started
+        self._publish(world)
+
+    def _publish(self, world: World) -> None:
+        self.world = world
         self.points = surface_points(world.grid, self.settings.cloud_stride)
         stamp = self.get_clock().now().to_msg()
         self._sdf_publisher.publish(sdf_to_message(world.sdf, stamp))

@@ -154,8 +154,10 @@ class SimulatorNode(GraphNode):
         self._task_goal = self.create_publisher(PoseStamped, topics.TASK_GOAL, topics.publisher_qos(topics.TASK_GOAL))
         self._tf = self.create_publisher(TFMessage, topics.TF, topics.publisher_qos(topics.TF))
         self._tf_static = self.create_publisher(TFMessage, topics.TF_STATIC, topics.publisher_qos(topics.TF_STATIC))
-        self._tf_static.publish(TFMessage(transforms=[identity_transform(self.stamp())]))
         self.wait_for_map(self._on_map)
+
+    def on_run_started(self) -> None:
+        self._tf_static.publish(TFMessage(transforms=[identity_transform(self.stamp())]))
 
     def _start_position(self, start: list[float]) -> NDArray[np.float64]:
         if len(start) == 3 and all(math.isfinite(v) for v in start):
