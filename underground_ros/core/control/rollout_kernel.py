@@ -6,7 +6,7 @@ all need, for N control sequences U^n (N, H, 4), the total cost
     C^n = sum_{h=1}^{H} c(s^n_h, U^n_h),    s^n_h = F(s^n_{h-1}, U^n_h),    s^n_0 = s_0[n mod S]
 
 of :class:`underground_ros.core.control.costs.TrajectoryCost` (the math is in that module's
-docstring) under the Appendix model F (explicit Euler, :func:`underground_ros.core.vehicle.dynamics.derivative_into`),
+docstring) under the Appendix model F (explicit Euler, :func:`underground_ros.core.vehicle.dynamics.derivative_trig_into`),
 and none of them needs its gradient. Eager torch spends most of such a step on per-operation
 overhead (about 20 small kernels per model step, 50 steps); here each sequence is one
 sequential loop over its H steps in registers, the N sequences run in parallel (numba
@@ -38,7 +38,12 @@ from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField, distance_and_gradient_at, distance_at
 from underground_ros.core.params import QuadrotorParams
 from underground_ros.core.planning.geodesic import GoalDetourCache, detour_at, goal_detour_field
-from underground_ros.core.vehicle.dynamics import CONTROL_DIM, STATE_DIM, derivative_into, kernel_constants
+from underground_ros.core.vehicle.dynamics import (
+    CONTROL_DIM,
+    STATE_DIM,
+    derivative_trig_into,
+    kernel_constants,
+)
 
 __all__ = ["FusedRolloutCost", "cost_weights_vector"]
 
@@ -102,11 +107,16 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
         margin = margins[context]
         total = 0.0
         lowest = np.inf
+        # The sines and cosines of the state's Euler angles, once per state: the model step from
+        # it and the attitude cost at it both use them (the cost's cos(r_y) cos(r_x) is cy * cx).
+        sz, cz = math.sin(state[3]), math.cos(state[3])
+        sy, cy = math.sin(state[4]), math.cos(state[4])
+        sx, cx = math.sin(state[5]), math.cos(state[5])
         for h in range(horizon):
             # Widened first: numba keeps products of float32 commands in float32.
             u1, u2 = np.float64(controls[n, h, 0]), np.float64(controls[n, h, 1])
             u3, u4 = np.float64(controls[n, h, 2]), np.float64(controls[n, h, 3])
-            derivative_into(state, u1, u2, u3, u4, model, rate)
+            derivative_trig_into(state, sz, cz, sy, cy, sx, cx, u1, u2, u3, u4, model, rate)
             finite = True
             for i in range(STATE_DIM):
                 state[i] += dt * rate[i]
@@ -115,6 +125,9 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
                 total = np.inf
                 lowest = -np.inf
                 break
+            sz, cz = math.sin(state[3]), math.cos(state[3])
+            sy, cy = math.sin(state[4]), math.cos(state[4])
+            sx, cx = math.sin(state[5]), math.cos(state[5])
             dx, dy, dz = state[0] - gx, state[1] - gy, state[2] - gz
             distance = math.sqrt(dx * dx + dy * dy + dz * dz + eps * eps)
             step_cost = (distance - eps) * w_goal
@@ -125,7 +138,7 @@ def _rollout_costs(starts: NDArray[np.float64], goals: NDArray[np.float64], cont
             speed_sq = state[6] * state[6] + state[7] * state[7] + state[8] * state[8]
             excess = max(math.sqrt(speed_sq + 1e-12) - v_max, 0.0)
             step_cost += excess * excess * w_spd
-            tilt_cosine = math.cos(state[4]) * math.cos(state[5])
+            tilt_cosine = cy * cx
             stop = speed_sq * w_vel + (1.0 - tilt_cosine) * (2.0 * w_att)
             stop += (state[9] * state[9] + state[10] * state[10] + state[11] * state[11]) * w_rate
             step_cost += gate * stop

@@ -112,14 +112,25 @@ def derivative_into(state: NDArray[np.float64], u1: float, u2: float, u3: float,
                     constants: NDArray[np.float64], out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
     """f(s, u) of one state (12,) and rotor commands u1..u4 into ``out`` (12,); see the module docstring.
 
-    The one compiled copy of the equation: the batched numpy model and the fused rollout-and-cost
-    kernel (:mod:`underground_ros.core.control.rollout_kernel`) both inline it. ``constants``
-    is :func:`kernel_constants`.
+    The one compiled copy of the equation (:func:`derivative_trig_into`, here with the state's
+    own sines and cosines): the batched numpy model and the fused rollout-and-cost kernel
+    (:mod:`underground_ros.core.control.rollout_kernel`) both inline it. ``constants`` is
+    :func:`kernel_constants`.
     """
-    m, k, g, ix, iy, iz, kr, b = constants[0], constants[1], constants[2], constants[3], constants[4], constants[5], constants[6], constants[7]
     rz, ry, rx = state[3], state[4], state[5]
+    derivative_trig_into(state, math.sin(rz), math.cos(rz), math.sin(ry), math.cos(ry), math.sin(rx), math.cos(rx),
+                         u1, u2, u3, u4, constants, out)
+
+
+@numba.njit(cache=True, inline="always")
+def derivative_trig_into(state: NDArray[np.float64], sz: float, cz: float, sy: float, cy: float, sx: float, cx: float,
+                         u1: float, u2: float, u3: float, u4: float,
+                         constants: NDArray[np.float64], out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """:func:`derivative_into` with the sines and cosines of the state's Euler angles given
+    (``sz = sin(state[3])``, ``cy = cos(state[4])``, ...): the rollout kernel computes them once
+    per state and reuses the cosines in its attitude cost."""
+    m, k, g, ix, iy, iz, kr, b = constants[0], constants[1], constants[2], constants[3], constants[4], constants[5], constants[6], constants[7]
     wx, wy, wz = state[9], state[10], state[11]
-    sz, cz, sy, cy, sx, cx = math.sin(rz), math.cos(rz), math.sin(ry), math.cos(ry), math.sin(rx), math.cos(rx)
     thrust = k * (u1 + u2 + u3 + u4) / m
     coupled = wy * sx + wz * cx
     out[0] = state[6]
