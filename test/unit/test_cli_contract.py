@@ -47,6 +47,14 @@ def test_bringup_names_an_unknown_world():
     assert result.stderr.strip().splitlines()[-1].startswith("error: unknown world 'nosuch'")
 
 
+@pytest.mark.parametrize("value", ["-1", "nan"])
+def test_bringup_refuses_a_bad_discovery_wait_before_starting_anything(value):
+    result = run(str(REPO / "scripts" / "bringup.py"), "--world", "block", "--discovery-wait", value)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("error: --discovery-wait must be")
+    assert "[launch] started" not in result.stderr
+
+
 def test_json_output_has_no_nan_or_infinity(capsys):
     emit({"a": math.nan, "b": [1.0, math.inf, np.float32(-np.inf)], "c": {"d": np.array([np.nan, 2.0])}, "e": 3}, True)
     printed = capsys.readouterr().out

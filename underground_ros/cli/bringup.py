@@ -396,6 +396,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 1 <= args.viewer_port <= 65535:
             raise InputError(f"--viewer-port must be in 1..65535, got {args.viewer_port}")
         args.viewer = True
+    if not (math.isfinite(args.discovery_wait) and args.discovery_wait >= 0.0):
+        raise InputError(f"--discovery-wait must be a finite number of seconds >= 0, got {args.discovery_wait}")
     for path in args.params_file:
         _check_params_file(Path(path))
     for text in args.param:
