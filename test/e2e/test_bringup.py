@@ -24,9 +24,6 @@ SCRIPTS = REPO / "scripts"
 GOAL = [25.7, 23.5, 2.1]  # [m; map frame] 3 m from block's default start (28.7, 23.5, 2.1)
 ROCK = [15.0, 15.0, 15.0]  # inside block's central cube
 FIGURES = ("success", "collision", "outcome", "t_done_s", "mean_speed", "path_length_m", "mean_thrust_n", "steps")
-def domain() -> int:
-    """A ROS domain for one run of this test process."""
-    return fresh_domain()
 
 
 def run_script(name: str, *args: str, timeout: float = 900.0) -> subprocess.CompletedProcess:
@@ -37,7 +34,7 @@ def run_script(name: str, *args: str, timeout: float = 900.0) -> subprocess.Comp
 def fly(tmp_path: Path, controller: str, bag: str = "bag") -> tuple[dict, subprocess.CompletedProcess]:
     result = run_script("bringup.py", "--world", "block", "--controller", controller, "--goal", *map(str, GOAL),
                         "--record", str(tmp_path / bag), "--exit-on-done", "--timeout", "600",
-                        "--domain-id", str(domain()))
+                        "--domain-id", str(fresh_domain()))
     assert result.stdout.strip(), result.stderr[-3000:]
     return json.loads(result.stdout.strip().splitlines()[-1]), result
 
@@ -191,7 +188,7 @@ class Graph:
     """bringup.py running in the background (no --exit-on-done), its stderr collected."""
 
     def __init__(self, *args: str):
-        self.domain = domain()
+        self.domain = fresh_domain()
         self.process = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), *args, "--domain-id", str(self.domain)],
                                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
@@ -306,7 +303,7 @@ def test_send_goal_follows_the_action_and_a_cancel_ends_the_flight(tmp_path):
 def test_two_namespaced_vehicles_fly_at_once_on_one_domain(tmp_path):
     """--namespace: two graphs on one domain, each flying its own goal; neither crosses the other
     (the first flies exactly what fly.py flies, and its bag holds its own flight only)."""
-    domain_id = str(domain())
+    domain_id = str(fresh_domain())
     goals = {"v1": GOAL, "v2": [28.7, 26.5, 2.1]}  # both 3 m from block's default start
     processes = {}
     for namespace, goal in goals.items():
@@ -368,7 +365,7 @@ def test_a_task_flight_is_recorded_with_its_task_index(tmp_path):
 
 def test_realtime_safety_flight_succeeds(tmp_path):
     result = run_script("bringup.py", "--world", "block", "--controller", "safety", "--goal", *map(str, GOAL),
-                        "--realtime", "--exit-on-done", "--timeout", "600", "--domain-id", str(domain()))
+                        "--realtime", "--exit-on-done", "--timeout", "600", "--domain-id", str(fresh_domain()))
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert result.returncode == 0 and report["success"], result.stderr[-3000:]
     assert report["mode"] == "realtime" and report["mode_fractions"].get("safety", 0) > 0.5

@@ -25,8 +25,6 @@ SCRIPTS = REPO / "scripts"
 GOAL = [22.7, 23.5, 2.1]  # [m; map frame] 6 m from block's default start: a flight of several seconds
 
 
-def domain() -> int:
-    return fresh_domain()
 
 
 def run_script(name: str, *args: str, timeout: float = 600.0) -> subprocess.CompletedProcess:
@@ -39,7 +37,7 @@ class Flight:
 
     def __init__(self, *args: str, domain_id: int | None = None):
         self.process = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), *args, "--exit-on-done",
-                                         "--domain-id", str(domain() if domain_id is None else domain_id)],
+                                         "--domain-id", str(fresh_domain() if domain_id is None else domain_id)],
                                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
         self._reader = threading.Thread(target=lambda: self.lines.extend(iter(self.process.stderr.readline, "")),
@@ -117,7 +115,7 @@ def recorded_odometry(bag: Path) -> int:
 
 def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second(tmp_path):
     bag = tmp_path / "bag"
-    same = domain()
+    same = fresh_domain()
     clock = SimClock(same)
     try:
         flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), "--record", str(bag),
@@ -208,7 +206,7 @@ def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
     from underground_ros.ros import topics
     from underground_ros.ros.bag import read_messages
 
-    same = str(domain())
+    same = str(fresh_domain())
     first = subprocess.Popen([sys.executable, str(SCRIPTS / "bringup.py"), "--world", "block", "--controller", "safety",
                               "--domain-id", same, "--record", str(tmp_path / "bag")],
                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -238,8 +236,11 @@ def test_a_second_graph_on_the_same_domain_is_refused(tmp_path):
         if topic == topics.DIAGNOSTICS:
             tokens |= {value.value for status in msg.status for value in status.values if value.key == "run_id"}
             assert all(any(value.key == "run_id" for value in status.values) for status in msg.status)
-    # The first graph's idle state once: one map, one static transform, the start's odometry and clock.
-    assert [counts.get(topic) for topic in (topics.MAP_SDF, topics.TF_STATIC, topics.ODOM, topics.CLOCK)] == [1] * 4, counts
+    # The first graph's latched map and static transform, once each (the second graph's would have
+    # reached the recorder as long as that graph lived), and at most the first graph's one idle
+    # odometry and clock (volatile: sent once at the start, the recorder may not have matched yet).
+    assert [counts.get(topic) for topic in (topics.MAP_SDF, topics.TF_STATIC)] == [1, 1], counts
+    assert counts.get(topics.ODOM, 0) <= 1 and counts.get(topics.CLOCK, 0) <= 1, counts
     assert len(tokens) == 1 and counts.get(topics.TASK_STATUS) == 1, (tokens, counts)
 
 
@@ -250,7 +251,7 @@ def test_commands_from_outside_the_graph_never_reach_the_rotors(tmp_path):
     from underground_ros.ros import topics
     from underground_ros.ros.conversions import controls_to_joint_state, seconds_to_stamp
 
-    same = domain()
+    same = fresh_domain()
     clock = SimClock(same)
     try:
         publishers = [clock.node.create_publisher(JointState, topic, topics.publisher_qos(topic))

@@ -209,14 +209,13 @@ def test_a_node_of_a_run_waits_for_its_run_token_and_publishes_nothing_before(gr
     node = graph.add(SimulatorNode, start_run=False, start=core_to_map_points(START).tolist(), run_id="3f9a")
     graph.spin_for(1.0)  # the probe listens; the node neither spins nor speaks
     assert not diagnostics and not odometry
-    waited: list[float] = []
     timer = threading.Timer(0.5, graph.publish, (topics.RUN_START, String(data="3f9a")))
     began = time.monotonic()
     timer.start()
     graph.start(node)
-    waited.append(time.monotonic() - began)
+    waited = time.monotonic() - began
     timer.join()
-    assert waited[0] >= 0.5  # not started by the other run's token
+    assert waited >= 0.5  # not started by the other run's token
     assert graph.spin_until(lambda: node.ready and odometry)
     ours = [status for array in diagnostics for status in array.status if status.name == "simulator"]
     assert ours and all(KeyValue(key="run_id", value="3f9a") in status.values for status in ours)
