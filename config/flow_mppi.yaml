@@ -15,5 +15,5 @@
                                # the flow's samples held a vehicle 0.2 m above a Chamber goal (outside r/2) until the time limit
       settle_radius: 0.5       # not in the paper: within this distance of the goal [m] the spread about the warm start is
       settle_warm_std: 0.3     # this (about 0.28 in commands, as MPPI's settling sigma)
-      sampling_dtype: auto     # auto (bfloat16 where the CPU has AMX tiles, else float32), float32 or bfloat16:
-                               # the precision of the flow's matrix products only (see flow_mppi.py)
+      sampling_dtype: auto     # auto (bfloat16 where the CPU multiplies it natively: AMX-BF16 or AVX512-BF16; else float32),
+                               # float32 or bfloat16: the precision of the flow's matrix products only (see flow_mppi.py)

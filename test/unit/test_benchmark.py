@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from underground_ros.cli import benchmark
 from underground_ros.core.errors import InputError
@@ -201,22 +202,32 @@ def test_a_method_with_its_own_k_and_flow_share_flies_with_them(monkeypatch):
     flown = {}
 
     def fly(controller, *args, **kwargs):
-        flown["samples"] = controller.params.samples
-        flown["warm"] = warm_sample_count(controller.params)
+        sampler = getattr(controller, "learned", controller)
+        flown["samples"] = sampler.params.samples
+        flown["warm"] = warm_sample_count(sampler.params)
+        flown["precision"] = (sampler.sampler.matmul_dtype, sampler.params.sampling_dtype)
         raise RuntimeError("flown no further")
 
     monkeypatch.setattr(episode, "fly_episode", fly)
     assert METHODS["flowmppi-k128"].samples == 128 and METHODS["flowmppi"].samples is None
-    # (K, samples about the warm start): the configured half from the flow, or none at all
-    for method, expected in (("flowmppi-k128", (128, 64)), ("flowmppi", (1024, 512)), ("flowmppi-k128-no-flow", (128, 128))):
-        spec = EpisodeSpec(method=method, controller="flowmppi", world="block", task=0, seed=0, time_limit_s=1.0,
-                           resolution=0.2, threads=1)
+    # (K, samples about the warm start): the configured half from the flow, or none at all; the spec's flow precision
+    for method, controller, precision, expected in (
+            ("flowmppi-k128", "flowmppi", "bfloat16", (128, 64)), ("flowmppi", "flowmppi", "float32", (1024, 512)),
+            ("flowmppi-k128-no-flow", "flowmppi", "bfloat16", (128, 128)), ("combined", "combined", "bfloat16", (1024, 512))):
+        spec = EpisodeSpec(method=method, controller=controller, world="block", task=0, seed=0, time_limit_s=1.0,
+                           resolution=0.2, threads=1, flow_precision=precision)
         record = runner.run_episode(spec)
         assert (flown.pop("samples"), flown.pop("warm")) == expected and record["error_kind"] == "crash"
+        assert flown.pop("precision") == (getattr(torch, precision), precision)
 
 
 def test_a_flow_share_applies_to_flow_controllers_only_and_within_0_and_1():
-    from underground_ros.core.control.factory import build_controller, set_proposal_fraction, set_samples
+    from underground_ros.core.control.factory import (
+        build_controller,
+        set_proposal_fraction,
+        set_samples,
+        set_sampling_dtype,
+    )
     from underground_ros.core.mapping.world import load_world
     from underground_ros.core.params import QuadrotorParams, load_params
 
@@ -230,6 +241,8 @@ def test_a_flow_share_applies_to_flow_controllers_only_and_within_0_and_1():
         set_samples(object(), 128)
     set_samples(mppi, 64)  # the field of MPPI's own parameters
     assert mppi.params.samples == 64
+    with pytest.raises(InputError, match="flow precision applies to flowmppi and the combined controllers"):
+        set_sampling_dtype(mppi, "bfloat16")
 
 
 @pytest.mark.slow

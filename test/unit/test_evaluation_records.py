@@ -183,6 +183,35 @@ def test_learned_methods_carry_their_model_in_the_spec(tmp_path):
     assert by_method["flowmppi"].model == digest and EpisodeSpec.from_dict(by_method["flowmppi"].as_dict()) == by_method["flowmppi"]
 
 
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_a_learned_episode_names_its_flow_precision_and_is_not_pooled_across_precisions(tmp_path, precision):
+    """The flow's precision changes a learned flight, so it is part of a learned spec (and only of one):
+    a store of float32 records resumes nothing of a bfloat16 run, and an unlearned method's specs are unchanged."""
+    planned = plan_episodes(get_suite("small"), ["mppi", "flowmppi"], 1, RunSettings(flow_precision=precision))
+    learned = [spec for spec in planned if spec.method == "flowmppi"]
+    unlearned = [spec for spec in planned if spec.method == "mppi"]
+    assert {spec.flow_precision for spec in learned} == {precision}
+    assert all(spec.flow_precision is None and "flow_precision" not in spec.as_dict() for spec in unlearned)
+    assert all(EpisodeSpec.from_dict(spec.as_dict()) == spec for spec in planned)
+    other = "bfloat16" if precision == "float32" else "float32"
+    store = ResultStore(tmp_path)
+    for spec in plan_episodes(get_suite("small"), ["mppi", "flowmppi"], 1, RunSettings(flow_precision=other)):
+        store.append(_record(spec))
+    assert ResultStore(tmp_path).missing(planned) == learned
+
+
+def test_auto_flow_precision_is_resolved_on_this_cpu(monkeypatch):
+    from underground_ros.core.control import flow_mppi
+
+    monkeypatch.setattr(flow_mppi, "has_native_bfloat16", lambda: True)
+    assert RunSettings().resolved_flow_precision() == "bfloat16"
+    monkeypatch.setattr(flow_mppi, "has_native_bfloat16", lambda: False)
+    assert RunSettings().resolved_flow_precision() == "float32"
+    assert RunSettings(flow_precision="bfloat16").resolved_flow_precision() == "bfloat16"
+    with pytest.raises(InputError):
+        RunSettings(flow_precision="float16")
+
+
 def test_wall_time_rows_sum_each_cell_and_each_method(tmp_path):
     specs = plan_episodes(get_suite("small"), ["mppi", "al-ilqr"], 2, RunSettings())
     records = {}

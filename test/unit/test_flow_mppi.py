@@ -327,3 +327,24 @@ def test_a_flight_with_a_fixed_seed_and_thread_count_is_reproducible(room, model
     assert np.array_equal(flights[0].states, flights[1].states)
     assert np.array_equal(flights[0].controls, flights[1].controls)
     assert np.linalg.norm(flights[0].states[-1, 0:3]) > 0.3  # it flew, so the comparison covers real steps
+
+
+@pytest.mark.parametrize(("capabilities", "expected"), [
+    ({"amx_bf16": True, "avx512_bf16": False}, torch.bfloat16),
+    ({"amx_bf16": False, "avx512_bf16": True}, torch.bfloat16),
+    ({"amx_bf16": False, "avx512_bf16": False}, torch.float32),
+    ({}, torch.float32),
+])
+def test_auto_samples_in_bfloat16_only_where_the_cpu_multiplies_it_natively(monkeypatch, capabilities, expected):
+    """``sampling_dtype: auto`` follows the CPU's extensions (bfloat16 is emulated, ~100x slower, without them);
+    an explicit setting is kept whatever the CPU."""
+    from underground_ros.core.control import flow_mppi
+
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
+    flow_mppi.has_native_bfloat16.cache_clear()
+    try:
+        assert flow_mppi.resolve_sampling_dtype("auto") == expected
+        assert flow_mppi.resolve_sampling_dtype("float32") == torch.float32
+        assert flow_mppi.resolve_sampling_dtype("bfloat16") == torch.bfloat16
+    finally:
+        flow_mppi.has_native_bfloat16.cache_clear()

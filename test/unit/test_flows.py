@@ -15,7 +15,7 @@ from underground_ros.core.learning.flows import (
     ControlFlow,
     ControlFlowParams,
     CouplingFlow,
-    DenseFlowSampler,
+    FlowSampler,
     canonical_angles,
     context_vector,
     control_masks,
@@ -168,24 +168,28 @@ def test_context_angles_name_the_same_attitude_canonically():
     assert torch.allclose(context_vector(latent, turned, goal), context_vector(latent, state, goal), atol=1e-5)
 
 
-@pytest.mark.parametrize("conditional", [True, False])
-def test_dense_sampler_is_the_flow_sampling_pass(conditional):
-    """The control step's dense form equals the coupling layers to float32 rounding; bfloat16 stays close."""
+@pytest.mark.parametrize(("conditional", "weight_scale", "transforms"), [(True, 0.2, 4), (True, 0.6, 1), (False, 0.2, 3)])
+def test_flow_sampler_is_the_flow_sampling_pass(conditional, weight_scale, transforms):
+    """The control step's sampler equals the coupling layers to float32 rounding; bfloat16 stays close.
+
+    At weight scale 0.6 three quarters of the log-scales sit near their bound S (|tanh| > 0.9),
+    where the sampler's sigmoid form of S tanh(s / S) would show a wrong factor most; one layer
+    only, since stacked layers that saturated amplify float32 rounding to the per-mille."""
     if conditional:
-        flow = ControlFlow(ControlFlowParams(horizon=6, transforms=4, hidden_sizes=(32, 32), context_size=10,
+        flow = ControlFlow(ControlFlowParams(horizon=6, transforms=transforms, hidden_sizes=(32, 32), context_size=10,
                                              embedding_hidden=16, embedding_size=5))
-        _randomise(flow, 3, scale=0.2)
+        _randomise(flow, 3, scale=weight_scale)
         coupling, embedding = flow.flow, flow.embedding(torch.randn(10, generator=torch.Generator().manual_seed(1)))
     else:
-        prior = ContextPrior(ContextPriorParams(features=24, transforms=3, hidden_sizes=(24,)))
+        prior = ContextPrior(ContextPriorParams(features=24, transforms=transforms, hidden_sizes=(24,)))
         _randomise(prior, 4, scale=0.2)
         coupling, embedding = prior.environment, None
     noise = torch.randn(64, coupling.features, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         expected = coupling.sample(noise, embedding)
-        dense = DenseFlowSampler(coupling, torch.float32).sample(noise, embedding)
-        reduced = DenseFlowSampler(coupling, torch.bfloat16).sample(noise, embedding)
-    assert dense.dtype == torch.float32 and reduced.dtype == torch.float32
-    torch.testing.assert_close(dense, expected, rtol=1e-5, atol=1e-5)
+        full = FlowSampler(coupling, torch.float32).sample(noise, embedding)
+        reduced = FlowSampler(coupling, torch.bfloat16).sample(noise, embedding)
+    assert full.dtype == torch.float32 and reduced.dtype == torch.float32
+    torch.testing.assert_close(full, expected, rtol=1e-5, atol=1e-5)
     assert (reduced - expected).abs().max() < 0.05 * expected.std()
     assert not torch.equal(expected, noise)  # the layers are not the identity, so the check has teeth

@@ -20,6 +20,7 @@ def _report_argv(settings: dict, out: Path) -> list[str]:
     return ["--suite", settings["suite"], "--methods", *settings["methods"], "--episodes", str(settings["episodes"]),
             "--time-limit", str(settings["time_limit_s"]), "--resolution", str(settings["resolution_m"]),
             "--threads", str(settings["threads"]), "--seed", str(settings["seed"]),
+            "--flow-precision", settings["flow_precision"],
             "--out", str(out), "--report-only", "--no-plots", "--json"]
 
 

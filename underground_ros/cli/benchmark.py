@@ -25,7 +25,7 @@ from typing import Any
 from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, add_time_limit_argument, emit
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUITES
-from underground_ros.core.evaluation.spec import EpisodeSpec
+from underground_ros.core.evaluation.spec import FLOW_PRECISIONS, EpisodeSpec
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
 __all__ = ["main", "bringup_command"]
@@ -63,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION_M,
                         help=f"map voxel edge [m] (default {DEFAULT_RESOLUTION_M}, as the stored tasks)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per episode (default 1)")
+    parser.add_argument("--flow-precision", choices=FLOW_PRECISIONS, default="auto",
+                        help="the learned methods' flow products (FlowMPPI's sampling_dtype): auto (default; bfloat16 "
+                             "where the CPU multiplies it natively, else float32), float32 or bfloat16")
     parser.add_argument("--through-ros", type=int, default=0, metavar="K",
                         help="also fly K of the episodes through the node graph (bringup) and compare their metrics")
     parser.add_argument("--through-ros-tolerance", type=float, default=1e-3, metavar="REL",
@@ -156,6 +159,8 @@ def _through_graph(spec: EpisodeSpec, args: argparse.Namespace) -> dict[str, Any
     command += ["--time-limit", str(spec.time_limit_s)]
     if spec.model_dir is not None:
         command += ["--model", spec.model_dir]
+    if spec.flow_precision is not None:
+        command += ["-p", f"flow_mppi.sampling_dtype:={spec.flow_precision}"]
     if args.ros_domain_id is not None:
         command += ["--domain-id", str(args.ros_domain_id)]
     # The same torch thread count as in-process: the sampling controllers' sums depend on it.
@@ -222,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     suites = get_suite(args.suite)
     worlds = [world for suite in suites for world in suite.worlds]
     settings = RunSettings(time_limit_s=args.time_limit, resolution=args.resolution, threads=args.threads,
-                           base_seed=args.seed)
+                           base_seed=args.seed, flow_precision=args.flow_precision)
     check_task_counts(worlds, args.episodes)
     if args.models is not None and not args.models.is_dir():
         raise InputError(f"--models {args.models} is not a directory")
@@ -256,7 +261,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cells = build_cells(suites, args.methods, metrics_by_cell, method_errors, seed=args.seed)
     run_settings = {"suite": args.suite, "methods": args.methods, "episodes": args.episodes,
                     "time_limit_s": args.time_limit, "resolution_m": args.resolution, "threads": args.threads,
-                    "seed": args.seed, "models": None if args.models is None else str(args.models)}
+                    "seed": args.seed, "models": None if args.models is None else str(args.models),
+                    "flow_precision": settings.resolved_flow_precision()}
     files = write_tables(cells, args.out, extra={"settings": run_settings, "errors": method_errors},
                          wall_time=wall_time)
     if not args.no_plots:

@@ -17,7 +17,8 @@ from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
 
-__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller", "set_proposal_fraction", "set_samples"]
+__all__ = ["CONTROLLERS", "controller_names", "build_controller", "build_safety_controller", "set_proposal_fraction",
+           "set_samples", "set_sampling_dtype"]
 
 
 
@@ -122,3 +123,16 @@ def set_proposal_fraction(controller, fraction: float) -> None:
         raise InputError(f"the flow's share of the samples must be in [0, 1], got {fraction}")
     _replace_sampler_param(controller, "proposal_fraction", fraction,
                            "a flow share applies to flowmppi and the combined controllers")
+
+
+def set_sampling_dtype(controller, name: str) -> None:
+    """Give FlowMPPI (or a combined controller's FlowMPPI) the flow precision ``name`` (``auto``,
+    ``float32`` or ``bfloat16``: ``FlowMppiParams.sampling_dtype``) in place of its configured one.
+
+    Raises:
+        InputError: an unknown precision, or a controller without a flow proposal.
+    """
+    sampler = getattr(controller, "learned", controller)
+    if not hasattr(sampler, "use_sampling_dtype"):
+        raise InputError(f"a flow precision applies to flowmppi and the combined controllers, not {type(controller).__name__}")
+    sampler.use_sampling_dtype(name)

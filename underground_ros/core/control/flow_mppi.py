@@ -37,10 +37,11 @@ Every control step, from the current state s_1 with goal g:
    every step. Update ("P* <- update" of Algorithm 1): Y_w becomes Y* shifted one step, zeros
    (hover) appended.
 
-The flow's sampling pass runs in bfloat16 as dense matrix products (:class:`DenseFlowSampler`)
-where the CPU has AMX tiles, and in float32 through the flow's own coupling layers elsewhere
-(``sampling_dtype: auto``); the rollouts, costs and weights are float64 and belong to the
-commands actually evaluated, so the precision of the proposal never biases the weighting.
+The flow's sampling pass (:class:`FlowSampler`) runs its matrix products in bfloat16 where the
+CPU multiplies bfloat16 natively (AMX tiles or AVX512-BF16 instructions) and in float32
+elsewhere (``sampling_dtype: auto``); the samples themselves, the rollouts, costs and weights
+are float32/float64 and belong to the commands actually evaluated, so the precision of the
+proposal never biases the weighting.
 
 The flow was trained offline with the variational-inference MPC objective
 (:mod:`underground_ros.core.learning.training`) to approximate the optimal control
@@ -62,28 +63,41 @@ from underground_ros.core.control.costs import CostParams
 from underground_ros.core.control.mppi import SampledSequenceController, sample_weights, within_radius
 from underground_ros.core.control.rollout_kernel import FusedRolloutCost
 from underground_ros.core.errors import InputError
-from underground_ros.core.learning.flows import ControlFlow, CouplingFlow, DenseFlowSampler, context_vector
+from underground_ros.core.learning.flows import ControlFlow, CouplingFlow, FlowSampler, context_vector
 from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
 
-__all__ = ["FlowMppiParams", "FlowMppiController", "FlowMppiBatch", "near_goal", "propose", "resolve_sampling_dtype", "warm_sample_count"]
+__all__ = ["FlowMppiParams", "FlowMppiController", "FlowMppiBatch", "has_native_bfloat16", "near_goal", "propose",
+           "resolve_sampling_dtype", "warm_sample_count"]
 
 _SAMPLING_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
+_NATIVE_BFLOAT16_EXTENSIONS = ("amx_bf16", "avx512_bf16")
+"""CPU extensions that multiply bfloat16 natively (``torch.cpu.get_capabilities`` names)."""
+
+
 @functools.cache
-def _has_bfloat16_matrix_units() -> bool:
-    """Whether this CPU has AMX-BF16 tiles (bfloat16 products several times faster than float32)."""
-    return bool(torch.cpu.get_capabilities().get("amx_bf16", False))
+def has_native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AMX-BF16 tiles or AVX512-BF16 instructions).
+
+    Measured, the flow's sampling pass in bfloat16 took 0.43-0.49x its float32 time on an AMD
+    EPYC with AVX512-BF16 (``bench_speed.py --only controllers``); without either extension
+    torch emulates bfloat16 products, about a hundred times slower than float32.
+    """
+    capabilities = torch.cpu.get_capabilities()
+    return any(bool(capabilities.get(name, False)) for name in _NATIVE_BFLOAT16_EXTENSIONS)
 
 
 def resolve_sampling_dtype(name: str) -> torch.dtype:
-    """The flow's matrix-product dtype for a ``sampling_dtype`` setting (``auto``: bfloat16 with AMX, else float32)."""
+    """The flow's matrix-product dtype for a ``sampling_dtype`` setting (``auto``: bfloat16 where
+    :func:`has_native_bfloat16`, else float32). Decided by the CPU's extensions, never by a timing,
+    so the same machine always flies the same flight."""
     if name == "auto":
-        return torch.bfloat16 if _has_bfloat16_matrix_units() else torch.float32
+        return torch.bfloat16 if has_native_bfloat16() else torch.float32
     return _SAMPLING_DTYPES[name]
 
 
@@ -112,7 +126,8 @@ class FlowMppiParams:
     sampling_dtype: str = "auto"
     """``auto``, ``float32`` or ``bfloat16``: precision of the flow's matrix products only (the
     samples, rollouts, costs and weights stay float32/float64). ``auto`` picks bfloat16 on CPUs
-    with AMX-BF16 tiles, where it is several times faster, and float32 elsewhere."""
+    that multiply it natively (AMX-BF16 or AVX512-BF16), where it is about twice as fast, and
+    float32 elsewhere (:func:`resolve_sampling_dtype`)."""
     def __post_init__(self) -> None:
         check_numbers(self, positive=("samples", "temperature", "warm_std", "settle_warm_std"),
                       non_negative=("warm_only_radius", "settle_radius"),
@@ -128,7 +143,7 @@ def warm_sample_count(params: FlowMppiParams) -> int:
 
 
 def propose(
-    sampler: DenseFlowSampler | CouplingFlow, params: FlowMppiParams, warm_y: torch.Tensor,
+    sampler: FlowSampler | CouplingFlow, params: FlowMppiParams, warm_y: torch.Tensor,
     embedding: torch.Tensor | None, noise: torch.Tensor, warm_only: torch.Tensor | None = None,
     settling: torch.Tensor | None = None,
 ) -> torch.Tensor:
@@ -197,13 +212,7 @@ class FlowMppiController(SampledSequenceController):
         self.flow = models.control_flow
         self.sampling_dtype = resolve_sampling_dtype(params.sampling_dtype)
         """The dtype the flow's matrix products run in (``params.sampling_dtype`` resolved)."""
-        # The dense form pays off only where its wider products run on bfloat16 tiles. In float32
-        # the flow's own gather layers were faster on both CPUs measured: the sampling pass took
-        # 0.89x the dense form's time on a Xeon with AMX, and on an AMD EPYC the whole step took
-        # 0.93x (bench_speed.py --only controllers).
-        self.sampler: DenseFlowSampler | CouplingFlow = (
-            DenseFlowSampler(self.flow.flow, self.sampling_dtype) if self.sampling_dtype == torch.bfloat16
-            else self.flow.flow)
+        self.sampler = FlowSampler(self.flow.flow, self.sampling_dtype)
         """The flow's sampling pass in that precision: ``sample(noise (N, D), embedding (E,)) -> (N, D)``."""
         self.horizon = self.flow.params.horizon
         self.rollout_cost = FusedRolloutCost(self.sdf.field, quadrotor, cost_params)
@@ -218,6 +227,16 @@ class FlowMppiController(SampledSequenceController):
         """Share of the last step's weight on the flow's own samples [0, 1]: what the learned proposal contributed."""
         self.last_sequence: NDArray[np.float64] = self._hover.expand(self.horizon, 4).numpy().astype(np.float64)
         """(H, 4) weighted sequence of the last step."""
+
+    def use_sampling_dtype(self, name: str) -> None:
+        """Sample the flow in ``name`` (``auto``, ``float32`` or ``bfloat16``) from the next step on.
+
+        Raises:
+            InputError: an unknown name.
+        """
+        self.params = dataclasses.replace(self.params, sampling_dtype=name)
+        self.sampling_dtype = resolve_sampling_dtype(name)
+        self.sampler = FlowSampler(self.flow.flow, self.sampling_dtype)
 
     def reset(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
         """New flight to ``goal`` (3,) [m; core NED]; the warm start returns to hover."""

@@ -106,7 +106,7 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
         episode raised (crash). Errors are returned, not raised, so every backend handles them
         the same way.
     """
-    from underground_ros.core.control.factory import set_proposal_fraction, set_samples
+    from underground_ros.core.control.factory import set_proposal_fraction, set_samples, set_sampling_dtype
     from underground_ros.core.evaluation.episode import configured_rules, fly_episode
 
     record: dict[str, Any] = {"spec": spec.as_dict()}
@@ -123,6 +123,8 @@ def run_episode(spec: EpisodeSpec) -> dict[str, Any]:
             set_samples(controller, samples)
         if proposal_fraction is not None:
             set_proposal_fraction(controller, proposal_fraction)
+        if spec.flow_precision is not None:
+            set_sampling_dtype(controller, spec.flow_precision)
         result = fly_episode(controller, task.start, task.goal, world.sdf, _quadrotor(),
                              configured_rules(spec.time_limit_s))
     except InputError as error:

@@ -18,9 +18,11 @@ from underground_ros.core.evaluation.episode import EpisodeRules
 from underground_ros.core.evaluation.methods import Suite, get_method
 from underground_ros.core.params import DEFAULT_RESOLUTION_M
 
-__all__ = ["EpisodeSpec", "RunSettings", "episode_seed", "plan_episodes"]
+__all__ = ["FLOW_PRECISIONS", "EpisodeSpec", "RunSettings", "episode_seed", "plan_episodes"]
 
 _SEED_BITS = 31
+FLOW_PRECISIONS = ("auto", "float32", "bfloat16")
+"""The values of :attr:`RunSettings.flow_precision` (those of FlowMPPI's ``sampling_dtype``)."""
 
 
 def episode_seed(world: str, task: int, method: str, base_seed: int) -> int:
@@ -43,12 +45,17 @@ class RunSettings:
         threads: torch intra-op threads while flying. Fixed because the sampling controllers'
             reductions, and so their commands, change in the last bits with the thread count.
         base_seed: the run's seed, from which every episode's seed is derived.
+        flow_precision: the dtype of the flow's matrix products in the learned methods
+            (FlowMPPI's ``sampling_dtype``): ``auto`` (bfloat16 where this CPU multiplies it
+            natively, else float32), ``float32`` or ``bfloat16``. Part of each learned episode's
+            spec, resolved, because it changes the flight.
     """
 
     time_limit_s: float = EpisodeRules.time_limit_s
     resolution: float = DEFAULT_RESOLUTION_M
     threads: int = 1
     base_seed: int = 0
+    flow_precision: str = "auto"
 
     def __post_init__(self) -> None:
         if not self.time_limit_s > 0:
@@ -57,6 +64,14 @@ class RunSettings:
             raise InputError(f"resolution must be a positive number of metres, got {self.resolution}")
         if self.threads < 1:
             raise InputError(f"threads must be at least 1, got {self.threads}")
+        if self.flow_precision not in FLOW_PRECISIONS:
+            raise InputError(f"flow precision must be one of {', '.join(FLOW_PRECISIONS)}, got {self.flow_precision!r}")
+
+    def resolved_flow_precision(self) -> str:
+        """``flow_precision`` with ``auto`` resolved on this CPU: ``float32`` or ``bfloat16``."""
+        from underground_ros.core.control.flow_mppi import resolve_sampling_dtype
+
+        return str(resolve_sampling_dtype(self.flow_precision)).removeprefix("torch.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +89,9 @@ class EpisodeSpec:
             (the shipped model of the world's training partner) and for unlearned methods.
         model: SHA-256 prefix of that model's manifest (which hashes every weights file), so a
             retrained model never resumes from the old one's records; None when not learned.
+        flow_precision: ``float32`` or ``bfloat16``, the flow's matrix products in a learned
+            method (:attr:`RunSettings.flow_precision`, resolved), so records flown in one are never
+            pooled with, or resumed from, the other's; None when not learned.
     """
 
     method: str
@@ -86,10 +104,15 @@ class EpisodeSpec:
     threads: int
     model_dir: str | None = None
     model: str | None = None
+    flow_precision: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """The spec as JSON-ready values (the key a stored record is matched by)."""
-        return dataclasses.asdict(self)
+        """The spec as JSON-ready values (the key a stored record is matched by); ``flow_precision``
+        only where it is set, so the specs of unlearned methods are those they always were."""
+        values = dataclasses.asdict(self)
+        if values["flow_precision"] is None:
+            del values["flow_precision"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> EpisodeSpec:
@@ -105,6 +128,7 @@ class EpisodeSpec:
             threads=int(values["threads"]),
             model_dir=values.get("model_dir"),
             model=values.get("model"),
+            flow_precision=values.get("flow_precision"),
         )
 
     @property
@@ -117,11 +141,13 @@ class EpisodeSpec:
         return f"{self.method}/{self.world}/{self.task}"
 
 
-def _model_fields(learned: bool, world: str, models) -> dict[str, str | None]:
-    if not learned or models is None or world not in models:
+def _learned_fields(learned: bool, world: str, models, flow_precision: str | None) -> dict[str, str | None]:
+    if not learned:
         return {}
+    if models is None or world not in models:
+        return {"flow_precision": flow_precision}
     model_dir, digest = models[world]
-    return {"model_dir": model_dir, "model": digest}
+    return {"model_dir": model_dir, "model": digest, "flow_precision": flow_precision}
 
 
 def plan_episodes(
@@ -150,6 +176,7 @@ def plan_episodes(
         raise InputError(f"episodes must be at least 1, got {episodes}")
     resolved = [get_method(name) for name in dict.fromkeys(methods)]
     worlds = [world for suite in suites for world in suite.worlds]
+    flow_precision = settings.resolved_flow_precision() if any(method.learned for method in resolved) else None
     return [
         EpisodeSpec(
             method=method.name,
@@ -160,7 +187,7 @@ def plan_episodes(
             time_limit_s=float(settings.time_limit_s),
             resolution=float(settings.resolution),
             threads=int(settings.threads),
-            **_model_fields(method.learned, world, models),
+            **_learned_fields(method.learned, world, models, flow_precision),
         )
         for task in range(episodes)
         for world in worlds
