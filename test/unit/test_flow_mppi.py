@@ -329,6 +329,31 @@ def test_a_flight_with_a_fixed_seed_and_thread_count_is_reproducible(room, model
     assert np.linalg.norm(flights[0].states[-1, 0:3]) > 0.3  # it flew, so the comparison covers real steps
 
 
+@pytest.mark.parametrize("kind", ["mppi", "flowmppi"])
+def test_a_flight_after_a_warm_up_step_flies_as_one_without_it(room, models, kind):
+    """``warm_up`` (the nodes' step before they report ready) leaves no trace: the same seed gives
+    the same flight to the bit, though the warm-up drew noise and moved the warm start."""
+    from underground_ros.core.control.mppi import MppiController, MppiParams, warm_up_flight
+
+    def build():
+        if kind == "mppi":
+            return MppiController(room, QUAD, MppiParams(samples=256, horizon=30), COST, torch.Generator().manual_seed(7))
+        return _controller(room, models, seed=7)
+
+    start, goal = warm_up_flight(room, 1.0)
+    assert room.query(start[None])[0] == pytest.approx(float(room.values.max()))
+    assert room.query(goal[None])[0] >= 1.0 and np.linalg.norm(goal - start) > 5.0
+    flights = []
+    for warm in (False, True):
+        controller = build()
+        if warm:
+            controller.warm_up(dynamics.hover_state(start), goal)
+        flights.append(fly_episode(controller, np.zeros(3), np.array([2.0, 1.0, -0.5]), room, QUAD,
+                                   EpisodeRules(time_limit_s=0.5)))
+    assert np.array_equal(flights[0].controls, flights[1].controls)
+    assert np.linalg.norm(flights[0].states[-1, 0:3]) > 0.05  # it flew, so the comparison covers real steps
+
+
 @pytest.mark.parametrize(("capabilities", "expected"), [
     ({"amx_bf16": True, "avx512_bf16": False}, torch.bfloat16),
     ({"amx_bf16": False, "avx512_bf16": True}, torch.bfloat16),

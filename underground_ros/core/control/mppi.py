@@ -48,7 +48,21 @@ from underground_ros.core.mapping.sdf_torch import TorchSdf
 from underground_ros.core.params import QuadrotorParams, check_numbers
 from underground_ros.core.vehicle.dynamics import rollout
 
-__all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights", "within_radius"]
+__all__ = ["MppiParams", "MppiController", "SampledSequenceController", "sample_weights", "warm_up_flight", "within_radius"]
+
+
+def warm_up_flight(sdf: SignedDistanceField, clearance: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A start and a goal (3,) each [m; core NED] for :meth:`SampledSequenceController.warm_up`:
+    the voxel centre farthest from rock, and of the voxel centres at least ``clearance`` [m] from
+    rock (at least half the largest distance, where no voxel is that clear) the farthest from it,
+    so the warm-up step samples the flow and weighs rollouts as a flight does."""
+    values = sdf.values
+    start_index = np.unravel_index(int(np.argmax(values)), values.shape)
+    start = sdf.origin + np.asarray(start_index, dtype=np.float64) * sdf.resolution
+    clear = np.argwhere(values >= min(clearance, 0.5 * float(values.max())))
+    centres = sdf.origin + clear * sdf.resolution
+    goal = centres[int(np.argmax(np.sum(np.square(centres - start), axis=1)))]
+    return start, goal
 
 
 def sample_weights(costs: NDArray[np.float64], temperature: float) -> NDArray[np.float64]:
@@ -103,6 +117,7 @@ class SampledSequenceController:
     """
 
     dtype: torch.dtype
+    generator: torch.Generator
     quadrotor: QuadrotorParams
     rollout_cost: FusedRolloutCost
     temperature: float
@@ -114,6 +129,25 @@ class SampledSequenceController:
     """The last step's start state (12,), sampled sequences (K, H, 4) and weights (K,) for
     :meth:`sampled_rollouts`: the arrays the step made anyway, kept by reference (only the
     state's 12 numbers are copied), so the step does no extra work."""
+
+    def warm_up(self, state: NDArray[np.float64], goal: NDArray[np.float64]) -> None:
+        """Fly one step from ``state`` (12,) towards ``goal`` (3,) [m; core NED], then put the
+        controller back as it was: its attributes (tensors and arrays copied) and its generator's
+        state. So a flight after it flies as one without it, and its first step no longer pays
+        the first calls' costs (the rollout kernel's compilation, the first flow and VAE passes,
+        oneDNN's choice of kernels); a node does it before it reports ready. The goal's detour
+        field stays cached (``goal_term: geodesic``), which changes no cost."""
+        saved = {name: value.clone() if isinstance(value, torch.Tensor) else
+                 value.copy() if isinstance(value, np.ndarray) else value
+                 for name, value in vars(self).items()}
+        generator_state = self.generator.get_state()
+        try:
+            self.reset(state, goal)
+            self.command(0.0, state)
+        finally:
+            vars(self).clear()
+            vars(self).update(saved)
+            self.generator.set_state(generator_state)
 
     def set_goal(self, goal: NDArray[np.float64]) -> None:
         """Change the goal (3,) [m; core NED], keeping the warm start."""

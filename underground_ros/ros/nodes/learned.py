@@ -15,6 +15,8 @@ from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 
 from underground_ros.core.control.costs import CostParams
+from underground_ros.core.control.mppi import warm_up_flight
+from underground_ros.core.vehicle.dynamics import hover_state
 from underground_ros.ros.conversions import seconds_to_ns
 from underground_ros.ros.nodes.base import stamp_ns
 from underground_ros.ros.nodes.controller import ControllerNode
@@ -52,8 +54,14 @@ class SamplingControllerNode(ControllerNode):
         self.get_logger().info("cost weights changed")
 
     def prepare(self) -> None:
-        """Compile the fused rollout kernel before reporting ready (``FusedRolloutCost.compile``)."""
+        """Before reporting ready: compile the fused rollout kernel (``FusedRolloutCost.compile``)
+        and fly one warm-up step (``SampledSequenceController.warm_up``, which leaves the
+        controller and its generator as they were), so that a flight's first step does not pay
+        the process's first calls (FlowMPPI on Tunnels, a new goal's first step: 41 and 53 ms
+        without it, 34 and 42 ms after it, the rest being the goal's detour field; later steps 14-19 ms)."""
         self.controller.rollout_cost.compile()
+        start, goal = warm_up_flight(self.sdf, 4.0 * self.quadrotor.radius)
+        self.controller.warm_up(hover_state(start), goal)
 
     def generator(self) -> torch.Generator:
         """The sampling generator, seeded as the controller factory seeds it."""
