@@ -44,7 +44,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from underground_ros.core.control.flow_mppi import (
         FlowMppiController,
         FlowMppiParams,
-        resolve_sampling_dtype,
+        resolved_sampling_dtype_name,
     )
     from underground_ros.core.control.mppi import MppiController, MppiParams
     from underground_ros.core.control.rollout_kernel import FusedRolloutCost
@@ -104,7 +104,7 @@ def bench_controllers(args: argparse.Namespace) -> dict[str, Any]:
         step_ms[precision] = _median_step_s(lambda controller=controller: controller.command(0.0, state), args.repeats)
         controllers[precision] = controller
     # The shipped step is the one of the precision ``auto`` resolves to, timed once with it.
-    shipped_dtype = str(resolve_sampling_dtype("auto")).removeprefix("torch.")
+    shipped_dtype = resolved_sampling_dtype_name("auto")
 
     flow = models.control_flow
     context = torch.zeros(flow.params.context_size)

@@ -25,8 +25,8 @@ from typing import Any
 from underground_ros.cli.common import EXIT_FAILED, EXIT_OK, add_time_limit_argument, emit
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.methods import METHODS, PAPER_METHODS, SUITES
-from underground_ros.core.evaluation.spec import FLOW_PRECISIONS, EpisodeSpec
-from underground_ros.core.params import DEFAULT_RESOLUTION_M
+from underground_ros.core.evaluation.spec import EpisodeSpec
+from underground_ros.core.params import DEFAULT_RESOLUTION_M, FLOW_PRECISIONS
 
 __all__ = ["main", "bringup_command"]
 

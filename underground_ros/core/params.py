@@ -19,6 +19,7 @@ from underground_ros.core.paths import CONFIG_DIR
 
 __all__ = [
     "DEFAULT_RESOLUTION_M",
+    "FLOW_PRECISIONS",
     "QuadrotorParams",
     "TaskSetParams",
     "ScpParams",
@@ -34,6 +35,11 @@ T = TypeVar("T")
 DEFAULT_RESOLUTION_M = 0.2
 """The voxel edge worlds are built at unless asked otherwise [m]: the stored task sets were drawn
 and checked on it (``TaskSetParams.resolution``)."""
+
+FLOW_PRECISIONS = ("auto", "float32", "bfloat16")
+"""The settings of the flow's matrix-product precision (``FlowMppiParams.sampling_dtype``,
+``benchmark.py --flow-precision``); here, without torch, so that the benchmark's settings check
+them without loading it."""
 
 
 def check_numbers(settings: Any, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = (),

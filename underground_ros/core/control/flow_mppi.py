@@ -68,10 +68,10 @@ from underground_ros.core.learning.models import LearnedModels
 from underground_ros.core.learning.patches import patch_features
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.mapping.sdf_torch import TorchSdf
-from underground_ros.core.params import QuadrotorParams, check_numbers
+from underground_ros.core.params import FLOW_PRECISIONS, QuadrotorParams, check_numbers
 
 __all__ = ["FlowMppiParams", "FlowMppiController", "FlowMppiBatch", "has_native_bfloat16", "near_goal", "propose",
-           "resolve_sampling_dtype", "warm_sample_count"]
+           "resolve_sampling_dtype", "resolved_sampling_dtype_name", "warm_sample_count"]
 
 _SAMPLING_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -84,8 +84,8 @@ _NATIVE_BFLOAT16_EXTENSIONS = ("amx_bf16", "avx512_bf16")
 def has_native_bfloat16() -> bool:
     """Whether this CPU multiplies bfloat16 natively (AMX-BF16 tiles or AVX512-BF16 instructions).
 
-    Measured, the flow's sampling pass in bfloat16 took 0.43-0.49x its float32 time on an AMD
-    EPYC with AVX512-BF16 (``bench_speed.py --only controllers``); without either extension
+    Measured, the flow's sampling pass in bfloat16 took 0.42-0.55x its float32 time on an AMD
+    EPYC with AVX512-BF16 (``bench_speed.py --only controllers``, three runs); without either extension
     torch emulates bfloat16 products, about a hundred times slower than float32.
     """
     capabilities = torch.cpu.get_capabilities()
@@ -99,6 +99,11 @@ def resolve_sampling_dtype(name: str) -> torch.dtype:
     if name == "auto":
         return torch.bfloat16 if has_native_bfloat16() else torch.float32
     return _SAMPLING_DTYPES[name]
+
+
+def resolved_sampling_dtype_name(name: str) -> str:
+    """``float32`` or ``bfloat16``: :func:`resolve_sampling_dtype`'s dtype for ``name``, by name."""
+    return str(resolve_sampling_dtype(name)).removeprefix("torch.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,8 +137,8 @@ class FlowMppiParams:
         check_numbers(self, positive=("samples", "temperature", "warm_std", "settle_warm_std"),
                       non_negative=("warm_only_radius", "settle_radius"),
                       unit_interval=("proposal_fraction",))
-        if self.sampling_dtype not in ("auto", *_SAMPLING_DTYPES):
-            raise InputError(f"FlowMppiParams.sampling_dtype must be one of auto, {', '.join(_SAMPLING_DTYPES)}, "
+        if self.sampling_dtype not in FLOW_PRECISIONS:
+            raise InputError(f"FlowMppiParams.sampling_dtype must be one of {', '.join(FLOW_PRECISIONS)}, "
                              f"got {self.sampling_dtype!r}")
 
 

@@ -16,13 +16,11 @@ from typing import Any
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.episode import EpisodeRules
 from underground_ros.core.evaluation.methods import Suite, get_method
-from underground_ros.core.params import DEFAULT_RESOLUTION_M
+from underground_ros.core.params import DEFAULT_RESOLUTION_M, FLOW_PRECISIONS
 
-__all__ = ["FLOW_PRECISIONS", "EpisodeSpec", "RunSettings", "episode_seed", "plan_episodes"]
+__all__ = ["EpisodeSpec", "RunSettings", "episode_seed", "plan_episodes"]
 
 _SEED_BITS = 31
-FLOW_PRECISIONS = ("auto", "float32", "bfloat16")
-"""The values of :attr:`RunSettings.flow_precision` (those of FlowMPPI's ``sampling_dtype``)."""
 
 
 def episode_seed(world: str, task: int, method: str, base_seed: int) -> int:
@@ -69,9 +67,9 @@ class RunSettings:
 
     def resolved_flow_precision(self) -> str:
         """``flow_precision`` with ``auto`` resolved on this CPU: ``float32`` or ``bfloat16``."""
-        from underground_ros.core.control.flow_mppi import resolve_sampling_dtype
+        from underground_ros.core.control.flow_mppi import resolved_sampling_dtype_name
 
-        return str(resolve_sampling_dtype(self.flow_precision)).removeprefix("torch.")
+        return resolved_sampling_dtype_name(self.flow_precision)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -192,8 +192,9 @@ class FlowSampler:
     gathers of x_a and x_b, the scales, the shifts) stays float32, so rounding does not
     accumulate over the layers, and the gathers never run in bfloat16, where they are slow.
 
-    bfloat16 products are fast on CPUs with AMX tiles or AVX512-BF16 instructions (several times
-    float32's rate) and emulated, about a hundred times slower, elsewhere
+    bfloat16 products are fast on CPUs with AMX tiles or AVX512-BF16 instructions (the whole
+    sampling pass about twice as fast as in float32, measured on both) and emulated, about a
+    hundred times slower, elsewhere
     (:func:`underground_ros.core.control.flow_mppi.resolve_sampling_dtype`).
 
     Args:
