@@ -29,9 +29,3 @@
       brake_deceleration: 4.0          # a hover taken up at speed brakes straight ahead at this deceleration [m/s^2]
       hover_margin_m: 0.2              # the hover after a refused plan moves up the SDF's gradient to this far beyond r from rock [m]
       hover_backoff_max_m: 1.0         # by at most this much [m] (0: it stays where it comes to rest)
-      righting_tilt_deg: 70.0          # above this tilt [deg] the failsafe's LQR hold (failsafe.yaml) rights the vehicle
-                                       # before tracking or planning (180: never): the tracker rolled a vehicle taken over
-                                       # at 63 degrees near rock on into the floor (combined, Block task 54); above the
-                                       # 51 degrees of the tracker's hardest braking line
-      righted_tilt_deg: 10.0           # it hands back, re-planning from there, below this tilt [deg]
-      righted_rate: 0.5                # and body rates below this [rad/s]

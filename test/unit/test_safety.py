@@ -563,35 +563,3 @@ def test_the_hover_after_a_refused_plan_near_rock_moves_clear_of_it_and_plans_ag
     far = np.array([-5.0, 0.5, -1.0])
     states_far, asked_far = _hover_after_refusals(field, far)
     assert np.linalg.norm(asked_far[1][:3] - far) < 0.02 and np.abs(states_far[:, :3] - far).max() < 0.02
-
-
-# The combined controller's handover on Block task 54 (core NED, 0.5 m from rock): FlowMPPI had
-# rolled the vehicle to 63 degrees, rolling on at 4 rad/s. To the bit: rounded to three decimals,
-# the tracker happens to recover from it (its failure is that sensitive to the state).
-ROLLING_HANDOVER = np.array([
-    5.697560121946638, -24.22573376621483, -29.467042644034162, -0.006856469530425234, 0.05770149812470331,
-    1.1026771764721417, -0.019991242829710366, 1.0831996875748553, 0.4622529292329381, 4.085122411820814,
-    0.4755700502097251, -0.4597658010959551])
-ROLLING_HANDOVER_GOAL = np.array([13.5, -7.3, -2.1])
-
-
-@pytest.mark.parametrize("righting", [True, False])
-def test_a_vehicle_taken_over_rolling_near_rock_is_righted_before_it_is_tracked(righting):
-    """Above ``righting_tilt_deg`` the failsafe's hold rights the vehicle, then the controller
-    re-plans from there and tracks; without the hold the tracker rolls it on into the floor."""
-    world = load_world("block", resolution=0.2)
-    settings = REPLANNING if righting else dataclasses.replace(REPLANNING, righting_tilt_deg=180.0)
-    controller = SafetyController(QUAD, TRACKER, settings, SafetyPlanner(world.sdf, QUAD, SCP), field=world.sdf)
-    controller.reset(ROLLING_HANDOVER, ROLLING_HANDOVER_GOAL)
-    state, clearance, statuses = ROLLING_HANDOVER.copy(), [], []
-    for step in range(160):  # 4 s
-        state = dynamics.step(state, controller.command(step * QUAD.dt, state), QUAD)
-        clearance.append(float(world.sdf.query(state[None, :3])[0]))
-        statuses.append(controller.status)
-    if righting:
-        assert "righting" in statuses[:10] and statuses[-1] == "tracking"
-        assert min(clearance) > QUAD.radius
-        assert dynamics.tilt(state) < np.radians(30.0)
-    else:
-        assert "righting" not in statuses
-        assert min(clearance) <= QUAD.radius  # the failure the hold is there for

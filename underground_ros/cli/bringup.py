@@ -135,7 +135,7 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
                   ("rules.time_limit_s", repr(float(args.time_limit)))),
                  Respawn(enabled=False, required=True)),
         NodeSpec("planner", ("nodes.yaml", "quadrotor.yaml", "planner.yaml")),
-        NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "failsafe.yaml", "tracker.yaml"), (("realtime", realtime),)),
+        NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "tracker.yaml"), (("realtime", realtime),)),
     ]
     seed = ("seed", str(args.seed))
     if args.controller == "mppi":

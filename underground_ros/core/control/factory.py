@@ -31,17 +31,15 @@ def controller_names() -> tuple[str, ...]:
 
 
 def build_safety_controller(sdf: SignedDistanceField, quadrotor: QuadrotorParams):
-    """The safety controller (A*, corridor, SCP, AL-iLQR) with ``config/planner.yaml``, ``tracker.yaml``
-    and ``failsafe.yaml`` (its righting hold), planning in-process."""
-    from underground_ros.core.control.failsafe import FailsafeParams
+    """The safety controller (A*, corridor, SCP, AL-iLQR) with ``config/planner.yaml`` and ``tracker.yaml``,
+    planning in-process."""
     from underground_ros.core.control.safety import SafetyController, SafetySettings
     from underground_ros.core.planning.planner import SafetyPlanner
 
     scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
     tracker = load_params(TrackerParams, "tracker")
     replanning = load_params(SafetySettings, "replanning", CONFIG_DIR / "tracker.yaml")
-    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp), field=sdf,
-                            failsafe=load_params(FailsafeParams, "failsafe"))
+    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp), field=sdf)
 
 
 def build_controller(

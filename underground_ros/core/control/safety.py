@@ -45,7 +45,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from underground_ros.core.control.braking import backoff_reference, braking_reference
-from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
 from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -82,27 +81,11 @@ class SafetySettings:
     came within the radius of rock (Pillars task 1), so the vehicle hovered there until its time ran out."""
     hover_backoff_max_m: float = 1.0
     """At most this far [m] (0: the hover stays where the vehicle comes to rest)."""
-    righting_tilt_deg: float = 70.0
-    """Above this tilt [deg] (the body z axis from the vertical) the controller rights the vehicle
-    with the failsafe's attitude- and position-holding LQR (:class:`HoverHold`) before it tracks or
-    plans again (180: never). Taken over rolling at 63 degrees and 4 rad/s 0.5 m from rock (the
-    combined controller, Block task 54), the tracker rolled the vehicle on through whole turns into
-    the floor; with the hold from 45 to 90 degrees it was righted and tracking a new plan within
-    4 s, never nearer rock than 0.34 m. Above the tilt of the tracker's own hardest braking line
-    (3 x ``brake_deceleration``: 51 degrees), which the hold, stopping at ``brake_deceleration``
-    without the map, would carry into the rock it brakes for."""
-    righted_tilt_deg: float = 10.0
-    """The hold hands back, with a re-plan from where the vehicle is, below this tilt [deg] ..."""
-    righted_rate: float = 0.5
-    """... with the body rates below this [rad/s]."""
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("replan_error_m", "hover_retry_interval_s", "hover_retry_max_interval_s",
-                                      "brake_deceleration", "righted_tilt_deg", "righted_rate"),
+                                      "brake_deceleration"),
                       non_negative=("min_replan_interval_s", "hover_margin_m", "hover_backoff_max_m"))
-        if not self.righted_tilt_deg < self.righting_tilt_deg <= 180.0:
-            raise InputError(f"SafetySettings needs righted_tilt_deg < righting_tilt_deg <= 180, got "
-                             f"{self.righted_tilt_deg} and {self.righting_tilt_deg}")
 
 
 class PlanSource(Protocol):
@@ -133,14 +116,12 @@ class SafetyController:
             docstring); ``False``: a step whose plan is pending gets ``None``.
         field: the map, for a braking line clear of rock (``brake_deceleration``); None: the
             configured deceleration always.
-        failsafe: the LQR weights of the hold that rights a tilted vehicle (``config/failsafe.yaml``).
     """
 
     mode = "safety"
 
     def __init__(self, quadrotor: QuadrotorParams, tracker: TrackerParams, settings: SafetySettings,
-                 planner: PlanSource, fly_while_planning: bool = False, field: SignedDistanceField | None = None,
-                 failsafe: FailsafeParams | None = None):
+                 planner: PlanSource, fly_while_planning: bool = False, field: SignedDistanceField | None = None):
         self.fly_while_planning = fly_while_planning
         self.field = field
         self.quadrotor = quadrotor
@@ -156,9 +137,6 @@ class SafetyController:
         self._ilqr = AlIlqr.from_params(model_dynamics, tracker, np.full(4, quadrotor.u_min),
                                         np.full(4, quadrotor.u_max))
         self._hover = dynamics.hover_control(quadrotor)
-        self._righting_hold = HoverHold(quadrotor, failsafe if failsafe is not None else FailsafeParams())
-        self.righting = False
-        """Whether the hold is righting the vehicle (``SafetySettings.righting_tilt_deg``)."""
         self._replan_interval_steps = int(round(settings.min_replan_interval_s / quadrotor.dt))
         self._first_retry_steps = max(1, int(round(settings.hover_retry_interval_s / quadrotor.dt)))
         self._max_retry_steps = max(self._first_retry_steps,
@@ -208,16 +186,11 @@ class SafetyController:
         self._step = 0
         self.status = "idle"
         self._failed_plans = 0
-        self.righting = False
-        self._righting_hold.release()
         self._replan(dynamics.canonical_attitude(state), raise_errors=True)
 
     def request_replan(self) -> None:
-        """Re-plan from the current state at the next control step (e.g. on takeover); a righting
-        left off when another controller took over starts afresh from that state."""
+        """Re-plan from the current state at the next control step (e.g. on takeover)."""
         self._replan_requested = True
-        self.righting = False
-        self._righting_hold.release()
 
     def set_goal(self, goal: NDArray[np.float64], state: NDArray[np.float64]) -> None:
         """Change the goal mid-flight and re-plan from ``state``."""
@@ -328,36 +301,12 @@ class SafetyController:
         distances = np.linalg.norm(self._reference_states[:last, :3] - state[:3], axis=1)
         return int(np.argmin(distances))
 
-    def _rights(self, state: NDArray[np.float64]) -> bool:
-        """Whether this step flies the righting hold: from a tilt above ``righting_tilt_deg`` until
-        the tilt is below ``righted_tilt_deg`` and the body rates below ``righted_rate``; the step
-        after it re-plans from where the vehicle is (no plan is asked for while it rights)."""
-        tilt = dynamics.tilt(state)
-        if not self.righting:
-            if tilt <= np.radians(self.settings.righting_tilt_deg):
-                return False
-            self.righting = True
-            self._righting_hold.engage(state)
-            self.status = "righting"
-            LOG.warning("safety controller rights the vehicle: tilted %.0f degrees", np.degrees(tilt))
-            return True
-        if tilt < np.radians(self.settings.righted_tilt_deg) and np.linalg.norm(state[9:12]) < self.settings.righted_rate:
-            self.righting = False
-            self._righting_hold.release()
-            self._replan_requested = True
-            self._previous = None
-            return False
-        return True
-
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``; ``None``
         while the plan this step needs is pending (ask again for the same step when it is in)."""
         # A looped vehicle's angles (roll and pitch near -pi when upright) would be errors of pi
         # to the plan and the tracker.
         state = dynamics.canonical_attitude(state)
-        if self._rights(state):
-            self._step += 1
-            return self._righting_hold.command(state)
         settled = False  # this step's plan question is answered: no re-plan trigger applies
         if self.pending_plan is not None:  # the plan this step asked for: in by now?
             asked_from, requested = self.pending_plan[0], self._replan_requested

@@ -70,7 +70,6 @@ __all__ = [
     "hover_state",
     "yaw_turns",
     "canonical_attitude",
-    "tilt",
 ]
 
 STATE_DIM = 12
@@ -419,12 +418,6 @@ def yaw_turns(yaw: float, toward: float = 0.0) -> float:
     exactly 0.0 when they are already within pi, so subtracting it changes nothing then.
     """
     return 2.0 * math.pi * round((float(yaw) - float(toward)) / (2.0 * math.pi))
-
-
-def tilt(state: ArrayLike) -> float:
-    """Angle [rad] in [0, pi] between the body z axis and the world's vertical, from roll and pitch."""
-    state = np.asarray(state, dtype=np.float64)
-    return float(np.arccos(np.clip(np.cos(state[4]) * np.cos(state[5]), -1.0, 1.0)))
 
 
 def canonical_attitude(state: ArrayLike) -> NDArray[np.float64]:

@@ -22,8 +22,7 @@ Topics: ``/task/goal`` (a new flight: plan at once from its first state, taken f
 ``/quadrotor/odom``), ``/controller/safety/request`` (answer a step), ``/controller/safety/replan``
 (the supervisor's handover: re-plan from this state, then answer it), ``/planner/trajectory``;
 answers on ``/controller/safety/cmd``. Parameters: ``config/tracker.yaml`` (sections ``tracker``
-and ``replanning``, and the node's ``realtime``), ``config/failsafe.yaml`` (the hold that rights a
-tilted vehicle) and ``config/quadrotor.yaml``.
+and ``replanning``, and the node's ``realtime``) and ``config/quadrotor.yaml``.
 """
 
 from __future__ import annotations
@@ -39,7 +38,6 @@ from numpy.typing import NDArray
 from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from underground_ros.core.control.failsafe import FailsafeParams
 from underground_ros.core.control.safety import SafetyController, SafetySettings
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -123,8 +121,6 @@ class TrackerNode(ControllerNode):
         super().__init__("tracker", "safety", **kwargs)
         self.tracker = declare_dataclass(self, "tracker", TrackerParams)
         self.replanning = declare_dataclass(self, "replanning", SafetySettings)
-        self.failsafe = declare_dataclass(self, "failsafe", FailsafeParams)
-        """The weights of the hold that rights a tilted vehicle (``config/failsafe.yaml``)."""
         self.settings = declare_dataclass(self, "", TrackerSettings)
         self.remote = RemotePlanner(exact=not self.settings.realtime)
         self.asked: tuple[Time, NDArray[np.float64], NDArray[np.float64]] | None = None
@@ -139,7 +135,7 @@ class TrackerNode(ControllerNode):
 
     def build(self, sdf: SignedDistanceField) -> SafetyController:
         return SafetyController(self.quadrotor, self.tracker, self.replanning, self.remote,
-                                fly_while_planning=self.settings.realtime, field=sdf, failsafe=self.failsafe)
+                                fly_while_planning=self.settings.realtime, field=sdf)
 
     def prepare(self) -> None:
         """Load the tracker's compiled kernels before reporting ready (``SafetyController.compile``)."""
