@@ -31,4 +31,7 @@
     retry_after_s: 1.0      # try a dropped controller again after this long [s, sim]
     retry_after_max_s: 16.0 # realtime: a controller dropped for stale commands waits twice as long after each such drop
                             # in a row, up to this, and is asked beside the flying one until it keeps up [s, sim]
-    probation_steps: 8      # realtime: it keeps up when it has answered this many steps in a row, each within its step
+    probation_steps: 8      # realtime: it keeps up when it has answered this many steps in a row, each in time
+    ask_one_step_ahead: true  # realtime: step k's odometry asks for step k+1 from the predicted state (two periods per answer)
+    handover_plan_wait_s: 3.0 # realtime, combined: the learned controller flies on after a handover until the safety plan
+                            # is in, at most this long [s, sim] (0: the safety controller's braking hover at once)

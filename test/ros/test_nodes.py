@@ -267,6 +267,41 @@ def test_realtime_simulator_counts_the_steps_flown_without_their_own_command(gra
     assert steps > 10 and 0.4 * steps <= stale < steps  # at least the odd steps; never all of them
 
 
+def test_realtime_simulator_starts_a_flight_after_its_delay_and_flies_commands_sent_ahead(graph):
+    """Realtime: a goal taken while the vehicle waits starts its flight ``realtime_start_delay_s``
+    later, the vehicle unmoved till then, and a command that comes before its step is kept and
+    flown at that step, so commands sent ahead leave no step stale."""
+    from underground_ros.ros.nodes.simulator import SimulatorNode
+
+    graph.publish_map(box_field())
+    node = graph.add(SimulatorNode, start=core_to_map_points(START).tolist(), realtime=True, realtime_start_delay_s=0.25)
+    assert graph.spin_until(lambda: node.ready)
+    statuses = graph.listen(topics.TASK_STATUS, FlightStatus)
+    goals = graph.listen(topics.TASK_GOAL, PoseStamped)
+    odometry = graph.listen(topics.ODOM, Odometry)
+    graph.publish(topics.GOAL_POSE, goal_message(core_to_map_points(GOAL)))
+    assert graph.spin_until(lambda: goals and odometry and node.status == "flying")
+    first = stamp_ns(goals[-1].header.stamp) // 25_000_000
+    accepted = node.step_index
+    assert first - accepted in (9, 10)  # 0.25 s ahead (the node may have ticked once since)
+    sent = first - 1
+
+    def send_ahead() -> bool:  # keep 30 commands (free fall) ahead of the latest odometry
+        nonlocal sent
+        latest = stamp_ns(odometry[-1].header.stamp) // 25_000_000
+        while sent < max(latest, first) + 30:
+            sent += 1
+            graph.publish(topics.CMD, controls_to_joint_state(np.zeros(4), stamp_of(sent)))
+        return any(s.state == "collided" for s in statuses)
+
+    assert graph.spin_until(send_ahead, timeout_s=30.0)
+    waiting = [m for m in odometry if stamp_ns(m.header.stamp) <= first * 25_000_000]
+    assert len(waiting) >= 9
+    np.testing.assert_array_equal(odometry_to_state(waiting[0]), odometry_to_state(waiting[-1]))  # unmoved
+    final = next(s for s in statuses if s.state == "collided")
+    assert int(final.steps) > 10 and int(final.stale_steps) == 0 and int(final.failsafe_steps) == 0
+
+
 # -- supervisor --------------------------------------------------------------------------------
 
 
@@ -388,7 +423,8 @@ def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_
     row, each before the next step came; each stale drop in a row doubles the wait (10, 20, 40
     steps, then capped at 60), and the wait falls back once it has flown as long as it last
     waited. Stamps are sim time, so the steps are exact."""
-    supervisor_for("mppi", realtime=True, retry_after_s=0.25, retry_after_max_s=1.5, probation_steps=8)
+    supervisor_for("mppi", realtime=True, retry_after_s=0.25, retry_after_max_s=1.5, probation_steps=8,
+                   ask_one_step_ahead=False)
     learned = graph.listen(topics.controller_request("mppi"), Odometry)
     safety = graph.listen(topics.controller_request("safety"), Odometry)
     replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
@@ -437,6 +473,97 @@ def test_realtime_supervisor_tries_a_late_controller_on_probation_with_doubling_
     for first, last, mode in ((4, 209, "safety"), (210, 219, "learned"), (224, 291, "safety"),
                               (292, 359, "learned"), (364, 384, "safety")):
         assert {flown[k] for k in range(first, last + 1) if k not in missed} == {mode}, (first, last)
+
+
+def test_realtime_supervisor_asks_one_step_ahead_from_the_predicted_state(graph, supervisor_for):
+    """Realtime, one step ahead: the odometry of a waiting vehicle asks for the flight's first
+    step from that state; step k's odometry asks for step k+1 from the state the model predicts
+    with the command forwarded for k (else the latest before it); an answer after its step's
+    odometry but before the next one is still forwarded, stamped for its step."""
+    supervisor_for("mppi", realtime=True)
+    requests = graph.listen(topics.controller_request("mppi"), Odometry)
+    forwarded = graph.listen(topics.CMD, JointState)
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(10)))  # the flight starts at step 10
+    graph.publish(topics.TASK_STATUS, FlightStatus(state="flying", flight=1))
+    graph.spin_for(0.2)
+    waiting = dynamics.hover_state(START)
+    graph.publish(topics.ODOM, state_to_odometry(waiting, stamp_of(3)))
+    assert graph.spin_until(lambda: requests)
+    assert stamp_ns(requests[-1].header.stamp) == stamp_ns(stamp_of(10))
+    np.testing.assert_allclose(odometry_to_state(requests[-1]), waiting, atol=1e-12)
+    command = np.array([2.6, 2.4, 2.6, 2.4])
+    answer(graph, "mppi", 10, command)
+    assert graph.spin_until(lambda: forwarded)
+    assert stamp_ns(forwarded[-1].header.stamp) == stamp_ns(stamp_of(10))
+
+    moving = waiting.copy()
+    moving[6:9] = [1.0, -0.5, 0.2]
+    graph.publish(topics.ODOM, state_to_odometry(moving, stamp_of(10)))
+    assert graph.spin_until(lambda: len(requests) == 2)
+    assert stamp_ns(requests[-1].header.stamp) == stamp_ns(stamp_of(11))
+    np.testing.assert_allclose(odometry_to_state(requests[-1]), dynamics.step(moving, command, PARAMS), atol=1e-9)
+
+    graph.publish(topics.ODOM, state_to_odometry(moving, stamp_of(11)))  # step 11's answer not in yet
+    assert graph.spin_until(lambda: len(requests) == 3)
+    assert stamp_ns(requests[-1].header.stamp) == stamp_ns(stamp_of(12))
+    np.testing.assert_allclose(odometry_to_state(requests[-1]), dynamics.step(moving, command, PARAMS), atol=1e-9)
+    late = np.array([3.0, 3.0, 3.0, 3.0])
+    answer(graph, "mppi", 11, late)  # before step 11 is flown: in time
+    assert graph.spin_until(lambda: len(forwarded) == 2)
+    assert stamp_ns(forwarded[-1].header.stamp) == stamp_ns(stamp_of(11))
+    np.testing.assert_array_equal(joint_state_to_controls(forwarded[-1]), late)
+
+
+def test_realtime_combined_handover_flies_the_learned_controller_until_the_safety_plan_is_in(graph, supervisor_for):
+    """Realtime, combined: when the score hands the flight over, the safety controller is asked to
+    re-plan from that step, but the learned controller flies on (its answers forwarded as
+    'learned') until the planner's trajectory for that handover is in; then the safety controller flies."""
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Header
+    from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+    from underground_ros.core.paths import MODELS_DIR
+
+    node = supervisor_for("combined", realtime=True, model_dir=str(MODELS_DIR / "block"))
+    node.set_parameters([Parameter("supervisor.threshold", Parameter.Type.DOUBLE, 1e9)])  # all in distribution
+    learned = graph.listen(topics.controller_request("learned"), Odometry)
+    safety = graph.listen(topics.controller_request("safety"), Odometry)
+    replans = graph.listen(topics.SAFETY_REPLAN, Odometry)
+    forwarded = graph.listen(topics.CMD, JointState)
+    modes = graph.listen(topics.SUPERVISOR_MODE, String)
+    graph.publish(topics.TASK_GOAL, goal_to_pose(GOAL, stamp_of(10)))
+    graph.publish(topics.TASK_STATUS, FlightStatus(state="flying", flight=1))
+    graph.spin_for(0.2)
+    flown: dict[int, tuple[str, float]] = {}
+
+    def steps(messages) -> set[int]:
+        return {stamp_ns(m.header.stamp) // 25_000_000 for m in messages}
+
+    def fly(odometry_step: int, target: int) -> None:
+        graph.publish(topics.ODOM, state_to_odometry(dynamics.hover_state(START), stamp_of(odometry_step)))
+        assert graph.spin_until(lambda: target in steps(learned) | steps(safety) | steps(replans), timeout_s=5.0)
+        graph.spin_for(0.02)
+        if target in steps(learned):
+            answer(graph, "learned", target, [1.0] * 4)
+        if target in steps(safety) | steps(replans):
+            answer(graph, "safety", target, [2.0] * 4)
+        assert graph.spin_until(lambda: len(modes) > len(flown), timeout_s=5.0)
+        flown[target] = (modes[-1].data, joint_state_to_controls(forwarded[-1])[0])
+
+    fly(3, 10)  # the waiting vehicle's odometry decides the first step
+    for step in range(10, 15):
+        fly(step, step + 1)
+    node.set_parameters([Parameter("supervisor.threshold", Parameter.Type.DOUBLE, -1e9)])  # all out of it
+    for step in range(15, 18):
+        fly(step, step + 1)
+    graph.publish(topics.PLANNER_TRAJECTORY, MultiDOFJointTrajectory(header=Header(stamp=stamp_of(16))))
+    graph.spin_for(0.1)
+    for step in range(18, 20):
+        fly(step, step + 1)
+    assert steps(replans) == {16}  # the handover's re-plan, asked at once
+    assert steps(safety) == {17, 18, 19, 20}  # asked beside the learned controller while it plans, then flying
+    assert flown == {**{k: ("learned", 1.0) for k in range(10, 19)},
+                     19: ("safety", 2.0), 20: ("safety", 2.0)}
 
 
 def test_supervisor_hovers_when_neither_controller_answers_finitely(graph, supervisor_for):

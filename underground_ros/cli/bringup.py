@@ -106,6 +106,12 @@ def _check_models(controller: str, world: str, model_dir: Path | None) -> None:
     load_models(model_dir if model_dir is not None else default_model_dir(_world_key(world)))
 
 
+REALTIME_TORCH_THREADS = 1
+"""Torch threads of the sampling nodes in ``--realtime``: on a 2-core machine shared with five
+other processes, two threads made the learned node's answers late (first answers up to 290 ms
+against 86 ms with one; stale steps in README "Speed"), while lock-step runs keep torch's default."""
+
+
 def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") -> list:
     """The nodes of this run, in start order (the recorder first, so it misses nothing)."""
     from underground_ros.ros.launch import NodeSpec, Respawn, string_value
@@ -138,11 +144,13 @@ def graph_specs(args: argparse.Namespace, start: list[float], run_id: str = "") 
         NodeSpec("tracker", ("nodes.yaml", "quadrotor.yaml", "tracker.yaml"), (("realtime", realtime),)),
     ]
     seed = ("seed", str(args.seed))
+    # Realtime: one torch thread per sampling node (REALTIME_TORCH_THREADS); -p torch_threads:=N wins.
+    threads = (("torch_threads", str(REALTIME_TORCH_THREADS)),) if args.realtime else ()
     if args.controller == "mppi":
-        specs.append(NodeSpec("mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml"), (seed,)))
+        specs.append(NodeSpec("mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml"), (seed, *threads)))
     if args.controller in ("flowmppi", "combined"):
         specs.append(NodeSpec("flow_mppi", ("nodes.yaml", "quadrotor.yaml", "mppi.yaml", "flow_mppi.yaml"),
-                              (seed, ("world", string_value(_world_key(world))), *model)))
+                              (seed, *threads, ("world", string_value(_world_key(world))), *model)))
     if args.controller not in ("mppi", "flowmppi", "combined", "safety"):  # a plugin's controller
         specs.append(NodeSpec("plugin_controller", ("nodes.yaml", "quadrotor.yaml", "plugin_controller.yaml"),
                               (seed, ("controller", string_value(args.controller)))))

@@ -50,8 +50,9 @@ def _applied_commands(commands: dict[int, NDArray[np.float64]], step_stamps: lis
 
     Lock-step: every step has the command stamped for it. Realtime: a step without one flew the
     latest earlier command if it is at most ``timeout_ns`` old, else the failsafe hold
-    (:class:`HoverHold`, engaged where the commands stopped), as the simulator does (it takes the
-    latest by arrival; commands arrive in stamp order on the reliable depth-1 topic).
+    (:class:`HoverHold`, engaged where the commands stopped), as the simulator does (it flies the
+    newest command stamped for that step or before it that has come; a bag cannot say whether a
+    command stamped for a step came before the step was flown).
     """
     ordered = sorted(commands)
     applied = np.empty((len(step_stamps), 4))

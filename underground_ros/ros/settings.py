@@ -98,6 +98,11 @@ class SimulatorSettings:
     """Lock-step: re-publish the step's odometry when no command came for this long [s, wall]."""
     command_timeout_s: float = 0.5
     """Realtime: hover when the latest command is older than this [s, sim]."""
+    realtime_start_delay_s: float = 0.5
+    """Realtime: a flight whose goal comes while the vehicle waits starts this long after the goal
+    is accepted [s, sim], the vehicle waiting on as between flights, so that the controllers have
+    the flight's first command ready for its first step (a goal that replaces a flight in the air
+    starts at once: a flying vehicle cannot wait)."""
     feedback_period_s: float = 0.25
     """Sim time between two feedback messages of the fly-to-goal action [s, sim]."""
     ground_goals_keep_altitude: bool = False
@@ -107,7 +112,8 @@ class SimulatorSettings:
     def __post_init__(self) -> None:
         if len(self.start) != 3:
             raise InputError(f"SimulatorSettings.start needs three numbers, got {len(self.start)}")
-        check_numbers(self, positive=("resend_after_s", "command_timeout_s", "feedback_period_s"))
+        check_numbers(self, positive=("resend_after_s", "command_timeout_s", "feedback_period_s"),
+                      non_negative=("realtime_start_delay_s",))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,12 +211,22 @@ class SupervisorNodeSettings:
     [s, sim; at least ``retry_after_s``]; the wait doubles from ``retry_after_s`` with each stale drop in a row."""
     probation_steps: int = 8
     """Realtime: a controller tried again after a stale drop flies only once it has answered this
-    many steps in a row, each before the next step came (dropped again after four times as many)."""
+    many steps in a row, each in time (dropped again after four times as many)."""
+    ask_one_step_ahead: bool = True
+    """Realtime: step k's odometry asks for step k+1's command, from the state the model predicts
+    for step k+1 (step k's state and the command forwarded for it), so that a controller has two
+    periods for its answer instead of one; an answer is in time when it comes before its step is
+    flown. Off: step k's odometry asks for step k's command, due within the one period."""
+    handover_plan_wait_s: float = 3.0
+    """Realtime, combined: after a handover the learned controller flies on until the safety
+    controller's plan for it is in (the planner's answer on /planner/trajectory), at most this
+    long [s, sim]; the safety controller flies once its plan is in, or at once when the learned
+    one is dropped. 0: the safety controller flies at once, a braking hover while it plans."""
 
     def __post_init__(self) -> None:
         check_numbers(self, positive=("answer_timeout_s", "heartbeat_timeout_s", "resend_after_s", "retry_after_s",
                                       "retry_after_max_s", "probation_steps"),
-                      non_negative=("torch_threads",))
+                      non_negative=("torch_threads", "handover_plan_wait_s"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,10 +3,15 @@
 Lock-step (default): the simulator publishes ``/clock`` and ``/quadrotor/odom`` for step k and
 advances only when the ``/quadrotor/cmd`` stamped for step k arrives, so a run is the same
 whatever the CPU speed. ``realtime: true`` steps on the wall clock with the latest command
-(the failsafe hold, :class:`HoverHold`, when it is older than ``command_timeout_s``). A realtime
-step flown with anything but the command stamped for that very step (an older command, or the
-failsafe) counts as *stale*; the counts per flight are in the final ``/task/status``
-(``stale_steps``, ``failsafe_steps``; always 0 in lock-step).
+(the failsafe hold, :class:`HoverHold`, when it is older than ``command_timeout_s``); a command
+that comes before its step (the supervisor asks one step ahead) is kept and flown at that step.
+A realtime step flown with anything but the command stamped for that very step (an older
+command, or the failsafe) counts as *stale*; the counts per flight are in the final
+``/task/status`` (``stale_steps``, ``failsafe_steps``; always 0 in lock-step). In realtime a
+flight whose goal comes while the vehicle waits starts ``realtime_start_delay_s`` later (its
+``/task/goal`` is stamped with that first step; the vehicle waits on, unmoved, as between
+flights), so its first command can be ready for its first step; a goal that replaces a flight
+in the air starts at the next step, as in lock-step.
 
 Goals arrive on ``/goal_pose`` (``PoseStamped`` in ``map``; with ``ground_goals_keep_altitude``
 one at z = 0, as RViz's goal tool sends, is flown at the vehicle's current altitude). A goal that is not finite, not in
@@ -86,6 +91,8 @@ __all__ = ["SimulatorNode", "check_goal", "main", "IDLE", "REJECTED"]
 IDLE = "idle"
 REJECTED = "rejected"
 _ACK_TIMEOUT = Duration(seconds=2.0)
+_MAX_COMMANDS_AHEAD = 64
+"""Realtime: at most this many commands kept for steps still to come (a runaway sender cannot grow it)."""
 
 
 def check_goal(msg: PoseStamped, sdf: SignedDistanceField, radius: float) -> NDArray[np.float64]:
@@ -135,6 +142,9 @@ class SimulatorNode(GraphNode):
         self.goal_stamp_ns = 0
         self.pending_goal: tuple[NDArray[np.float64], int] | None = None
         self.latest_command: tuple[NDArray[np.float64], int] | None = None
+        """Realtime: the latest command stamped for a step already begun, and its stamp [ns]."""
+        self.commands_ahead: dict[int, NDArray[np.float64]] = {}
+        """Realtime: commands that came before their step (stamp [ns] -> command)."""
         self.last_publish_ns = 0
         self.flights = 0
         self.stale_steps = 0
@@ -243,6 +253,8 @@ class SimulatorNode(GraphNode):
             self.get_logger().warning(f"goal rejected: {error}")
             self._publish_status(REJECTED, reason=str(error), goal=None, goal_stamp_ns=goal_stamp)
             return str(error)
+        if self.status == Outcome.FLYING and self.step_index < self.flight_start:
+            self._end_flight(Outcome.PREEMPTED, publish_final_state=False)  # replaced before its first step
         if self.status == Outcome.FLYING:
             if self.pending_action is not None:  # a goal that never flew: the newer one replaces it
                 self.pending_action[1].set_result(None)
@@ -250,7 +262,7 @@ class SimulatorNode(GraphNode):
             self.pending_action = action
         else:
             self.action_goal = action
-            self._start_flight(goal, goal_stamp)
+            self._start_flight(goal, goal_stamp, self.start_delay_steps())
             self._publish_state()
         return None
 
@@ -311,24 +323,30 @@ class SimulatorNode(GraphNode):
             ood_score=float(self.ood_score), elapsed_s=(self.step_index - self.flight_start) * self.quadrotor.dt)
         self.action_goal[0].publish_feedback(feedback)
 
-    def _start_flight(self, goal: NDArray[np.float64], goal_stamp: int) -> None:
+    def start_delay_steps(self) -> int:
+        """Steps a flight begun while the vehicle waits waits on (realtime: ``realtime_start_delay_s``)."""
+        return round(self.settings.realtime_start_delay_s / self.quadrotor.dt) if self.settings.realtime else 0
+
+    def _start_flight(self, goal: NDArray[np.float64], goal_stamp: int, delay_steps: int = 0) -> None:
+        """Start the flight to ``goal``, its first step ``delay_steps`` from now (the vehicle waits till then)."""
         if self.collided:
             self.state = dynamics.hover_state(self.start)  # a crashed vehicle is put back at the start
             self.collided = False
         self.goal, self.goal_stamp_ns = goal, goal_stamp
         self.flights += 1
         self.judge = TaskJudge(self.sdf, goal, self.quadrotor, self.rules)
-        self.flight_start = self.last_feedback_step = self.step_index
+        self.flight_start = self.last_feedback_step = self.step_index + delay_steps
         self.flight_states = [self.state.copy()]
         self.flight_controls = []
         self.latest_command = None
+        self.commands_ahead.clear()
         self.stale_steps = 0
         self.failsafe_steps = 0
         self.failsafe.release()
-        self._task_goal.publish(goal_to_pose(goal, self.stamp()))
+        self._task_goal.publish(goal_to_pose(goal, ns_to_stamp(self.flight_start * self.dt_ns)))
         self._task_goal.wait_for_all_acked(_ACK_TIMEOUT)
         self.get_logger().info(f"flight {self.flights} to {core_to_map_points(goal).round(3).tolist()} (map) "
-                               f"at t = {self.time_s:.3f} s")
+                               f"at t = {ns_to_seconds(self.flight_start * self.dt_ns):.3f} s")
         outcome = self.judge.judge(0, self.state)
         if outcome == Outcome.FLYING:
             self._publish_status(Outcome.FLYING)
@@ -344,7 +362,12 @@ class SimulatorNode(GraphNode):
             self.get_logger().warning(f"ignored rotor command: {error}")
             return
         if self.settings.realtime:
-            self.latest_command = (command, stamp_ns(msg.header.stamp))
+            stamp = stamp_ns(msg.header.stamp)
+            if stamp > self.step_index * self.dt_ns:  # early: kept for its step
+                if len(self.commands_ahead) < _MAX_COMMANDS_AHEAD:
+                    self.commands_ahead[stamp] = command
+            elif self.latest_command is None or stamp >= self.latest_command[1]:
+                self.latest_command = (command, stamp)
             return
         if self.status != Outcome.FLYING or stamp_ns(msg.header.stamp) != self.step_index * self.dt_ns:
             return  # not the command of the step we wait for (a duplicate, or from before a pause)
@@ -404,9 +427,18 @@ class SimulatorNode(GraphNode):
             self._publish_state()
 
     def _realtime_tick(self) -> None:
-        if self.status == Outcome.FLYING:
+        if self.status == Outcome.FLYING and self.step_index < self.flight_start:
+            self.step_index += 1  # the vehicle waits for the flight's first step
+            self._publish_state()
+        elif self.status == Outcome.FLYING:
             command = None
             step_stamp = self.step_index * self.dt_ns
+            due = [stamp for stamp in self.commands_ahead if stamp <= step_stamp]
+            if due:
+                latest = max(due)
+                self.latest_command = (self.commands_ahead[latest], latest)
+                for stamp in due:
+                    del self.commands_ahead[stamp]
             fresh = False
             if self.latest_command is not None:
                 latest, stamp = self.latest_command

@@ -13,6 +13,15 @@ Each step (``/quadrotor/odom``, stamp k) the supervisor
 4. forwards the answer to ``/quadrotor/cmd`` stamped k, after ``/supervisor/mode`` (published
    with every forwarded command, so a bag holds one mode per step).
 
+In realtime the supervisor asks one step ahead (``ask_one_step_ahead``): step k's odometry
+decides step k+1 and asks for it with the state the model predicts for it (``dynamics.step``
+from step k's state and the command forwarded for step k), so a controller has two periods for
+its answer; the odometry of a vehicle waiting for its flight's first step (the simulator's
+``realtime_start_delay_s``) decides that first step. A realtime handover to the safety controller
+waits for its plan (``handover_plan_wait_s``): the learned controller flies on while the
+planner plans from the handover's state, and the safety controller flies from the first step
+after its plan is in (the tracker joins it where the vehicle is by then).
+
 Only the controller that flies computes, so the graph costs what the in-process combined
 controller costs. To overlap its work with the score, the controller that flew step k-1 is asked
 for step k before the score is computed (a wasted answer at a switch, never a different flight).
@@ -44,14 +53,16 @@ from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
+from trajectory_msgs.msg import MultiDOFJointTrajectory
 from underground_ros_interfaces.msg import FlightStatus
 
 from underground_ros.core.control.failsafe import FailsafeParams, HoverHold
-from underground_ros.core.control.supervisor import Mode, Supervisor, SupervisorParams
+from underground_ros.core.control.supervisor import Decision, Mode, Supervisor, SupervisorParams
 from underground_ros.core.errors import InputError
 from underground_ros.core.evaluation.episode import Outcome, mode_fractions
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams
+from underground_ros.core.vehicle import dynamics
 from underground_ros.ros import topics
 from underground_ros.ros.conversions import (
     controls_to_joint_state,
@@ -61,9 +72,11 @@ from underground_ros.ros.conversions import (
     odometry_to_state,
     pose_to_goal,
     seconds_to_ns,
+    state_to_odometry,
 )
 from underground_ros.ros.nodes.base import OK, GraphNode, run_node, stamp_ns
 from underground_ros.ros.params import declare_dataclass, watch_dataclass
+from underground_ros.ros.plan_messages import serialized_stamp_ns
 from underground_ros.ros.settings import SupervisorNodeSettings
 
 __all__ = ["SupervisorNode", "ControllerLink", "main"]
@@ -209,14 +222,15 @@ class ControllerLink:
             command = None  # not finite (or malformed): this controller is dropped when it is asked
         self.answers = {stamp: command}
         self.last_answer_stamp = stamp
-        if self.on_probation and command is not None and stamp == self.node.step_stamp:
-            self.probe_answers.add(stamp)  # answered before the next step came
+        if self.on_probation and command is not None and self.node.in_time(stamp):
+            self.probe_answers.add(stamp)
         self._on_answer(self, stamp)
 
     def kept_up(self, stamp: int, steps: int) -> bool:
-        """On probation: did it answer each of the ``steps`` steps before ``stamp``, each in its own step?"""
-        dt = self.node.dt_ns
-        return all(stamp - k * dt in self.probe_answers for k in range(1, steps + 1))
+        """On probation: did it answer in time each of the ``steps`` steps before ``stamp`` whose
+        answers are due by now (asking one step ahead, the step before ``stamp`` is still due)?"""
+        dt, last = self.node.dt_ns, stamp - self.node.lead_ns
+        return all(last - k * dt in self.probe_answers for k in range(1, steps + 1))
 
 
 class SupervisorNode(GraphNode):
@@ -236,6 +250,11 @@ class SupervisorNode(GraphNode):
         self.failsafe = HoverHold(self.quadrotor, declare_dataclass(self, "failsafe", FailsafeParams))
         """Hover mode's commands: attitude and position held about where it began (core/control/failsafe.py)."""
         self.dt_ns = seconds_to_ns(self.quadrotor.dt)
+        self.lead_ns = self.dt_ns if self.settings.realtime and self.settings.ask_one_step_ahead else 0
+        """How far the step asked for lies ahead of the latest odometry [ns, sim]: one step when
+        asking one step ahead in realtime, else 0."""
+        self.sent: dict[int, NDArray[np.float64]] = {}
+        """Stamp -> the command forwarded for that step, this flight's last few (they predict the state one step ahead)."""
         self.supervisor = Supervisor(self.params, self.policy)
         self.monitor = None
         self.flying = False
@@ -249,6 +268,13 @@ class SupervisorNode(GraphNode):
         """The flight's goal [m; core NED] (the monitor scores it with the state)."""
         self.waiting: ControllerLink | None = None
         self.forwarded: JointState | None = None
+        self.step_mode: str = self.supervisor.mode
+        """Who flies the step decided last: the rule's mode, but the learned controller while a
+        realtime handover waits for the safety plan."""
+        self.handover_stamp: int | None = None
+        """Realtime: the step of the handover whose safety plan is not in yet (None: none waits)."""
+        self.plan_stamp = -1
+        """Realtime: the stamp of the latest /planner/trajectory [ns, sim] (a plan's stamp is its request's)."""
         self.mode_counts: dict[str, int] = {}
         self.steps = 0
 
@@ -290,6 +316,10 @@ class SupervisorNode(GraphNode):
         self.learned = (None if self.policy == "safety"
                         else ControllerLink(self, topics.learned_namespace(self.policy), self._on_answer))
         self.safety = ControllerLink(self, "safety", self._on_answer)
+        if self.settings.realtime and self.learned is not None and self.settings.handover_plan_wait_s > 0:
+            # Raw: only the stamp is read (plan_messages.serialized_stamp_ns).
+            self.create_subscription(MultiDOFJointTrajectory, topics.PLANNER_TRAJECTORY, self._on_plan,
+                                     topics.subscriber_qos(topics.PLANNER_TRAJECTORY), raw=True)
         self.create_timer(0.1, self._watchdog, clock=self.steady_clock)
         self.set_status(OK, "ready")
 
@@ -307,6 +337,9 @@ class SupervisorNode(GraphNode):
         self.step_stamp = None
         self.waiting = None
         self.forwarded = None
+        self.step_mode = self.supervisor.mode
+        self.handover_stamp = None
+        self.sent.clear()
         self.mode_counts = {}
         for link in self._links():
             link.reset()
@@ -332,16 +365,54 @@ class SupervisorNode(GraphNode):
 
     # -- steps ------------------------------------------------------------------------------------
 
+    def in_time(self, stamp: int) -> bool:
+        """Realtime: does an answer for step ``stamp`` that comes now come before that step is flown?"""
+        return self.step_stamp is not None and stamp >= self.step_stamp - self.lead_ns
+
     def _on_odom(self, msg: Odometry) -> None:
         stamp = stamp_ns(msg.header.stamp)
-        if not self.flying or stamp < self.flight_start_ns:
+        if not self.flying:
+            return
+        if self.lead_ns:
+            self._ask_one_step_ahead(msg, stamp)
+            return
+        if stamp < self.flight_start_ns:
             return
         if stamp == self.step_stamp:  # the simulator re-sent the step: our command may be lost
             if self.forwarded is not None:
                 self._cmd.publish(self.forwarded)
             return
+        self._step(stamp, msg)
+
+    def _ask_one_step_ahead(self, msg: Odometry, stamp: int) -> None:
+        """Realtime, one step ahead: step k's odometry decides step k+1, from the state predicted
+        with the simulator's model (``core.vehicle.dynamics.step``) from step k's state and the
+        command flown at k. Before the flight's first step (the vehicle waits for it, its state
+        unchanged) the first odometry decides that first step."""
+        if stamp < self.flight_start_ns:
+            if self.step_stamp is None:
+                first = state_to_odometry(odometry_to_state(msg), ns_to_stamp(self.flight_start_ns))
+                self._step(self.flight_start_ns, first)
+            return
+        ahead = stamp + self.lead_ns
+        if self.step_stamp is not None and ahead <= self.step_stamp:
+            return  # decided already
+        state = odometry_to_state(msg)
+        predicted = dynamics.step(state, self._flown_command(stamp), self.quadrotor)
+        self._step(ahead, state_to_odometry(predicted, ns_to_stamp(ahead)))
+
+    def _flown_command(self, stamp: int) -> NDArray[np.float64]:
+        """The command the simulator flies at step ``stamp`` as far as this node knows (clipped to
+        the rotor limits, as the simulator clips it): the one forwarded for that step, else the
+        latest forwarded before it, else the hover command."""
+        earlier = [s for s in self.sent if s <= stamp]
+        command = self.sent[max(earlier)] if earlier else dynamics.hover_control(self.quadrotor)
+        return np.clip(command, self.quadrotor.u_min, self.quadrotor.u_max)
+
+    def _step(self, stamp: int, msg: Odometry) -> None:
+        """Decide who flies step ``stamp`` from ``msg`` (its odometry, or the state predicted for it) and ask."""
         self.step_stamp, self.odom, self.forwarded, self.waiting = stamp, msg, None, None
-        early = self._link(self.supervisor.mode)
+        early = self._link(self.step_mode)
         if early is not None and early.ok(stamp):
             early.request(msg)  # overlap the controller's work with the score
         if self.settings.realtime:
@@ -357,21 +428,52 @@ class SupervisorNode(GraphNode):
         stamp, msg = self.step_stamp, self.odom
         learned_ok = self.learned is not None and self.learned.ok(stamp)
         decision = self.supervisor.update(ns_to_seconds(stamp), self.score, learned_ok, self.safety.ok(stamp))
-        link = self._link(decision.mode)
+        self.step_mode = decision.mode
+        if self._awaits_safety_plan(stamp, decision, learned_ok):
+            self.safety.request(msg, replan=decision.handover)  # it plans meanwhile; its answers wait
+            self.step_mode = Mode.LEARNED
+        link = self._link(self.step_mode)
         if link is None:
             self.waiting = None  # a dropped controller's late answer must not fly as the hover's
-            self._forward(decision.mode, self.failsafe.command(odometry_to_state(msg)))
+            self._forward(self.step_mode, self.failsafe.command(odometry_to_state(msg)))
             return
         self.failsafe.release()
-        link.request(msg, replan=decision.handover)
+        link.request(msg, replan=decision.handover and link is self.safety)
         self.waiting = link
         if self.settings.realtime:
-            if link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
+            if link.stale(stamp - self.lead_ns, seconds_to_ns(self.params.stale_after_s)):
                 link.drop(stamp, f"no fresh command for {self.params.stale_after_s} s", stale=True)
                 self._decide()
             return
         if stamp in link.answers:
             self._on_answer(link, stamp)
+
+    def _awaits_safety_plan(self, stamp: int, decision: Decision, learned_ok: bool) -> bool:
+        """Realtime: does the rule's safety mode wait for the plan of its handover (asked at
+        ``handover_stamp``), the learned controller (``learned_ok``) flying on meanwhile, at most
+        ``handover_plan_wait_s``? A safety controller taken over at speed flies a braking hover
+        until its plan is in, and at 7 m/s that hover flipped the vehicle (Tunnels task 0)."""
+        if (not self.settings.realtime or self.settings.handover_plan_wait_s <= 0 or decision.mode != Mode.SAFETY
+                or not learned_ok):
+            self.handover_stamp = None
+            return False
+        if decision.handover:
+            self.handover_stamp = stamp
+        if self.handover_stamp is None or self.plan_stamp >= self.handover_stamp:
+            self.handover_stamp = None
+            return False
+        if stamp - self.handover_stamp >= seconds_to_ns(self.settings.handover_plan_wait_s):
+            self.get_logger().warning(f"no safety plan {self.settings.handover_plan_wait_s} s after the handover "
+                                      f"at t = {ns_to_seconds(self.handover_stamp):.3f} s: the safety controller flies")
+            self.handover_stamp = None
+            return False
+        return True
+
+    def _on_plan(self, data: bytes) -> None:
+        try:
+            self.plan_stamp = max(self.plan_stamp, serialized_stamp_ns(data))
+        except ValueError:
+            return
 
     def _probe(self, stamp: int, msg: Odometry) -> None:
         """Realtime: ask a controller on probation for this step beside the one that flies. It may fly
@@ -390,7 +492,7 @@ class SupervisorNode(GraphNode):
                 link.request(msg)  # the first probe, or the first after missed steps: not judged on the gap
             elif probed >= steps and link.kept_up(stamp, steps):
                 link.end_probation()  # flies from this step on, if the rule picks it
-            elif link.stale(stamp, seconds_to_ns(self.params.stale_after_s)):
+            elif link.stale(stamp - self.lead_ns, seconds_to_ns(self.params.stale_after_s)):
                 link.drop(stamp, f"on probation, no fresh command for {self.params.stale_after_s} s", stale=True)
             elif probed >= 4 * steps:
                 link.drop(stamp, f"on probation, it did not answer {steps} steps in a row in time", stale=True)
@@ -408,7 +510,7 @@ class SupervisorNode(GraphNode):
             link.drop(stamp, "its command is not finite")
             self._decide()
             return
-        self._forward(self.supervisor.mode, command)
+        self._forward(self.step_mode, command)
 
     def _on_answer_realtime(self, link: ControllerLink, stamp: int) -> None:
         if link is not self.waiting or self.step_stamp is None:
@@ -418,7 +520,7 @@ class SupervisorNode(GraphNode):
             link.drop(self.step_stamp, "its command is not finite")
             self._decide()
         elif self.step_stamp - stamp <= seconds_to_ns(self.params.stale_after_s):
-            self._forward(self.supervisor.mode, command, stamp)
+            self._forward(self.step_mode, command, stamp)
 
     def _forward(self, mode: str, command: NDArray[np.float64], stamp: int | None = None) -> None:
         stamp = self.step_stamp if stamp is None else stamp
@@ -431,6 +533,10 @@ class SupervisorNode(GraphNode):
         self.forwarded = controls_to_joint_state(command, self.odom.header.stamp if stamp == self.step_stamp
                                                  else ns_to_stamp(stamp))
         self.forwarded.header.frame_id = self.run_id  # the simulator takes only this graph's commands
+        if self.lead_ns:
+            self.sent[stamp] = command
+            for old in [s for s in self.sent if s < stamp - 4 * self.dt_ns]:
+                del self.sent[old]
         self._cmd.publish(self.forwarded)  # first: the simulator's next step waits for it
         self._mode.publish(String(data=mode))
 
