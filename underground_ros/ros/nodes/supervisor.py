@@ -388,11 +388,16 @@ class SupervisorNode(GraphNode):
         """Realtime, one step ahead: step k's odometry decides step k+1, from the state predicted
         with the simulator's model (``core.vehicle.dynamics.step``) from step k's state and the
         command flown at k. Before the flight's first step (the vehicle waits for it, its state
-        unchanged) the first odometry decides that first step."""
+        unchanged) the first odometry decides that first step, and asks the learned controller for it
+        too when the safety controller flies it."""
         if stamp < self.flight_start_ns:
             if self.step_stamp is None:
                 first = state_to_odometry(odometry_to_state(msg), ns_to_stamp(self.flight_start_ns))
                 self._step(self.flight_start_ns, first)
+                if self.learned is not None and self.waiting is not self.learned and self.learned.ok(self.flight_start_ns):
+                    # Asked too while the vehicle waits, so that its flight's first answer (its
+                    # reset, the goal's detour field: 200 ms in Chamber) is not paid mid-flight.
+                    self.learned.request(first)
             return
         ahead = stamp + self.lead_ns
         if self.step_stamp is not None and ahead <= self.step_stamp:
