@@ -118,14 +118,18 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers_to_all_but_its_last_second
     same = fresh_domain()
     clock = SimClock(same)
     try:
+        # Realtime: the kill two seconds in comes mid-flight (a lock-step flight at 7x real time
+        # had ended in two of four runs before the recorder's first flush).
         flight = Flight("--world", "block", "--controller", "safety", "--goal", *map(str, GOAL), "--record", str(bag),
-                        domain_id=same)
-        flight.wait_for("flying to")
+                        "--realtime", domain_id=same)
+        flight.wait_for("flight 1 to")  # the simulator's log: "... (map) at t = <its first step> s"
+        started = next(line for line in flight.lines if "flight 1 to" in line)
+        start_ns = int(round(float(started.split("at t = ")[1].split()[0]) * 1e9))
         deadline = time.monotonic() + 120
         while recorded_odometry(bag) < 3:  # the recorder is matched and has flushed the flight's start
             assert time.monotonic() < deadline and flight.process.poll() is None, "".join(flight.lines)[-3000:]
             time.sleep(0.05)
-        while clock.ns < 2_000_000_000:  # two seconds into the flight (it starts at sim time 0)
+        while clock.ns < start_ns + 2_000_000_000:  # two seconds into the flight (realtime sim time runs from the start)
             assert time.monotonic() < deadline and flight.process.poll() is None, "".join(flight.lines)[-3000:]
             time.sleep(0.01)
         flushed = recorded_odometry(bag)  # what the last flush before the kill made durable

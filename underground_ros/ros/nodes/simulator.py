@@ -436,7 +436,8 @@ class SimulatorNode(GraphNode):
             due = [stamp for stamp in self.commands_ahead if stamp <= step_stamp]
             if due:
                 latest = max(due)
-                self.latest_command = (self.commands_ahead[latest], latest)
+                if self.latest_command is None or latest >= self.latest_command[1]:
+                    self.latest_command = (self.commands_ahead[latest], latest)
                 for stamp in due:
                     del self.commands_ahead[stamp]
             fresh = False
