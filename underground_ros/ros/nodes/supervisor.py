@@ -464,7 +464,13 @@ class SupervisorNode(GraphNode):
             return False
         if decision.handover:
             self.handover_stamp = stamp
-        if self.handover_stamp is None or self.plan_stamp >= self.handover_stamp:
+            self.get_logger().info(f"handover at t = {ns_to_seconds(stamp):.3f} s: the learned controller flies on "
+                                   "until the safety plan is in")
+        if self.handover_stamp is None:
+            return False
+        if self.plan_stamp >= self.handover_stamp:
+            self.get_logger().info(f"safety plan in {ns_to_seconds(stamp - self.handover_stamp):.3f} s after the "
+                                   "handover: the safety controller flies")
             self.handover_stamp = None
             return False
         if stamp - self.handover_stamp >= seconds_to_ns(self.settings.handover_plan_wait_s):
