@@ -253,8 +253,9 @@ class SupervisorNode(GraphNode):
         self.lead_ns = self.dt_ns if self.settings.realtime and self.settings.ask_one_step_ahead else 0
         """How far the step asked for lies ahead of the latest odometry [ns, sim]: one step when
         asking one step ahead in realtime, else 0."""
-        self.sent: dict[int, NDArray[np.float64]] = {}
-        """Stamp -> the command forwarded for that step, this flight's last few (they predict the state one step ahead)."""
+        self.last_sent: tuple[int, NDArray[np.float64]] | None = None
+        """This flight's newest forwarded command and its step's stamp [ns] (asking one step ahead,
+        it predicts the state: when step k's odometry comes, no step after k has been asked for)."""
         self.supervisor = Supervisor(self.params, self.policy)
         self.monitor = None
         self.flying = False
@@ -339,7 +340,7 @@ class SupervisorNode(GraphNode):
         self.forwarded = None
         self.step_mode = self.supervisor.mode
         self.handover_stamp = None
-        self.sent.clear()
+        self.last_sent = None
         self.mode_counts = {}
         for link in self._links():
             link.reset()
@@ -410,8 +411,8 @@ class SupervisorNode(GraphNode):
         """The command the simulator flies at step ``stamp`` as far as this node knows (clipped to
         the rotor limits, as the simulator clips it): the one forwarded for that step, else the
         latest forwarded before it, else the hover command."""
-        earlier = [s for s in self.sent if s <= stamp]
-        command = self.sent[max(earlier)] if earlier else dynamics.hover_control(self.quadrotor)
+        known = self.last_sent is not None and self.last_sent[0] <= stamp
+        command = self.last_sent[1] if known else dynamics.hover_control(self.quadrotor)
         return np.clip(command, self.quadrotor.u_min, self.quadrotor.u_max)
 
     def _step(self, stamp: int, msg: Odometry) -> None:
@@ -544,10 +545,8 @@ class SupervisorNode(GraphNode):
         self.forwarded = controls_to_joint_state(command, self.odom.header.stamp if stamp == self.step_stamp
                                                  else ns_to_stamp(stamp))
         self.forwarded.header.frame_id = self.run_id  # the simulator takes only this graph's commands
-        if self.lead_ns:
-            self.sent[stamp] = command
-            for old in [s for s in self.sent if s < stamp - 4 * self.dt_ns]:
-                del self.sent[old]
+        if self.lead_ns and (self.last_sent is None or stamp >= self.last_sent[0]):
+            self.last_sent = (stamp, command)
         self._cmd.publish(self.forwarded)  # first: the simulator's next step waits for it
         self._mode.publish(String(data=mode))
 
