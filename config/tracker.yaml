@@ -29,3 +29,14 @@
       brake_deceleration: 4.0          # a hover taken up at speed brakes straight ahead at this deceleration [m/s^2]
       hover_margin_m: 0.2              # the hover after a refused plan moves up the SDF's gradient to this far beyond r from rock [m]
       hover_backoff_max_m: 1.0         # by at most this much [m] (0: it stays where it comes to rest)
+    # Righting a tumbling vehicle on its rotation before the tracker takes it on
+    # (core/control/righting.py; not in the paper): AL-iLQR's Euler-angle model is singular at 90 degrees of pitch.
+    righting:
+      engage_tilt_rad: 1.2             # right the vehicle above this tilt [rad] (about 69 degrees; 0: never)
+      release_tilt_rad: 0.35           # hand back to the tracker once the thrust axis is within this of the law's [rad] ...
+      release_rate: 1.5                # ... with the roll and pitch rates below this [rad/s]; it then re-plans
+      max_rate: 12.0                   # largest roll or pitch rate asked for [rad/s]
+      rate_braking_share: 0.5          # share of the rotors' largest angular acceleration the rate plan brakes with
+      rate_gain: 25.0                  # rate loop gain [1/s]
+      velocity_gain: 1.0               # brakes the velocity while righting, a = -velocity_gain v [1/s] ...
+      brake_acceleration: 4.0          # ... at most this hard [m/s^2]

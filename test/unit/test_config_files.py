@@ -26,6 +26,7 @@ from underground_ros.core.control.failsafe import FailsafeParams
 from underground_ros.core.control.flow_mppi import FlowMppiParams
 from underground_ros.core.control.learned import CombinedSettings
 from underground_ros.core.control.mppi import MppiParams
+from underground_ros.core.control.righting import RightingParams
 from underground_ros.core.control.safety import SafetySettings
 from underground_ros.core.control.supervisor import SupervisorParams
 from underground_ros.core.errors import InputError
@@ -62,7 +63,7 @@ SECTIONS: dict[str, dict[str, type]] = {
     "map_server.yaml": {"": MapServerSettings},
     "simulator.yaml": {"": SimulatorSettings, "rules": EpisodeRules},
     "planner.yaml": {"": PlannerSettings, "scp": ScpParams},
-    "tracker.yaml": {"": TrackerSettings, "tracker": TrackerParams, "replanning": SafetySettings},
+    "tracker.yaml": {"": TrackerSettings, "tracker": TrackerParams, "replanning": SafetySettings, "righting": RightingParams},
     "mppi.yaml": {"": SamplingControllerSettings, "mppi": MppiParams, "cost": CostParams},
     "flow_mppi.yaml": {"": FlowMppiNodeSettings, "flow_mppi": FlowMppiParams},
     "supervisor.yaml": {"": SupervisorNodeSettings, "supervisor": SupervisorParams, "combined": CombinedSettings},

@@ -33,13 +33,16 @@ def controller_names() -> tuple[str, ...]:
 def build_safety_controller(sdf: SignedDistanceField, quadrotor: QuadrotorParams):
     """The safety controller (A*, corridor, SCP, AL-iLQR) with ``config/planner.yaml`` and ``tracker.yaml``,
     planning in-process."""
+    from underground_ros.core.control.righting import RightingParams
     from underground_ros.core.control.safety import SafetyController, SafetySettings
     from underground_ros.core.planning.planner import SafetyPlanner
 
     scp = load_params(ScpParams, "scp", CONFIG_DIR / "planner.yaml")
     tracker = load_params(TrackerParams, "tracker")
     replanning = load_params(SafetySettings, "replanning", CONFIG_DIR / "tracker.yaml")
-    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp), field=sdf)
+    righting = load_params(RightingParams, "righting", CONFIG_DIR / "tracker.yaml")
+    return SafetyController(quadrotor, tracker, replanning, SafetyPlanner(sdf, quadrotor, scp), field=sdf,
+                            righting=righting)
 
 
 def build_controller(

@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 
 from underground_ros.core.control.braking import backoff_reference, braking_reference
 from underground_ros.core.control.ilqr import AlIlqr, DiscreteDynamics, IlqrResult, shift_sequence
+from underground_ros.core.control.righting import AttitudeRighting, RightingParams, tilt_angle
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
 from underground_ros.core.params import QuadrotorParams, TrackerParams, check_numbers
@@ -116,13 +117,20 @@ class SafetyController:
             docstring); ``False``: a step whose plan is pending gets ``None``.
         field: the map, for a braking line clear of rock (``brake_deceleration``); None: the
             configured deceleration always.
+        righting: when and how a tumbling vehicle is righted before the tracker takes it on
+            (:mod:`~underground_ros.core.control.righting`; section ``righting``); None: the defaults.
     """
 
     mode = "safety"
 
     def __init__(self, quadrotor: QuadrotorParams, tracker: TrackerParams, settings: SafetySettings,
-                 planner: PlanSource, fly_while_planning: bool = False, field: SignedDistanceField | None = None):
+                 planner: PlanSource, fly_while_planning: bool = False, field: SignedDistanceField | None = None,
+                 righting: RightingParams | None = None):
         self.fly_while_planning = fly_while_planning
+        self._righting = AttitudeRighting(quadrotor, righting if righting is not None else RightingParams())
+        self.righting = False
+        """Whether the righting law flies the vehicle now (tilted past ``engage_tilt_rad``, not yet
+        handed back)."""
         self.field = field
         self.quadrotor = quadrotor
         self.tracker_params = tracker
@@ -185,6 +193,7 @@ class SafetyController:
         self.plans = []
         self._step = 0
         self.status = "idle"
+        self.righting = False
         self._failed_plans = 0
         self._replan(dynamics.canonical_attitude(state), raise_errors=True)
 
@@ -301,12 +310,38 @@ class SafetyController:
         distances = np.linalg.norm(self._reference_states[:last, :3] - state[:3], axis=1)
         return int(np.argmin(distances))
 
+    def _rights_now(self, state: NDArray[np.float64]) -> bool:
+        """Whether the righting law flies this step: it engages above ``engage_tilt_rad`` of tilt and
+        hands back within ``release_tilt_rad`` of its thrust axis, the roll and pitch rates under
+        ``release_rate``;
+        the tracker then re-plans from the righted state. No plan is asked for while it flies,
+        so the graph's tracker and the in-process controller fly it alike."""
+        params = self._righting.params
+        tilt = tilt_angle(state)
+        if not self.righting:
+            if params.engage_tilt_rad <= 0.0 or tilt <= params.engage_tilt_rad:
+                return False
+            self.righting = True
+            LOG.warning("safety controller rights the vehicle from %.0f degrees of tilt", np.degrees(tilt))
+            return True
+        if (self._righting.axis_error(state) < params.release_tilt_rad
+                and float(np.abs(state[9:11]).max()) < params.release_rate):
+            self.righting = False
+            self._replan_requested = True
+            self._previous = None
+            LOG.info("safety controller righted the vehicle; re-planning")
+            return False
+        return True
+
     def command(self, time_s: float, state: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Rotor commands (4,) in [u_min, u_max] for the step starting in ``state``; ``None``
         while the plan this step needs is pending (ask again for the same step when it is in)."""
         # A looped vehicle's angles (roll and pitch near -pi when upright) would be errors of pi
         # to the plan and the tracker.
         state = dynamics.canonical_attitude(state)
+        if self._rights_now(state):
+            self._step += 1
+            return self._righting.command(state)
         settled = False  # this step's plan question is answered: no re-plan trigger applies
         if self.pending_plan is not None:  # the plan this step asked for: in by now?
             asked_from, requested = self.pending_plan[0], self._replan_requested

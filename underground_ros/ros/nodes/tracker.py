@@ -21,8 +21,8 @@ request or trajectory costs one resend period, not the flight.
 Topics: ``/task/goal`` (a new flight: plan at once from its first state, taken from
 ``/quadrotor/odom``), ``/controller/safety/request`` (answer a step), ``/controller/safety/replan``
 (the supervisor's handover: re-plan from this state, then answer it), ``/planner/trajectory``;
-answers on ``/controller/safety/cmd``. Parameters: ``config/tracker.yaml`` (sections ``tracker``
-and ``replanning``, and the node's ``realtime``) and ``config/quadrotor.yaml``.
+answers on ``/controller/safety/cmd``. Parameters: ``config/tracker.yaml`` (sections ``tracker``,
+``replanning`` and ``righting``, and the node's ``realtime``) and ``config/quadrotor.yaml``.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
+from underground_ros.core.control.righting import RightingParams
 from underground_ros.core.control.safety import SafetyController, SafetySettings
 from underground_ros.core.errors import InputError
 from underground_ros.core.mapping.sdf import SignedDistanceField
@@ -121,6 +122,7 @@ class TrackerNode(ControllerNode):
         super().__init__("tracker", "safety", **kwargs)
         self.tracker = declare_dataclass(self, "tracker", TrackerParams)
         self.replanning = declare_dataclass(self, "replanning", SafetySettings)
+        self.righting = declare_dataclass(self, "righting", RightingParams)
         self.settings = declare_dataclass(self, "", TrackerSettings)
         self.remote = RemotePlanner(exact=not self.settings.realtime)
         self.asked: tuple[Time, NDArray[np.float64], NDArray[np.float64]] | None = None
@@ -135,7 +137,7 @@ class TrackerNode(ControllerNode):
 
     def build(self, sdf: SignedDistanceField) -> SafetyController:
         return SafetyController(self.quadrotor, self.tracker, self.replanning, self.remote,
-                                fly_while_planning=self.settings.realtime, field=sdf)
+                                fly_while_planning=self.settings.realtime, field=sdf, righting=self.righting)
 
     def prepare(self) -> None:
         """Load the tracker's compiled kernels before reporting ready (``SafetyController.compile``)."""
