@@ -8,7 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from underground_ros.core.control.righting import AttitudeRighting, RightingParams, rotation_matrix, tilt_angle
+from underground_ros.core.control.righting import (
+    AttitudeRighting,
+    RightingParams,
+    rotation_matrix,
+    tilt_angle,
+)
 from underground_ros.core.control.safety import SafetyController, SafetySettings
 from underground_ros.core.params import QuadrotorParams, ScpParams, TrackerParams, load_params
 from underground_ros.core.paths import CONFIG_DIR
@@ -89,7 +94,7 @@ def test_the_law_alone_rights_every_tumble_within_two_seconds():
         starts.append(state)
     for start in starts:
         state = start
-        for step in range(int(round(2.0 / QUAD.dt))):
+        for _ in range(int(round(2.0 / QUAD.dt))):
             commands = law.command(state)
             assert np.all(np.isfinite(commands))
             assert np.all(commands >= QUAD.u_min) and np.all(commands <= QUAD.u_max)
