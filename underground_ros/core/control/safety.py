@@ -13,6 +13,10 @@ retry up to ``hover_retry_max_interval_s`` (a plan from a fast state that failed
 converges once the vehicle has slowed into the hover; one that fails from rest fails alike
 every time, and the back-off keeps it from costing a solve every few seconds).
 
+A vehicle tilted past ``engage_tilt_rad`` (a handover from a tumble) is first righted on its
+rotation matrix (:mod:`~underground_ros.core.control.righting`; the tracker's Euler-angle model
+is singular at 90 degrees of pitch), then the tracker re-plans from the righted state.
+
 Tracking (paper, III-D): every control step, AL-iLQR minimises the augmented Lagrangian of the
 tracking cost over a receding window of the reference, warm-started from the previous
 solution shifted by one step, and applies ``u = u_nom + K (s - s_nom) + d`` clipped to the
@@ -311,11 +315,10 @@ class SafetyController:
         return int(np.argmin(distances))
 
     def _rights_now(self, state: NDArray[np.float64]) -> bool:
-        """Whether the righting law flies this step: it engages above ``engage_tilt_rad`` of tilt and
-        hands back within ``release_tilt_rad`` of its thrust axis, the roll and pitch rates under
-        ``release_rate``;
-        the tracker then re-plans from the righted state. No plan is asked for while it flies,
-        so the graph's tracker and the in-process controller fly it alike."""
+        """Whether the righting law flies this step: it engages above ``engage_tilt_rad`` of tilt
+        and hands back within ``release_tilt_rad`` of its thrust axis, the roll and pitch rates
+        under ``release_rate``; the tracker then re-plans from the righted state. No plan is asked
+        for while it flies, so the graph's tracker and the in-process controller fly it alike."""
         params = self._righting.params
         tilt = tilt_angle(state)
         if not self.righting:
