@@ -3,7 +3,7 @@
 The tracker's AL-iLQR linearises the Euler-angle model, which is singular at a pitch of
 +-90 degrees, and from a vehicle rolled far over its hover reference asks for torques that roll
 it on through full turns (Table I, the combined controller's Block tasks 54 and 73: handed over at
-63 and 178 degrees of roll, into the floor 2.8 s later). An LQR hold in Euler angles righted
+63 and 115 degrees of tilt, into the floor 2.8 and 2.9 s later). An LQR hold in Euler angles righted
 task 54 and failed at a pitch of 90 degrees (Pillars task 11). This law works on the rotation
 matrix R (body FRD to world NED) and never forms Euler rates:
 
@@ -14,19 +14,24 @@ matrix R (body FRD to world NED) and never forms Euler rates:
   are opposite, where the cross product vanishes). It is perpendicular to b3, so righting
   leaves the heading alone.
 - The body rates are driven to a rate that brakes in time, w_d = R^T e / |e| * min(sqrt(2 a |e|),
-  ``max_rate``, a / |w_z|) (the last: a spinning vehicle turns w_d in its frame at |w_z| w_d) with a = ``rate_braking_share`` of the rotors' largest angular acceleration, by
-  a rate loop, alpha = ``rate_gain`` (w_d - w) (yaw rate: damped to 0), and the torque is
+  ``max_rate``, a / |w_z|) (the last: a spinning vehicle turns w_d in its frame at |w_z| w_d),
+  with a = ``rate_braking_share`` of the rotors' largest angular acceleration, by a rate loop, alpha = ``rate_gain`` (w_d - w) (yaw rate: damped to 0), and the torque is
   tau = I alpha + w x I w (the model's Euler equations).
 - The thrust is the projection of the desired force on the thrust axis, T = m (g e3 - a_d) . b3,
   at least the thrust that leaves the rotors room for the torque.
-- The mixer inverts the model's rotor equations exactly (thrust linear, torques quadratic in u)
-  about the mean command, and clips to [u_min, u_max].
+- The mixer inverts the model's rotor equations (thrust linear, torques quadratic in u) about
+  the mean command by fixed-point passes, and clips to [u_min, u_max].
 
 The safety controller engages it above ``engage_tilt_rad`` of tilt (the angle between b3 and
 the world's down axis) and hands back to the tracker once b3 is within ``release_tilt_rad`` of
 b3_d with the roll and pitch rates under ``release_rate``, re-planning from there (a vehicle
 still fast is handed back braking, tilted up to atan(``brake_acceleration`` / g), 22 degrees:
 the tracker's braking line, unlike this law, sees the map).
+
+Its weakness: torque costs rotor thrust in this model, so turning an inverted vehicle against its
+own roll pushes it down. Table I's Pillars tasks 65 and 92, handed over inverted and rolling at
+8 rad/s, collided with the law, where the tracker alone had cut the thrust and let the roll carry
+the vehicle upright (docs/RESULTS.md).
 """
 
 from __future__ import annotations
