@@ -11,7 +11,6 @@ import pytest
 from underground_ros.core.control.righting import (
     AttitudeRighting,
     RightingParams,
-    rotation_matrix,
     tilt_angle,
 )
 from underground_ros.core.control.safety import SafetyController, SafetySettings
@@ -40,7 +39,7 @@ def test_the_rotation_matrix_is_the_models_thrust_direction_and_tilt():
     for euler in _random_attitudes(rng, 50):
         state = dynamics.hover_state(np.zeros(3))
         state[3:6] = euler
-        rotation = rotation_matrix(euler)
+        rotation = dynamics.euler_zyx_to_matrix(*euler)
         np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-12)
         assert np.linalg.det(rotation) == pytest.approx(1.0)
         commands = np.full(4, 2.0)

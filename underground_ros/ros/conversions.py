@@ -36,6 +36,7 @@ from underground_ros_interfaces.msg import SignedDistanceField as SdfMessage
 
 from underground_ros.core.mapping.frames import FLIP, core_to_map_points, map_to_core_points
 from underground_ros.core.mapping.sdf import SignedDistanceField
+from underground_ros.core.vehicle.dynamics import euler_zyx_to_matrix
 
 __all__ = [
     "stamp_ns",
@@ -84,23 +85,6 @@ _GIMBAL_EPS = 1e-12
 
 # ---------------------------------------------------------------------------------------------
 # rotations
-
-
-def euler_zyx_to_matrix(yaw: float, pitch: float, roll: float) -> NDArray[np.float64]:
-    """Rotation matrix ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``, shape (3, 3).
-
-    For core angles this is ``R_ned_frd``: it maps vectors in body FRD to world NED.
-    """
-    cz, sz = math.cos(yaw), math.sin(yaw)
-    cy, sy = math.cos(pitch), math.sin(pitch)
-    cx, sx = math.cos(roll), math.sin(roll)
-    return np.array(
-        [
-            [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
-            [-sy, cy * sx, cy * cx],
-        ]
-    )
 
 
 def matrix_to_euler_zyx(rotation: ArrayLike) -> tuple[float, float, float]:

@@ -43,8 +43,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from underground_ros.core.params import QuadrotorParams, check_numbers
+from underground_ros.core.vehicle.dynamics import euler_zyx_to_matrix
 
-__all__ = ["RightingParams", "AttitudeRighting", "rotation_matrix", "tilt_angle"]
+__all__ = ["RightingParams", "AttitudeRighting", "tilt_angle"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,17 +74,6 @@ class RightingParams:
     def __post_init__(self) -> None:
         check_numbers(self, non_negative=("engage_tilt_rad", "velocity_gain", "brake_acceleration"),
                       positive=("release_tilt_rad", "release_rate", "max_rate", "rate_braking_share", "rate_gain"))
-
-
-def rotation_matrix(euler: NDArray[np.float64]) -> NDArray[np.float64]:
-    """R (3, 3), body FRD to world NED, of Z-Y-X Euler angles (r_z, r_y, r_x) [rad] (the model's)."""
-    rz, ry, rx = float(euler[0]), float(euler[1]), float(euler[2])
-    cz, sz, cy, sy, cx, sx = math.cos(rz), math.sin(rz), math.cos(ry), math.sin(ry), math.cos(rx), math.sin(rx)
-    return np.array([
-        [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-        [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
-        [-sy, cy * sx, cy * cx],
-    ])
 
 
 def tilt_angle(state: NDArray[np.float64]) -> float:
@@ -118,13 +108,13 @@ class AttitudeRighting:
     def axis_error(self, state: NDArray[np.float64]) -> float:
         """Angle [rad] between the thrust axis of ``state`` (12,) and the one the law steers it to."""
         force = self._desired_force(state)
-        axis = rotation_matrix(state[3:6])[:, 2]
+        axis = euler_zyx_to_matrix(*state[3:6])[:, 2]
         return math.acos(max(-1.0, min(1.0, float(axis @ force) / float(np.linalg.norm(force)))))
 
     def command(self, state: NDArray[np.float64]) -> NDArray[np.float64]:
         """Rotor commands (4,) in [u_min, u_max] for ``state`` (12,) [core NED]."""
         p = self.params
-        rotation = rotation_matrix(state[3:6])
+        rotation = euler_zyx_to_matrix(*state[3:6])
         rates = np.asarray(state[9:12], dtype=np.float64)
         force = self._desired_force(state)  # T b3 must equal this [N]
         axis_desired = force / np.linalg.norm(force)

@@ -70,6 +70,7 @@ __all__ = [
     "hover_state",
     "yaw_turns",
     "canonical_attitude",
+    "euler_zyx_to_matrix",
 ]
 
 STATE_DIM = 12
@@ -440,3 +441,20 @@ def canonical_attitude(state: ArrayLike) -> NDArray[np.float64]:
     result[..., 5] = np.where(flipped, (roll + 2.0 * math.pi) % (2.0 * math.pi) - math.pi, roll)
     return result
 
+
+def euler_zyx_to_matrix(yaw: float, pitch: float, roll: float) -> NDArray[np.float64]:
+    """Rotation matrix ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``, shape (3, 3).
+
+    For the model's angles (r_z, r_y, r_x) this is ``R_ned_frd``: it maps vectors in body FRD to
+    world NED, and its third column is the body z axis along which the thrust acts (reversed).
+    """
+    cz, sz = math.cos(yaw), math.sin(yaw)
+    cy, sy = math.cos(pitch), math.sin(pitch)
+    cx, sx = math.cos(roll), math.sin(roll)
+    return np.array(
+        [
+            [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+            [-sy, cy * sx, cy * cx],
+        ]
+    )
